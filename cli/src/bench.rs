@@ -1,0 +1,109 @@
+//! `codimad bench env`: batched env-step throughput.
+
+use std::time::Instant;
+
+use anyhow::Result;
+use clap::{Args, Subcommand};
+use codimad_sim::{AutoresetMode, BatchConfig, RandomTeam, TaskKind, Team, VecEnv, ViewSet};
+
+/// Benchmarks.
+#[derive(Subcommand)]
+pub enum BenchCmd {
+    /// Env-steps per second of a batch of M envs (random actions, NextStep autoreset).
+    Env(EnvBenchArgs),
+}
+
+/// Arguments of `codimad bench env`.
+#[derive(Args)]
+pub struct EnvBenchArgs {
+    /// coverage, pursuit or box.
+    #[arg(long)]
+    task: TaskKind,
+    /// M, envs in the batch.
+    #[arg(long, default_value_t = 64)]
+    envs: usize,
+    /// student, oracle (local + global + state), all, or none.
+    #[arg(long, default_value = "student")]
+    view: String,
+    /// Timed batch steps (after 20 warm-up steps).
+    #[arg(long, default_value_t = 400)]
+    steps: usize,
+    /// Team size N.
+    #[arg(long)]
+    n_robots: Option<usize>,
+    /// Print one JSON object as the last line.
+    #[arg(long)]
+    json: bool,
+}
+
+pub fn run(cmd: BenchCmd) -> Result<()> {
+    match cmd {
+        BenchCmd::Env(a) => env_bench(a),
+    }
+}
+
+fn env_bench(a: EnvBenchArgs) -> Result<()> {
+    let views = match a.view.as_str() {
+        "student" => ViewSet::student(),
+        "oracle" => ViewSet::oracle(),
+        "all" => ViewSet::all(),
+        "none" => ViewSet::NONE,
+        o => anyhow::bail!("unknown --view `{o}` (student, oracle, all, none)"),
+    };
+    let cfg = crate::env_config(a.task, a.n_robots, None)?;
+    let mut vec = VecEnv::new(BatchConfig {
+        env: cfg,
+        num_envs: a.envs,
+        seed: 0,
+        views,
+        autoreset: AutoresetMode::NextStep,
+    })?;
+    let n = vec.n_robots();
+    // Pre-draw the actions so the timing is the environment's alone.
+    let mut team = RandomTeam::new(1);
+    let k = 64;
+    let mut pool = vec![0.0f32; k * a.envs * n * 2];
+    for chunk in pool.chunks_mut(n * 2) {
+        team.act(&vec.envs()[0], chunk);
+    }
+    let per = a.envs * n * 2;
+    for s in 0..20 {
+        vec.step(&pool[(s % k) * per..(s % k + 1) * per])?;
+    }
+    let t0 = Instant::now();
+    for s in 0..a.steps {
+        vec.step(&pool[(s % k) * per..(s % k + 1) * per])?;
+    }
+    let secs = t0.elapsed().as_secs_f64();
+    let env_steps = (a.steps * a.envs) as f64 / secs;
+    let threads = std::thread::available_parallelism()
+        .map(|n| n.get())
+        .unwrap_or(1);
+    println!(
+        "task {} envs {} view {} robots {}: {:.0} env-steps/s, {:.0} agent-steps/s ({:.1} us per batch step, {} threads)",
+        a.task,
+        a.envs,
+        a.view,
+        n,
+        env_steps,
+        env_steps * n as f64,
+        secs * 1e6 / a.steps as f64,
+        threads
+    );
+    if a.json {
+        println!(
+            "{}",
+            serde_json::json!({
+                "task": a.task.name(),
+                "envs": a.envs,
+                "view": a.view,
+                "n_robots": n,
+                "steps": a.steps,
+                "env_steps_per_s": env_steps,
+                "agent_steps_per_s": env_steps * n as f64,
+                "threads": threads,
+            })
+        );
+    }
+    Ok(())
+}

@@ -1,0 +1,57 @@
+//! `codimad`: the one command line of the project.
+//!
+//! It is a thin layer: every subcommand parses flags and calls a library
+//! (the simulation today; the server, client and policies as they land).
+
+mod bench;
+mod images;
+mod rollout;
+
+use anyhow::Result;
+use clap::{Parser, Subcommand};
+
+/// CoDiMAD: diffusion-based privileged distillation for multi-robot coordination.
+#[derive(Parser)]
+#[command(name = "codimad", version, about)]
+struct Cli {
+    #[command(subcommand)]
+    cmd: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Run a scripted or random team for whole episodes and print the task metric.
+    Rollout(rollout::RolloutArgs),
+    /// Benchmarks (`codimad bench env ...`).
+    #[command(subcommand)]
+    Bench(bench::BenchCmd),
+    /// Write every observation channel of one state of each task as PNG.
+    RenderObs(images::RenderObsArgs),
+}
+
+fn main() -> Result<()> {
+    let cli = Cli::parse();
+    match cli.cmd {
+        Command::Rollout(a) => rollout::run(a),
+        Command::Bench(b) => bench::run(b),
+        Command::RenderObs(a) => images::run(a),
+    }
+}
+
+/// Parses a task config override given on the command line as JSON.
+pub(crate) fn env_config(
+    task: codimad_sim::TaskKind,
+    n_robots: Option<usize>,
+    config: Option<&str>,
+) -> Result<codimad_sim::EnvConfig> {
+    let mut overrides: serde_json::Value = match config {
+        Some(s) => {
+            serde_json::from_str(s).map_err(|e| anyhow::anyhow!("--config is not JSON: {e}"))?
+        }
+        None => serde_json::json!({}),
+    };
+    if let Some(n) = n_robots {
+        overrides["common"]["n_robots"] = serde_json::json!(n);
+    }
+    Ok(codimad_sim::EnvConfig::with_overrides(task, &overrides)?)
+}

@@ -1,0 +1,57 @@
+//! The CoDiMAD simulation core: the paper's three cooperative tasks on
+//! rapier2d, with oracle and student views, batched and reproducible.
+//!
+//! ```
+//! use codimad_sim::{AutoresetMode, BatchConfig, EnvConfig, TaskKind, VecEnv, View, ViewSet};
+//!
+//! let cfg = BatchConfig {
+//!     env: EnvConfig::new(TaskKind::Coverage),
+//!     num_envs: 4,
+//!     seed: 0,
+//!     views: ViewSet::student(),
+//!     autoreset: AutoresetMode::NextStep,
+//! };
+//! let mut batch = VecEnv::new(cfg).unwrap();
+//! let actions = vec![10.0f32; 4 * 3 * 2]; // [M, N, 2]
+//! batch.step(&actions).unwrap();
+//! assert_eq!(batch.buffers().view(View::Student).len(), 4 * 3 * 4 * 32 * 32);
+//! ```
+//!
+//! # Layout
+//! - [`config`]: every task parameter, with documented defaults.
+//! - [`env`]: one environment (physics, reward, views of one episode).
+//! - [`batch`]: M environments stepped in parallel into preallocated buffers.
+//! - [`obs`]: the views and grid conventions.
+//! - [`tasks`]: coverage, pursuit-evasion, box pushing.
+//! - [`scripted`]: heuristic and random teams.
+//! - [`arena`], [`rng`]: obstacles, occupancy and the seedable generator.
+//!
+//! No networking here: the server crate puts HTTP and zenoh on top.
+
+pub mod arena;
+pub mod batch;
+pub mod config;
+pub mod env;
+pub mod error;
+pub mod obs;
+mod physics;
+pub mod rng;
+pub mod rollout;
+pub mod scripted;
+pub mod tasks;
+
+/// 2D vector type (glam's `Vec2`, as used by rapier2d).
+pub type Vec2 = rapier2d::math::Vector;
+
+pub use arena::{Arena, Rect};
+pub use batch::{AutoresetMode, BatchConfig, Buffers, VecEnv, MAX_ENVS};
+pub use config::{
+    BoxConfig, CommonConfig, CoverageConfig, EnvConfig, PursuitConfig, TaskKind, TaskParams,
+    MAX_ROBOTS,
+};
+pub use env::{Env, EpisodeInfo, StepOutcome};
+pub use error::{SimError, SimResult};
+pub use obs::{read_velocity, View, ViewSet, CELLS, GRID};
+pub use rollout::{rollout_team, RolloutSummary, TeamKind};
+pub use scripted::{RandomTeam, ScriptedTeam, Team};
+pub use tasks::TaskState;

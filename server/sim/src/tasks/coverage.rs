@@ -1,0 +1,184 @@
+//! Cooperative coverage: visit the free space with a coverage radius r_c.
+
+use crate::arena::Arena;
+use crate::config::{CommonConfig, CoverageConfig};
+use crate::obs::GridMap;
+use crate::tasks::{Ctx, TaskStep};
+use crate::Vec2;
+
+/// The coverage grid of one episode.
+#[derive(Debug, Clone)]
+pub struct Coverage {
+    cfg: CoverageConfig,
+    /// Cells per side.
+    side: usize,
+    /// Cell centre inside no obstacle.
+    free: Vec<bool>,
+    covered: Vec<bool>,
+    n_free: u32,
+    n_covered: u32,
+}
+
+impl Coverage {
+    /// Builds the grid over the free space of `arena` and covers what the
+    /// robots see at their spawn points (no reward for those cells).
+    pub(crate) fn new(cfg: &CoverageConfig, arena: &Arena, robot_pos: &[Vec2]) -> Self {
+        let side = (arena.size / cfg.cell_size).ceil() as usize;
+        let mut free = vec![false; side * side];
+        let mut n_free = 0;
+        for gy in 0..side {
+            for gx in 0..side {
+                let c = Vec2::new(
+                    (gx as f32 + 0.5) * cfg.cell_size,
+                    (gy as f32 + 0.5) * cfg.cell_size,
+                );
+                let ok = c.x < arena.size
+                    && c.y < arena.size
+                    && arena.obstacles.iter().all(|o| !o.contains(c));
+                free[gy * side + gx] = ok;
+                n_free += ok as u32;
+            }
+        }
+        let mut s = Self {
+            cfg: cfg.clone(),
+            side,
+            free,
+            covered: vec![false; side * side],
+            n_free: n_free.max(1),
+            n_covered: 0,
+        };
+        s.cover(robot_pos);
+        s
+    }
+
+    /// Marks cells within r_c of any robot; returns how many were new.
+    fn cover(&mut self, robot_pos: &[Vec2]) -> u32 {
+        let cs = self.cfg.cell_size;
+        let rc = self.cfg.coverage_radius;
+        let mut new = 0;
+        for &p in robot_pos {
+            let x0 = ((p.x - rc) / cs).floor().max(0.0) as usize;
+            let x1 = (((p.x + rc) / cs).floor() as usize).min(self.side - 1);
+            let y0 = ((p.y - rc) / cs).floor().max(0.0) as usize;
+            let y1 = (((p.y + rc) / cs).floor() as usize).min(self.side - 1);
+            for gy in y0..=y1 {
+                for gx in x0..=x1 {
+                    let i = gy * self.side + gx;
+                    if !self.free[i] || self.covered[i] {
+                        continue;
+                    }
+                    let c = Vec2::new((gx as f32 + 0.5) * cs, (gy as f32 + 0.5) * cs);
+                    if (c - p).length_squared() <= rc * rc {
+                        self.covered[i] = true;
+                        new += 1;
+                    }
+                }
+            }
+        }
+        self.n_covered += new;
+        new
+    }
+
+    pub(crate) fn step(&mut self, ctx: &Ctx<'_>) -> TaskStep {
+        let new = self.cover(ctx.robot_pos);
+        let mut reward = new as f32 * self.cfg.reward_per_cell;
+        let terminated = self.fraction() >= self.cfg.completion_fraction;
+        if terminated {
+            reward += self.cfg.completion_bonus;
+        }
+        TaskStep { reward, terminated }
+    }
+
+    /// Covered share of the free cells, in [0, 1].
+    pub fn fraction(&self) -> f32 {
+        self.n_covered as f32 / self.n_free as f32
+    }
+
+    /// Metric: coverage rate in percent.
+    pub(crate) fn metric(&self) -> f32 {
+        100.0 * self.fraction()
+    }
+
+    pub(crate) fn success(&self) -> bool {
+        self.fraction() >= self.cfg.success_fraction
+    }
+
+    /// 1 where a free cell is still uncovered, 0 where covered, blocked or outside.
+    #[inline]
+    pub fn uncovered_at(&self, p: Vec2) -> f32 {
+        if p.x < 0.0 || p.y < 0.0 {
+            return 0.0;
+        }
+        let gx = (p.x / self.cfg.cell_size) as usize;
+        let gy = (p.y / self.cfg.cell_size) as usize;
+        if gx >= self.side || gy >= self.side {
+            return 0.0;
+        }
+        let i = gy * self.side + gx;
+        (self.free[i] && !self.covered[i]) as u8 as f32
+    }
+
+    /// Centres of the free cells still uncovered (for scripted teams and plots).
+    pub fn uncovered_cells(&self) -> impl Iterator<Item = Vec2> + '_ {
+        let cs = self.cfg.cell_size;
+        (0..self.side * self.side)
+            .filter(|&i| self.free[i] && !self.covered[i])
+            .map(move |i| {
+                Vec2::new(
+                    ((i % self.side) as f32 + 0.5) * cs,
+                    ((i / self.side) as f32 + 0.5) * cs,
+                )
+            })
+    }
+
+    /// The coverage radius r_c.
+    pub fn coverage_radius(&self) -> f32 {
+        self.cfg.coverage_radius
+    }
+
+    pub(crate) fn render(&self, map: &GridMap, clip: Option<(Vec2, f32)>, out: &mut [f32]) {
+        for (k, slot) in out.iter_mut().enumerate() {
+            let p = map.center(k / crate::obs::GRID, k % crate::obs::GRID);
+            if let Some((c, r)) = clip {
+                if (p - c).length_squared() > r * r {
+                    continue;
+                }
+            }
+            *slot = self.uncovered_at(p);
+        }
+    }
+
+    pub(crate) const STATE_COARSE: usize = 8;
+
+    pub(crate) fn state_dim() -> usize {
+        1 + Self::STATE_COARSE * Self::STATE_COARSE
+    }
+
+    /// Coverage fraction, then an 8x8 map of the uncovered share of each block.
+    pub(crate) fn write_state(&self, common: &CommonConfig, out: &mut [f32]) {
+        out[0] = self.fraction();
+        let k = Self::STATE_COARSE;
+        let mut free = vec![0u32; k * k];
+        let mut unc = vec![0u32; k * k];
+        let scale = k as f32 / common.arena_size;
+        for gy in 0..self.side {
+            for gx in 0..self.side {
+                let i = gy * self.side + gx;
+                if !self.free[i] {
+                    continue;
+                }
+                let bx = (((gx as f32 + 0.5) * self.cfg.cell_size * scale) as usize).min(k - 1);
+                let by = (((gy as f32 + 0.5) * self.cfg.cell_size * scale) as usize).min(k - 1);
+                free[by * k + bx] += 1;
+                unc[by * k + bx] += !self.covered[i] as u32;
+            }
+        }
+        for b in 0..k * k {
+            out[1 + b] = if free[b] > 0 {
+                unc[b] as f32 / free[b] as f32
+            } else {
+                0.0
+            };
+        }
+    }
+}

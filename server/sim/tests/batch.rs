@@ -1,0 +1,410 @@
+//! Batched stepping: determinism, batch independence, bad input, autoreset.
+
+use codimad_sim::*;
+
+fn batch(task: TaskKind, m: usize, seed: u64, views: ViewSet, mode: AutoresetMode) -> VecEnv {
+    VecEnv::new(BatchConfig {
+        env: EnvConfig::new(task),
+        num_envs: m,
+        seed,
+        views,
+        autoreset: mode,
+    })
+    .unwrap()
+}
+
+/// Deterministic per-env actions: env `e` at step `t` gets the same command
+/// whatever batch it sits in.
+fn actions_for(env_ids: std::ops::Range<usize>, n: usize, t: usize) -> Vec<f32> {
+    let mut out = Vec::new();
+    for e in env_ids {
+        let mut rng = rng::SimRng::new((e as u64) << 32 | t as u64);
+        for _ in 0..n * 2 {
+            out.push(rng.range_f32(-60.0, 60.0));
+        }
+    }
+    out
+}
+
+fn snapshot(v: &VecEnv, env: usize) -> Vec<u32> {
+    let b = v.buffers();
+    let m = v.num_envs();
+    let mut out = Vec::new();
+    for view in View::ALL {
+        let buf = b.view(view);
+        if !buf.is_empty() {
+            let per = buf.len() / m;
+            out.extend(buf[env * per..(env + 1) * per].iter().map(|x| x.to_bits()));
+        }
+    }
+    out.push(b.reward[env].to_bits());
+    out.push(b.terminated[env] as u32);
+    out.push(b.truncated[env] as u32);
+    out.push(b.collisions[env]);
+    out
+}
+
+#[test]
+fn same_seed_same_bits_across_runs() {
+    for task in TaskKind::ALL {
+        let mut a = batch(task, 4, 11, ViewSet::all(), AutoresetMode::NextStep);
+        let mut b = batch(task, 4, 11, ViewSet::all(), AutoresetMode::NextStep);
+        let n = a.n_robots();
+        for t in 0..260 {
+            let act = actions_for(0..4, n, t);
+            a.step(&act).unwrap();
+            b.step(&act).unwrap();
+            for e in 0..4 {
+                assert_eq!(snapshot(&a, e), snapshot(&b, e), "{task} step {t} env {e}");
+            }
+            assert_eq!(a.final_info(), b.final_info());
+        }
+    }
+}
+
+#[test]
+fn env_in_batch_of_64_behaves_as_alone() {
+    for task in TaskKind::ALL {
+        let mut big = batch(task, 64, 100, ViewSet::all(), AutoresetMode::SameStep);
+        let mut solo = batch(task, 1, 100 + 37, ViewSet::all(), AutoresetMode::SameStep);
+        let n = big.n_robots();
+        assert_eq!(snapshot(&big, 37), snapshot(&solo, 0));
+        for t in 0..230 {
+            let all = actions_for(0..64, n, t);
+            big.step(&all).unwrap();
+            solo.step(&all[37 * n * 2..38 * n * 2]).unwrap();
+            assert_eq!(snapshot(&big, 37), snapshot(&solo, 0), "{task} step {t}");
+            assert_eq!(big.final_info()[37], solo.final_info()[0]);
+        }
+    }
+}
+
+#[test]
+fn bad_actions_are_typed_errors_and_change_nothing() {
+    let mut v = batch(
+        TaskKind::Pursuit,
+        3,
+        5,
+        ViewSet::all(),
+        AutoresetMode::NextStep,
+    );
+    let n = v.n_robots();
+    v.step(&actions_for(0..3, n, 0)).unwrap();
+    let before: Vec<Vec<u32>> = (0..3).map(|e| snapshot(&v, e)).collect();
+    let pos_before: Vec<Vec<Vec2>> = v
+        .envs()
+        .iter()
+        .map(|e| e.robot_positions().to_vec())
+        .collect();
+
+    let mut bad = actions_for(0..3, n, 1);
+    bad[2 * n * 2 + 2 * 1 + 1] = f32::NAN; // env 2, robot 1, vy
+    match v.step(&bad) {
+        Err(SimError::NonFiniteAction {
+            env: 2,
+            robot: 1,
+            component: 1,
+            ..
+        }) => {}
+        other => panic!("expected NonFiniteAction, got {other:?}"),
+    }
+    bad[2 * n * 2 + 3] = 0.0;
+    bad[0] = f32::INFINITY;
+    assert!(matches!(
+        v.step(&bad),
+        Err(SimError::NonFiniteAction {
+            env: 0,
+            robot: 0,
+            component: 0,
+            ..
+        })
+    ));
+    match v.step(&[1.0; 5]) {
+        Err(SimError::Shape {
+            what: "actions",
+            expected,
+            got: 5,
+        }) => assert_eq!(expected, 3 * n * 2),
+        other => panic!("expected Shape, got {other:?}"),
+    }
+    assert!(matches!(
+        v.reset(Some(&[1, 2]), None),
+        Err(SimError::Shape { what: "seeds", .. })
+    ));
+    assert!(matches!(
+        v.reset(None, Some(&[true])),
+        Err(SimError::Shape { what: "mask", .. })
+    ));
+
+    let after: Vec<Vec<u32>> = (0..3).map(|e| snapshot(&v, e)).collect();
+    let pos_after: Vec<Vec<Vec2>> = v
+        .envs()
+        .iter()
+        .map(|e| e.robot_positions().to_vec())
+        .collect();
+    assert_eq!(before, after);
+    assert_eq!(pos_before, pos_after);
+    // And the batch continues exactly like one that never saw the bad input.
+    let mut twin = batch(
+        TaskKind::Pursuit,
+        3,
+        5,
+        ViewSet::all(),
+        AutoresetMode::NextStep,
+    );
+    twin.step(&actions_for(0..3, n, 0)).unwrap();
+    let good = actions_for(0..3, n, 1);
+    v.step(&good).unwrap();
+    twin.step(&good).unwrap();
+    for e in 0..3 {
+        assert_eq!(snapshot(&v, e), snapshot(&twin, e));
+    }
+}
+
+#[test]
+fn invalid_batch_configs_are_rejected() {
+    let mut cfg = EnvConfig::new(TaskKind::Coverage);
+    cfg.common.n_robots = 9;
+    let r = VecEnv::new(BatchConfig {
+        env: cfg,
+        num_envs: 1,
+        seed: 0,
+        views: ViewSet::NONE,
+        autoreset: AutoresetMode::NextStep,
+    });
+    assert!(
+        matches!(r, Err(SimError::InvalidConfig { ref field, .. }) if field == "common.n_robots")
+    );
+    let r = VecEnv::new(BatchConfig {
+        env: EnvConfig::new(TaskKind::Coverage),
+        num_envs: 0,
+        seed: 0,
+        views: ViewSet::NONE,
+        autoreset: AutoresetMode::NextStep,
+    });
+    assert!(matches!(r, Err(SimError::InvalidConfig { ref field, .. }) if field == "num_envs"));
+}
+
+/// Runs one env with a zero-action policy until its episode ends (short horizon).
+fn short(task: TaskKind, mode: AutoresetMode, horizon: u32) -> VecEnv {
+    let mut cfg = EnvConfig::new(task);
+    cfg.common.horizon = horizon;
+    VecEnv::new(BatchConfig {
+        env: cfg,
+        num_envs: 2,
+        seed: 9,
+        views: ViewSet::all(),
+        autoreset: mode,
+    })
+    .unwrap()
+}
+
+#[test]
+fn truncation_is_distinct_from_termination() {
+    let mut v = short(TaskKind::Coverage, AutoresetMode::NextStep, 5);
+    let zero = vec![0.0; 2 * 3 * 2];
+    for t in 1..=5 {
+        v.step(&zero).unwrap();
+        let b = v.buffers();
+        assert!(!b.terminated[0]);
+        assert_eq!(b.truncated[0], t == 5, "step {t}");
+    }
+    let info = v.final_info()[0].expect("episode ended");
+    assert_eq!(info.length, 5);
+    assert!(!info.terminated);
+}
+
+#[test]
+fn next_step_autoreset_resets_on_the_following_step() {
+    let mut v = short(TaskKind::Pursuit, AutoresetMode::NextStep, 3);
+    let zero = vec![0.0; 2 * 3 * 2];
+    for _ in 0..3 {
+        v.step(&zero).unwrap();
+    }
+    assert!(v.buffers().truncated[0]);
+    assert!(v.pending_reset()[0]);
+    let final_obs = snapshot(&v, 0);
+    let seed_before = v.envs()[0].seed();
+    // Actions on the reset step are ignored: a huge one changes nothing.
+    v.step(&vec![1e6; 2 * 3 * 2]).unwrap();
+    let b = v.buffers();
+    assert_eq!(b.reward[0], 0.0);
+    assert!(!b.terminated[0] && !b.truncated[0]);
+    assert_eq!(v.envs()[0].t(), 0);
+    assert_ne!(v.envs()[0].seed(), seed_before);
+    assert_ne!(snapshot(&v, 0), final_obs);
+    assert!(v.final_info()[0].is_none());
+}
+
+#[test]
+fn same_step_autoreset_keeps_final_obs_and_info() {
+    let mut v = short(TaskKind::BoxPushing, AutoresetMode::SameStep, 4);
+    let mut last = Vec::new();
+    let zero = vec![0.0; 2 * 3 * 2];
+    for _ in 0..4 {
+        last = v.buffers().view(View::Student).to_vec();
+        v.step(&zero).unwrap();
+    }
+    let b = v.buffers();
+    assert!(b.truncated[0]);
+    assert_eq!(v.envs()[0].t(), 0, "reset in the same step");
+    let info = v.final_info()[0].expect("final info");
+    assert_eq!(info.length, 4);
+    let per = 3 * 4 * CELLS;
+    let fin = &v.final_obs().view(View::Student)[..per];
+    // Zero actions: robots stand still, so the final obs equals the one before.
+    assert_eq!(fin, &last[..per]);
+    assert_ne!(fin, &b.view(View::Student)[..per]);
+}
+
+#[test]
+fn disabled_autoreset_requires_a_masked_reset() {
+    let mut v = short(TaskKind::Coverage, AutoresetMode::Disabled, 2);
+    let zero = vec![0.0; 2 * 3 * 2];
+    v.step(&zero).unwrap();
+    v.step(&zero).unwrap();
+    assert!(matches!(v.step(&zero), Err(SimError::NeedsReset(0))));
+    let other = snapshot(&v, 1);
+    v.reset(Some(&[42, 0]), Some(&[true, false])).unwrap();
+    assert_eq!(v.envs()[0].seed(), 42);
+    assert_eq!(snapshot(&v, 1), other, "masked-out env untouched");
+    assert!(matches!(v.step(&zero), Err(SimError::NeedsReset(1))));
+    v.reset(None, Some(&[false, true])).unwrap();
+    v.step(&zero).unwrap();
+}
+
+#[test]
+fn every_team_size_from_1_to_8_works() {
+    for task in TaskKind::ALL {
+        for n in 1..=MAX_ROBOTS {
+            let cfg =
+                EnvConfig::with_overrides(task, &serde_json::json!({"common": {"n_robots": n}}))
+                    .unwrap();
+            let s = Env::state_dim(&cfg);
+            let mut v = VecEnv::new(BatchConfig {
+                env: cfg,
+                num_envs: 3,
+                seed: n as u64,
+                views: ViewSet::all(),
+                autoreset: AutoresetMode::SameStep,
+            })
+            .unwrap();
+            let b = v.buffers();
+            assert_eq!(b.view(View::Student).len(), 3 * n * 4 * CELLS);
+            assert_eq!(b.view(View::OracleGlobal).len(), 3 * n * 3 * CELLS);
+            assert_eq!(b.view(View::State).len(), 3 * s);
+            for t in 0..40 {
+                v.step(&actions_for(0..3, n, t)).unwrap();
+            }
+            for e in v.envs() {
+                let pos = e.robot_positions();
+                for (i, p) in pos.iter().enumerate() {
+                    assert!(p.is_finite());
+                    for q in &pos[i + 1..] {
+                        assert!(
+                            (*p - *q).length() > 2.0 * 3.0 - 1.0,
+                            "{task} n={n}: robots overlap"
+                        );
+                    }
+                }
+            }
+            assert!(v
+                .buffers()
+                .view(View::Student)
+                .iter()
+                .all(|x| x.is_finite()));
+        }
+    }
+}
+
+#[test]
+fn only_requested_views_are_rendered() {
+    let v = batch(
+        TaskKind::Coverage,
+        2,
+        0,
+        ViewSet::student(),
+        AutoresetMode::NextStep,
+    );
+    assert!(v.buffers().view(View::OracleLocal).is_empty());
+    assert!(v.buffers().view(View::OracleGlobal).is_empty());
+    assert!(v.buffers().view(View::State).is_empty());
+    assert_eq!(v.buffers().view(View::Student).len(), 2 * 3 * 4 * CELLS);
+}
+
+#[test]
+fn student_local_channels_equal_oracle_local_and_velocity_reads_back() {
+    for task in TaskKind::ALL {
+        let mut v = batch(task, 2, 3, ViewSet::all(), AutoresetMode::NextStep);
+        for t in 0..15 {
+            v.step(&actions_for(0..2, 3, t)).unwrap();
+        }
+        let b = v.buffers();
+        let vmax = v.envs()[0].config().common.max_speed;
+        for e in 0..2 {
+            for i in 0..3 {
+                let st = &b.view(View::Student)[(e * 3 + i) * 4 * CELLS..][..4 * CELLS];
+                let ol = &b.view(View::OracleLocal)[(e * 3 + i) * 2 * CELLS..][..2 * CELLS];
+                assert_eq!(&st[..2 * CELLS], ol);
+                let vel = read_velocity(&ol[CELLS..], vmax);
+                let truth = v.envs()[e].robot_velocities()[i];
+                assert!(
+                    (vel[0] - truth.x).abs() < 1e-3 && (vel[1] - truth.y).abs() < 1e-3,
+                    "{vel:?} vs {truth:?}"
+                );
+                // Global ego heatmap peaks at the robot's cell.
+                let og = &b.view(View::OracleGlobal)[(e * 3 + i) * 3 * CELLS..][..CELLS];
+                let k = og
+                    .iter()
+                    .enumerate()
+                    .max_by(|a, b| a.1.total_cmp(b.1))
+                    .unwrap()
+                    .0;
+                let p = v.envs()[e].robot_positions()[i];
+                let cell = 200.0 / GRID as f32;
+                assert_eq!(k % GRID, ((p.x / cell) as usize).min(GRID - 1));
+                assert_eq!(
+                    k / GRID,
+                    ((GRID as f32 - p.y / cell) as usize).min(GRID - 1)
+                );
+            }
+        }
+    }
+}
+
+#[test]
+fn driving_into_a_wall_counts_one_collision_start() {
+    let mut cfg = EnvConfig::new(TaskKind::Coverage);
+    cfg.common.n_robots = 1;
+    cfg.common.obstacles_min = 0;
+    cfg.common.obstacles_max = 0;
+    let mut v = VecEnv::new(BatchConfig {
+        env: cfg,
+        num_envs: 1,
+        seed: 1,
+        views: ViewSet::NONE,
+        autoreset: AutoresetMode::Disabled,
+    })
+    .unwrap();
+    let mut total = 0;
+    for _ in 0..60 {
+        v.step(&[-50.0, 0.0]).unwrap(); // straight into the left wall, and keep pushing
+        total += v.buffers().collisions[0];
+    }
+    assert_eq!(total, 1);
+    let x = v.envs()[0].robot_positions()[0].x;
+    assert!(
+        (x - 3.0).abs() < 0.5,
+        "robot rests against the wall, x = {x}"
+    );
+    // Leaving and coming back is a second collision.
+    for _ in 0..5 {
+        v.step(&[50.0, 0.0]).unwrap();
+        total += v.buffers().collisions[0];
+    }
+    for _ in 0..10 {
+        v.step(&[-50.0, 0.0]).unwrap();
+        total += v.buffers().collisions[0];
+    }
+    assert_eq!(total, 2);
+}

@@ -1,0 +1,44 @@
+//! Each task is solvable and not trivial: over 200 seeds the scripted team
+//! is clearly above random, and one robot alone cannot push the box.
+
+use codimad_sim::*;
+
+fn summary(task: TaskKind, team: TeamKind, n: usize) -> RolloutSummary {
+    let cfg =
+        EnvConfig::with_overrides(task, &serde_json::json!({"common": {"n_robots": n}})).unwrap();
+    RolloutSummary::from_infos(&rollout_team(&cfg, team, 200, 1000, 64, |_| {}).unwrap())
+}
+
+#[test]
+fn scripted_teams_beat_random_on_every_task() {
+    for task in TaskKind::ALL {
+        let s = summary(task, TeamKind::Scripted, 3);
+        let r = summary(task, TeamKind::Random, 3);
+        eprintln!("{task}: scripted {s:?}\n{task}: random {r:?}");
+        assert!(
+            s.metric_mean >= r.metric_mean + 40.0,
+            "{task}: {} vs {}",
+            s.metric_mean,
+            r.metric_mean
+        );
+        assert!(
+            s.success_rate >= 75.0,
+            "{task}: scripted success {}",
+            s.success_rate
+        );
+        assert!(
+            r.success_rate <= 5.0,
+            "{task}: random success {}",
+            r.success_rate
+        );
+    }
+}
+
+#[test]
+fn one_robot_cannot_push_the_box_but_the_team_can() {
+    let solo = summary(TaskKind::BoxPushing, TeamKind::Scripted, 1);
+    let team = summary(TaskKind::BoxPushing, TeamKind::Scripted, 3);
+    eprintln!("box solo {solo:?}\nbox team {team:?}");
+    assert_eq!(solo.success_rate, 0.0);
+    assert!(team.success_rate >= 80.0);
+}

@@ -132,7 +132,7 @@ struct Slot<'a> {
     state: &'a mut [f32],
 }
 
-fn split<'a>(buf: &'a mut [f32], m: usize) -> Vec<&'a mut [f32]> {
+fn split(buf: &mut [f32], m: usize) -> Vec<&mut [f32]> {
     if buf.is_empty() {
         (0..m).map(|_| <&mut [f32]>::default()).collect()
     } else {

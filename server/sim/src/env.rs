@@ -295,7 +295,7 @@ impl Env {
         let l = c.arena_size;
         let n = self.robot_pos.len();
         let mut out = vec![0u32; n];
-        for i in 0..n {
+        for (i, slot) in out.iter_mut().enumerate() {
             let p = self.robot_pos[i];
             let mut m = 0u32;
             for j in i + 1..n {
@@ -314,7 +314,7 @@ impl Env {
                     m |= 1 << (OBSTACLE_BIT + k as u32);
                 }
             }
-            out[i] = m;
+            *slot = m;
         }
         out
     }

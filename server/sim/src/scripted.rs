@@ -25,7 +25,7 @@ impl RandomTeam {
     /// A random team with its own seed.
     pub fn new(seed: u64) -> Self {
         Self {
-            rng: SimRng::new(seed ^ 0x5EED_0F_7EA4),
+            rng: SimRng::new(seed ^ 0x005E_ED0F_7EA4),
         }
     }
 }
@@ -91,7 +91,7 @@ fn steer(env: &Env, i: usize, target: Vec2) -> Vec2 {
     for k in 1..=6 {
         let ang = k as f32 * std::f32::consts::PI / 12.0;
         // Alternate sides, preferring a fixed handedness per robot so teams split.
-        let sign = if i % 2 == 0 { 1.0 } else { -1.0 };
+        let sign = if i.is_multiple_of(2) { 1.0 } else { -1.0 };
         for s in [sign, -sign] {
             let dir = Vec2::from_angle(s * ang).rotate(d);
             if free(dir) {

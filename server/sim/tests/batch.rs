@@ -98,7 +98,7 @@ fn bad_actions_are_typed_errors_and_change_nothing() {
         .collect();
 
     let mut bad = actions_for(0..3, n, 1);
-    bad[2 * n * 2 + 2 * 1 + 1] = f32::NAN; // env 2, robot 1, vy
+    bad[2 * n * 2 + 3] = f32::NAN; // env 2, robot 1, vy
     match v.step(&bad) {
         Err(SimError::NonFiniteAction {
             env: 2,
@@ -226,7 +226,7 @@ fn next_step_autoreset_resets_on_the_following_step() {
     let final_obs = snapshot(&v, 0);
     let seed_before = v.envs()[0].seed();
     // Actions on the reset step are ignored: a huge one changes nothing.
-    v.step(&vec![1e6; 2 * 3 * 2]).unwrap();
+    v.step(&[1e6; 2 * 3 * 2]).unwrap();
     let b = v.buffers();
     assert_eq!(b.reward[0], 0.0);
     assert!(!b.terminated[0] && !b.truncated[0]);

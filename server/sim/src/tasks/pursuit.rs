@@ -89,7 +89,7 @@ impl Pursuit {
         let l = ctx.arena.size;
         let r = c.wall_range;
         let flee = f;
-        let mut obstacle_field = |n: Vec2, d: f32| {
+        let obstacle_field = |n: Vec2, d: f32| {
             let m = c.wall_gain * rep(d, r);
             if m == 0.0 {
                 return Vec2::ZERO;

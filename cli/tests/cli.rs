@@ -1,0 +1,109 @@
+//! The `codimad` binary end to end: JSON outputs, PNG files, bad flags.
+
+use std::process::Command;
+
+fn codimad(args: &[&str]) -> std::process::Output {
+    Command::new(env!("CARGO_BIN_EXE_codimad"))
+        .args(args)
+        .output()
+        .expect("run codimad")
+}
+
+fn last_json(out: &std::process::Output) -> serde_json::Value {
+    assert!(
+        out.status.success(),
+        "stderr: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let stdout = String::from_utf8(out.stdout.clone()).unwrap();
+    serde_json::from_str(stdout.lines().last().expect("output")).expect("last line is JSON")
+}
+
+#[test]
+fn rollout_json_reports_the_metric() {
+    let v = last_json(&codimad(&[
+        "rollout",
+        "--task",
+        "box",
+        "--policy",
+        "scripted",
+        "--episodes",
+        "16",
+        "--json",
+    ]));
+    assert_eq!(v["task"], "box");
+    assert_eq!(v["episodes"], 16);
+    assert_eq!(v["metric"], "success_rate");
+    let m = v["metric_mean"].as_f64().unwrap();
+    assert!((0.0..=100.0).contains(&m));
+    assert!(v["collisions_mean"].as_f64().unwrap() >= 0.0);
+    // Same seeds, same numbers.
+    let again = last_json(&codimad(&[
+        "rollout",
+        "--task",
+        "box",
+        "--policy",
+        "scripted",
+        "--episodes",
+        "16",
+        "--json",
+    ]));
+    assert_eq!(v, again);
+}
+
+#[test]
+fn bench_env_json_has_the_documented_keys() {
+    let v = last_json(&codimad(&[
+        "bench", "env", "--task", "pursuit", "--envs", "4", "--steps", "20", "--json",
+    ]));
+    for k in [
+        "task",
+        "envs",
+        "view",
+        "env_steps_per_s",
+        "agent_steps_per_s",
+    ] {
+        assert!(v.get(k).is_some(), "missing {k} in {v}");
+    }
+    assert_eq!(v["envs"], 4);
+    assert_eq!(v["view"], "student");
+    assert!(v["env_steps_per_s"].as_f64().unwrap() > 0.0);
+}
+
+#[test]
+fn render_obs_writes_a_png_per_task() {
+    let dir = std::env::temp_dir().join(format!("codimad-render-{}", std::process::id()));
+    let out = codimad(&["render-obs", "--out", dir.to_str().unwrap(), "--steps", "3"]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    for task in ["coverage", "pursuit", "box"] {
+        for kind in ["obs", "arena"] {
+            let p = dir.join(format!("{kind}_{task}.png"));
+            let bytes = std::fs::read(&p).unwrap_or_else(|e| panic!("{}: {e}", p.display()));
+            assert_eq!(&bytes[..8], b"\x89PNG\r\n\x1a\n");
+        }
+    }
+    std::fs::remove_dir_all(dir).ok();
+}
+
+#[test]
+fn bad_flags_fail_with_a_message() {
+    let out = codimad(&["rollout", "--task", "soccer"]);
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("unknown task `soccer`"));
+    let out = codimad(&[
+        "rollout",
+        "--task",
+        "coverage",
+        "--config",
+        "{\"common\": {\"n_robots\": 12}}",
+    ]);
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("common.n_robots"));
+    let out = codimad(&["rollout", "--task", "coverage", "--config", "not json"]);
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("--config is not JSON"));
+}

@@ -1,0 +1,238 @@
+//! The HTTP back end: a blocking client of the server's `/v1` routes.
+//!
+//! Built on `ureq` rather than `reqwest::blocking`: ureq is synchronous
+//! through and through, so a policy loop pulls in no tokio runtime and no
+//! extra threads, and with default features off it compiles no TLS stack
+//! (the server speaks plain HTTP on loopback or a private network).
+
+use std::time::Duration;
+
+use codimad_server::{
+    codec, BatchInfo, CreateBatch, Format, Observation, ResetRequest, ServerInfo, StepOutput,
+    TaskInfo,
+};
+use ureq::http::Response;
+
+use crate::{ClientError, ClientResult, EnvBatch};
+
+/// Largest response body read (a batch of 1024 envs of 8 robots with every
+/// view is about 300 MiB).
+const MAX_RESPONSE: u64 = 1 << 30;
+
+/// A connection to one server.
+#[derive(Clone)]
+pub struct HttpClient {
+    agent: ureq::Agent,
+    base: String,
+    token: Option<String>,
+}
+
+fn transport(e: ureq::Error) -> ClientError {
+    ClientError::Transport(e.to_string())
+}
+
+fn protocol(e: impl std::fmt::Display) -> ClientError {
+    ClientError::Protocol(e.to_string())
+}
+
+impl HttpClient {
+    /// A client of the server at `base_url`, e.g. `http://127.0.0.1:8765`.
+    pub fn new(base_url: &str) -> Self {
+        let config = ureq::Agent::config_builder()
+            // Error answers carry a JSON body we want to read.
+            .http_status_as_error(false)
+            // Environment servers are local; never route them through a proxy.
+            .proxy(None)
+            .timeout_global(Some(Duration::from_secs(120)))
+            .build();
+        Self {
+            agent: ureq::Agent::new_with_config(config),
+            base: base_url.trim_end_matches('/').to_string(),
+            token: None,
+        }
+    }
+
+    /// Sends `Authorization: Bearer <token>` with every request.
+    pub fn with_token(mut self, token: Option<String>) -> Self {
+        self.token = token;
+        self
+    }
+
+    fn url(&self, path: &str) -> String {
+        format!("{}{path}", self.base)
+    }
+
+    fn auth<B>(&self, rb: ureq::RequestBuilder<B>) -> ureq::RequestBuilder<B> {
+        match &self.token {
+            Some(t) => rb.header("Authorization", format!("Bearer {t}")),
+            None => rb,
+        }
+    }
+
+    /// Reads a response, turning error answers into [`ClientError::Api`].
+    fn finish(resp: Response<ureq::Body>) -> ClientResult<Vec<u8>> {
+        let status = resp.status().as_u16();
+        let mut body = resp.into_body();
+        let bytes = body
+            .with_config()
+            .limit(MAX_RESPONSE)
+            .read_to_vec()
+            .map_err(transport)?;
+        if status >= 400 {
+            return Err(
+                match serde_json::from_slice::<codimad_server::ApiError>(&bytes) {
+                    Ok(e) => ClientError::Api {
+                        status: Some(status),
+                        code: e.code.as_str().to_string(),
+                        message: e.message,
+                    },
+                    Err(_) => {
+                        // A newer server may send a code this client does not know.
+                        let v: serde_json::Value =
+                            serde_json::from_slice(&bytes).unwrap_or_default();
+                        ClientError::Api {
+                            status: Some(status),
+                            code: v["code"].as_str().unwrap_or("unknown").to_string(),
+                            message: v["message"]
+                                .as_str()
+                                .map(str::to_string)
+                                .unwrap_or_else(|| String::from_utf8_lossy(&bytes).into_owned()),
+                        }
+                    }
+                },
+            );
+        }
+        Ok(bytes)
+    }
+
+    fn get_json<T: serde::de::DeserializeOwned>(&self, path: &str) -> ClientResult<T> {
+        let resp = self
+            .auth(self.agent.get(self.url(path)))
+            .call()
+            .map_err(transport)?;
+        serde_json::from_slice(&Self::finish(resp)?).map_err(protocol)
+    }
+
+    fn post(&self, path: &str, fmt: Format, body: &[u8]) -> ClientResult<Vec<u8>> {
+        let resp = self
+            .auth(self.agent.post(self.url(path)))
+            .header("Content-Type", fmt.media_type())
+            .header("Accept", fmt.media_type())
+            .send(body)
+            .map_err(transport)?;
+        Self::finish(resp)
+    }
+
+    /// `GET /v1/info`.
+    pub fn info(&self) -> ClientResult<ServerInfo> {
+        self.get_json("/v1/info")
+    }
+
+    /// `GET /v1/tasks`.
+    pub fn tasks(&self) -> ClientResult<Vec<TaskInfo>> {
+        #[derive(serde::Deserialize)]
+        struct Tasks {
+            tasks: Vec<TaskInfo>,
+        }
+        Ok(self.get_json::<Tasks>("/v1/tasks")?.tasks)
+    }
+
+    /// `GET /healthz`: whether the server answers.
+    pub fn healthy(&self) -> bool {
+        self.agent
+            .get(self.url("/healthz"))
+            .call()
+            .is_ok_and(|r| r.status().is_success())
+    }
+
+    /// Creates a session; reset and step bodies then use `format`.
+    pub fn create(&self, req: &CreateBatch, format: Format) -> ClientResult<HttpBatch> {
+        let body = serde_json::to_vec(req).map_err(protocol)?;
+        let bytes = self.post("/v1/sessions", Format::Json, &body)?;
+        let info: BatchInfo = serde_json::from_slice(&bytes).map_err(protocol)?;
+        Ok(HttpBatch {
+            reset_path: format!("/v1/sessions/{}/reset", info.session_id),
+            step_path: format!("/v1/sessions/{}/step", info.session_id),
+            client: self.clone(),
+            info,
+            format,
+            closed: false,
+        })
+    }
+}
+
+/// A batch held by a server session.
+///
+/// Dropping it closes the session (best effort); call [`HttpBatch::close`]
+/// to see the answer.
+pub struct HttpBatch {
+    client: HttpClient,
+    info: BatchInfo,
+    format: Format,
+    reset_path: String,
+    step_path: String,
+    closed: bool,
+}
+
+impl HttpBatch {
+    /// The session id.
+    pub fn session_id(&self) -> &str {
+        &self.info.session_id
+    }
+
+    /// The body encoding in use.
+    pub fn format(&self) -> Format {
+        self.format
+    }
+
+    /// `DELETE /v1/sessions/{id}`.
+    pub fn close(&mut self) -> ClientResult<()> {
+        self.closed = true;
+        let resp = self
+            .client
+            .auth(
+                self.client.agent.delete(
+                    self.client
+                        .url(&format!("/v1/sessions/{}", self.info.session_id)),
+                ),
+            )
+            .call()
+            .map_err(transport)?;
+        HttpClient::finish(resp).map(|_| ())
+    }
+}
+
+impl Drop for HttpBatch {
+    fn drop(&mut self) {
+        if !self.closed {
+            let _ = self.close();
+        }
+    }
+}
+
+impl EnvBatch for HttpBatch {
+    fn spec(&self) -> &BatchInfo {
+        &self.info
+    }
+
+    fn reset(&mut self, seeds: Option<&[u64]>, mask: Option<&[bool]>) -> ClientResult<Observation> {
+        let req = ResetRequest {
+            seeds: seeds.map(<[u64]>::to_vec),
+            mask: mask.map(<[bool]>::to_vec),
+        };
+        let body = codec::encode_reset_request(self.format, &req)?;
+        let bytes = self.client.post(&self.reset_path, self.format, &body)?;
+        codec::decode_reset_response(self.format, &bytes).map_err(|e| protocol(e.message))
+    }
+
+    fn step(&mut self, actions: &[f32]) -> ClientResult<StepOutput> {
+        let body = codec::encode_step_request(
+            self.format,
+            actions,
+            self.info.num_envs,
+            self.info.n_robots,
+        )?;
+        let bytes = self.client.post(&self.step_path, self.format, &body)?;
+        codec::decode_step_response(self.format, &bytes).map_err(|e| protocol(e.message))
+    }
+}

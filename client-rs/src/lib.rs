@@ -1,0 +1,126 @@
+//! The Rust client of CoDiMAD: one trait, [`EnvBatch`], for a batch of
+//! environments, whether it runs in this process or on a server.
+//!
+//! ```
+//! use codimad_client::{EnvBatch, LocalBatch};
+//! use codimad_server::CreateBatch;
+//! use codimad_sim::TaskKind;
+//!
+//! let mut batch = LocalBatch::new(CreateBatch::new(TaskKind::Coverage, 2)).unwrap();
+//! batch.reset(Some(&[7, 8]), None).unwrap();
+//! let out = batch.step(&vec![0.0; batch.num_envs() * batch.n_robots() * 2]).unwrap();
+//! assert_eq!(out.reward.len(), 2);
+//! ```
+//!
+//! A policy written against `&mut dyn EnvBatch` runs unchanged on
+//! [`LocalBatch`] (in-process `VecEnv`) and [`HttpBatch`] (a remote server),
+//! and gets the same bits from both.
+//!
+//! # Layout
+//! - [`EnvBatch`]: the trait.
+//! - [`local`]: [`LocalBatch`], the simulation in this process.
+//! - [`http`]: [`HttpClient`] and [`HttpBatch`], the blocking HTTP back end.
+//! - [`ClientError`]: every failure, with the server's code and message.
+
+pub mod http;
+pub mod local;
+
+pub use codimad_server::{
+    BatchInfo, BoxSpace, CreateBatch, ErrorCode, Format, Observation, StepOutput, Tensor, ViewSpec,
+};
+pub use http::{HttpBatch, HttpClient};
+pub use local::LocalBatch;
+
+/// Everything a client call can fail with.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum ClientError {
+    /// The server (or the in-process service) refused the request.
+    #[error("{code}: {message}")]
+    Api {
+        /// HTTP status, when it came over HTTP.
+        status: Option<u16>,
+        /// The server's stable error code, e.g. `shape_mismatch`.
+        code: String,
+        /// The server's message.
+        message: String,
+    },
+    /// The request did not get an answer (connection refused, timeout, ...).
+    #[error("transport error: {0}")]
+    Transport(String),
+    /// The answer could not be read.
+    #[error("protocol error: {0}")]
+    Protocol(String),
+}
+
+impl ClientError {
+    /// The server's error code, if the server answered with one.
+    pub fn code(&self) -> Option<&str> {
+        match self {
+            ClientError::Api { code, .. } => Some(code),
+            _ => None,
+        }
+    }
+
+    /// Whether this is the server error `code`.
+    pub fn is(&self, code: ErrorCode) -> bool {
+        self.code() == Some(code.as_str())
+    }
+}
+
+impl From<codimad_server::ApiError> for ClientError {
+    fn from(e: codimad_server::ApiError) -> Self {
+        ClientError::Api {
+            status: None,
+            code: e.code.as_str().to_string(),
+            message: e.message,
+        }
+    }
+}
+
+impl From<codimad_sim::SimError> for ClientError {
+    fn from(e: codimad_sim::SimError) -> Self {
+        codimad_server::ApiError::from(e).into()
+    }
+}
+
+/// Result alias of the client.
+pub type ClientResult<T> = Result<T, ClientError>;
+
+/// A batch of M environments of N robots, stepped together.
+///
+/// Actions are `[M, N, 2]` f32 velocity commands, row-major. Observations
+/// hold the views chosen at creation, with the shapes of
+/// [`BatchInfo::views`].
+pub trait EnvBatch {
+    /// The batch's description: task, M, N, spaces, views, config.
+    fn spec(&self) -> &BatchInfo;
+
+    /// Resets envs: `seeds` (length M) gives new seeds, `None` lets each
+    /// env draw its own; `mask` (length M) limits the reset to the marked envs.
+    /// Returns the observations of the whole batch.
+    fn reset(&mut self, seeds: Option<&[u64]>, mask: Option<&[bool]>) -> ClientResult<Observation>;
+
+    /// Steps every env with `[M, N, 2]` actions.
+    fn step(&mut self, actions: &[f32]) -> ClientResult<StepOutput>;
+
+    /// M.
+    fn num_envs(&self) -> usize {
+        self.spec().num_envs
+    }
+
+    /// N.
+    fn n_robots(&self) -> usize {
+        self.spec().n_robots
+    }
+
+    /// The action space of one step, `[M, N, 2]` in `[-max_speed, max_speed]`.
+    fn action_space(&self) -> &BoxSpace {
+        &self.spec().action_space
+    }
+
+    /// The observation views with their batch shapes.
+    fn observation_spaces(&self) -> &[ViewSpec] {
+        &self.spec().views
+    }
+}

@@ -1,0 +1,42 @@
+//! The in-process back end: a `VecEnv` in this process, no serialisation.
+
+use codimad_server::{codec, BatchInfo, CreateBatch, Observation, StepOutput};
+use codimad_sim::VecEnv;
+
+use crate::{ClientResult, EnvBatch};
+
+/// A batch simulated in this process.
+pub struct LocalBatch {
+    env: VecEnv,
+    info: BatchInfo,
+}
+
+impl LocalBatch {
+    /// Builds a batch from the same request a server takes.
+    pub fn new(req: CreateBatch) -> ClientResult<Self> {
+        let env = VecEnv::new(req.batch_config()?)?;
+        let info = BatchInfo::of("local".into(), &env);
+        Ok(Self { env, info })
+    }
+
+    /// The simulation, for inspection.
+    pub fn vec_env(&self) -> &VecEnv {
+        &self.env
+    }
+}
+
+impl EnvBatch for LocalBatch {
+    fn spec(&self) -> &BatchInfo {
+        &self.info
+    }
+
+    fn reset(&mut self, seeds: Option<&[u64]>, mask: Option<&[bool]>) -> ClientResult<Observation> {
+        self.env.reset(seeds, mask)?;
+        Ok(codec::observation(&self.env))
+    }
+
+    fn step(&mut self, actions: &[f32]) -> ClientResult<StepOutput> {
+        self.env.step(actions)?;
+        Ok(codec::step_output(&self.env))
+    }
+}

@@ -1,0 +1,84 @@
+//! One seeded action sequence through the in-process batch, HTTP with
+//! safetensors bodies and HTTP with JSON bodies: the same bits come back.
+
+mod util;
+
+use codimad_client::{EnvBatch, Format, HttpClient, LocalBatch, StepOutput};
+use codimad_server::CreateBatch;
+use codimad_sim::{AutoresetMode, TaskKind, View};
+use util::{start_server, Mix};
+
+const STEPS: usize = 250;
+
+fn bits(o: &StepOutput) -> Vec<u32> {
+    let mut v: Vec<u32> = Vec::new();
+    for (_, t) in o.obs.views.iter().chain(o.final_obs.views.iter()) {
+        v.extend(t.data.iter().map(|x| x.to_bits()));
+    }
+    v.extend(o.reward.iter().map(|x| x.to_bits()));
+    v
+}
+
+fn run(batches: &mut [Box<dyn EnvBatch>], seed: u64) {
+    let m = batches[0].num_envs();
+    let n = batches[0].n_robots();
+    let max = batches[0].action_space().high;
+    let seeds: Vec<u64> = (0..m as u64).map(|i| seed * 100 + i).collect();
+    let first = batches[0].reset(Some(&seeds), None).unwrap();
+    for b in batches[1..].iter_mut() {
+        let o = b.reset(Some(&seeds), None).unwrap();
+        assert_eq!(o, first, "reset observations differ");
+    }
+    let mut rng = Mix(seed);
+    let mut ended = 0;
+    for t in 0..STEPS {
+        let actions = rng.actions(m * n * 2, max * 1.2);
+        let reference = batches[0].step(&actions).unwrap();
+        ended += reference.final_info.iter().flatten().count();
+        for (k, b) in batches[1..].iter_mut().enumerate() {
+            let o = b.step(&actions).unwrap();
+            assert_eq!(bits(&o), bits(&reference), "step {t}: back end {k} differs");
+            assert_eq!(o.terminated, reference.terminated, "step {t}");
+            assert_eq!(o.truncated, reference.truncated, "step {t}");
+            assert_eq!(o.collisions, reference.collisions, "step {t}");
+            assert_eq!(o.final_info, reference.final_info, "step {t}");
+            assert_eq!(o, reference, "step {t}");
+        }
+    }
+    assert!(ended > 0, "the sequence must cross an episode end");
+}
+
+fn check(task: TaskKind, autoreset: AutoresetMode, views: Vec<View>, seed: u64) {
+    let server = start_server();
+    let client = HttpClient::new(&server.url());
+    let mut req = CreateBatch::new(task, 2);
+    req.seed = seed;
+    req.views = views;
+    req.autoreset = autoreset;
+    let mut batches: Vec<Box<dyn EnvBatch>> = vec![
+        Box::new(LocalBatch::new(req.clone()).unwrap()),
+        Box::new(client.create(&req, Format::Safetensors).unwrap()),
+        Box::new(client.create(&req, Format::Json).unwrap()),
+    ];
+    run(&mut batches, seed);
+}
+
+#[test]
+fn coverage_next_step_all_views_is_bitwise_equal() {
+    check(
+        TaskKind::Coverage,
+        AutoresetMode::NextStep,
+        View::ALL.to_vec(),
+        3,
+    );
+}
+
+#[test]
+fn pursuit_same_step_with_final_obs_is_bitwise_equal() {
+    check(
+        TaskKind::Pursuit,
+        AutoresetMode::SameStep,
+        vec![View::Student, View::State],
+        11,
+    );
+}

@@ -1,0 +1,921 @@
+//! The two body encodings of reset and step: safetensors (binary, the
+//! default) and JSON (for small payloads and quick scripts).
+//!
+//! One encoder serves both directions of the wire so the server, the Rust
+//! client and the tests read and write exactly the same bytes. The tensor
+//! names, dtypes and shapes are listed in `docs/protocol.md`.
+
+use std::borrow::Cow;
+use std::collections::{BTreeMap, HashSet};
+
+use codimad_sim::{AutoresetMode, EpisodeInfo, VecEnv, View};
+use safetensors::{Dtype, SafeTensors};
+use serde::ser::{SerializeMap, Serializer};
+use serde::{Deserialize, Serialize};
+
+use crate::error::{ApiError, ApiResult, ErrorCode};
+use crate::wire::{Observation, ResetRequest, StepOutput, Tensor};
+
+/// The canonical media type of safetensors bodies.
+pub const SAFETENSORS_MEDIA_TYPE: &str = "application/octet-stream";
+/// Other media types accepted as safetensors.
+pub const SAFETENSORS_ALIASES: [&str; 2] = ["application/x-safetensors", "application/safetensors"];
+/// The media type of JSON bodies.
+pub const JSON_MEDIA_TYPE: &str = "application/json";
+
+/// A body encoding.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum Format {
+    /// safetensors (little-endian, `application/octet-stream`).
+    Safetensors,
+    /// JSON (`application/json`).
+    Json,
+}
+
+impl Format {
+    /// The encoding named by a Content-Type header; no header means safetensors.
+    pub fn from_content_type(ct: Option<&str>) -> ApiResult<Format> {
+        let Some(ct) = ct else {
+            return Ok(Format::Safetensors);
+        };
+        Self::parse_media_type(ct).ok_or_else(|| {
+            ApiError::new(
+                ErrorCode::UnsupportedMediaType,
+                format!(
+                    "Content-Type `{ct}` is not supported: send {SAFETENSORS_MEDIA_TYPE} (safetensors) or {JSON_MEDIA_TYPE}"
+                ),
+            )
+        })
+    }
+
+    /// The encoding of a response: the first JSON or safetensors type in the
+    /// Accept header, else the request's encoding.
+    pub fn for_response(accept: Option<&str>, request: Format) -> Format {
+        accept
+            .into_iter()
+            .flat_map(|a| a.split(','))
+            .find_map(Self::parse_media_type)
+            .unwrap_or(request)
+    }
+
+    fn parse_media_type(s: &str) -> Option<Format> {
+        let essence = s
+            .split(';')
+            .next()
+            .unwrap_or("")
+            .trim()
+            .to_ascii_lowercase();
+        if essence == JSON_MEDIA_TYPE {
+            Some(Format::Json)
+        } else if essence == SAFETENSORS_MEDIA_TYPE
+            || SAFETENSORS_ALIASES.contains(&essence.as_str())
+        {
+            Some(Format::Safetensors)
+        } else {
+            None
+        }
+    }
+
+    /// The media type to send in Content-Type.
+    pub fn media_type(self) -> &'static str {
+        match self {
+            Format::Safetensors => SAFETENSORS_MEDIA_TYPE,
+            Format::Json => JSON_MEDIA_TYPE,
+        }
+    }
+}
+
+// ---------------------------------------------------------------------------
+// safetensors helpers
+
+/// An owned tensor ready for `safetensors::serialize`.
+struct Owned {
+    dtype: Dtype,
+    shape: Vec<usize>,
+    bytes: Vec<u8>,
+}
+
+impl safetensors::View for Owned {
+    fn dtype(&self) -> Dtype {
+        self.dtype
+    }
+    fn shape(&self) -> &[usize] {
+        &self.shape
+    }
+    fn data(&self) -> Cow<'_, [u8]> {
+        Cow::Borrowed(&self.bytes)
+    }
+    fn data_len(&self) -> usize {
+        self.bytes.len()
+    }
+}
+
+fn f32_tensor(shape: Vec<usize>, x: &[f32]) -> Owned {
+    let mut bytes = vec![0u8; x.len() * 4];
+    for (c, v) in bytes.chunks_exact_mut(4).zip(x) {
+        c.copy_from_slice(&v.to_le_bytes());
+    }
+    Owned {
+        dtype: Dtype::F32,
+        shape,
+        bytes,
+    }
+}
+
+fn u32_tensor(x: &[u32]) -> Owned {
+    Owned {
+        dtype: Dtype::U32,
+        shape: vec![x.len()],
+        bytes: x.iter().flat_map(|v| v.to_le_bytes()).collect(),
+    }
+}
+
+fn u64_tensor(x: &[u64]) -> Owned {
+    Owned {
+        dtype: Dtype::U64,
+        shape: vec![x.len()],
+        bytes: x.iter().flat_map(|v| v.to_le_bytes()).collect(),
+    }
+}
+
+fn u8_tensor(x: impl ExactSizeIterator<Item = bool>) -> Owned {
+    Owned {
+        dtype: Dtype::U8,
+        shape: vec![x.len()],
+        bytes: x.map(u8::from).collect(),
+    }
+}
+
+fn serialize(tensors: Vec<(String, Owned)>) -> ApiResult<Vec<u8>> {
+    safetensors::serialize(tensors, None).map_err(|e| {
+        ApiError::new(
+            ErrorCode::Internal,
+            format!("could not encode safetensors: {e}"),
+        )
+    })
+}
+
+fn parse_safetensors(body: &[u8]) -> ApiResult<SafeTensors<'_>> {
+    SafeTensors::deserialize(body)
+        .map_err(|e| ApiError::bad_request(format!("body is not valid safetensors: {e}")))
+}
+
+fn check_names(st: &SafeTensors<'_>, allowed: &dyn Fn(&str) -> bool) -> ApiResult<()> {
+    for name in st.names() {
+        if !allowed(name) {
+            return Err(ApiError::bad_request(format!(
+                "unexpected tensor `{name}` in the body"
+            )));
+        }
+    }
+    Ok(())
+}
+
+fn dtype_name(d: Dtype) -> String {
+    format!("{d:?}")
+}
+
+fn read_f32(st: &SafeTensors<'_>, name: &str) -> ApiResult<Option<(Vec<usize>, Vec<f32>)>> {
+    let Ok(t) = st.tensor(name) else {
+        return Ok(None);
+    };
+    if t.dtype() != Dtype::F32 {
+        return Err(ApiError::new(
+            ErrorCode::WrongDtype,
+            format!("`{name}` must be F32, got {}", dtype_name(t.dtype())),
+        ));
+    }
+    let data = t
+        .data()
+        .chunks_exact(4)
+        .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+        .collect();
+    Ok(Some((t.shape().to_vec(), data)))
+}
+
+fn one_d(name: &str, shape: &[usize]) -> ApiResult<()> {
+    if shape.len() != 1 {
+        return Err(ApiError::new(
+            ErrorCode::ShapeMismatch,
+            format!("`{name}` must be one-dimensional [M], got shape {shape:?}"),
+        ));
+    }
+    Ok(())
+}
+
+fn read_u64(st: &SafeTensors<'_>, name: &str) -> ApiResult<Option<Vec<u64>>> {
+    let Ok(t) = st.tensor(name) else {
+        return Ok(None);
+    };
+    if t.dtype() != Dtype::U64 {
+        return Err(ApiError::new(
+            ErrorCode::WrongDtype,
+            format!("`{name}` must be U64, got {}", dtype_name(t.dtype())),
+        ));
+    }
+    one_d(name, t.shape())?;
+    Ok(Some(
+        t.data()
+            .chunks_exact(8)
+            .map(|c| u64::from_le_bytes([c[0], c[1], c[2], c[3], c[4], c[5], c[6], c[7]]))
+            .collect(),
+    ))
+}
+
+fn read_u32(st: &SafeTensors<'_>, name: &str) -> ApiResult<Option<Vec<u32>>> {
+    let Ok(t) = st.tensor(name) else {
+        return Ok(None);
+    };
+    if t.dtype() != Dtype::U32 {
+        return Err(ApiError::new(
+            ErrorCode::WrongDtype,
+            format!("`{name}` must be U32, got {}", dtype_name(t.dtype())),
+        ));
+    }
+    one_d(name, t.shape())?;
+    Ok(Some(
+        t.data()
+            .chunks_exact(4)
+            .map(|c| u32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+            .collect(),
+    ))
+}
+
+/// Flags travel as U8 (0 or 1); BOOL is accepted too.
+fn read_flags(st: &SafeTensors<'_>, name: &str) -> ApiResult<Option<Vec<bool>>> {
+    let Ok(t) = st.tensor(name) else {
+        return Ok(None);
+    };
+    if t.dtype() != Dtype::U8 && t.dtype() != Dtype::BOOL {
+        return Err(ApiError::new(
+            ErrorCode::WrongDtype,
+            format!(
+                "`{name}` must be U8 (or BOOL), got {}",
+                dtype_name(t.dtype())
+            ),
+        ));
+    }
+    one_d(name, t.shape())?;
+    Ok(Some(t.data().iter().map(|b| *b != 0).collect()))
+}
+
+fn require<T>(v: Option<T>, name: &str) -> ApiResult<T> {
+    v.ok_or_else(|| ApiError::bad_request(format!("missing tensor `{name}`")))
+}
+
+fn parse_json<'a, T: Deserialize<'a>>(body: &'a [u8], what: &str) -> ApiResult<T> {
+    serde_json::from_slice(body)
+        .map_err(|e| ApiError::bad_request(format!("malformed {what}: {e}")))
+}
+
+// ---------------------------------------------------------------------------
+// Requests: reset and step
+
+/// The step request in JSON: `{"actions": [[[vx, vy], ...], ...]}` ([M, N, 2],
+/// or flat with M*N*2 numbers). `null` stands for a non-finite value.
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct StepJsonRequest {
+    actions: serde_json::Value,
+}
+
+/// Flattens a rectangular nested JSON array of numbers (or `null`, read as
+/// NaN so that it is refused as a non-finite action).
+fn flatten_json(v: &serde_json::Value, out: &mut Vec<f32>) -> Result<Vec<usize>, String> {
+    match v {
+        serde_json::Value::Number(x) => {
+            let f = x.as_f64().ok_or("not a number")?;
+            out.push(f as f32);
+            Ok(vec![])
+        }
+        serde_json::Value::Null => {
+            out.push(f32::NAN);
+            Ok(vec![])
+        }
+        serde_json::Value::Array(items) => {
+            let mut inner: Option<Vec<usize>> = None;
+            for it in items {
+                let s = flatten_json(it, out)?;
+                match &inner {
+                    None => inner = Some(s),
+                    Some(prev) if *prev != s => return Err("ragged array".into()),
+                    _ => {}
+                }
+            }
+            let mut shape = vec![items.len()];
+            shape.extend(inner.unwrap_or_default());
+            Ok(shape)
+        }
+        other => Err(format!("expected numbers, found {other}")),
+    }
+}
+
+/// Decodes a step request to `[M, N, 2]` f32 actions. The shape is checked
+/// here; finiteness is the simulation's check.
+pub fn decode_step_request(fmt: Format, body: &[u8], m: usize, n: usize) -> ApiResult<Vec<f32>> {
+    let expected = [m, n, 2];
+    let (shape, data) = match fmt {
+        Format::Safetensors => {
+            let st = parse_safetensors(body)?;
+            check_names(&st, &|s| s == "actions")?;
+            require(read_f32(&st, "actions")?, "actions")?
+        }
+        Format::Json => {
+            let req: StepJsonRequest = parse_json(body, "step request")?;
+            let mut data = Vec::with_capacity(m * n * 2);
+            let shape = flatten_json(&req.actions, &mut data)
+                .map_err(|e| ApiError::bad_request(format!("`actions`: {e}")))?;
+            if shape.len() == 1 && shape[0] == m * n * 2 {
+                (expected.to_vec(), data)
+            } else {
+                (shape, data)
+            }
+        }
+    };
+    if shape != expected {
+        return Err(ApiError::new(
+            ErrorCode::ShapeMismatch,
+            format!("`actions` must have shape {expected:?} (M, N, 2), got {shape:?}"),
+        ));
+    }
+    Ok(data)
+}
+
+/// Encodes a step request (client side). `actions` is `[M, N, 2]`.
+pub fn encode_step_request(fmt: Format, actions: &[f32], m: usize, n: usize) -> ApiResult<Vec<u8>> {
+    match fmt {
+        Format::Safetensors => {
+            // A wrong length goes out flat so the server names the mismatch.
+            let shape = if actions.len() == m * n * 2 {
+                vec![m, n, 2]
+            } else {
+                vec![actions.len()]
+            };
+            serialize(vec![("actions".to_string(), f32_tensor(shape, actions))])
+        }
+        // Flat is valid and avoids building nested vectors.
+        Format::Json => json_bytes(&serde_json::json!({ "actions": actions })),
+    }
+}
+
+/// Decodes a reset request; an empty body means "reset all, own seeds".
+pub fn decode_reset_request(fmt: Format, body: &[u8]) -> ApiResult<ResetRequest> {
+    if body.iter().all(u8::is_ascii_whitespace) {
+        return Ok(ResetRequest::default());
+    }
+    match fmt {
+        Format::Safetensors => {
+            let st = parse_safetensors(body)?;
+            check_names(&st, &|s| s == "seeds" || s == "mask")?;
+            Ok(ResetRequest {
+                seeds: read_u64(&st, "seeds")?,
+                mask: read_flags(&st, "mask")?,
+            })
+        }
+        Format::Json => parse_json(body, "reset request"),
+    }
+}
+
+/// Encodes a reset request (client side).
+pub fn encode_reset_request(fmt: Format, req: &ResetRequest) -> ApiResult<Vec<u8>> {
+    match fmt {
+        Format::Safetensors => {
+            let mut t = Vec::new();
+            if let Some(s) = &req.seeds {
+                t.push(("seeds".to_string(), u64_tensor(s)));
+            }
+            if let Some(k) = &req.mask {
+                t.push(("mask".to_string(), u8_tensor(k.iter().copied())));
+            }
+            if t.is_empty() {
+                return Ok(Vec::new());
+            }
+            serialize(t)
+        }
+        Format::Json => json_bytes(req),
+    }
+}
+
+fn json_bytes<T: Serialize + ?Sized>(v: &T) -> ApiResult<Vec<u8>> {
+    serde_json::to_vec(v)
+        .map_err(|e| ApiError::new(ErrorCode::Internal, format!("could not encode JSON: {e}")))
+}
+
+// ---------------------------------------------------------------------------
+// Responses: reset and step
+
+/// One view's array: name, shape, data (borrowed from a batch or owned).
+type ObsItem<'a> = (View, Vec<usize>, Cow<'a, [f32]>);
+
+/// A borrowed view of a step's results, from a live `VecEnv` or a
+/// [`StepOutput`], so one encoder serves both.
+struct OutRef<'a> {
+    obs: Vec<ObsItem<'a>>,
+    reward: &'a [f32],
+    terminated: &'a [bool],
+    truncated: &'a [bool],
+    collisions: &'a [u32],
+    final_info: &'a [Option<EpisodeInfo>],
+    final_obs: Vec<ObsItem<'a>>,
+}
+
+fn shape_of(env: &VecEnv, view: View) -> Vec<usize> {
+    let m = env.num_envs();
+    match view {
+        View::State => vec![m, env.state_dim()],
+        v => vec![
+            m,
+            env.config().env.common.n_robots,
+            v.channels(),
+            codimad_sim::GRID,
+            codimad_sim::GRID,
+        ],
+    }
+}
+
+fn env_obs(env: &VecEnv) -> Vec<ObsItem<'_>> {
+    let b = env.buffers();
+    env.config()
+        .views
+        .iter()
+        .map(|v| (v, shape_of(env, v), Cow::Borrowed(b.view(v))))
+        .collect()
+}
+
+/// `same_step` final observations, with rows of envs that did not end zeroed
+/// so that no stale data goes out and every transport sends the same bits.
+fn env_final_obs(env: &VecEnv) -> Vec<ObsItem<'_>> {
+    let ended: Vec<bool> = env.final_info().iter().map(Option::is_some).collect();
+    if env.config().autoreset != AutoresetMode::SameStep || !ended.contains(&true) {
+        return Vec::new();
+    }
+    let m = env.num_envs();
+    env.config()
+        .views
+        .iter()
+        .map(|v| {
+            let src = env.final_obs().view(v);
+            let per = src.len() / m.max(1);
+            let mut data = src.to_vec();
+            for (row, e) in data.chunks_mut(per.max(1)).zip(&ended) {
+                if !e {
+                    row.fill(0.0);
+                }
+            }
+            (v, shape_of(env, v), Cow::Owned(data))
+        })
+        .collect()
+}
+
+fn env_out(env: &VecEnv) -> OutRef<'_> {
+    let b = env.buffers();
+    OutRef {
+        obs: env_obs(env),
+        reward: &b.reward,
+        terminated: &b.terminated,
+        truncated: &b.truncated,
+        collisions: &b.collisions,
+        final_info: env.final_info(),
+        final_obs: env_final_obs(env),
+    }
+}
+
+fn obs_ref(o: &Observation) -> Vec<ObsItem<'_>> {
+    o.views
+        .iter()
+        .map(|(v, t)| (*v, t.shape.clone(), Cow::Borrowed(t.data.as_slice())))
+        .collect()
+}
+
+fn obs_owned(o: Vec<ObsItem<'_>>) -> Observation {
+    Observation {
+        views: o
+            .into_iter()
+            .map(|(v, shape, d)| {
+                (
+                    v,
+                    Tensor {
+                        shape,
+                        data: d.into_owned(),
+                    },
+                )
+            })
+            .collect(),
+    }
+}
+
+/// The observations of a batch, owned (what a reset returns in-process).
+pub fn observation(env: &VecEnv) -> Observation {
+    obs_owned(env_obs(env))
+}
+
+/// The results of the last step of a batch, owned (what a step returns
+/// in-process); identical to what the wire carries.
+pub fn step_output(env: &VecEnv) -> StepOutput {
+    let r = env_out(env);
+    StepOutput {
+        obs: obs_owned(r.obs),
+        reward: r.reward.to_vec(),
+        terminated: r.terminated.to_vec(),
+        truncated: r.truncated.to_vec(),
+        collisions: r.collisions.to_vec(),
+        final_info: r.final_info.to_vec(),
+        final_obs: obs_owned(r.final_obs),
+    }
+}
+
+/// Encodes the observations of a batch (the reset response).
+pub fn encode_reset_response(env: &VecEnv, fmt: Format) -> ApiResult<Vec<u8>> {
+    encode_obs_only(&env_obs(env), fmt)
+}
+
+/// Encodes an owned observation (the reset response).
+pub fn encode_observation(o: &Observation, fmt: Format) -> ApiResult<Vec<u8>> {
+    encode_obs_only(&obs_ref(o), fmt)
+}
+
+/// Encodes the last step of a batch (the step response).
+pub fn encode_step_response(env: &VecEnv, fmt: Format) -> ApiResult<Vec<u8>> {
+    encode_out(&env_out(env), fmt)
+}
+
+/// Encodes an owned step output (the step response).
+pub fn encode_step_output(o: &StepOutput, fmt: Format) -> ApiResult<Vec<u8>> {
+    encode_out(
+        &OutRef {
+            obs: obs_ref(&o.obs),
+            reward: &o.reward,
+            terminated: &o.terminated,
+            truncated: &o.truncated,
+            collisions: &o.collisions,
+            final_info: &o.final_info,
+            final_obs: obs_ref(&o.final_obs),
+        },
+        fmt,
+    )
+}
+
+/// `{"student": {"shape": [...], "data": [...]}, ...}`
+struct ObsJson<'a, 'b>(&'b [ObsItem<'a>]);
+
+impl Serialize for ObsJson<'_, '_> {
+    fn serialize<S: Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+        #[derive(Serialize)]
+        struct T<'c> {
+            shape: &'c [usize],
+            data: &'c [f32],
+        }
+        let mut map = s.serialize_map(Some(self.0.len()))?;
+        for (v, shape, data) in self.0 {
+            map.serialize_entry(v.name(), &T { shape, data })?;
+        }
+        map.end()
+    }
+}
+
+fn encode_obs_only(obs: &[ObsItem<'_>], fmt: Format) -> ApiResult<Vec<u8>> {
+    match fmt {
+        Format::Json => {
+            #[derive(Serialize)]
+            struct R<'a, 'b> {
+                obs: ObsJson<'a, 'b>,
+            }
+            json_bytes(&R { obs: ObsJson(obs) })
+        }
+        Format::Safetensors => serialize(
+            obs.iter()
+                .map(|(v, shape, d)| (v.name().to_string(), f32_tensor(shape.clone(), d)))
+                .collect(),
+        ),
+    }
+}
+
+fn encode_out(r: &OutRef<'_>, fmt: Format) -> ApiResult<Vec<u8>> {
+    match fmt {
+        Format::Json => {
+            #[derive(Serialize)]
+            struct R<'a, 'b> {
+                obs: ObsJson<'a, 'b>,
+                reward: &'b [f32],
+                terminated: &'b [bool],
+                truncated: &'b [bool],
+                collisions: &'b [u32],
+                final_info: &'b [Option<EpisodeInfo>],
+                final_obs: ObsJson<'a, 'b>,
+            }
+            json_bytes(&R {
+                obs: ObsJson(&r.obs),
+                reward: r.reward,
+                terminated: r.terminated,
+                truncated: r.truncated,
+                collisions: r.collisions,
+                final_info: r.final_info,
+                final_obs: ObsJson(&r.final_obs),
+            })
+        }
+        Format::Safetensors => {
+            let m = r.reward.len();
+            let mut t: Vec<(String, Owned)> = Vec::with_capacity(16);
+            for (v, shape, d) in &r.obs {
+                t.push((v.name().to_string(), f32_tensor(shape.clone(), d)));
+            }
+            t.push(("reward".into(), f32_tensor(vec![m], r.reward)));
+            t.push(("terminated".into(), u8_tensor(r.terminated.iter().copied())));
+            t.push(("truncated".into(), u8_tensor(r.truncated.iter().copied())));
+            t.push(("collisions".into(), u32_tensor(r.collisions)));
+            let fi = r.final_info;
+            let get = |f: &dyn Fn(&EpisodeInfo) -> f32| -> Vec<f32> {
+                fi.iter().map(|i| i.as_ref().map_or(0.0, f)).collect()
+            };
+            let get_u = |f: &dyn Fn(&EpisodeInfo) -> u32| -> Vec<u32> {
+                fi.iter().map(|i| i.as_ref().map_or(0, f)).collect()
+            };
+            let get_b =
+                |f: fn(&EpisodeInfo) -> bool| fi.iter().map(move |i| i.as_ref().is_some_and(f));
+            t.push((
+                "final_mask".into(),
+                u8_tensor(fi.iter().map(Option::is_some)),
+            ));
+            t.push((
+                "final_metric".into(),
+                f32_tensor(vec![m], &get(&|i| i.metric)),
+            ));
+            t.push(("final_success".into(), u8_tensor(get_b(|i| i.success))));
+            t.push((
+                "final_collisions".into(),
+                u32_tensor(&get_u(&|i| i.collisions)),
+            ));
+            t.push(("final_length".into(), u32_tensor(&get_u(&|i| i.length))));
+            t.push((
+                "final_return".into(),
+                f32_tensor(vec![m], &get(&|i| i.episode_return)),
+            ));
+            t.push((
+                "final_terminated".into(),
+                u8_tensor(get_b(|i| i.terminated)),
+            ));
+            for (v, shape, d) in &r.final_obs {
+                t.push((format!("final_{}", v.name()), f32_tensor(shape.clone(), d)));
+            }
+            serialize(t)
+        }
+    }
+}
+
+#[derive(Deserialize)]
+struct TensorJson {
+    shape: Vec<usize>,
+    data: Vec<f32>,
+}
+
+fn obs_from_json(map: BTreeMap<String, TensorJson>) -> ApiResult<Observation> {
+    let mut views = Vec::new();
+    for (name, t) in map {
+        let v: View = name.parse().map_err(ApiError::bad_request)?;
+        if t.shape.iter().product::<usize>() != t.data.len() {
+            return Err(ApiError::new(
+                ErrorCode::ShapeMismatch,
+                format!(
+                    "`{name}`: shape {:?} does not match {} values",
+                    t.shape,
+                    t.data.len()
+                ),
+            ));
+        }
+        views.push((
+            v,
+            Tensor {
+                shape: t.shape,
+                data: t.data,
+            },
+        ));
+    }
+    views.sort_by_key(|(v, _)| View::ALL.iter().position(|w| w == v));
+    Ok(Observation { views })
+}
+
+fn obs_from_safetensors(st: &SafeTensors<'_>, prefix: &str) -> ApiResult<Observation> {
+    let mut views = Vec::new();
+    for v in View::ALL {
+        if let Some((shape, data)) = read_f32(st, &format!("{prefix}{}", v.name()))? {
+            views.push((v, Tensor { shape, data }));
+        }
+    }
+    Ok(Observation { views })
+}
+
+const STEP_TENSORS: [&str; 11] = [
+    "reward",
+    "terminated",
+    "truncated",
+    "collisions",
+    "final_mask",
+    "final_metric",
+    "final_success",
+    "final_collisions",
+    "final_length",
+    "final_return",
+    "final_terminated",
+];
+
+fn is_view_name(s: &str) -> bool {
+    View::ALL.iter().any(|v| v.name() == s)
+}
+
+/// Decodes a reset response (client side).
+pub fn decode_reset_response(fmt: Format, body: &[u8]) -> ApiResult<Observation> {
+    match fmt {
+        Format::Json => {
+            #[derive(Deserialize)]
+            struct R {
+                obs: BTreeMap<String, TensorJson>,
+            }
+            obs_from_json(parse_json::<R>(body, "reset response")?.obs)
+        }
+        Format::Safetensors => {
+            let st = parse_safetensors(body)?;
+            check_names(&st, &is_view_name)?;
+            obs_from_safetensors(&st, "")
+        }
+    }
+}
+
+/// Decodes a step response (client side).
+pub fn decode_step_response(fmt: Format, body: &[u8]) -> ApiResult<StepOutput> {
+    let out = match fmt {
+        Format::Json => {
+            #[derive(Deserialize)]
+            struct R {
+                obs: BTreeMap<String, TensorJson>,
+                reward: Vec<f32>,
+                terminated: Vec<bool>,
+                truncated: Vec<bool>,
+                collisions: Vec<u32>,
+                final_info: Vec<Option<EpisodeInfo>>,
+                #[serde(default)]
+                final_obs: BTreeMap<String, TensorJson>,
+            }
+            let r: R = parse_json(body, "step response")?;
+            StepOutput {
+                obs: obs_from_json(r.obs)?,
+                reward: r.reward,
+                terminated: r.terminated,
+                truncated: r.truncated,
+                collisions: r.collisions,
+                final_info: r.final_info,
+                final_obs: obs_from_json(r.final_obs)?,
+            }
+        }
+        Format::Safetensors => {
+            let st = parse_safetensors(body)?;
+            let known: HashSet<&str> = STEP_TENSORS.into_iter().collect();
+            check_names(&st, &|s| {
+                known.contains(s)
+                    || is_view_name(s)
+                    || s.strip_prefix("final_").is_some_and(is_view_name)
+            })?;
+            let (rshape, reward) = require(read_f32(&st, "reward")?, "reward")?;
+            one_d("reward", &rshape)?;
+            let m = reward.len();
+            let mask = require(read_flags(&st, "final_mask")?, "final_mask")?;
+            let metric = require(read_f32(&st, "final_metric")?, "final_metric")?.1;
+            let success = require(read_flags(&st, "final_success")?, "final_success")?;
+            let coll = require(read_u32(&st, "final_collisions")?, "final_collisions")?;
+            let length = require(read_u32(&st, "final_length")?, "final_length")?;
+            let ret = require(read_f32(&st, "final_return")?, "final_return")?.1;
+            let term = require(read_flags(&st, "final_terminated")?, "final_terminated")?;
+            let lens = [
+                mask.len(),
+                metric.len(),
+                success.len(),
+                coll.len(),
+                length.len(),
+                ret.len(),
+                term.len(),
+            ];
+            if lens.iter().any(|l| *l != m) {
+                return Err(ApiError::new(
+                    ErrorCode::ShapeMismatch,
+                    format!("final_* tensors must all have length {m}, got {lens:?}"),
+                ));
+            }
+            let final_info = (0..m)
+                .map(|i| {
+                    mask[i].then(|| EpisodeInfo {
+                        metric: metric[i],
+                        success: success[i],
+                        collisions: coll[i],
+                        length: length[i],
+                        episode_return: ret[i],
+                        terminated: term[i],
+                    })
+                })
+                .collect();
+            StepOutput {
+                obs: obs_from_safetensors(&st, "")?,
+                reward,
+                terminated: require(read_flags(&st, "terminated")?, "terminated")?,
+                truncated: require(read_flags(&st, "truncated")?, "truncated")?,
+                collisions: require(read_u32(&st, "collisions")?, "collisions")?,
+                final_info,
+                final_obs: obs_from_safetensors(&st, "final_")?,
+            }
+        }
+    };
+    let m = out.reward.len();
+    if out.terminated.len() != m
+        || out.truncated.len() != m
+        || out.collisions.len() != m
+        || out.final_info.len() != m
+    {
+        return Err(ApiError::new(
+            ErrorCode::ShapeMismatch,
+            format!(
+                "reward, terminated, truncated, collisions and final_info must all have length {m}"
+            ),
+        ));
+    }
+    Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn content_types() {
+        assert_eq!(
+            Format::from_content_type(None).unwrap(),
+            Format::Safetensors
+        );
+        assert_eq!(
+            Format::from_content_type(Some("application/json; charset=utf-8")).unwrap(),
+            Format::Json
+        );
+        assert_eq!(
+            Format::from_content_type(Some("application/x-safetensors")).unwrap(),
+            Format::Safetensors
+        );
+        let e = Format::from_content_type(Some("text/plain")).unwrap_err();
+        assert_eq!(e.code, ErrorCode::UnsupportedMediaType);
+        assert_eq!(
+            Format::for_response(Some("text/html, application/json"), Format::Safetensors),
+            Format::Json
+        );
+        assert_eq!(
+            Format::for_response(Some("*/*"), Format::Json),
+            Format::Json
+        );
+    }
+
+    #[test]
+    fn step_request_round_trips_in_both_formats() {
+        let a: Vec<f32> = (0..12).map(|i| i as f32 * 0.1 - 0.3).collect();
+        for fmt in [Format::Safetensors, Format::Json] {
+            let b = encode_step_request(fmt, &a, 2, 3).unwrap();
+            assert_eq!(decode_step_request(fmt, &b, 2, 3).unwrap(), a);
+            let e = decode_step_request(fmt, &b, 3, 3).unwrap_err();
+            assert_eq!(e.code, ErrorCode::ShapeMismatch, "{e}");
+        }
+    }
+
+    #[test]
+    fn nested_json_actions_and_nulls() {
+        let b = br#"{"actions": [[[1, 2], [3, null]]]}"#;
+        let a = decode_step_request(Format::Json, b, 1, 2).unwrap();
+        assert_eq!(&a[..3], &[1.0, 2.0, 3.0]);
+        assert!(a[3].is_nan());
+        let e =
+            decode_step_request(Format::Json, br#"{"actions": [[1, 2], [3]]}"#, 1, 2).unwrap_err();
+        assert_eq!(e.code, ErrorCode::BadRequest);
+    }
+
+    #[test]
+    fn wrong_dtype_is_reported() {
+        let t = Owned {
+            dtype: Dtype::F64,
+            shape: vec![1, 1, 2],
+            bytes: vec![0; 16],
+        };
+        let b = serialize(vec![("actions".into(), t)]).unwrap();
+        let e = decode_step_request(Format::Safetensors, &b, 1, 1).unwrap_err();
+        assert_eq!(e.code, ErrorCode::WrongDtype);
+    }
+
+    #[test]
+    fn reset_request_round_trips() {
+        let r = ResetRequest {
+            seeds: Some(vec![1, u64::MAX]),
+            mask: Some(vec![true, false]),
+        };
+        for fmt in [Format::Safetensors, Format::Json] {
+            let b = encode_reset_request(fmt, &r).unwrap();
+            assert_eq!(decode_reset_request(fmt, &b).unwrap(), r);
+            let empty = encode_reset_request(fmt, &ResetRequest::default()).unwrap();
+            assert_eq!(
+                decode_reset_request(fmt, &empty).unwrap(),
+                ResetRequest::default()
+            );
+        }
+    }
+}

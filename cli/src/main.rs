@@ -6,6 +6,7 @@
 mod bench;
 mod images;
 mod rollout;
+mod train;
 
 use anyhow::Result;
 use clap::{Parser, Subcommand};
@@ -27,14 +28,22 @@ enum Command {
     Bench(bench::BenchCmd),
     /// Write every observation channel of one state of each task as PNG.
     RenderObs(images::RenderObsArgs),
+    /// Train a recurrent MAPPO actor: the privileged oracle or MAPPO-Local.
+    TrainMappo(train::TrainArgs),
 }
 
 fn main() -> Result<()> {
+    // candle re-reads /proc/cpuinfo on every op when this is unset
+    // (shared/PITFALLS.md); both cores by default.
+    if std::env::var_os("RAYON_NUM_THREADS").is_none() {
+        std::env::set_var("RAYON_NUM_THREADS", "2");
+    }
     let cli = Cli::parse();
     match cli.cmd {
         Command::Rollout(a) => rollout::run(a),
         Command::Bench(b) => bench::run(b),
         Command::RenderObs(a) => images::run(a),
+        Command::TrainMappo(a) => train::run(a),
     }
 }
 

@@ -1,0 +1,108 @@
+//! `codimad train-mappo`: Stage 1 (the oracle) and the MAPPO-Local baseline.
+
+use std::path::PathBuf;
+
+use anyhow::{Context, Result};
+use clap::Args;
+use codimad_policies::envs::LocalEnv;
+use codimad_policies::mappo::{self, ActorKind, MappoConfig, ObsLayout};
+use codimad_sim::TaskKind;
+use indicatif::{ProgressBar, ProgressStyle};
+
+/// Arguments of `codimad train-mappo`.
+#[derive(Args)]
+pub struct TrainArgs {
+    /// coverage, pursuit or box.
+    #[arg(long)]
+    task: TaskKind,
+    /// oracle (privileged, dual-branch) or local (MAPPO-Local on the student view).
+    #[arg(long, default_value = "oracle")]
+    actor: ActorKind,
+    /// demo, cpu or paper.
+    #[arg(long, default_value = "cpu")]
+    preset: String,
+    /// Override the preset's training budget (env steps).
+    #[arg(long)]
+    steps: Option<u64>,
+    /// MAPPO config overrides as JSON, e.g. '{"entropy_coef": 0.005}'.
+    #[arg(long)]
+    mappo: Option<String>,
+    /// Task config overrides as JSON.
+    #[arg(long)]
+    config: Option<String>,
+    /// Run seed (weights, sampling, env seeds).
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Run folder: metrics.jsonl, checkpoint/.
+    #[arg(long)]
+    out: PathBuf,
+    /// Continue the run in --out from its last checkpoint.
+    #[arg(long)]
+    resume: bool,
+}
+
+pub fn run(a: TrainArgs) -> Result<()> {
+    let env_cfg = crate::env_config(a.task, None, a.config.as_deref())?;
+    let mut cfg = MappoConfig::preset(&a.preset).map_err(anyhow::Error::msg)?;
+    if let Some(s) = a.mappo.as_deref() {
+        let patch: serde_json::Value = serde_json::from_str(s).context("--mappo is not JSON")?;
+        let mut base = serde_json::to_value(&cfg)?;
+        for (k, v) in patch.as_object().context("--mappo must be a JSON object")? {
+            anyhow::ensure!(base.get(k).is_some(), "unknown MAPPO field `{k}`");
+            base[k] = v.clone();
+        }
+        cfg = serde_json::from_value(base)?;
+    }
+    if let Some(s) = a.steps {
+        cfg.total_env_steps = s;
+    }
+    cfg.validate().map_err(anyhow::Error::msg)?;
+    let layout = ObsLayout { kind: a.actor };
+    let mut env = LocalEnv::new(
+        env_cfg.clone(),
+        cfg.num_envs,
+        a.seed.wrapping_mul(7919),
+        layout.views(),
+    )?;
+    let mut eval_env = LocalEnv::new(
+        env_cfg.clone(),
+        cfg.eval_episodes.min(100),
+        0,
+        layout.views(),
+    )?;
+    let iters = cfg
+        .total_env_steps
+        .div_ceil((cfg.num_envs * cfg.rollout_len) as u64);
+    let bar = ProgressBar::new(iters);
+    bar.set_style(ProgressStyle::with_template(
+        "{msg:40} [{bar:30}] {pos}/{len} iters, {elapsed_precise} elapsed, eta {eta_precise}",
+    )?);
+    let metric = a.task.metric_name();
+    let mut on_iter = |s: &mappo::IterStats| {
+        bar.set_position(s.iteration as u64);
+        bar.set_message(format!(
+            "{:.0} steps/s, {metric} {:.1}, ret {:.1}",
+            s.steps_per_s, s.metric_mean, s.mean_return
+        ));
+        if let Some(e) = &s.eval {
+            bar.println(format!(
+                "iter {} ({} env steps): deterministic eval over {} episodes: {metric} {:.1} ± {:.1}, success {:.1} %, collisions {:.2}",
+                s.iteration, s.env_steps, e.episodes, e.metric_mean, e.metric_std, e.success_rate, e.collisions_mean
+            ));
+        }
+    };
+    mappo::train(
+        &mut env,
+        &mut eval_env,
+        &env_cfg,
+        a.actor,
+        &cfg,
+        a.seed,
+        &a.out,
+        a.resume,
+        &mut on_iter,
+    )?;
+    bar.finish();
+    println!("checkpoint in {}", a.out.join("checkpoint").display());
+    Ok(())
+}

@@ -1,0 +1,18 @@
+//! CoDiMAD's learning workers on candle (CPU): the recurrent MAPPO oracle
+//! and the MAPPO-Local baseline (paper §IV-A).
+//!
+//! # Layout
+//! - [`nn`]: layers sized for candle's CPU budget (patch-embedding encoder,
+//!   a GRU cell with masks, MLPs), seeded initialisation, gradient clipping.
+//! - [`mappo`]: model, buffers, GAE, value normalisation, the trainer.
+//! - [`envs`]: the environment interface the workers drive.
+//!
+//! Workers never touch the simulation directly: they step a batch through
+//! [`envs::TrainEnv`], so the same trainer can run in-process or remote.
+
+pub mod envs;
+pub mod error;
+pub mod mappo;
+pub mod nn;
+
+pub use error::{PolicyError, PolicyResult};

@@ -1,0 +1,158 @@
+//! MAPPO hyperparameters with named presets.
+
+use serde::{Deserialize, Serialize};
+
+use crate::nn::EncoderConfig;
+
+/// Which actor: the privileged oracle or the local baseline.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ActorKind {
+    /// Dual-branch actor on the oracle's local (2 ch) and global (3 ch) streams.
+    Oracle,
+    /// Single-branch actor on the 4-channel student view (MAPPO-Local).
+    Local,
+}
+
+impl std::str::FromStr for ActorKind {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "oracle" => Ok(Self::Oracle),
+            "local" | "mappo-local" => Ok(Self::Local),
+            o => Err(format!("unknown actor `{o}` (oracle or local)")),
+        }
+    }
+}
+
+/// Every MAPPO hyperparameter (defaults = the `cpu` preset).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct MappoConfig {
+    /// Envs stepped together during collection.
+    pub num_envs: usize,
+    /// Steps per env per iteration (a multiple of `chunk_len`).
+    pub rollout_len: usize,
+    /// Training budget in env steps.
+    pub total_env_steps: u64,
+    /// Discount.
+    pub gamma: f32,
+    /// GAE lambda.
+    pub gae_lambda: f32,
+    /// PPO ratio clip.
+    pub clip: f32,
+    /// Value clip (in normalised value units).
+    pub value_clip: f32,
+    /// PPO epochs per iteration.
+    pub ppo_epochs: usize,
+    /// Mini-batches per epoch.
+    pub num_mini_batch: usize,
+    /// BPTT chunk length.
+    pub chunk_len: usize,
+    /// Actor learning rate (Adam).
+    pub actor_lr: f64,
+    /// Critic learning rate (Adam).
+    pub critic_lr: f64,
+    /// Adam epsilon.
+    pub adam_eps: f64,
+    /// Entropy bonus.
+    pub entropy_coef: f32,
+    /// Global gradient-norm clip.
+    pub max_grad_norm: f64,
+    /// Huber loss delta.
+    pub huber_delta: f32,
+    /// Running value normalisation (ValueNorm of the reference code).
+    pub value_norm: bool,
+    /// Initial log standard deviation of the Gaussian (normalised actions).
+    pub init_log_std: f32,
+    /// Image encoder.
+    pub encoder: EncoderConfig,
+    /// GRU width.
+    pub gru_hidden: usize,
+    /// Critic MLP width.
+    pub critic_hidden: usize,
+    /// Evaluate (deterministically) every this many iterations (0: only at the end).
+    pub eval_every: usize,
+    /// Episodes per evaluation.
+    pub eval_episodes: usize,
+    /// Checkpoint every this many iterations.
+    pub checkpoint_every: usize,
+}
+
+impl Default for MappoConfig {
+    fn default() -> Self {
+        Self {
+            num_envs: 32,
+            rollout_len: 50,
+            total_env_steps: 1_000_000,
+            gamma: 0.99,
+            gae_lambda: 0.95,
+            clip: 0.2,
+            value_clip: 0.2,
+            ppo_epochs: 5,
+            num_mini_batch: 2,
+            chunk_len: 10,
+            actor_lr: 5e-4,
+            critic_lr: 5e-4,
+            adam_eps: 1e-5,
+            entropy_coef: 0.01,
+            max_grad_norm: 10.0,
+            huber_delta: 10.0,
+            value_norm: true,
+            init_log_std: -0.5,
+            encoder: EncoderConfig::default(),
+            gru_hidden: 128,
+            critic_hidden: 128,
+            eval_every: 50,
+            eval_episodes: 200,
+            checkpoint_every: 25,
+        }
+    }
+}
+
+impl MappoConfig {
+    /// A named preset: `cpu` (the default, about 1M env steps), `demo`
+    /// (a few minutes), `paper` (5M env steps, the paper's budget).
+    pub fn preset(name: &str) -> Result<Self, String> {
+        let base = Self::default();
+        match name {
+            "cpu" => Ok(base),
+            "demo" => Ok(Self {
+                total_env_steps: 60_000,
+                eval_every: 0,
+                eval_episodes: 64,
+                checkpoint_every: 10,
+                ..base
+            }),
+            "paper" => Ok(Self {
+                total_env_steps: 5_000_000,
+                num_envs: 64,
+                ..base
+            }),
+            o => Err(format!("unknown preset `{o}` (demo, cpu, paper)")),
+        }
+    }
+
+    /// Checks the values that would make training ill-defined.
+    pub fn validate(&self) -> Result<(), String> {
+        if self.num_envs == 0 || self.rollout_len == 0 || self.chunk_len == 0 {
+            return Err("num_envs, rollout_len and chunk_len must be positive".into());
+        }
+        if !self.rollout_len.is_multiple_of(self.chunk_len) {
+            return Err(format!(
+                "rollout_len ({}) must be a multiple of chunk_len ({})",
+                self.rollout_len, self.chunk_len
+            ));
+        }
+        if self.num_mini_batch == 0 || self.ppo_epochs == 0 {
+            return Err("ppo_epochs and num_mini_batch must be positive".into());
+        }
+        if !(0.0..=1.0).contains(&self.gamma) || !(0.0..=1.0).contains(&self.gae_lambda) {
+            return Err("gamma and gae_lambda must be in [0, 1]".into());
+        }
+        if !codimad_sim::GRID.is_multiple_of(self.encoder.patch) {
+            return Err("encoder.patch must divide 32".into());
+        }
+        Ok(())
+    }
+}

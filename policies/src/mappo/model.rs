@@ -1,0 +1,254 @@
+//! The MAPPO actor and critic, their observation layouts and checkpoints.
+
+use std::path::Path;
+
+use candle_core::{DType, Device, Module, Tensor};
+use candle_nn::{linear, Init, Linear, VarBuilder, VarMap};
+use codimad_sim::{View, CELLS};
+use serde::{Deserialize, Serialize};
+
+use crate::error::{io_err, PolicyError, PolicyResult};
+use crate::mappo::config::{ActorKind, MappoConfig};
+use crate::nn::{init_seeded, GruCell, Mlp, PatchEncoder};
+
+/// How an actor's input is assembled from the env views.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct ObsLayout {
+    /// Oracle or local.
+    pub kind: ActorKind,
+}
+
+impl ObsLayout {
+    /// Channels of the actor input.
+    pub fn channels(self) -> usize {
+        match self.kind {
+            ActorKind::Oracle => 5,
+            ActorKind::Local => 4,
+        }
+    }
+
+    /// The branches `(first channel, channels)` encoded separately.
+    pub fn branches(self) -> Vec<(usize, usize)> {
+        match self.kind {
+            ActorKind::Oracle => vec![(0, 2), (2, 3)],
+            ActorKind::Local => vec![(0, 4)],
+        }
+    }
+
+    /// Views the env must render for this actor (and the critic's state).
+    pub fn views(self) -> codimad_sim::ViewSet {
+        match self.kind {
+            ActorKind::Oracle => {
+                codimad_sim::ViewSet::of(&[View::OracleLocal, View::OracleGlobal, View::State])
+            }
+            ActorKind::Local => codimad_sim::ViewSet::of(&[View::Student, View::State]),
+        }
+    }
+
+    /// Writes the actor input `[M * N, C, 32, 32]` (robot-major within each
+    /// env) from the view buffers of a batch of `m` envs of `n` robots.
+    pub fn assemble(self, env: &dyn crate::envs::TrainEnv, out: &mut Vec<f32>) {
+        out.clear();
+        match self.kind {
+            ActorKind::Local => out.extend_from_slice(env.view(View::Student)),
+            ActorKind::Oracle => {
+                let l = env.view(View::OracleLocal);
+                let g = env.view(View::OracleGlobal);
+                for a in 0..env.num_envs() * env.n_robots() {
+                    out.extend_from_slice(&l[a * 2 * CELLS..(a + 1) * 2 * CELLS]);
+                    out.extend_from_slice(&g[a * 3 * CELLS..(a + 1) * 3 * CELLS]);
+                }
+            }
+        }
+    }
+}
+
+/// Shared actor: per-branch patch encoders -> fuse -> GRU -> Gaussian mean,
+/// with a state-independent log-std.
+pub struct Actor {
+    branches: Vec<(usize, usize)>,
+    encoders: Vec<PatchEncoder>,
+    fuse: Linear,
+    gru: GruCell,
+    mean: Linear,
+    /// `[2]` log standard deviation in normalised action units.
+    pub log_std: Tensor,
+}
+
+impl Actor {
+    fn new(layout: ObsLayout, cfg: &MappoConfig, vb: VarBuilder) -> PolicyResult<Self> {
+        let branches = layout.branches();
+        let encoders = branches
+            .iter()
+            .enumerate()
+            .map(|(i, &(_, c))| PatchEncoder::new(c, &cfg.encoder, vb.pp(format!("enc{i}"))))
+            .collect::<PolicyResult<Vec<_>>>()?;
+        let h = cfg.gru_hidden;
+        Ok(Self {
+            fuse: linear(branches.len() * cfg.encoder.hidden, h, vb.pp("fuse"))?,
+            gru: GruCell::new(h, h, vb.pp("gru"))?,
+            mean: linear(h, 2, vb.pp("mean"))?,
+            log_std: vb.get_with_hints(2, "log_std", Init::Const(cfg.init_log_std as f64))?,
+            branches,
+            encoders,
+        })
+    }
+
+    /// One recurrent step: `obs [B, C, 32, 32]`, `h [B, H]`, `mask [B, 1]`
+    /// (0 resets `h`) -> (`mean [B, 2]`, `h' [B, H]`).
+    pub fn step(
+        &self,
+        obs: &Tensor,
+        h: &Tensor,
+        mask: &Tensor,
+    ) -> candle_core::Result<(Tensor, Tensor)> {
+        let feats = self
+            .branches
+            .iter()
+            .zip(&self.encoders)
+            .map(|(&(c0, c), e)| e.forward(&obs.narrow(1, c0, c)?))
+            .collect::<candle_core::Result<Vec<_>>>()?;
+        let f = if feats.len() == 1 {
+            feats[0].clone()
+        } else {
+            Tensor::cat(&feats, 1)?
+        };
+        let x = self.fuse.forward(&f)?.relu()?;
+        let h2 = self.gru.step(&x, h, mask)?;
+        Ok((self.mean.forward(&h2)?, h2))
+    }
+
+    /// GRU width.
+    pub fn hidden(&self) -> usize {
+        self.gru.hidden()
+    }
+}
+
+/// Centralised critic: MLP on `[global state, one-hot robot id]`.
+pub struct Critic {
+    mlp: Mlp,
+}
+
+impl Critic {
+    /// `x [B, S + N]` -> `[B]` (normalised value units).
+    pub fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
+        self.mlp.forward(x)?.squeeze(1)
+    }
+}
+
+/// Actor and critic with their variables (two var maps: two optimisers).
+pub struct MappoModel {
+    /// Observation layout of the actor.
+    pub layout: ObsLayout,
+    /// The actor.
+    pub actor: Actor,
+    /// The critic.
+    pub critic: Critic,
+    /// Actor variables.
+    pub actor_vars: VarMap,
+    /// Critic variables.
+    pub critic_vars: VarMap,
+    /// Critic input width `S + N`.
+    pub critic_in: usize,
+}
+
+/// The JSON written beside the weights.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct ModelMeta {
+    /// Actor kind.
+    pub kind: ActorKind,
+    /// Hyperparameters (encoder sizes matter for loading).
+    pub config: MappoConfig,
+    /// Global state length S.
+    pub state_dim: usize,
+    /// Team size N.
+    pub n_robots: usize,
+    /// The env config the model was trained on.
+    pub env: codimad_sim::EnvConfig,
+}
+
+impl MappoModel {
+    /// A freshly initialised model (weights from `seed`).
+    pub fn new(
+        kind: ActorKind,
+        cfg: &MappoConfig,
+        state_dim: usize,
+        n_robots: usize,
+        seed: u64,
+    ) -> PolicyResult<Self> {
+        let dev = Device::Cpu;
+        let layout = ObsLayout { kind };
+        let actor_vars = VarMap::new();
+        let critic_vars = VarMap::new();
+        let actor = Actor::new(
+            layout,
+            cfg,
+            VarBuilder::from_varmap(&actor_vars, DType::F32, &dev).pp("actor"),
+        )?;
+        let critic_in = state_dim + n_robots;
+        let critic = Critic {
+            mlp: Mlp::new(
+                &[critic_in, cfg.critic_hidden, cfg.critic_hidden, 1],
+                VarBuilder::from_varmap(&critic_vars, DType::F32, &dev).pp("critic"),
+            )?,
+        };
+        // Small output layers, as in the reference code's gain 0.01 policy head.
+        init_seeded(&actor_vars, seed, &[("mean.weight", 0.01)])?;
+        init_seeded(&critic_vars, seed ^ 0x00C4_171C, &[])?;
+        Ok(Self {
+            layout,
+            actor,
+            critic,
+            actor_vars,
+            critic_vars,
+            critic_in,
+        })
+    }
+
+    /// Writes `actor.safetensors`, `critic.safetensors` and `model.json` into
+    /// `dir`, each atomically (temp file + rename).
+    pub fn save(&self, dir: &Path, meta: &ModelMeta) -> PolicyResult<()> {
+        std::fs::create_dir_all(dir).map_err(io_err(dir))?;
+        for (name, vm) in [("actor", &self.actor_vars), ("critic", &self.critic_vars)] {
+            let path = dir.join(format!("{name}.safetensors"));
+            let tmp = dir.join(format!(".{name}.safetensors.tmp"));
+            vm.save(&tmp)?;
+            std::fs::rename(&tmp, &path).map_err(io_err(&path))?;
+        }
+        write_json_atomic(&dir.join("model.json"), meta)
+    }
+
+    /// Loads a model saved by [`MappoModel::save`].
+    pub fn load(dir: &Path) -> PolicyResult<(Self, ModelMeta)> {
+        let meta_path = dir.join("model.json");
+        let text = std::fs::read_to_string(&meta_path).map_err(io_err(&meta_path))?;
+        let meta: ModelMeta = serde_json::from_str(&text).map_err(|e| PolicyError::BadFile {
+            path: meta_path.clone(),
+            reason: e.to_string(),
+        })?;
+        let mut m = Self::new(meta.kind, &meta.config, meta.state_dim, meta.n_robots, 0)?;
+        for (name, vm) in [("actor", &mut m.actor_vars), ("critic", &mut m.critic_vars)] {
+            let path = dir.join(format!("{name}.safetensors"));
+            if !path.exists() {
+                return Err(PolicyError::BadFile {
+                    path,
+                    reason: "missing".into(),
+                });
+            }
+            vm.load(&path).map_err(|e| PolicyError::BadFile {
+                path: path.clone(),
+                reason: e.to_string(),
+            })?;
+        }
+        Ok((m, meta))
+    }
+}
+
+/// Serialises `value` to `path` through a temp file and a rename.
+pub fn write_json_atomic<T: Serialize>(path: &Path, value: &T) -> PolicyResult<()> {
+    let tmp = path.with_extension("json.tmp");
+    let text =
+        serde_json::to_string_pretty(value).map_err(|e| PolicyError::Config(e.to_string()))?;
+    std::fs::write(&tmp, text).map_err(io_err(&tmp))?;
+    std::fs::rename(&tmp, path).map_err(io_err(path))
+}

@@ -1,0 +1,203 @@
+//! MAPPO: gradients reach every parameter, losses match hand-computed
+//! values, checkpoints round-trip, and a short run improves the return.
+
+use candle_core::{DType, Device, Tensor};
+use codimad_policies::envs::{LocalEnv, TrainEnv};
+use codimad_policies::mappo::{self, ActorKind, MappoConfig, MappoModel, ObsLayout};
+use codimad_policies::nn::gaussian_log_prob;
+use codimad_sim::{EnvConfig, TaskKind, GRID};
+
+fn small_cfg() -> MappoConfig {
+    MappoConfig {
+        num_envs: 2,
+        rollout_len: 10,
+        ..MappoConfig::default()
+    }
+}
+
+#[test]
+fn every_parameter_gets_a_nonzero_gradient() {
+    let dev = Device::Cpu;
+    for kind in [ActorKind::Oracle, ActorKind::Local] {
+        let cfg = small_cfg();
+        let model = MappoModel::new(kind, &cfg, 17, 3, 1).unwrap();
+        let c = model.layout.channels();
+        let b = 4;
+        let mut rng = codimad_sim::rng::SimRng::new(3);
+        let x: Vec<f32> = (0..b * c * GRID * GRID).map(|_| rng.unit_f32()).collect();
+        let x = Tensor::from_vec(x, (b, c, GRID, GRID), &dev).unwrap();
+        let h = Tensor::from_vec(
+            (0..b * 128)
+                .map(|_| rng.normal_f32() * 0.1)
+                .collect::<Vec<_>>(),
+            (b, 128),
+            &dev,
+        )
+        .unwrap();
+        let mask = Tensor::ones((b, 1), DType::F32, &dev).unwrap();
+        // Two recurrent steps, so the recurrent weights see a non-zero state.
+        let (_, h1) = model.actor.step(&x, &h, &mask).unwrap();
+        let (mean, _) = model.actor.step(&x, &h1, &mask).unwrap();
+        let act = Tensor::from_vec(
+            (0..b * 2).map(|_| rng.normal_f32()).collect::<Vec<_>>(),
+            (b, 2),
+            &dev,
+        )
+        .unwrap();
+        let lp = gaussian_log_prob(&act, &mean, &model.actor.log_std).unwrap();
+        let adv = Tensor::from_vec(
+            (0..b).map(|_| rng.normal_f32()).collect::<Vec<_>>(),
+            b,
+            &dev,
+        )
+        .unwrap();
+        let old = (lp.detach() - 0.05).unwrap();
+        let (loss, _) = mappo::ppo_policy_loss(&lp, &old, &adv, 0.2).unwrap();
+        let g = loss.backward().unwrap();
+        for (name, var) in model.actor_vars.data().lock().unwrap().iter() {
+            let gr = g
+                .get(var.as_tensor())
+                .unwrap_or_else(|| panic!("{kind:?}: no gradient for {name}"));
+            let n = gr
+                .abs()
+                .unwrap()
+                .sum_all()
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap();
+            assert!(n > 0.0, "{kind:?}: zero gradient for {name}");
+        }
+        let ci = Tensor::from_vec(
+            (0..b * 20).map(|_| rng.unit_f32()).collect::<Vec<_>>(),
+            (b, 20),
+            &dev,
+        )
+        .unwrap();
+        let v = model.critic.forward(&ci).unwrap();
+        let ret = Tensor::ones(b, DType::F32, &dev).unwrap();
+        let vl = mappo::clipped_value_loss(&v, &v.detach(), &ret, 0.2, 10.0).unwrap();
+        let g = vl.backward().unwrap();
+        for (name, var) in model.critic_vars.data().lock().unwrap().iter() {
+            let gr = g
+                .get(var.as_tensor())
+                .unwrap_or_else(|| panic!("no gradient for {name}"));
+            assert!(
+                gr.abs()
+                    .unwrap()
+                    .sum_all()
+                    .unwrap()
+                    .to_scalar::<f32>()
+                    .unwrap()
+                    > 0.0,
+                "zero gradient for {name}"
+            );
+        }
+    }
+}
+
+#[test]
+fn ppo_losses_match_hand_computed_values() {
+    let dev = Device::Cpu;
+    // ratios e^{ln 1.5} = 1.5 and e^{ln 0.5} = 0.5, advantages +1 and -2, clip 0.2:
+    // sample 1: min(1.5, 1.2) * 1 = 1.2; sample 2: min(0.5 * -2, 0.8 * -2) = -1.6.
+    // loss = -(1.2 - 1.6) / 2 = 0.2.
+    let lp = Tensor::new(&[1.5f32.ln(), 0.5f32.ln()], &dev).unwrap();
+    let old = Tensor::zeros(2, DType::F32, &dev).unwrap();
+    let adv = Tensor::new(&[1.0f32, -2.0], &dev).unwrap();
+    let (loss, _) = mappo::ppo_policy_loss(&lp, &old, &adv, 0.2).unwrap();
+    assert!((loss.to_scalar::<f32>().unwrap() - 0.2).abs() < 1e-6);
+    // Value: v = [1, 5], old = [0, 0], ret = [0, 20], clip 0.2, delta 10.
+    // sample 1: e1 = H(-1) = 0.5, v_clip = 0.2, e2 = H(-0.2) = 0.02 -> 0.5.
+    // sample 2: e1 = H(15) = 10 * (15 - 5) = 100, e2 = H(19.8) = 10 * 14.8 = 148 -> 148.
+    // mean = 74.25.
+    let v = Tensor::new(&[1.0f32, 5.0], &dev).unwrap();
+    let z = Tensor::zeros(2, DType::F32, &dev).unwrap();
+    let ret = Tensor::new(&[0.0f32, 20.0], &dev).unwrap();
+    let vl = mappo::clipped_value_loss(&v, &z, &ret, 0.2, 10.0).unwrap();
+    assert!((vl.to_scalar::<f32>().unwrap() - 74.25).abs() < 1e-4);
+}
+
+#[test]
+fn save_load_gives_identical_actions() {
+    let dir = std::env::temp_dir().join(format!("codimad-mappo-ckpt-{}", std::process::id()));
+    let env_cfg = EnvConfig::new(TaskKind::Pursuit);
+    let cfg = small_cfg();
+    let model = MappoModel::new(ActorKind::Oracle, &cfg, 17, 3, 7).unwrap();
+    let meta = codimad_policies::mappo::model::ModelMeta {
+        kind: ActorKind::Oracle,
+        config: cfg.clone(),
+        state_dim: 17,
+        n_robots: 3,
+        env: env_cfg.clone(),
+    };
+    model.save(&dir, &meta).unwrap();
+    let (back, meta2) = MappoModel::load(&dir).unwrap();
+    assert_eq!(meta2.kind, ActorKind::Oracle);
+    let mut env = LocalEnv::new(
+        env_cfg,
+        3,
+        5,
+        ObsLayout {
+            kind: ActorKind::Oracle,
+        }
+        .views(),
+    )
+    .unwrap();
+    let a = mappo::evaluate(&model, &mut env, 3, 11).unwrap();
+    let b = mappo::evaluate(&back, &mut env, 3, 11).unwrap();
+    assert_eq!(a, b);
+    std::fs::remove_dir_all(dir).ok();
+}
+
+#[test]
+fn a_short_run_on_an_easy_config_improves_the_return() {
+    // One robot, no obstacles, 40-step coverage episodes: moving fast in a
+    // straight line covers more than the initial random walk.
+    let env_cfg = EnvConfig::with_overrides(
+        TaskKind::Coverage,
+        &serde_json::json!({"common": {"n_robots": 1, "horizon": 40, "obstacles_min": 0, "obstacles_max": 0}}),
+    )
+    .unwrap();
+    let cfg = MappoConfig {
+        num_envs: 16,
+        rollout_len: 40,
+        total_env_steps: 16 * 40 * 30,
+        eval_every: 0,
+        eval_episodes: 16,
+        checkpoint_every: 1000,
+        ..MappoConfig::default()
+    };
+    let views = ObsLayout {
+        kind: ActorKind::Local,
+    }
+    .views();
+    let mut env = LocalEnv::new(env_cfg.clone(), cfg.num_envs, 1, views).unwrap();
+    let mut eval_env = LocalEnv::new(env_cfg.clone(), 16, 0, views).unwrap();
+    let before = {
+        let m = MappoModel::new(ActorKind::Local, &cfg, env.state_dim(), 1, 3).unwrap();
+        let infos = mappo::evaluate(&m, &mut eval_env, 16, 99).unwrap();
+        infos.iter().map(|i| i.episode_return as f64).sum::<f64>() / 16.0
+    };
+    let dir = std::env::temp_dir().join(format!("codimad-mappo-train-{}", std::process::id()));
+    let mut returns = Vec::new();
+    let model = mappo::train(
+        &mut env,
+        &mut eval_env,
+        &env_cfg,
+        ActorKind::Local,
+        &cfg,
+        3,
+        &dir,
+        false,
+        &mut |s| returns.push(s.mean_return),
+    )
+    .unwrap();
+    let infos = mappo::evaluate(&model, &mut eval_env, 16, 99).unwrap();
+    let after = infos.iter().map(|i| i.episode_return as f64).sum::<f64>() / 16.0;
+    eprintln!("return before {before:.2}, after {after:.2}; training returns {returns:?}");
+    assert!(after > before + 1.0, "before {before}, after {after}");
+    assert!(
+        dir.join("metrics.jsonl").exists() && dir.join("checkpoint/actor.safetensors").exists()
+    );
+    std::fs::remove_dir_all(dir).ok();
+}

@@ -4,7 +4,9 @@
 //! (the simulation today; the server, client and policies as they land).
 
 mod bench;
+mod font;
 mod images;
+mod plot;
 mod rollout;
 mod train;
 
@@ -30,6 +32,8 @@ enum Command {
     RenderObs(images::RenderObsArgs),
     /// Train a recurrent MAPPO actor: the privileged oracle or MAPPO-Local.
     TrainMappo(train::TrainArgs),
+    /// Learning curves of training runs as PNG.
+    PlotTraining(plot::PlotArgs),
 }
 
 fn main() -> Result<()> {
@@ -44,6 +48,7 @@ fn main() -> Result<()> {
         Command::Bench(b) => bench::run(b),
         Command::RenderObs(a) => images::run(a),
         Command::TrainMappo(a) => train::run(a),
+        Command::PlotTraining(a) => plot::run(a),
     }
 }
 

@@ -81,6 +81,10 @@ pub struct IterStats {
     pub clip_frac: f64,
     /// Actor gradient norm before clipping (last mini-batch).
     pub actor_grad_norm: f64,
+    /// Seconds spent collecting (env steps + actor/critic forward).
+    pub collect_s: f64,
+    /// Seconds spent in the PPO update.
+    pub update_s: f64,
     /// Wall seconds since the run started (across resumes).
     pub wall_s: f64,
     /// Deterministic evaluation, on evaluation iterations.
@@ -392,6 +396,8 @@ pub fn train(
                 }
             }
         }
+        let collect_s = it_start.elapsed().as_secs_f64();
+        let update_start = Instant::now();
         // Bootstrap values after the last step.
         critic_input(env.view(View::State), m, n, s, &mut buf_ci);
         let last = model
@@ -521,6 +527,7 @@ pub fn train(
                 }
             }
         }
+        let update_s = update_start.elapsed().as_secs_f64();
         state.iteration += 1;
         state.env_steps += (m * t_len) as u64;
         state.wall_s = run_start.elapsed().as_secs_f64();
@@ -552,6 +559,8 @@ pub fn train(
             approx_kl: kl_sum / nb.max(1) as f64,
             clip_frac: cf_sum / nb.max(1) as f64,
             actor_grad_norm: grad_norm,
+            collect_s,
+            update_s,
             wall_s: state.wall_s,
             eval,
         };

@@ -1,0 +1,180 @@
+//! `codimad plot-training RUN_DIR`: learning curves of a MAPPO run as PNG.
+
+use std::path::PathBuf;
+
+use anyhow::{Context, Result};
+use clap::Args;
+
+use crate::font::{draw_text, text_width};
+use crate::images::Image;
+
+/// Arguments of `codimad plot-training`.
+#[derive(Args)]
+pub struct PlotArgs {
+    /// Run folders holding `metrics.jsonl`; several runs share each panel.
+    #[arg(required = true)]
+    runs: Vec<PathBuf>,
+    /// Output PNG (default: RUN_DIR/training.png of the first run).
+    #[arg(long)]
+    out: Option<PathBuf>,
+}
+
+const COLORS: [[u8; 3]; 6] = [[31, 119, 180], [255, 127, 14], [44, 160, 44], [214, 39, 40], [148, 103, 189], [140, 86, 75]];
+
+/// One panel: several (x, y) series with a title.
+pub struct Panel<'a> {
+    pub title: &'a str,
+    pub series: Vec<(String, Vec<(f64, f64)>)>,
+}
+
+/// Draws panels in a grid of `cols` columns with axes, ticks and legends.
+pub fn draw_panels(panels: &[Panel<'_>], cols: usize, xlabel: &str) -> Image {
+    let (pw, ph) = (460usize, 300usize);
+    let rows = panels.len().div_ceil(cols);
+    let mut img = Image::new(cols * pw, rows * ph, [255, 255, 255]);
+    for (k, p) in panels.iter().enumerate() {
+        let (ox, oy) = ((k % cols) * pw, (k / cols) * ph);
+        let (l, r, t, b) = (ox + 62, ox + pw - 16, oy + 30, oy + ph - 40);
+        draw_text(&mut img, ox + (pw - text_width(p.title, 2)) / 2, oy + 8, p.title, 2, [0, 0, 0]);
+        let pts: Vec<(f64, f64)> = p.series.iter().flat_map(|s| s.1.iter().copied()).filter(|(_, y)| y.is_finite()).collect();
+        if pts.is_empty() {
+            draw_text(&mut img, l + 20, (t + b) / 2, "no data", 2, [120, 120, 120]);
+            continue;
+        }
+        let (mut x0, mut x1) = (f64::INFINITY, f64::NEG_INFINITY);
+        let (mut y0, mut y1) = (f64::INFINITY, f64::NEG_INFINITY);
+        for &(x, y) in &pts {
+            x0 = x0.min(x);
+            x1 = x1.max(x);
+            y0 = y0.min(y);
+            y1 = y1.max(y);
+        }
+        if x1 <= x0 {
+            x1 = x0 + 1.0;
+        }
+        if y1 <= y0 {
+            y1 = y0 + 1.0;
+        }
+        let pad = 0.05 * (y1 - y0);
+        let (y0, y1) = (y0 - pad, y1 + pad);
+        let sx = |x: f64| l as f64 + (x - x0) / (x1 - x0) * (r - l) as f64;
+        let sy = |y: f64| b as f64 - (y - y0) / (y1 - y0) * (b - t) as f64;
+        // Axes and ticks.
+        img.fill_rect(l as f32, t as f32, (l + 1) as f32, b as f32, [0, 0, 0]);
+        img.fill_rect(l as f32, b as f32, r as f32, (b + 1) as f32, [0, 0, 0]);
+        for i in 0..=4 {
+            let fy = y0 + (y1 - y0) * i as f64 / 4.0;
+            let py = sy(fy) as usize;
+            img.fill_rect((l + 1) as f32, py as f32, r as f32, (py + 1) as f32, [230, 230, 230]);
+            let label = fmt_tick(fy, (y1 - y0) / 4.0);
+            draw_text(&mut img, l.saturating_sub(text_width(&label, 1) + 4), py.saturating_sub(3), &label, 1, [60, 60, 60]);
+            let fx = x0 + (x1 - x0) * i as f64 / 4.0;
+            let px = sx(fx) as usize;
+            img.fill_rect(px as f32, b as f32, (px + 1) as f32, (b + 4) as f32, [0, 0, 0]);
+            let label = fmt_tick(fx, (x1 - x0) / 4.0);
+            draw_text(&mut img, px.saturating_sub(text_width(&label, 1) / 2), b + 7, &label, 1, [60, 60, 60]);
+        }
+        draw_text(&mut img, (l + r - text_width(xlabel, 1)) / 2, b + 22, xlabel, 1, [0, 0, 0]);
+        for (si, (name, s)) in p.series.iter().enumerate() {
+            let c = COLORS[si % COLORS.len()];
+            let mut prev: Option<(f64, f64)> = None;
+            for &(x, y) in s.iter().filter(|(_, y)| y.is_finite()) {
+                let q = (sx(x), sy(y));
+                if let Some(pp) = prev {
+                    line(&mut img, pp, q, c);
+                }
+                img.disc(q.0 as f32, q.1 as f32, 1.5, c, false);
+                prev = Some(q);
+            }
+            if p.series.len() > 1 {
+                let ly = t + 4 + si * 12;
+                img.fill_rect((r - 110) as f32, (ly + 2) as f32, (r - 98) as f32, (ly + 5) as f32, c);
+                draw_text(&mut img, r - 94, ly, name, 1, [0, 0, 0]);
+            }
+        }
+    }
+    img
+}
+
+fn line(img: &mut Image, a: (f64, f64), b: (f64, f64), c: [u8; 3]) {
+    let n = ((b.0 - a.0).abs().max((b.1 - a.1).abs()).ceil() as usize).max(1);
+    for i in 0..=n {
+        let f = i as f64 / n as f64;
+        let x = a.0 + (b.0 - a.0) * f;
+        let y = a.1 + (b.1 - a.1) * f;
+        img.fill_rect(x as f32, y as f32, x as f32 + 2.0, y as f32 + 2.0, c);
+    }
+}
+
+/// A tick label with as many decimals as the tick spacing `step` needs.
+fn fmt_tick(v: f64, step: f64) -> String {
+    let a = v.abs().max(step.abs());
+    if a >= 1e6 {
+        format!("{:.1}M", v / 1e6)
+    } else if a >= 1e4 {
+        format!("{:.0}K", v / 1e3)
+    } else {
+        let decimals = (-(step.abs().max(1e-12)).log10()).ceil().clamp(0.0, 4.0) as usize;
+        format!("{v:.decimals$}")
+    }
+}
+
+pub fn run(a: PlotArgs) -> Result<()> {
+    let mut runs = Vec::new();
+    for dir in &a.runs {
+        let p = dir.join("metrics.jsonl");
+        let text = std::fs::read_to_string(&p).with_context(|| format!("reading {}", p.display()))?;
+        let rows: Vec<serde_json::Value> = text
+            .lines()
+            .filter(|l| !l.trim().is_empty())
+            .enumerate()
+            .map(|(i, l)| serde_json::from_str(l).with_context(|| format!("{} line {}", p.display(), i + 1)))
+            .collect::<Result<_>>()?;
+        anyhow::ensure!(!rows.is_empty(), "{} has no rows", p.display());
+        let name = dir.file_name().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
+        runs.push((name, rows));
+    }
+    let get = |rows: &[serde_json::Value], key: &str, eval: bool| -> Vec<(f64, f64)> {
+        rows.iter()
+            .filter_map(|r| {
+                let x = r["env_steps"].as_f64()?;
+                let v = if eval { r.get("eval")?.get(key)? } else { r.get(key)? };
+                Some((x, v.as_f64().unwrap_or(f64::NAN)))
+            })
+            .collect()
+    };
+    // Smooth the noisy per-iteration training metrics over 10 iterations.
+    let smooth = |s: Vec<(f64, f64)>| -> Vec<(f64, f64)> {
+        (0..s.len())
+            .map(|i| {
+                let w: Vec<f64> = s[i.saturating_sub(9)..=i].iter().map(|p| p.1).filter(|y| y.is_finite()).collect();
+                (s[i].0, if w.is_empty() { f64::NAN } else { w.iter().sum::<f64>() / w.len() as f64 })
+            })
+            .collect()
+    };
+    let panel = |title: &'static str, key: &str, eval: bool, sm: bool| Panel {
+        title,
+        series: runs
+            .iter()
+            .map(|(n, rows)| {
+                let s = get(rows, key, eval);
+                (n.clone(), if sm { smooth(s) } else { s })
+            })
+            .collect(),
+    };
+    let panels = [
+        panel("mean return (train)", "mean_return", false, true),
+        panel("task metric (train)", "metric_mean", false, true),
+        panel("eval metric (deterministic)", "metric_mean", true, false),
+        panel("collisions / episode", "collisions_mean", false, true),
+        panel("value loss", "value_loss", false, true),
+        panel("entropy", "entropy", false, false),
+        panel("approx kl", "approx_kl", false, true),
+        panel("env steps / s", "steps_per_s", false, true),
+    ];
+    let img = draw_panels(&panels, 4, "env steps");
+    let out = a.out.unwrap_or_else(|| a.runs[0].join("training.png"));
+    img.save(&out)?;
+    println!("wrote {}", out.display());
+    Ok(())
+}

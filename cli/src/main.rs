@@ -8,6 +8,7 @@ mod font;
 mod images;
 mod plot;
 mod rollout;
+mod serve;
 mod train;
 
 use anyhow::Result;
@@ -30,6 +31,8 @@ enum Command {
     Bench(bench::BenchCmd),
     /// Write every observation channel of one state of each task as PNG.
     RenderObs(images::RenderObsArgs),
+    /// Serve environments over HTTP (`/v1`, see docs/protocol.md).
+    Serve(serve::ServeArgs),
     /// Train a recurrent MAPPO actor: the privileged oracle or MAPPO-Local.
     TrainMappo(train::TrainArgs),
     /// Learning curves of training runs as PNG.
@@ -47,6 +50,7 @@ fn main() -> Result<()> {
         Command::Rollout(a) => rollout::run(a),
         Command::Bench(b) => bench::run(b),
         Command::RenderObs(a) => images::run(a),
+        Command::Serve(a) => serve::run(a),
         Command::TrainMappo(a) => train::run(a),
         Command::PlotTraining(a) => plot::run(a),
     }

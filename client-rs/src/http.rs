@@ -202,6 +202,27 @@ impl HttpBatch {
     }
 }
 
+impl std::fmt::Debug for HttpClient {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        // The token stays out of logs.
+        f.debug_struct("HttpClient")
+            .field("base", &self.base)
+            .field("token", &self.token.as_ref().map(|_| "***"))
+            .finish()
+    }
+}
+
+impl std::fmt::Debug for HttpBatch {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("HttpBatch")
+            .field("client", &self.client)
+            .field("session_id", &self.info.session_id)
+            .field("format", &self.format)
+            .field("closed", &self.closed)
+            .finish()
+    }
+}
+
 impl Drop for HttpBatch {
     fn drop(&mut self) {
         if !self.closed {

@@ -25,6 +25,14 @@ impl LocalBatch {
     }
 }
 
+impl std::fmt::Debug for LocalBatch {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("LocalBatch")
+            .field("info", &self.info)
+            .finish()
+    }
+}
+
 impl EnvBatch for LocalBatch {
     fn spec(&self) -> &BatchInfo {
         &self.info

@@ -236,6 +236,8 @@ pub struct BoxConfig {
     pub progress_coef: f32,
     /// Reward per step in which two or more robots touch the box.
     pub contact_bonus: f32,
+    /// Reward per unit decrease of the mean robot-to-box gap (approach shaping).
+    pub approach_coef: f32,
     /// Reward on success.
     pub success_bonus: f32,
 }
@@ -252,6 +254,7 @@ impl Default for BoxConfig {
             box_wall_margin: 30.0,
             progress_coef: 0.5,
             contact_bonus: 0.05,
+            approach_coef: 0.02,
             success_bonus: 10.0,
         }
     }
@@ -472,6 +475,7 @@ impl EnvConfig {
                 }
                 if !(t.progress_coef.is_finite()
                     && t.contact_bonus.is_finite()
+                    && t.approach_coef.is_finite()
                     && t.success_bonus.is_finite())
                 {
                     return bad("task.progress_coef", "rewards must be finite");

@@ -206,7 +206,7 @@ impl Env {
             TaskParams::BoxPushing(b) => {
                 let (bp, g) = box_goal;
                 let (body, _) = phys.add_box(bp, b.box_half);
-                TaskState::BoxPushing(BoxPushing::new(b, body, bp, g))
+                TaskState::BoxPushing(BoxPushing::new(b, body, bp, g, &robots, c.robot_radius))
             }
         };
         (arena, phys, robots, task, rng)

@@ -19,12 +19,24 @@ pub struct BoxPushing {
     vel: Vec2,
     goal: Vec2,
     prev_dist: f32,
+    prev_gap: f32,
     success: bool,
     touching: usize,
 }
 
 impl BoxPushing {
-    pub(crate) fn new(cfg: &BoxConfig, body: RigidBodyHandle, pos: Vec2, goal: Vec2) -> Self {
+    pub(crate) fn new(
+        cfg: &BoxConfig,
+        body: RigidBodyHandle,
+        pos: Vec2,
+        goal: Vec2,
+        robot_pos: &[Vec2],
+        robot_radius: f32,
+    ) -> Self {
+        let rect = Rect {
+            center: pos,
+            half: Vec2::splat(cfg.box_half),
+        };
         Self {
             cfg: cfg.clone(),
             body,
@@ -32,6 +44,7 @@ impl BoxPushing {
             vel: Vec2::ZERO,
             goal,
             prev_dist: (goal - pos).length(),
+            prev_gap: mean_gap(&rect, robot_pos, robot_radius),
             success: false,
             touching: 0,
         }
@@ -125,6 +138,9 @@ impl BoxPushing {
         let mut reward = self.cfg.progress_coef * (self.prev_dist - d);
         self.prev_dist = d;
         let rect = self.box_rect();
+        let gap = mean_gap(&rect, ctx.robot_pos, ctx.common.robot_radius);
+        reward += self.cfg.approach_coef * (self.prev_gap - gap);
+        self.prev_gap = gap;
         let reach = ctx.common.robot_radius + ctx.common.contact_tolerance;
         self.touching = ctx
             .robot_pos
@@ -179,4 +195,13 @@ impl BoxPushing {
             self.goal.y / l,
         ]);
     }
+}
+
+/// Mean distance from the robots' rims to the box.
+fn mean_gap(rect: &Rect, robot_pos: &[Vec2], robot_radius: f32) -> f32 {
+    robot_pos
+        .iter()
+        .map(|&p| (rect.distance(p) - robot_radius).max(0.0))
+        .sum::<f32>()
+        / robot_pos.len().max(1) as f32
 }

@@ -14,5 +14,6 @@ pub mod envs;
 pub mod error;
 pub mod mappo;
 pub mod nn;
+pub mod student;
 
 pub use error::{PolicyError, PolicyResult};

@@ -1,0 +1,12 @@
+//! Stages 2 and 3 of the paper (§IV-B, §IV-C): the oracle dataset and the
+//! students distilled from it: CoDiMAD (CNN-GRU encoder + conditional DDPM,
+//! DDIM sampling), BC-RNN (same encoder, MSE head) and CoDiMAD w/o RNN.
+
+pub mod model;
+pub mod schedule;
+
+pub use model::{
+    ddim_sample, diffusion_loss, sample_actions, BcHead, NoisePredictor, StudentConfig,
+    StudentEncoder, StudentKind, StudentObs,
+};
+pub use schedule::{Schedule, ScheduleConfig};

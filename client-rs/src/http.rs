@@ -73,11 +73,15 @@ impl HttpClient {
     fn finish(resp: Response<ureq::Body>) -> ClientResult<Vec<u8>> {
         let status = resp.status().as_u16();
         let mut body = resp.into_body();
-        let bytes = body
-            .with_config()
-            .limit(MAX_RESPONSE)
-            .read_to_vec()
-            .map_err(transport)?;
+        // Sized from Content-Length: a 3 MiB observation is then read with
+        // no reallocation.
+        let hint = body.content_length().unwrap_or(0).min(MAX_RESPONSE) as usize;
+        let mut bytes = Vec::with_capacity(hint);
+        std::io::Read::read_to_end(
+            &mut body.with_config().limit(MAX_RESPONSE).reader(),
+            &mut bytes,
+        )
+        .map_err(|e| ClientError::Transport(e.to_string()))?;
         if status >= 400 {
             return Err(
                 match serde_json::from_slice::<codimad_server::ApiError>(&bytes) {

@@ -88,71 +88,134 @@ impl Format {
 // ---------------------------------------------------------------------------
 // safetensors helpers
 
-/// An owned tensor ready for `safetensors::serialize`.
-struct Owned {
+/// Where a tensor's bytes come from: borrowed `f32`s are written straight
+/// into the output buffer (one pass over a 3 MiB observation, not two).
+enum Src<'a> {
+    F32(&'a [f32]),
+    Bytes(Vec<u8>),
+}
+
+impl Src<'_> {
+    fn byte_len(&self) -> usize {
+        match self {
+            Src::F32(x) => x.len() * 4,
+            Src::Bytes(b) => b.len(),
+        }
+    }
+}
+
+/// One tensor of a safetensors file being written.
+struct Owned<'a> {
     dtype: Dtype,
     shape: Vec<usize>,
-    bytes: Vec<u8>,
+    src: Src<'a>,
 }
 
-impl safetensors::View for Owned {
-    fn dtype(&self) -> Dtype {
-        self.dtype
-    }
-    fn shape(&self) -> &[usize] {
-        &self.shape
-    }
-    fn data(&self) -> Cow<'_, [u8]> {
-        Cow::Borrowed(&self.bytes)
-    }
-    fn data_len(&self) -> usize {
-        self.bytes.len()
-    }
-}
-
-fn f32_tensor(shape: Vec<usize>, x: &[f32]) -> Owned {
-    let mut bytes = vec![0u8; x.len() * 4];
-    for (c, v) in bytes.chunks_exact_mut(4).zip(x) {
-        c.copy_from_slice(&v.to_le_bytes());
-    }
+fn f32_tensor(shape: Vec<usize>, x: &[f32]) -> Owned<'_> {
     Owned {
         dtype: Dtype::F32,
         shape,
-        bytes,
+        src: Src::F32(x),
     }
 }
 
-fn u32_tensor(x: &[u32]) -> Owned {
+fn f32_vec(x: Vec<f32>) -> Owned<'static> {
+    Owned {
+        dtype: Dtype::F32,
+        shape: vec![x.len()],
+        src: Src::Bytes(x.iter().flat_map(|v| v.to_le_bytes()).collect()),
+    }
+}
+
+fn u32_tensor(x: &[u32]) -> Owned<'static> {
     Owned {
         dtype: Dtype::U32,
         shape: vec![x.len()],
-        bytes: x.iter().flat_map(|v| v.to_le_bytes()).collect(),
+        src: Src::Bytes(x.iter().flat_map(|v| v.to_le_bytes()).collect()),
     }
 }
 
-fn u64_tensor(x: &[u64]) -> Owned {
+fn u64_tensor(x: &[u64]) -> Owned<'static> {
     Owned {
         dtype: Dtype::U64,
         shape: vec![x.len()],
-        bytes: x.iter().flat_map(|v| v.to_le_bytes()).collect(),
+        src: Src::Bytes(x.iter().flat_map(|v| v.to_le_bytes()).collect()),
     }
 }
 
-fn u8_tensor(x: impl ExactSizeIterator<Item = bool>) -> Owned {
+fn u8_tensor(x: impl ExactSizeIterator<Item = bool>) -> Owned<'static> {
     Owned {
         dtype: Dtype::U8,
         shape: vec![x.len()],
-        bytes: x.map(u8::from).collect(),
+        src: Src::Bytes(x.map(u8::from).collect()),
     }
 }
 
-fn serialize(tensors: Vec<(String, Owned)>) -> ApiResult<Vec<u8>> {
-    safetensors::serialize(tensors, None).map_err(|e| {
+/// Appends `x` as little-endian bytes.
+fn push_f32(out: &mut Vec<u8>, x: &[f32]) {
+    if cfg!(target_endian = "little") {
+        out.extend_from_slice(bytemuck::cast_slice(x));
+    } else {
+        out.extend(x.iter().flat_map(|v| v.to_le_bytes()));
+    }
+}
+
+/// Reads little-endian `f32`s (any alignment).
+fn pull_f32(bytes: &[u8]) -> Vec<f32> {
+    if cfg!(target_endian = "little") {
+        bytemuck::pod_collect_to_vec(bytes)
+    } else {
+        bytes
+            .chunks_exact(4)
+            .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+            .collect()
+    }
+}
+
+/// Writes a safetensors file: an 8-byte little-endian header length, the
+/// JSON header (padded with spaces to 8-byte alignment, as the reference
+/// writer does), then the tensors' bytes back to back in header order.
+/// Written here rather than with `safetensors::serialize` so that `f32`
+/// data is copied once, straight from the batch's buffers.
+fn serialize(tensors: Vec<(String, Owned<'_>)>) -> ApiResult<Vec<u8>> {
+    let mut header = serde_json::Map::new();
+    let mut offset = 0usize;
+    for (name, t) in &tensors {
+        if t.shape.iter().product::<usize>() * t.dtype.bitsize() != t.src.byte_len() * 8 {
+            return Err(ApiError::new(
+                ErrorCode::Internal,
+                format!(
+                    "tensor `{name}`: shape {:?} does not match its data",
+                    t.shape
+                ),
+            ));
+        }
+        let end = offset + t.src.byte_len();
+        header.insert(
+            name.clone(),
+            serde_json::json!({"dtype": t.dtype, "shape": t.shape, "data_offsets": [offset, end]}),
+        );
+        offset = end;
+    }
+    let mut head = serde_json::to_vec(&header).map_err(|e| {
         ApiError::new(
             ErrorCode::Internal,
-            format!("could not encode safetensors: {e}"),
+            format!("could not encode a safetensors header: {e}"),
         )
-    })
+    })?;
+    while head.len() % 8 != 0 {
+        head.push(b' ');
+    }
+    let mut out = Vec::with_capacity(8 + head.len() + offset);
+    out.extend_from_slice(&(head.len() as u64).to_le_bytes());
+    out.extend_from_slice(&head);
+    for (_, t) in &tensors {
+        match &t.src {
+            Src::F32(x) => push_f32(&mut out, x),
+            Src::Bytes(b) => out.extend_from_slice(b),
+        }
+    }
+    Ok(out)
 }
 
 fn parse_safetensors(body: &[u8]) -> ApiResult<SafeTensors<'_>> {
@@ -185,11 +248,7 @@ fn read_f32(st: &SafeTensors<'_>, name: &str) -> ApiResult<Option<(Vec<usize>, V
             format!("`{name}` must be F32, got {}", dtype_name(t.dtype())),
         ));
     }
-    let data = t
-        .data()
-        .chunks_exact(4)
-        .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
-        .collect();
+    let data = pull_f32(t.data());
     Ok(Some((t.shape().to_vec(), data)))
 }
 
@@ -615,7 +674,7 @@ fn encode_out(r: &OutRef<'_>, fmt: Format) -> ApiResult<Vec<u8>> {
         }
         Format::Safetensors => {
             let m = r.reward.len();
-            let mut t: Vec<(String, Owned)> = Vec::with_capacity(16);
+            let mut t: Vec<(String, Owned<'_>)> = Vec::with_capacity(16);
             for (v, shape, d) in &r.obs {
                 t.push((v.name().to_string(), f32_tensor(shape.clone(), d)));
             }
@@ -636,20 +695,14 @@ fn encode_out(r: &OutRef<'_>, fmt: Format) -> ApiResult<Vec<u8>> {
                 "final_mask".into(),
                 u8_tensor(fi.iter().map(Option::is_some)),
             ));
-            t.push((
-                "final_metric".into(),
-                f32_tensor(vec![m], &get(&|i| i.metric)),
-            ));
+            t.push(("final_metric".into(), f32_vec(get(&|i| i.metric))));
             t.push(("final_success".into(), u8_tensor(get_b(|i| i.success))));
             t.push((
                 "final_collisions".into(),
                 u32_tensor(&get_u(&|i| i.collisions)),
             ));
             t.push(("final_length".into(), u32_tensor(&get_u(&|i| i.length))));
-            t.push((
-                "final_return".into(),
-                f32_tensor(vec![m], &get(&|i| i.episode_return)),
-            ));
+            t.push(("final_return".into(), f32_vec(get(&|i| i.episode_return))));
             t.push((
                 "final_terminated".into(),
                 u8_tensor(get_b(|i| i.terminated)),
@@ -895,7 +948,7 @@ mod tests {
         let t = Owned {
             dtype: Dtype::F64,
             shape: vec![1, 1, 2],
-            bytes: vec![0; 16],
+            src: Src::Bytes(vec![0; 16]),
         };
         let b = serialize(vec![("actions".into(), t)]).unwrap();
         let e = decode_step_request(Format::Safetensors, &b, 1, 1).unwrap_err();

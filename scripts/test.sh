@@ -18,4 +18,55 @@ cargo clippy --release --workspace --all-targets -- -D warnings
 step "tests"
 cargo test --release --workspace
 
+step "python client (client-py)"
+python_stage() {
+    # Set CODIMAD_SKIP_PYTHON=1 to run the Rust checks only.
+    if [[ "${CODIMAD_SKIP_PYTHON:-0}" == 1 ]]; then
+        echo "skipped (CODIMAD_SKIP_PYTHON=1)"
+        return
+    fi
+    cargo build --release -p codimad
+    local py="${PYTHON:-python3}" venv=client-py/.venv
+    if [[ ! -x "$venv/bin/python" ]]; then
+        # Debian's python3 may lack ensurepip (python3-venv): fall back to virtualenv.
+        "$py" -m venv "$venv" 2>/dev/null || {
+            rm -rf "$venv"
+            "$py" -m pip install --quiet --user virtualenv
+            "$py" -m virtualenv --quiet "$venv"
+        }
+    fi
+    "$venv/bin/python" -m pip install --quiet --disable-pip-version-check -e 'client-py[test]'
+    "$venv/bin/ruff" check client-py
+    "$venv/bin/ruff" format --check client-py
+    (cd client-py && .venv/bin/mypy)
+
+    local port
+    port="$("$venv/bin/python" -c 'import socket; s = socket.socket(); s.bind(("127.0.0.1", 0)); print(s.getsockname()[1])')"
+    local url="http://127.0.0.1:$port" log
+    log="$(mktemp)"
+    target/release/codimad serve --http "127.0.0.1:$port" 2>"$log" &
+    local server=$!
+    # Always stop the server, whatever pytest does.
+    # shellcheck disable=SC2064 # expand now: the locals are gone at exit
+    trap "kill $server 2>/dev/null; wait $server 2>/dev/null; rm -f '$log'" EXIT
+    if "$venv/bin/python" - "$url" <<'PY'
+import sys, time, urllib.request
+for _ in range(200):
+    try:
+        urllib.request.urlopen(sys.argv[1] + "/healthz", timeout=1)
+        sys.exit(0)
+    except OSError:
+        time.sleep(0.05)
+sys.exit("codimad serve did not come up")
+PY
+    then :; else cat "$log" >&2; return 1; fi
+    (cd client-py && CODIMAD_URL="$url" CODIMAD_BIN="$PWD/../target/release/codimad" \
+        .venv/bin/python -m pytest -q)
+    kill "$server"
+    wait "$server" 2>/dev/null || true
+    trap - EXIT
+    rm -f "$log"
+}
+python_stage
+
 step "all checks passed"

@@ -5,8 +5,10 @@
 
 mod bench;
 mod font;
+mod golden;
 mod images;
 mod plot;
+mod record;
 mod rollout;
 mod serve;
 mod train;
@@ -37,6 +39,10 @@ enum Command {
     TrainMappo(train::TrainArgs),
     /// Learning curves of training runs as PNG.
     PlotTraining(plot::PlotArgs),
+    /// Stage 2: roll the frozen oracle out and record the student dataset.
+    Record(record::RecordArgs),
+    /// Record a seeded in-process trajectory (safetensors) for client congruence tests.
+    Golden(golden::GoldenArgs),
 }
 
 fn main() -> Result<()> {
@@ -53,6 +59,8 @@ fn main() -> Result<()> {
         Command::Serve(a) => serve::run(a),
         Command::TrainMappo(a) => train::run(a),
         Command::PlotTraining(a) => plot::run(a),
+        Command::Record(a) => record::run(a),
+        Command::Golden(a) => golden::run(a),
     }
 }
 

@@ -1,0 +1,113 @@
+"""CoDiMAD: Gymnasium, PettingZoo and TorchRL access to the CoDiMAD environment server.
+
+Start a server (``codimad serve``, see docs/protocol.md), then::
+
+    import codimad
+
+    env = codimad.parallel_env("pursuit", url="http://127.0.0.1:8765", seed=0)
+    obs, infos = env.reset()
+    while env.agents:
+        actions = {a: env.action_space(a).sample() for a in env.agents}
+        obs, rewards, terminations, truncations, infos = env.step(actions)
+    env.close()
+
+Layout:
+    - :mod:`codimad.transport`: the :class:`Transport` interface and :func:`connect`.
+    - :mod:`codimad.http`: :class:`HttpTransport` (safetensors or JSON bodies).
+    - :mod:`codimad.batch`: :class:`RemoteBatch`, a server session as numpy arrays.
+    - :mod:`codimad.pettingzoo_env`: :class:`CodimadParallelEnv` (:func:`parallel_env`).
+    - :mod:`codimad.gym_env`: :class:`CodimadTeamEnv` and :class:`CodimadVectorEnv`,
+      registered as ``codimad/Coverage-v0``, ``codimad/PursuitEvasion-v0``,
+      ``codimad/BoxPushing-v0``.
+    - :mod:`codimad.errors`: :class:`ServerError` (server's code and message),
+      :class:`TransportError`.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, Any
+
+from codimad.batch import DEFAULT_URL, EpisodeInfo, RemoteBatch, StepResult, default_url
+from codimad.errors import CodimadError, ErrorCode, ServerError, TransportError
+from codimad.http import HttpTransport
+from codimad.transport import Tensors, Transport, connect
+
+if TYPE_CHECKING:
+    from codimad.pettingzoo_env import CodimadParallelEnv
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "DEFAULT_URL",
+    "GYM_IDS",
+    "CodimadError",
+    "EpisodeInfo",
+    "ErrorCode",
+    "HttpTransport",
+    "RemoteBatch",
+    "ServerError",
+    "StepResult",
+    "Tensors",
+    "Transport",
+    "TransportError",
+    "__version__",
+    "connect",
+    "default_url",
+    "parallel_env",
+]
+
+#: Gymnasium ids and the task each one runs.
+GYM_IDS = {
+    "codimad/Coverage-v0": "coverage",
+    "codimad/PursuitEvasion-v0": "pursuit",
+    "codimad/BoxPushing-v0": "box",
+}
+
+
+def parallel_env(
+    task: str,
+    *,
+    url: str | None = None,
+    view: str = "student",
+    n_agents: int = 3,
+    seed: int | None = None,
+    **task_config: Any,
+) -> CodimadParallelEnv:
+    """A PettingZoo ``ParallelEnv`` of one CoDiMAD env on a server.
+
+    Args:
+        task: ``coverage``, ``pursuit`` (``pursuit_evasion``) or ``box`` (``box_pushing``).
+        url: Server address (default ``$CODIMAD_URL`` or ``http://127.0.0.1:8765``).
+        view: ``student`` (4 local channels per robot) or ``oracle``
+            (5 privileged channels: oracle_local then oracle_global).
+        n_agents: N, the number of robots (1 to 8).
+        seed: Creation seed: the first ``reset()`` without a seed starts from
+            it, later ones continue its sequence. Random when None.
+        **task_config: Config overrides by name (``horizon=300``,
+            ``capture_radius=8``, see docs/tasks.md), or ``config={...}``,
+            plus ``transport=`` / ``token=``.
+
+    Returns:
+        The env; ``env.state()`` is the privileged global state.
+    """
+    from codimad.pettingzoo_env import CodimadParallelEnv
+
+    return CodimadParallelEnv(task, url=url, view=view, n_agents=n_agents, seed=seed, **task_config)
+
+
+def _register_gymnasium() -> None:
+    try:
+        import gymnasium
+    except ImportError:  # gymnasium is an optional dependency
+        return
+    for env_id, task in GYM_IDS.items():
+        if env_id not in gymnasium.registry:
+            gymnasium.register(
+                id=env_id,
+                entry_point="codimad.gym_env:CodimadTeamEnv",
+                vector_entry_point="codimad.gym_env:CodimadVectorEnv",
+                kwargs={"task": task},
+            )
+
+
+_register_gymnasium()

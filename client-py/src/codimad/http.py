@@ -1,0 +1,231 @@
+"""The HTTP transport: the server's ``/v1`` routes through one keep-alive session.
+
+Reset and step bodies travel as safetensors by default (``encoding="safetensors"``),
+or as JSON (``encoding="json"``, slower, for debugging and for the
+congruence tests: both carry bitwise the same values).
+"""
+
+from __future__ import annotations
+
+import json
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+import requests
+from safetensors.numpy import load as st_load
+from safetensors.numpy import save as st_save
+
+from codimad.errors import ServerError, TransportError
+from codimad.transport import Tensors, Transport
+
+_ST = "application/octet-stream"
+_JSON = "application/json"
+
+# The per-episode fields of a step and their tensor dtypes (docs/protocol.md, "Step").
+_FINAL_FIELDS: dict[str, tuple[str, type[np.generic]]] = {
+    "metric": ("final_metric", np.float32),
+    "success": ("final_success", np.uint8),
+    "collisions": ("final_collisions", np.uint32),
+    "length": ("final_length", np.uint32),
+    "episode_return": ("final_return", np.float32),
+    "terminated": ("final_terminated", np.uint8),
+}
+
+
+class HttpTransport(Transport):
+    """A CoDiMAD server reached over HTTP/1.1.
+
+    Args:
+        url: The server's address, e.g. ``http://127.0.0.1:8765``.
+        token: Bearer token, when the server was started with ``--token``.
+        timeout: Seconds to wait for an answer.
+        encoding: ``"safetensors"`` (default) or ``"json"`` for reset and step bodies.
+
+    Example:
+        >>> t = HttpTransport("http://127.0.0.1:8765")  # doctest: +SKIP
+        >>> t.server_info()["protocol"]  # doctest: +SKIP
+        1
+    """
+
+    def __init__(
+        self,
+        url: str,
+        *,
+        token: str | None = None,
+        timeout: float = 60.0,
+        encoding: str = "safetensors",
+    ) -> None:
+        if encoding not in ("safetensors", "json"):
+            raise ValueError(f"encoding must be 'safetensors' or 'json', got {encoding!r}")
+        self.url = url.rstrip("/")
+        self.encoding = encoding
+        self.timeout = timeout
+        self._http = requests.Session()
+        if token is not None:
+            self._http.headers["Authorization"] = f"Bearer {token}"
+
+    # ------------------------------------------------------------------ plumbing
+
+    def _request(
+        self,
+        method: str,
+        path: str,
+        *,
+        body: bytes | None = None,
+        content_type: str | None = None,
+        accept: str = _JSON,
+        stream: bool = False,
+    ) -> requests.Response:
+        headers = {"Accept": accept}
+        if content_type is not None:
+            headers["Content-Type"] = content_type
+        try:
+            r = self._http.request(
+                method,
+                self.url + path,
+                data=body,
+                headers=headers,
+                timeout=self.timeout,
+                stream=stream,
+            )
+        except requests.RequestException as e:
+            raise TransportError(f"{method} {path}: {e}") from e
+        if r.status_code >= 400:
+            raise _server_error(r)
+        return r
+
+    def _json(self, method: str, path: str, payload: Any = None) -> Any:
+        body = None if payload is None else json.dumps(payload).encode()
+        r = self._request(method, path, body=body, content_type=_JSON if body else None)
+        try:
+            return r.json()
+        except ValueError as e:
+            raise TransportError(f"{method} {path}: answer is not JSON: {e}") from e
+
+    def _tensors(self, path: str, tensors: dict[str, npt.NDArray[Any]]) -> Tensors:
+        if self.encoding == "safetensors":
+            body = st_save(tensors) if tensors else b""
+            r = self._request("POST", path, body=body, content_type=_ST, accept=_ST, stream=True)
+            try:
+                return st_load(_read_body(r))
+            except Exception as e:  # safetensors raises its own SafetensorError
+                raise TransportError(f"POST {path}: answer is not safetensors: {e}") from e
+        payload = {k: v.tolist() for k, v in tensors.items()}
+        if "mask" in payload:
+            payload["mask"] = [bool(x) for x in payload["mask"]]
+        r = self._request(
+            "POST", path, body=json.dumps(payload).encode(), content_type=_JSON, accept=_JSON
+        )
+        try:
+            return _tensors_from_json(r.json())
+        except (ValueError, KeyError, TypeError) as e:
+            raise TransportError(f"POST {path}: unexpected JSON answer: {e}") from e
+
+    # ------------------------------------------------------------------ routes
+
+    def health(self) -> bool:
+        """Whether ``/healthz`` answers ok."""
+        try:
+            return bool(self._json("GET", "/healthz").get("status") == "ok")
+        except TransportError:
+            return False
+
+    def server_info(self) -> dict[str, Any]:  # noqa: D102 - documented in Transport
+        return dict(self._json("GET", "/v1/info"))
+
+    def tasks(self) -> list[dict[str, Any]]:  # noqa: D102
+        return list(self._json("GET", "/v1/tasks")["tasks"])
+
+    def create(self, request: dict[str, Any]) -> dict[str, Any]:  # noqa: D102
+        return dict(self._json("POST", "/v1/sessions", request))
+
+    def session_info(self, session_id: str) -> dict[str, Any]:  # noqa: D102
+        return dict(self._json("GET", f"/v1/sessions/{session_id}"))
+
+    def reset(  # noqa: D102
+        self,
+        session_id: str,
+        seeds: npt.NDArray[np.uint64] | None = None,
+        mask: npt.NDArray[np.bool_] | None = None,
+    ) -> Tensors:
+        t: dict[str, npt.NDArray[Any]] = {}
+        if seeds is not None:
+            t["seeds"] = np.ascontiguousarray(seeds, dtype=np.uint64)
+        if mask is not None:
+            t["mask"] = np.ascontiguousarray(mask, dtype=np.uint8)
+        return self._tensors(f"/v1/sessions/{session_id}/reset", t)
+
+    def step(self, session_id: str, actions: npt.NDArray[np.float32]) -> Tensors:  # noqa: D102
+        a = np.ascontiguousarray(actions, dtype=np.float32)
+        return self._tensors(f"/v1/sessions/{session_id}/step", {"actions": a})
+
+    def close_session(self, session_id: str) -> None:  # noqa: D102
+        try:
+            self._request("DELETE", f"/v1/sessions/{session_id}")
+        except ServerError as e:
+            if e.code not in ("unknown_session", "session_closed"):
+                raise
+
+    def close(self) -> None:
+        """Closes the keep-alive connection pool."""
+        self._http.close()
+
+
+def _read_body(r: requests.Response) -> bytes:
+    """The whole body of a streamed response in one read.
+
+    ``Response.content`` assembles a large body from 10 KiB ``iter_content``
+    chunks; one ``raw.read`` is about twice as fast on a 3 MiB step answer
+    (measured on loopback: 18 ms -> 8 ms per M = 64 student step, as fast as
+    ``http.client``). The server never compresses, so there is nothing to decode.
+    """
+    try:
+        if r.headers.get("Content-Encoding"):
+            return r.content
+        try:
+            return bytes(r.raw.read(decode_content=False))
+        except Exception as e:  # urllib3's protocol and timeout errors
+            raise TransportError(f"reading the answer failed: {e}") from e
+    finally:
+        r.close()
+
+
+def _server_error(r: requests.Response) -> ServerError:
+    try:
+        body = r.json()
+        return ServerError(str(body["code"]), str(body["message"]), r.status_code)
+    except (ValueError, KeyError, TypeError):
+        return ServerError("internal", f"HTTP {r.status_code}: {r.text[:200]}", r.status_code)
+
+
+def _array(t: dict[str, Any]) -> npt.NDArray[np.float32]:
+    # JSON carries each f32 in its shortest round-trip form: float32(float64(x))
+    # gives back the exact bits.
+    out: npt.NDArray[np.float32] = (
+        np.asarray(t["data"], dtype=np.float64).astype(np.float32).reshape(t["shape"])
+    )
+    return out
+
+
+def _tensors_from_json(body: dict[str, Any]) -> Tensors:
+    """Turns a JSON reset/step answer into the tensors of the safetensors answer."""
+    out: Tensors = {name: _array(t) for name, t in body["obs"].items()}
+    if "reward" not in body:
+        return out
+    out["reward"] = np.asarray(body["reward"], dtype=np.float64).astype(np.float32)
+    out["terminated"] = np.asarray(body["terminated"], dtype=np.uint8)
+    out["truncated"] = np.asarray(body["truncated"], dtype=np.uint8)
+    out["collisions"] = np.asarray(body["collisions"], dtype=np.uint32)
+    infos = body["final_info"]
+    m = len(infos)
+    out["final_mask"] = np.asarray([i is not None for i in infos], dtype=np.uint8)
+    for key, (name, dtype) in _FINAL_FIELDS.items():
+        col = np.zeros(m, dtype=np.float64 if dtype is np.float32 else dtype)
+        for e, info in enumerate(infos):
+            if info is not None:
+                col[e] = info[key]
+        out[name] = col.astype(dtype)
+    for name, t in body.get("final_obs", {}).items():
+        out[f"final_{name}"] = _array(t)
+    return out

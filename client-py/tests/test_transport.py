@@ -1,0 +1,126 @@
+"""The HTTP transport: routes, server errors as exceptions, both body encodings."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import requests
+from safetensors.numpy import save as st_save
+
+from codimad import ErrorCode, HttpTransport, RemoteBatch, ServerError, TransportError, connect
+
+
+def test_info_and_tasks(transport: HttpTransport) -> None:
+    assert transport.health()
+    info = transport.server_info()
+    assert info["protocol"] == 1
+    assert set(info["tasks"]) == {"coverage", "pursuit", "box"}
+    tasks = {t["name"]: t for t in transport.tasks()}
+    assert tasks["coverage"]["default_config"]["common"]["horizon"] == 200
+
+
+def test_server_errors_carry_code_and_message(server_url: str) -> None:
+    with pytest.raises(ServerError) as e:
+        RemoteBatch("coverage", 1, url=server_url, config={"common": {"n_robots": 99}})
+    assert e.value.code == "invalid_config" and e.value.status == 422
+    assert "n_robots" in e.value.message
+    with pytest.raises(ServerError) as e:
+        RemoteBatch("coverage", 0, url=server_url)
+    assert e.value.is_code(ErrorCode.LIMIT_EXCEEDED)
+
+    with RemoteBatch("pursuit", 2, url=server_url, views=("state",)) as b:
+        with pytest.raises(ServerError) as e:
+            b.transport.step(b.session_id, np.zeros((3, 3, 2), np.float32))
+        assert e.value.code == "shape_mismatch"
+        bad = np.zeros((2, 3, 2), np.float32)
+        bad[1, 2, 0] = np.nan
+        with pytest.raises(ServerError) as e:
+            b.step(bad)
+        assert e.value.code == "non_finite_action"
+        # A body the Python client would never send: f64 actions.
+        r = requests.post(
+            f"{server_url}/v1/sessions/{b.session_id}/step",
+            data=st_save({"actions": np.zeros((2, 3, 2), np.float64)}),
+            headers={"Content-Type": "application/octet-stream"},
+            timeout=10,
+        )
+        assert r.status_code == 422 and r.json()["code"] == "wrong_dtype"
+    with HttpTransport(server_url) as t, pytest.raises(ServerError) as e:
+        t.session_info(b.session_id)
+    assert e.value.code in ("unknown_session", "session_closed")
+
+
+def test_unknown_task_is_refused_by_the_client_and_the_server(transport: HttpTransport) -> None:
+    with pytest.raises(ValueError):
+        RemoteBatch("soccer", 1, transport=transport)
+    with pytest.raises(ServerError) as e:
+        transport.create({"task": "soccer", "num_envs": 1})
+    assert e.value.code == "unknown_task"
+
+
+def test_disabled_autoreset_needs_reset(transport: HttpTransport) -> None:
+    with RemoteBatch(
+        "coverage",
+        1,
+        transport=transport,
+        views=("state",),
+        autoreset="disabled",
+        config={"common": {"horizon": 3}},
+    ) as b:
+        a = np.zeros((1, 3, 2), np.float32)
+        for _ in range(3):
+            out = b.step(a)
+        assert out.truncated[0] and out.final_mask[0]
+        assert out.episodes[0] is not None and out.episodes[0].length == 3
+        with pytest.raises(ServerError) as e:
+            b.step(a)
+        assert e.value.code == "needs_reset" and e.value.status == 409
+        b.reset(mask=[True])
+        b.step(a)
+
+
+def test_connection_refused_is_a_transport_error() -> None:
+    t = HttpTransport("http://127.0.0.1:9", timeout=2)
+    with pytest.raises(TransportError):
+        t.server_info()
+    assert not t.health()
+
+
+def test_zenoh_is_not_there_yet() -> None:
+    with pytest.raises(NotImplementedError):
+        connect("tcp/127.0.0.1:7447")
+    with pytest.raises(ValueError):
+        connect("ftp://x")
+
+
+@pytest.mark.parametrize("task", ["coverage", "pursuit", "box"])
+def test_json_and_safetensors_bodies_carry_the_same_bits(server_url: str, task: str) -> None:
+    views = ("oracle_local", "oracle_global", "student", "state")
+    cfg = {"common": {"horizon": 7}}
+    rng = np.random.default_rng(0)
+    binary = HttpTransport(server_url, encoding="safetensors")
+    text = HttpTransport(server_url, encoding="json")
+    with (
+        RemoteBatch(
+            task, 2, transport=binary, seed=5, views=views, autoreset="same_step", config=cfg
+        ) as a,
+        RemoteBatch(
+            task, 2, transport=text, seed=5, views=views, autoreset="same_step", config=cfg
+        ) as b,
+    ):
+        ra, rb = a.reset(seeds=[1, 2]), b.reset(seeds=[1, 2])
+        assert ra.keys() == rb.keys()
+        for k in ra:
+            np.testing.assert_array_equal(ra[k], rb[k])
+        ended = 0
+        for _ in range(16):
+            act = rng.uniform(-60, 60, (2, 3, 2)).astype(np.float32)
+            ta, tb = a.step(act).tensors, b.step(act).tensors
+            assert ta.keys() == tb.keys()
+            for k in ta:
+                assert ta[k].dtype == tb[k].dtype, k
+                np.testing.assert_array_equal(ta[k], tb[k], err_msg=k)
+            ended += int(ta["final_mask"].sum())
+        assert ended >= 2  # same_step finals went through both encodings
+    binary.close()
+    text.close()

@@ -2,6 +2,7 @@
 //! students distilled from it: CoDiMAD (CNN-GRU encoder + conditional DDPM,
 //! DDIM sampling), BC-RNN (same encoder, MSE head) and CoDiMAD w/o RNN.
 
+pub mod dataset;
 pub mod model;
 pub mod schedule;
 

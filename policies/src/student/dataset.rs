@@ -1,0 +1,383 @@
+//! Stage 2: the oracle dataset. `record` rolls the frozen oracle out
+//! deterministically and keeps (student observation, oracle action, done)
+//! of the episodes that succeed without collision; `Dataset::load` reads it.
+//!
+//! Format (`docs/dataset.md`): a folder with `manifest.json` and safetensors
+//! shards. Rows are robot-steps, grouped by sequence (one robot of one kept
+//! episode), in time order. The manifest is the commit point: shards of a
+//! new recording get fresh names, the manifest is replaced atomically, and
+//! only then are the old shards removed, so a recorder killed at any moment
+//! leaves the previous dataset or the complete new one.
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+
+use candle_core::{DType, Device, Tensor};
+use codimad_sim::{EnvConfig, EpisodeInfo, View, ViewSet, CELLS, GRID};
+use serde::{Deserialize, Serialize};
+
+use crate::envs::{LocalEnv, TrainEnv};
+use crate::error::{io_err, PolicyError, PolicyResult};
+use crate::mappo::model::{write_json_atomic, MappoModel};
+
+/// Dataset format tag.
+pub const FORMAT: &str = "codimad-dataset-v1";
+
+/// One shard file.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ShardInfo {
+    /// File name inside the dataset folder.
+    pub file: String,
+    /// Kept episodes in the shard.
+    pub episodes: usize,
+    /// Rows (robot-steps).
+    pub rows: usize,
+}
+
+/// Per-dimension action statistics over the kept rows (z-scoring).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ActionStats {
+    /// Mean of `[vx, vy]`.
+    pub mean: [f32; 2],
+    /// Standard deviation of `[vx, vy]` (floored at 1e-3).
+    pub std: [f32; 2],
+}
+
+/// `manifest.json`.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct Manifest {
+    /// Always [`FORMAT`].
+    pub format: String,
+    /// Task name.
+    pub task: String,
+    /// The env config the oracle ran on.
+    pub env: EnvConfig,
+    /// Oracle checkpoint folder as given.
+    pub oracle: String,
+    /// FNV-1a 64 hash of the oracle's `actor.safetensors` (hex).
+    pub oracle_hash: String,
+    /// Episodes rolled out.
+    pub episodes_run: usize,
+    /// Episodes kept (success and no collision).
+    pub episodes_kept: usize,
+    /// Episodes dropped because they failed.
+    pub discarded_failed: usize,
+    /// Successful episodes dropped because they had a collision.
+    pub discarded_collision: usize,
+    /// Team size N.
+    pub n_robots: usize,
+    /// Total rows.
+    pub rows: usize,
+    /// Shards in order.
+    pub shards: Vec<ShardInfo>,
+    /// Action statistics of the kept rows.
+    pub action_stats: ActionStats,
+    /// First episode seed.
+    pub seed: u64,
+}
+
+/// FNV-1a 64 of a file (an identity check, not a cryptographic hash).
+pub fn file_hash(path: &Path) -> PolicyResult<String> {
+    let bytes = std::fs::read(path).map_err(io_err(path))?;
+    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    for b in bytes {
+        h ^= b as u64;
+        h = h.wrapping_mul(0x0100_0000_01b3);
+    }
+    Ok(format!("{h:016x}"))
+}
+
+/// One kept episode: per robot, its steps.
+struct Episode {
+    /// `[N][T][4 * CELLS]`
+    obs: Vec<Vec<Vec<f32>>>,
+    /// `[N][T][2]`
+    act: Vec<Vec<[f32; 2]>>,
+}
+
+fn write_shard(dir: &Path, name: &str, eps: &[Episode], first_seq: u32) -> PolicyResult<ShardInfo> {
+    let rows: usize = eps
+        .iter()
+        .map(|e| e.act.iter().map(Vec::len).sum::<usize>())
+        .sum();
+    let mut obs = Vec::with_capacity(rows * 4 * CELLS);
+    let mut act = Vec::with_capacity(rows * 2);
+    let (mut done, mut seq, mut t, mut robot) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    let mut s = first_seq;
+    for e in eps {
+        for (r, (o, a)) in e.obs.iter().zip(&e.act).enumerate() {
+            for (k, (ok, ak)) in o.iter().zip(a).enumerate() {
+                obs.extend_from_slice(ok);
+                act.extend_from_slice(ak);
+                done.push((k + 1 == a.len()) as u8);
+                seq.push(s);
+                t.push(k as u32);
+                robot.push(r as u8);
+            }
+            s += 1;
+        }
+    }
+    let dev = Device::Cpu;
+    let mut map = HashMap::new();
+    map.insert(
+        "obs".to_string(),
+        Tensor::from_vec(obs, (rows, 4, GRID, GRID), &dev)?.to_dtype(DType::F16)?,
+    );
+    map.insert(
+        "action".to_string(),
+        Tensor::from_vec(act, (rows, 2), &dev)?,
+    );
+    map.insert("done".to_string(), Tensor::from_vec(done, rows, &dev)?);
+    map.insert("seq".to_string(), Tensor::from_vec(seq, rows, &dev)?);
+    map.insert("t".to_string(), Tensor::from_vec(t, rows, &dev)?);
+    map.insert("robot".to_string(), Tensor::from_vec(robot, rows, &dev)?);
+    let path = dir.join(name);
+    let tmp = dir.join(format!(".{name}.tmp"));
+    candle_core::safetensors::save(&map, &tmp)?;
+    std::fs::rename(&tmp, &path).map_err(io_err(&path))?;
+    Ok(ShardInfo {
+        file: name.to_string(),
+        episodes: eps.len(),
+        rows,
+    })
+}
+
+/// Records `episodes` deterministic oracle episodes (seeds `seed + i`, in
+/// rounds of `num_envs`) into `out`, keeping the successful collision-free
+/// ones. `progress(done, kept)` is called after every finished episode.
+pub fn record(
+    oracle_dir: &Path,
+    episodes: usize,
+    seed: u64,
+    num_envs: usize,
+    episodes_per_shard: usize,
+    out: &Path,
+    progress: &mut dyn FnMut(usize, usize),
+) -> PolicyResult<Manifest> {
+    let (model, meta) = MappoModel::load(oracle_dir)?;
+    let views = model.layout.views().union(ViewSet::of(&[View::Student]));
+    let m = num_envs.min(episodes).max(1);
+    let mut env = LocalEnv::new(meta.env.clone(), m, seed, views)?;
+    let n = env.n_robots();
+    std::fs::create_dir_all(out).map_err(io_err(out))?;
+    let tag = format!(
+        "{:x}",
+        std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map(|d| d.as_nanos())
+            .unwrap_or(0)
+    );
+    let mut shards = Vec::new();
+    let mut pending: Vec<Episode> = Vec::new();
+    let (mut kept, mut failed, mut collided, mut run) = (0usize, 0usize, 0usize, 0usize);
+    let mut seq = 0u32;
+    let (mut sum, mut sq, mut count) = ([0f64; 2], [0f64; 2], 0f64);
+    let vmax = meta.env.common.max_speed;
+    let mut round = 0u64;
+    let mut obs = Vec::new();
+    let dev = Device::Cpu;
+    while run < episodes {
+        let this = m.min(episodes - run);
+        env.reset(seed.wrapping_add(round * m as u64))?;
+        let mut cur: Vec<Episode> = (0..m)
+            .map(|_| Episode {
+                obs: vec![Vec::new(); n],
+                act: vec![Vec::new(); n],
+            })
+            .collect();
+        let mut finished: Vec<Option<EpisodeInfo>> = vec![None; m];
+        let hdim = model.actor.hidden();
+        let mut h = Tensor::zeros((m * n, hdim), DType::F32, &dev)?;
+        let mut mask = vec![0.0f32; m * n];
+        while finished[..this].iter().any(Option::is_none) {
+            model.layout.assemble(&env, &mut obs);
+            let x = Tensor::from_slice(&obs, (m * n, model.layout.channels(), GRID, GRID), &dev)?;
+            let (mean, h2) =
+                model
+                    .actor
+                    .step(&x, &h, &Tensor::from_slice(&mask, (m * n, 1), &dev)?)?;
+            h = h2;
+            let mean = mean.flatten_all()?.to_vec1::<f32>()?;
+            // The executed command: the mean in arena units, norm-clipped as the env does.
+            let mut act = vec![0.0f32; m * n * 2];
+            for i in 0..m * n {
+                let (vx, vy) = (mean[2 * i] * vmax, mean[2 * i + 1] * vmax);
+                let s = (vx * vx + vy * vy).sqrt();
+                let f = if s > vmax { vmax / s } else { 1.0 };
+                act[2 * i] = vx * f;
+                act[2 * i + 1] = vy * f;
+            }
+            let student = env.view(View::Student);
+            for e in 0..this {
+                if finished[e].is_some() {
+                    continue;
+                }
+                for r in 0..n {
+                    let i = e * n + r;
+                    cur[e].obs[r].push(student[i * 4 * CELLS..(i + 1) * 4 * CELLS].to_vec());
+                    cur[e].act[r].push([act[2 * i], act[2 * i + 1]]);
+                }
+            }
+            env.step(&act)?;
+            for e in 0..m {
+                let ended = env.terminated()[e] || env.truncated()[e];
+                for r in 0..n {
+                    mask[e * n + r] = if ended { 0.0 } else { 1.0 };
+                }
+                if e < this && finished[e].is_none() {
+                    finished[e] = env.final_info()[e];
+                }
+            }
+        }
+        for (e, info) in finished.into_iter().take(this).enumerate() {
+            let info = info.ok_or_else(|| PolicyError::Env("episode without final info".into()))?;
+            run += 1;
+            if !info.success {
+                failed += 1;
+            } else if info.collisions > 0 {
+                collided += 1;
+            } else {
+                kept += 1;
+                let ep = std::mem::replace(
+                    &mut cur[e],
+                    Episode {
+                        obs: Vec::new(),
+                        act: Vec::new(),
+                    },
+                );
+                for a in ep.act.iter().flatten() {
+                    for d in 0..2 {
+                        sum[d] += a[d] as f64;
+                        sq[d] += (a[d] as f64).powi(2);
+                    }
+                    count += 1.0;
+                }
+                pending.push(ep);
+                if pending.len() >= episodes_per_shard {
+                    let name = format!("shard-{tag}-{:05}.safetensors", shards.len());
+                    shards.push(write_shard(out, &name, &pending, seq)?);
+                    seq += (pending.len() * n) as u32;
+                    pending.clear();
+                }
+            }
+            progress(run, kept);
+        }
+        round += 1;
+    }
+    if !pending.is_empty() {
+        let name = format!("shard-{tag}-{:05}.safetensors", shards.len());
+        shards.push(write_shard(out, &name, &pending, seq)?);
+    }
+    let c = count.max(1.0);
+    let mean = [(sum[0] / c) as f32, (sum[1] / c) as f32];
+    let std = [
+        ((sq[0] / c - (sum[0] / c).powi(2)).max(0.0).sqrt() as f32).max(1e-3),
+        ((sq[1] / c - (sum[1] / c).powi(2)).max(0.0).sqrt() as f32).max(1e-3),
+    ];
+    let manifest = Manifest {
+        format: FORMAT.into(),
+        task: meta.env.kind().name().into(),
+        env: meta.env.clone(),
+        oracle: oracle_dir.display().to_string(),
+        oracle_hash: file_hash(&oracle_dir.join("actor.safetensors"))?,
+        episodes_run: run,
+        episodes_kept: kept,
+        discarded_failed: failed,
+        discarded_collision: collided,
+        n_robots: n,
+        rows: shards.iter().map(|s| s.rows).sum(),
+        shards,
+        action_stats: ActionStats { mean, std },
+        seed,
+    };
+    // Commit point, then remove what the old manifest listed (and orphans).
+    let manifest_path = out.join("manifest.json");
+    write_json_atomic(&manifest_path, &manifest)?;
+    let keep: Vec<&str> = manifest.shards.iter().map(|s| s.file.as_str()).collect();
+    if let Ok(rd) = std::fs::read_dir(out) {
+        for e in rd.flatten() {
+            let name = e.file_name().to_string_lossy().into_owned();
+            if name.starts_with("shard-") && !keep.contains(&name.as_str()) {
+                std::fs::remove_file(e.path()).ok();
+            }
+        }
+    }
+    Ok(manifest)
+}
+
+/// A loaded dataset, rows in file order.
+pub struct Dataset {
+    /// The manifest.
+    pub manifest: Manifest,
+    /// `[R, 4, 32, 32]` student observations as f32.
+    pub obs: Vec<f32>,
+    /// `[R, 2]` oracle actions in arena units.
+    pub action: Vec<f32>,
+    /// `[R]` 1 at the last step of a sequence.
+    pub done: Vec<u8>,
+    /// `[R]` sequence id (one robot of one episode).
+    pub seq: Vec<u32>,
+}
+
+impl Dataset {
+    /// Reads `dir/manifest.json` and its shards; checks the format and counts.
+    pub fn load(dir: &Path) -> PolicyResult<Self> {
+        let mp = dir.join("manifest.json");
+        let text = std::fs::read_to_string(&mp).map_err(io_err(&mp))?;
+        let manifest: Manifest = serde_json::from_str(&text).map_err(|e| PolicyError::BadFile {
+            path: mp.clone(),
+            reason: e.to_string(),
+        })?;
+        if manifest.format != FORMAT {
+            return Err(PolicyError::BadFile {
+                path: mp,
+                reason: format!("format `{}`, expected `{FORMAT}`", manifest.format),
+            });
+        }
+        let (mut obs, mut action, mut done, mut seq) =
+            (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+        for s in &manifest.shards {
+            let p: PathBuf = dir.join(&s.file);
+            let bad = |reason: String| PolicyError::BadFile {
+                path: p.clone(),
+                reason,
+            };
+            let t =
+                candle_core::safetensors::load(&p, &Device::Cpu).map_err(|e| bad(e.to_string()))?;
+            let get = |k: &str| t.get(k).ok_or_else(|| bad(format!("missing tensor `{k}`")));
+            let o = get("obs")?
+                .to_dtype(DType::F32)?
+                .flatten_all()?
+                .to_vec1::<f32>()?;
+            if o.len() != s.rows * 4 * CELLS {
+                return Err(bad(format!(
+                    "obs has {} values, manifest says {} rows",
+                    o.len(),
+                    s.rows
+                )));
+            }
+            obs.extend(o);
+            action.extend(get("action")?.flatten_all()?.to_vec1::<f32>()?);
+            done.extend(get("done")?.to_vec1::<u8>()?);
+            seq.extend(get("seq")?.to_vec1::<u32>()?);
+        }
+        if action.len() != 2 * manifest.rows || done.len() != manifest.rows {
+            return Err(PolicyError::BadFile {
+                path: mp,
+                reason: "row counts differ from the manifest".into(),
+            });
+        }
+        Ok(Self {
+            manifest,
+            obs,
+            action,
+            done,
+            seq,
+        })
+    }
+
+    /// Rows.
+    pub fn rows(&self) -> usize {
+        self.done.len()
+    }
+}

@@ -1,0 +1,80 @@
+//! The recorder keeps exactly the successful collision-free episodes and
+//! writes a dataset that loads; re-recording replaces it whole.
+
+use codimad_policies::mappo::model::ModelMeta;
+use codimad_policies::mappo::{ActorKind, MappoConfig, MappoModel};
+use codimad_policies::student::dataset::{record, Dataset, FORMAT};
+use codimad_sim::{EnvConfig, TaskKind, CELLS};
+
+fn oracle(dir: &std::path::Path, success_fraction: f64) {
+    // One robot, no obstacles, 30-step coverage: a fresh oracle barely moves,
+    // so it never collides, and covers a few percent around its spawn point.
+    let env = EnvConfig::with_overrides(
+        TaskKind::Coverage,
+        &serde_json::json!({"common": {"n_robots": 2, "horizon": 30, "obstacles_min": 0, "obstacles_max": 0},
+                            "task": {"success_fraction": success_fraction}}),
+    )
+    .unwrap();
+    let cfg = MappoConfig::default();
+    let s = codimad_sim::Env::state_dim(&env);
+    let model = MappoModel::new(ActorKind::Oracle, &cfg, s, 2, 5).unwrap();
+    model
+        .save(
+            dir,
+            &ModelMeta {
+                kind: ActorKind::Oracle,
+                config: cfg,
+                state_dim: s,
+                n_robots: 2,
+                env,
+            },
+        )
+        .unwrap();
+}
+
+#[test]
+fn record_filters_and_writes_a_loadable_dataset() {
+    let base = std::env::temp_dir().join(format!("codimad-record-{}", std::process::id()));
+    let ck = base.join("oracle");
+    oracle(&ck, 0.01);
+    let out = base.join("data");
+    let mut calls = 0;
+    let m = record(&ck, 6, 100, 4, 2, &out, &mut |_, _| calls += 1).unwrap();
+    assert_eq!(calls, 6);
+    assert_eq!(
+        (
+            m.episodes_run,
+            m.episodes_kept,
+            m.discarded_failed,
+            m.discarded_collision
+        ),
+        (6, 6, 0, 0)
+    );
+    assert_eq!(m.format, FORMAT);
+    assert_eq!(m.shards.len(), 3);
+    assert_eq!(m.rows, 6 * 2 * 30);
+    let d = Dataset::load(&out).unwrap();
+    assert_eq!(d.rows(), 360);
+    assert_eq!(d.obs.len(), 360 * 4 * CELLS);
+    // One `done` per sequence (robot of an episode), at its last step.
+    assert_eq!(d.done.iter().filter(|&&x| x == 1).count(), 12);
+    assert_eq!(d.seq[0], 0);
+    assert_eq!(d.seq[359], 11);
+    assert!(d.action.iter().all(|a| a.is_finite() && a.abs() <= 50.0));
+
+    // Re-record with an impossible success bar: nothing kept, the old shards go.
+    oracle(&ck, 1.0);
+    let m2 = record(&ck, 4, 100, 4, 2, &out, &mut |_, _| {}).unwrap();
+    assert_eq!((m2.episodes_kept, m2.discarded_failed), (0, 4));
+    let files: Vec<String> = std::fs::read_dir(&out)
+        .unwrap()
+        .flatten()
+        .map(|e| e.file_name().to_string_lossy().into_owned())
+        .collect();
+    assert!(
+        files.iter().all(|f| !f.starts_with("shard-")),
+        "old shards removed: {files:?}"
+    );
+    assert_eq!(Dataset::load(&out).unwrap().rows(), 0);
+    std::fs::remove_dir_all(base).ok();
+}

@@ -62,6 +62,12 @@ class HttpTransport(Transport):
         self.encoding = encoding
         self.timeout = timeout
         self._http = requests.Session()
+        # requests re-reads the proxy variables of the whole environment on
+        # every request (a fifth of a small step's client time, measured):
+        # resolve them once for this server instead. Same proxies, same
+        # no_proxy rules; .netrc auth is not used (use ``token``).
+        self._http.proxies = dict(requests.utils.get_environ_proxies(self.url))
+        self._http.trust_env = False
         if token is not None:
             self._http.headers["Authorization"] = f"Bearer {token}"
 

@@ -80,7 +80,17 @@ fn mappo_bench(a: MappoBenchArgs) -> Result<()> {
     let mut eval_env = LocalEnv::new(env_cfg.clone(), 1, 0, views)?;
     let dir = std::env::temp_dir().join(format!("codimad-bench-mappo-{}", std::process::id()));
     let mut stats = Vec::new();
-    mappo::train(&mut env, &mut eval_env, &env_cfg, a.actor, &cfg, 0, &dir, false, &mut |s| stats.push(s.clone()))?;
+    mappo::train(
+        &mut env,
+        &mut eval_env,
+        &env_cfg,
+        a.actor,
+        &cfg,
+        0,
+        &dir,
+        false,
+        &mut |s| stats.push(s.clone()),
+    )?;
     std::fs::remove_dir_all(&dir).ok();
     let timed = &stats[1..];
     let collect: f64 = timed.iter().map(|s| s.collect_s).sum();

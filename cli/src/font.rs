@@ -61,7 +61,14 @@ pub fn text_width(text: &str, scale: usize) -> usize {
 }
 
 /// Draws `text` with its top-left corner at (x, y).
-pub fn draw_text(img: &mut crate::images::Image, x: usize, y: usize, text: &str, scale: usize, color: [u8; 3]) {
+pub fn draw_text(
+    img: &mut crate::images::Image,
+    x: usize,
+    y: usize,
+    text: &str,
+    scale: usize,
+    color: [u8; 3],
+) {
     for (i, c) in text.chars().enumerate() {
         let g = glyph(c);
         for (row, bits) in g.iter().enumerate() {

@@ -12,6 +12,7 @@ mod record;
 mod rollout;
 mod serve;
 mod train;
+mod train_student;
 
 use anyhow::Result;
 use clap::{Parser, Subcommand};
@@ -41,6 +42,8 @@ enum Command {
     PlotTraining(plot::PlotArgs),
     /// Stage 2: roll the frozen oracle out and record the student dataset.
     Record(record::RecordArgs),
+    /// Stage 3: train CoDiMAD, BC-RNN or CoDiMAD w/o RNN on a dataset.
+    TrainStudent(train_student::TrainStudentArgs),
     /// Record a seeded in-process trajectory (safetensors) for client congruence tests.
     Golden(golden::GoldenArgs),
 }
@@ -60,6 +63,7 @@ fn main() -> Result<()> {
         Command::TrainMappo(a) => train::run(a),
         Command::PlotTraining(a) => plot::run(a),
         Command::Record(a) => record::run(a),
+        Command::TrainStudent(a) => train_student::run(a),
         Command::Golden(a) => golden::run(a),
     }
 }

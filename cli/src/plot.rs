@@ -19,7 +19,14 @@ pub struct PlotArgs {
     out: Option<PathBuf>,
 }
 
-const COLORS: [[u8; 3]; 6] = [[31, 119, 180], [255, 127, 14], [44, 160, 44], [214, 39, 40], [148, 103, 189], [140, 86, 75]];
+const COLORS: [[u8; 3]; 6] = [
+    [31, 119, 180],
+    [255, 127, 14],
+    [44, 160, 44],
+    [214, 39, 40],
+    [148, 103, 189],
+    [140, 86, 75],
+];
 
 /// One panel: several (x, y) series with a title.
 pub struct Panel<'a> {
@@ -35,8 +42,20 @@ pub fn draw_panels(panels: &[Panel<'_>], cols: usize, xlabel: &str) -> Image {
     for (k, p) in panels.iter().enumerate() {
         let (ox, oy) = ((k % cols) * pw, (k / cols) * ph);
         let (l, r, t, b) = (ox + 62, ox + pw - 16, oy + 30, oy + ph - 40);
-        draw_text(&mut img, ox + (pw - text_width(p.title, 2)) / 2, oy + 8, p.title, 2, [0, 0, 0]);
-        let pts: Vec<(f64, f64)> = p.series.iter().flat_map(|s| s.1.iter().copied()).filter(|(_, y)| y.is_finite()).collect();
+        draw_text(
+            &mut img,
+            ox + (pw - text_width(p.title, 2)) / 2,
+            oy + 8,
+            p.title,
+            2,
+            [0, 0, 0],
+        );
+        let pts: Vec<(f64, f64)> = p
+            .series
+            .iter()
+            .flat_map(|s| s.1.iter().copied())
+            .filter(|(_, y)| y.is_finite())
+            .collect();
         if pts.is_empty() {
             draw_text(&mut img, l + 20, (t + b) / 2, "no data", 2, [120, 120, 120]);
             continue;
@@ -65,16 +84,49 @@ pub fn draw_panels(panels: &[Panel<'_>], cols: usize, xlabel: &str) -> Image {
         for i in 0..=4 {
             let fy = y0 + (y1 - y0) * i as f64 / 4.0;
             let py = sy(fy) as usize;
-            img.fill_rect((l + 1) as f32, py as f32, r as f32, (py + 1) as f32, [230, 230, 230]);
+            img.fill_rect(
+                (l + 1) as f32,
+                py as f32,
+                r as f32,
+                (py + 1) as f32,
+                [230, 230, 230],
+            );
             let label = fmt_tick(fy, (y1 - y0) / 4.0);
-            draw_text(&mut img, l.saturating_sub(text_width(&label, 1) + 4), py.saturating_sub(3), &label, 1, [60, 60, 60]);
+            draw_text(
+                &mut img,
+                l.saturating_sub(text_width(&label, 1) + 4),
+                py.saturating_sub(3),
+                &label,
+                1,
+                [60, 60, 60],
+            );
             let fx = x0 + (x1 - x0) * i as f64 / 4.0;
             let px = sx(fx) as usize;
-            img.fill_rect(px as f32, b as f32, (px + 1) as f32, (b + 4) as f32, [0, 0, 0]);
+            img.fill_rect(
+                px as f32,
+                b as f32,
+                (px + 1) as f32,
+                (b + 4) as f32,
+                [0, 0, 0],
+            );
             let label = fmt_tick(fx, (x1 - x0) / 4.0);
-            draw_text(&mut img, px.saturating_sub(text_width(&label, 1) / 2), b + 7, &label, 1, [60, 60, 60]);
+            draw_text(
+                &mut img,
+                px.saturating_sub(text_width(&label, 1) / 2),
+                b + 7,
+                &label,
+                1,
+                [60, 60, 60],
+            );
         }
-        draw_text(&mut img, (l + r - text_width(xlabel, 1)) / 2, b + 22, xlabel, 1, [0, 0, 0]);
+        draw_text(
+            &mut img,
+            (l + r - text_width(xlabel, 1)) / 2,
+            b + 22,
+            xlabel,
+            1,
+            [0, 0, 0],
+        );
         for (si, (name, s)) in p.series.iter().enumerate() {
             let c = COLORS[si % COLORS.len()];
             let mut prev: Option<(f64, f64)> = None;
@@ -88,7 +140,13 @@ pub fn draw_panels(panels: &[Panel<'_>], cols: usize, xlabel: &str) -> Image {
             }
             if p.series.len() > 1 {
                 let ly = t + 4 + si * 12;
-                img.fill_rect((r - 110) as f32, (ly + 2) as f32, (r - 98) as f32, (ly + 5) as f32, c);
+                img.fill_rect(
+                    (r - 110) as f32,
+                    (ly + 2) as f32,
+                    (r - 98) as f32,
+                    (ly + 5) as f32,
+                    c,
+                );
                 draw_text(&mut img, r - 94, ly, name, 1, [0, 0, 0]);
             }
         }
@@ -123,22 +181,32 @@ pub fn run(a: PlotArgs) -> Result<()> {
     let mut runs = Vec::new();
     for dir in &a.runs {
         let p = dir.join("metrics.jsonl");
-        let text = std::fs::read_to_string(&p).with_context(|| format!("reading {}", p.display()))?;
+        let text =
+            std::fs::read_to_string(&p).with_context(|| format!("reading {}", p.display()))?;
         let rows: Vec<serde_json::Value> = text
             .lines()
             .filter(|l| !l.trim().is_empty())
             .enumerate()
-            .map(|(i, l)| serde_json::from_str(l).with_context(|| format!("{} line {}", p.display(), i + 1)))
+            .map(|(i, l)| {
+                serde_json::from_str(l).with_context(|| format!("{} line {}", p.display(), i + 1))
+            })
             .collect::<Result<_>>()?;
         anyhow::ensure!(!rows.is_empty(), "{} has no rows", p.display());
-        let name = dir.file_name().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
+        let name = dir
+            .file_name()
+            .map(|s| s.to_string_lossy().into_owned())
+            .unwrap_or_default();
         runs.push((name, rows));
     }
     let get = |rows: &[serde_json::Value], key: &str, eval: bool| -> Vec<(f64, f64)> {
         rows.iter()
             .filter_map(|r| {
                 let x = r["env_steps"].as_f64()?;
-                let v = if eval { r.get("eval")?.get(key)? } else { r.get(key)? };
+                let v = if eval {
+                    r.get("eval")?.get(key)?
+                } else {
+                    r.get(key)?
+                };
                 Some((x, v.as_f64().unwrap_or(f64::NAN)))
             })
             .collect()
@@ -147,8 +215,19 @@ pub fn run(a: PlotArgs) -> Result<()> {
     let smooth = |s: Vec<(f64, f64)>| -> Vec<(f64, f64)> {
         (0..s.len())
             .map(|i| {
-                let w: Vec<f64> = s[i.saturating_sub(9)..=i].iter().map(|p| p.1).filter(|y| y.is_finite()).collect();
-                (s[i].0, if w.is_empty() { f64::NAN } else { w.iter().sum::<f64>() / w.len() as f64 })
+                let w: Vec<f64> = s[i.saturating_sub(9)..=i]
+                    .iter()
+                    .map(|p| p.1)
+                    .filter(|y| y.is_finite())
+                    .collect();
+                (
+                    s[i].0,
+                    if w.is_empty() {
+                        f64::NAN
+                    } else {
+                        w.iter().sum::<f64>() / w.len() as f64
+                    },
+                )
             })
             .collect()
     };

@@ -78,3 +78,50 @@ fn record_filters_and_writes_a_loadable_dataset() {
     assert_eq!(Dataset::load(&out).unwrap().rows(), 0);
     std::fs::remove_dir_all(base).ok();
 }
+
+#[test]
+fn students_train_on_a_recorded_dataset_and_act() {
+    use codimad_policies::student::{train_student, StudentConfig, StudentKind, StudentPolicy};
+    let base = std::env::temp_dir().join(format!("codimad-students-{}", std::process::id()));
+    let ck = base.join("oracle");
+    oracle(&ck, 0.01);
+    let data_dir = base.join("data");
+    record(&ck, 4, 7, 4, 10, &data_dir, &mut |_, _| {}).unwrap();
+    let data = Dataset::load(&data_dir).unwrap();
+    for kind in [
+        StudentKind::Codimad,
+        StudentKind::BcRnn,
+        StudentKind::CodimadNoRnn,
+    ] {
+        let cfg = StudentConfig {
+            epochs: 4,
+            batch: 8,
+            lr: 1e-3,
+            ..StudentConfig::default()
+        };
+        let out = base.join(format!("{kind:?}"));
+        let mut losses = Vec::new();
+        train_student(&data, &data_dir, kind, &cfg, 1, &out, &mut |s| {
+            losses.push(s.loss)
+        })
+        .unwrap();
+        assert_eq!(losses.len(), 4);
+        assert!(
+            losses[3] < losses[0],
+            "{kind:?}: loss did not fall: {losses:?}"
+        );
+        let obs = &data.obs[..3 * 4 * CELLS];
+        let a1 = StudentPolicy::load(&out, 9)
+            .unwrap()
+            .act(obs, &[true; 3])
+            .unwrap();
+        let a2 = StudentPolicy::load(&out, 9)
+            .unwrap()
+            .act(obs, &[true; 3])
+            .unwrap();
+        assert_eq!(a1.len(), 6);
+        assert!(a1.iter().all(|x| x.is_finite()));
+        assert_eq!(a1, a2, "{kind:?}: same seed, same actions");
+    }
+    std::fs::remove_dir_all(base).ok();
+}

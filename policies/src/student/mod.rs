@@ -5,9 +5,11 @@
 pub mod dataset;
 pub mod model;
 pub mod schedule;
+pub mod train;
 
 pub use model::{
-    ddim_sample, diffusion_loss, sample_actions, BcHead, NoisePredictor, StudentConfig,
-    StudentEncoder, StudentKind, StudentObs,
+    ddim_sample, diffusion_loss, diffusion_loss_rows, sample_actions, BcHead, NoisePredictor,
+    StudentConfig, StudentEncoder, StudentKind, StudentObs,
 };
 pub use schedule::{Schedule, ScheduleConfig};
+pub use train::{train_student, EpochStats, StudentMeta, StudentPolicy};

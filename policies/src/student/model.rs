@@ -68,7 +68,7 @@ pub struct StudentConfig {
     pub alpha_weighting: bool,
     /// AdamW learning rate (paper: 1e-4).
     pub lr: f64,
-    /// AdamW weight decay.
+    /// AdamW weight decay (PyTorch's AdamW default, 0.01).
     pub weight_decay: f64,
     /// EMA decay of the evaluated weights (paper: 0.99).
     pub ema_decay: f64,
@@ -90,7 +90,7 @@ impl Default for StudentConfig {
             ddim_steps: 20,
             alpha_weighting: true,
             lr: 1e-4,
-            weight_decay: 0.0,
+            weight_decay: 0.01,
             ema_decay: 0.99,
             epochs: 50,
             batch: 128,
@@ -289,10 +289,23 @@ pub fn ddim_sample(
     Ok(a)
 }
 
-/// The paper's training loss (Eq. 4) for one batch: for each row draw
-/// `k ~ U{1..T}` and `ε ~ N(0, I)`, noise `a0` to `a_k = √ᾱ_k a0 + √(1−ᾱ_k) ε`
-/// and return `mean(w_k ‖ε − ε̂(a_k, k, c)‖²)` with `w_k = 1 − ᾱ_k` (or 1).
+/// The paper's training loss (Eq. 4) averaged over a batch; see
+/// [`diffusion_loss_rows`].
 pub fn diffusion_loss(
+    pred: &NoisePredictor,
+    schedule: &Schedule,
+    a0: &[f32],
+    c: &Tensor,
+    rng: &mut SimRng,
+    weighting: bool,
+) -> candle_core::Result<Tensor> {
+    diffusion_loss_rows(pred, schedule, a0, c, rng, weighting)?.mean_all()
+}
+
+/// The paper's training loss (Eq. 4) per row: for each row draw
+/// `k ~ U{1..T}` and `ε ~ N(0, I)`, noise `a0` to `a_k = √ᾱ_k a0 + √(1−ᾱ_k) ε`
+/// and return `w_k ‖ε − ε̂(a_k, k, c)‖²` (`[B]`) with `w_k = 1 − ᾱ_k` (or 1).
+pub fn diffusion_loss_rows(
     pred: &NoisePredictor,
     schedule: &Schedule,
     a0: &[f32],
@@ -322,7 +335,7 @@ pub fn diffusion_loss(
     let eps = Tensor::from_vec(eps, (b, 2), &dev)?;
     let w = Tensor::from_vec(w, b, &dev)?;
     let e_hat = pred.forward(&ak, &ks, c)?;
-    ((eps - e_hat)?.sqr()?.sum(1)? * w)?.mean_all()
+    (eps - e_hat)?.sqr()?.sum(1)? * w
 }
 
 /// Draws one normalised action per row of `c` with DDIM (K steps, η = 0)

@@ -31,7 +31,8 @@ python_stage() {
         # Debian's python3 may lack ensurepip (python3-venv): fall back to virtualenv.
         "$py" -m venv "$venv" 2>/dev/null || {
             rm -rf "$venv"
-            "$py" -m pip install --quiet --user virtualenv
+            # (PIP_BREAK_SYSTEM_PACKAGES: a --user install on a PEP 668 system)
+            PIP_BREAK_SYSTEM_PACKAGES=1 "$py" -m pip install --quiet --user virtualenv
             "$py" -m virtualenv --quiet "$venv"
         }
     fi

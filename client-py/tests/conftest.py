@@ -12,14 +12,21 @@ import os
 import socket
 import subprocess
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import pytest
 
-from codimad import HttpTransport
+from codimad import HttpTransport, Transport
 
 REPO = Path(__file__).resolve().parents[2]
+
+#: Every client back end the congruence tests run on, by name. A zenoh
+#: transport, once the server has one, is one more entry here.
+TRANSPORTS: dict[str, Callable[[str], Transport]] = {
+    "http-safetensors": lambda url: HttpTransport(url, encoding="safetensors"),
+    "http-json": lambda url: HttpTransport(url, encoding="json"),
+}
 
 
 def codimad_binary() -> Path | None:

@@ -1,5 +1,5 @@
 """Congruence with Rust: a trajectory recorded in-process by `codimad golden`
-is reproduced bit for bit over HTTP (both body encodings)."""
+is reproduced bit for bit over every transport of ``conftest.TRANSPORTS``."""
 
 from __future__ import annotations
 
@@ -9,10 +9,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import TRANSPORTS
 from safetensors import safe_open
 from safetensors.numpy import load_file
-
-from codimad import HttpTransport
 
 VIEWS = ("oracle_local", "oracle_global", "student", "state")
 
@@ -42,7 +41,7 @@ def _record(binary: Path, out: Path, task: str, autoreset: str) -> None:
     )
 
 
-@pytest.mark.parametrize("encoding", ["safetensors", "json"])
+@pytest.mark.parametrize("kind", sorted(TRANSPORTS))
 @pytest.mark.parametrize(
     ("task", "autoreset"),
     [
@@ -53,7 +52,7 @@ def _record(binary: Path, out: Path, task: str, autoreset: str) -> None:
     ],
 )
 def test_http_reproduces_the_rust_trajectory(
-    binary: Path, server_url: str, tmp_path: Path, task: str, autoreset: str, encoding: str
+    binary: Path, server_url: str, tmp_path: Path, task: str, autoreset: str, kind: str
 ) -> None:
     path = tmp_path / f"{task}-{autoreset}.safetensors"
     _record(binary, path, task, autoreset)
@@ -66,7 +65,7 @@ def test_http_reproduces_the_rust_trajectory(
     # Episodes of 12 steps: several end inside the recording.
     assert golden["final_mask"].sum() >= 4
 
-    with HttpTransport(server_url, encoding=encoding) as t:
+    with TRANSPORTS[kind](server_url) as t:
         sid = t.create(request)["session_id"]  # the very request the file was made from
         try:
             m = request["num_envs"]
@@ -74,11 +73,13 @@ def test_http_reproduces_the_rust_trajectory(
             assert set(obs) == set(VIEWS)
             for v in VIEWS:
                 np.testing.assert_array_equal(obs[v], golden[f"reset_{v}"], err_msg=v)
+            seen: set[str] = set()
             for k in range(steps):
                 out = t.step(sid, golden["actions"][k])
                 for name, value in out.items():
                     if name.startswith("final_") and name.removeprefix("final_") in VIEWS:
                         continue
+                    seen.add(name)
                     assert value.dtype == golden[name].dtype, name
                     np.testing.assert_array_equal(value, golden[name][k], err_msg=f"{name}@{k}")
                 for v in VIEWS:
@@ -89,5 +90,14 @@ def test_http_reproduces_the_rust_trajectory(
                         assert not golden[final][k].any(), f"{final}@{k}"
                     else:
                         assert final not in out
+            # Every per-step tensor of the file was compared.
+            recorded = {
+                n
+                for n in golden
+                if n != "actions"
+                and not n.startswith("reset_")
+                and not (n.startswith("final_") and n.removeprefix("final_") in VIEWS)
+            }
+            assert recorded == seen
         finally:
             t.close_session(sid)

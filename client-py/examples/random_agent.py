@@ -24,7 +24,7 @@ def pettingzoo_episodes(url: str, task: str, episodes: int) -> None:
             _, rewards, _, _, infos = env.step(actions)
             total += next(iter(rewards.values()))
             steps += 1
-        ep = next(iter(infos.values()))["episode"]
+        ep = next(iter(infos.values()))["task_episode"]
         print(
             f"  pettingzoo {task:<8} steps {steps:3d}  return {total:7.2f}  "
             f"metric {ep['metric']:5.1f} %  collisions {ep['collisions']}"
@@ -39,8 +39,8 @@ def vector_episodes(url: str, task: str, num_envs: int) -> None:
     metrics: list[float] = []
     while len(metrics) < num_envs:
         _, _, _, _, infos = envs.step(envs.action_space.sample())
-        if "episode" in infos:
-            metrics += list(infos["episode"]["metric"][infos["_episode"]])
+        if "task_episode" in infos:
+            metrics += list(infos["task_episode"]["metric"][infos["_task_episode"]])
     print(
         f"  vector     {task:<8} {len(metrics)} episodes in one batch: "
         f"metric {np.mean(metrics):5.1f} ± {np.std(metrics):4.1f} %"

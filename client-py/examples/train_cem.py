@@ -59,8 +59,8 @@ def episode_returns(
         a = max_speed * np.tanh(np.einsum("mkf,mnf->mnk", weights, features(envs.state(), n)))
         _, r, term, trunc, infos = envs.step(a.astype(np.float32))
         total += np.where(alive, r, 0.0)
-        if "episode" in infos:
-            success |= alive & infos["_episode"] & infos["episode"]["success"]
+        if "task_episode" in infos:
+            success |= alive & infos["_task_episode"] & infos["task_episode"]["success"]
         # Envs whose episode ended keep stepping (NextStep autoreset resets
         # them) until the last one ends; their rewards are masked out.
         alive &= ~(term | trunc)

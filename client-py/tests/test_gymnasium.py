@@ -26,7 +26,7 @@ def test_registered_team_env_passes_check_env(server_url: str, env_id: str) -> N
             obs, r, term, trunc, info = env.step(env.action_space.sample())
             assert env.observation_space.contains(obs) and isinstance(r, float)
             done, steps = term or trunc, steps + 1
-        assert info["episode"]["length"] == steps <= 30
+        assert info["task_episode"]["length"] == steps <= 30
     finally:
         env.close()
 
@@ -94,17 +94,17 @@ def test_same_step_final_obs_matches_next_step(server_url: str) -> None:
         o2, r2, te2, tr2, i2 = ss.step(a)
         np.testing.assert_array_equal(r1, r2)
         np.testing.assert_array_equal(te1 | tr1, te2 | tr2)
-    assert (tr2 | te2).all() and i2["_final_obs"].all() and "episode" in i1
+    assert (tr2 | te2).all() and i2["_final_obs"].all() and "task_episode" in i1
     for e in range(3):
         np.testing.assert_array_equal(i2["final_obs"][e], o1[e])
-    ep1, ep2 = i1["episode"], i2["final_info"]["episode"]
+    ep1, ep2 = i1["task_episode"], i2["final_info"]["task_episode"]
     for k in ("metric", "length", "episode_return", "collisions"):
         np.testing.assert_array_equal(ep1[k], ep2[k])
     assert (ep2["length"] == 6).all() and ep2["_length"].all()
     # NextStep: the next step resets (action ignored), reward 0, flags false.
     o1, r1, te1, tr1, i1 = ns.step(_actions(rng, 3))
     np.testing.assert_array_equal(o1, o2)
-    assert (r1 == 0).all() and not te1.any() and not tr1.any() and "episode" not in i1
+    assert (r1 == 0).all() and not te1.any() and not tr1.any() and "task_episode" not in i1
     ns.close()
     ss.close()
 
@@ -146,3 +146,24 @@ def test_vector_reset_seed_is_deterministic(server_url: str) -> None:
             np.testing.assert_array_equal(x, y)
     a.close()
     b.close()
+
+
+@pytest.mark.parametrize("mode", ["next_step", "same_step"])
+def test_gymnasium_episode_statistics_wrapper(server_url: str, mode: str) -> None:
+    from gymnasium.wrappers.vector import RecordEpisodeStatistics
+
+    v = RecordEpisodeStatistics(_vec(server_url, mode, m=2))
+    v.reset(seed=0)
+    rng = np.random.default_rng(0)
+    ours, theirs = [], []
+    for _ in range(13):  # two episodes of 6 (+1 reset step in NextStep)
+        _, _, _, _, infos = v.step(_actions(rng, 2))
+        if "episode" in infos:
+            theirs.append(infos["episode"]["l"][infos["_episode"]])
+        ep = infos.get("final_info", infos).get("task_episode")
+        if ep is not None:
+            ours.append(ep["length"][ep["_length"]])
+    assert len(theirs) == len(ours) == 2
+    for a, b in zip(theirs, ours, strict=True):
+        np.testing.assert_array_equal(a, b)
+    v.close()

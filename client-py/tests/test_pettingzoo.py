@@ -41,8 +41,8 @@ def test_observations_lie_in_their_spaces(server_url: str, view: str, channels: 
         steps += 1
         assert len(set(rew.values())) == 1  # one team reward
         assert all(type(x) is bool for x in (*term.values(), *trunc.values()))
-    assert steps <= 30 and "episode" in info["robot_0"]
-    assert info["robot_0"]["episode"]["length"] == steps
+    assert steps <= 30 and "task_episode" in info["robot_0"]
+    assert info["robot_0"]["task_episode"]["length"] == steps
     env.close()
 
 

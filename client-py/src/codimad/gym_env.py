@@ -159,7 +159,7 @@ class CodimadTeamEnv(gym.Env[npt.NDArray[np.float32], npt.NDArray[np.float32]]):
         out = self._batch.step(np.asarray(action, dtype=np.float32)[None])
         info: dict[str, Any] = {"collisions": int(out.collisions[0])}
         if out.episodes[0] is not None:
-            info["episode"] = out.episodes[0].as_dict()
+            info["task_episode"] = out.episodes[0].as_dict()
         return (
             self._obs(out.tensors),
             float(out.reward[0]),
@@ -192,10 +192,11 @@ class CodimadVectorEnv(VectorEnv[npt.NDArray[np.float32], npt.NDArray[np.float32
       stepping an ended env raises ``ServerError("needs_reset")``.
 
     ``infos["collisions"]`` holds every step's collision starts; at the end
-    of an episode ``infos["episode"]`` (NextStep, Disabled) or
-    ``infos["final_info"]["episode"]`` (SameStep) holds its metric, success,
+    of an episode ``infos["task_episode"]`` (NextStep, Disabled) or
+    ``infos["final_info"]["task_episode"]`` (SameStep; not ``"episode"``, which
+    Gymnasium's ``RecordEpisodeStatistics`` writes) holds its metric, success,
     collisions, length, episode_return and terminated, masked by
-    ``_episode``. :meth:`state` gives the ``[M, S]`` global state.
+    ``_task_episode``. :meth:`state` gives the ``[M, S]`` global state.
 
     Args:
         task: ``coverage``, ``pursuit`` or ``box``.
@@ -323,11 +324,14 @@ class CodimadVectorEnv(VectorEnv[npt.NDArray[np.float32], npt.NDArray[np.float32
                     final_obs[e] = np.array(last[e])
                 infos["final_obs"] = final_obs
                 infos["_final_obs"] = out.final_mask.copy()
-                infos["final_info"] = {"episode": episode, "_episode": out.final_mask.copy()}
+                infos["final_info"] = {
+                    "task_episode": episode,
+                    "_task_episode": out.final_mask.copy(),
+                }
                 infos["_final_info"] = out.final_mask.copy()
             else:
-                infos["episode"] = episode
-                infos["_episode"] = out.final_mask.copy()
+                infos["task_episode"] = episode
+                infos["_task_episode"] = out.final_mask.copy()
         return obs, out.reward, out.terminated, out.truncated, infos
 
     def _episode_info(self, out: StepResult) -> dict[str, npt.NDArray[Any]]:

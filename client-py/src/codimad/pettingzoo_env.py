@@ -156,7 +156,7 @@ class CodimadParallelEnv(ParallelEnv[AgentID, npt.NDArray[np.float32], npt.NDArr
         info: dict[str, Any] = {"collisions": int(out.collisions[0])}
         episode = out.episodes[0]
         if episode is not None:
-            info["episode"] = episode.as_dict()
+            info["task_episode"] = episode.as_dict()
         live = self.agents
         if terminated or truncated:
             self.agents = []

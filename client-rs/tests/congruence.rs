@@ -31,10 +31,12 @@ fn run(batches: &mut [Box<dyn EnvBatch>], seed: u64) {
     }
     let mut rng = Mix(seed);
     let mut ended = 0;
+    let mut with_final_obs = 0;
     for t in 0..STEPS {
         let actions = rng.actions(m * n * 2, max * 1.2);
         let reference = batches[0].step(&actions).unwrap();
         ended += reference.final_info.iter().flatten().count();
+        with_final_obs += usize::from(!reference.final_obs.is_empty());
         for (k, b) in batches[1..].iter_mut().enumerate() {
             let o = b.step(&actions).unwrap();
             assert_eq!(bits(&o), bits(&reference), "step {t}: back end {k} differs");
@@ -46,6 +48,12 @@ fn run(batches: &mut [Box<dyn EnvBatch>], seed: u64) {
         }
     }
     assert!(ended > 0, "the sequence must cross an episode end");
+    let same_step = batches[0].spec().autoreset == AutoresetMode::SameStep;
+    assert_eq!(
+        with_final_obs > 0,
+        same_step,
+        "final observations come exactly in same_step mode"
+    );
 }
 
 fn check(task: TaskKind, autoreset: AutoresetMode, views: Vec<View>, seed: u64) {

@@ -456,6 +456,37 @@ mod tests {
         }
     }
 
+    /// A step slower than the request timeout answers `503 timeout`, and the
+    /// session still works once the timeout allows it.
+    #[tokio::test]
+    async fn slow_requests_time_out() {
+        let service = Service::new(crate::Limits {
+            request_timeout: Duration::from_micros(1),
+            ..crate::Limits::default()
+        });
+        let info = service
+            .create(crate::CreateBatch::new(codimad_sim::TaskKind::Coverage, 64))
+            .unwrap();
+        let app = app(AppState::new(service.clone()));
+        let body = codec::encode_step_request(Format::Json, &vec![0.0; 64 * 3 * 2], 64, 3).unwrap();
+        let req = Request::builder()
+            .method("POST")
+            .uri(format!("/v1/sessions/{}/step", info.session_id))
+            .header(CONTENT_TYPE, "application/json")
+            .body(axum::body::Body::from(body))
+            .unwrap();
+        let resp = app.oneshot(req).await.unwrap();
+        assert_eq!(resp.status().as_u16(), 503);
+        assert_eq!(
+            resp.extensions().get::<ErrorCode>(),
+            Some(&ErrorCode::Timeout)
+        );
+        // The abandoned step finishes on its own; the session stays usable.
+        service
+            .step(&info.session_id, &vec![0.0; 64 * 3 * 2], |_| Ok(()))
+            .unwrap();
+    }
+
     #[test]
     fn secrets_compare() {
         assert!(same_secret(b"abc", b"abc"));

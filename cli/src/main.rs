@@ -4,6 +4,7 @@
 //! (the simulation today; the server, client and policies as they land).
 
 mod bench;
+mod eval;
 mod font;
 mod golden;
 mod images;
@@ -44,6 +45,8 @@ enum Command {
     Record(record::RecordArgs),
     /// Stage 3: train CoDiMAD, BC-RNN or CoDiMAD w/o RNN on a dataset.
     TrainStudent(train_student::TrainStudentArgs),
+    /// Evaluate a policy over seeds × episodes (task metric and collisions).
+    Eval(eval::EvalArgs),
     /// Record a seeded in-process trajectory (safetensors) for client congruence tests.
     Golden(golden::GoldenArgs),
 }
@@ -64,6 +67,7 @@ fn main() -> Result<()> {
         Command::PlotTraining(a) => plot::run(a),
         Command::Record(a) => record::run(a),
         Command::TrainStudent(a) => train_student::run(a),
+        Command::Eval(a) => eval::run(a),
         Command::Golden(a) => golden::run(a),
     }
 }

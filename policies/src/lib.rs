@@ -12,6 +12,7 @@
 
 pub mod envs;
 pub mod error;
+pub mod eval;
 pub mod mappo;
 pub mod nn;
 pub mod student;

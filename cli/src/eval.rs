@@ -1,0 +1,152 @@
+//! `codimad eval`: a policy over seeds × episodes, per seed and mean ± std.
+
+use std::path::PathBuf;
+
+use anyhow::{bail, Context, Result};
+use clap::Args;
+use codimad_policies::eval::{
+    evaluate_controller, Controller, MappoController, MeanStd, StudentController,
+};
+use codimad_policies::student::StudentPolicy;
+use codimad_sim::{rollout_team, EnvConfig, EpisodeInfo, RolloutSummary, TaskKind, TeamKind};
+use indicatif::{ProgressBar, ProgressStyle};
+
+/// Arguments of `codimad eval`.
+#[derive(Args)]
+pub struct EvalArgs {
+    /// coverage, pursuit or box.
+    #[arg(long)]
+    task: TaskKind,
+    /// KIND:PATH with KIND in oracle, mappo-local (a train-mappo checkpoint
+    /// folder), codimad, bc-rnn, codimad-no-rnn (a train-student folder);
+    /// or `scripted` / `random`.
+    #[arg(long)]
+    policy: String,
+    /// Evaluation seeds (each: its own episodes and sampling noise).
+    #[arg(long, default_value_t = 3)]
+    seeds: usize,
+    /// Episodes per seed.
+    #[arg(long, default_value_t = 200)]
+    episodes: usize,
+    /// Envs stepped together.
+    #[arg(long, default_value_t = 50)]
+    envs: usize,
+    /// Print one JSON object as the last line.
+    #[arg(long)]
+    json: bool,
+}
+
+fn seed_base(s: usize) -> u64 {
+    3_000_000 + 100_000 * s as u64
+}
+
+pub fn run(a: EvalArgs) -> Result<()> {
+    let (kind, path) = match a.policy.split_once(':') {
+        Some((k, p)) => (k.to_string(), Some(PathBuf::from(p))),
+        None => (a.policy.clone(), None),
+    };
+    let bar = ProgressBar::new((a.seeds * a.episodes) as u64);
+    bar.set_style(ProgressStyle::with_template(
+        "{msg} [{bar:30}] {pos}/{len} episodes, eta {eta}",
+    )?);
+    bar.set_message(format!("{} {}", a.task, kind));
+    let mut per_seed: Vec<RolloutSummary> = Vec::new();
+    for s in 0..a.seeds {
+        let infos: Vec<EpisodeInfo> = match (kind.as_str(), &path) {
+            ("scripted" | "random", None) => {
+                let team: TeamKind = kind.parse().map_err(anyhow::Error::msg)?;
+                rollout_team(&EnvConfig::new(a.task), team, a.episodes, seed_base(s), a.envs, |k| bar.inc(k as u64))?
+            }
+            ("oracle" | "mappo-local", Some(p)) => {
+                let (mut c, env) = MappoController::load(p).with_context(|| format!("loading {}", p.display()))?;
+                check_task(&env, a.task)?;
+                run_ctrl(&mut c, &env, &a, s, &bar)?
+            }
+            ("codimad" | "bc-rnn" | "codimad-no-rnn", Some(p)) => {
+                let pol = StudentPolicy::load(p, s as u64).with_context(|| format!("loading {}", p.display()))?;
+                let want: codimad_policies::student::StudentKind = kind.parse().map_err(anyhow::Error::msg)?;
+                anyhow::ensure!(pol.meta().kind == want, "{} holds a {:?} student, not {kind}", p.display(), pol.meta().kind);
+                let env = pol.meta().env.clone();
+                check_task(&env, a.task)?;
+                run_ctrl(&mut StudentController(pol), &env, &a, s, &bar)?
+            }
+            (k, None) if k != "scripted" && k != "random" => bail!("--policy {k} needs a path: {k}:PATH"),
+            (k, _) => bail!("unknown policy kind `{k}` (oracle, mappo-local, codimad, bc-rnn, codimad-no-rnn, scripted, random)"),
+        };
+        per_seed.push(RolloutSummary::from_infos(&infos));
+    }
+    bar.finish_and_clear();
+    for (s, r) in per_seed.iter().enumerate() {
+        println!(
+            "seed {s}: {} {:.1} %, success {:.1} %, collisions/episode {:.2} ({} episodes)",
+            a.task.metric_name(),
+            r.metric_mean,
+            r.success_rate,
+            r.collisions_mean,
+            r.episodes
+        );
+    }
+    let metric = MeanStd::of(&per_seed.iter().map(|r| r.metric_mean).collect::<Vec<_>>());
+    let coll = MeanStd::of(
+        &per_seed
+            .iter()
+            .map(|r| r.collisions_mean)
+            .collect::<Vec<_>>(),
+    );
+    println!(
+        "{} {}: {} {:.1} ± {:.1}, collisions {:.2} ± {:.2} over {} seeds × {} episodes",
+        a.task,
+        a.policy,
+        a.task.metric_name(),
+        metric.mean,
+        metric.std,
+        coll.mean,
+        coll.std,
+        a.seeds,
+        a.episodes
+    );
+    if a.json {
+        println!(
+            "{}",
+            serde_json::json!({
+                "task": a.task.name(),
+                "policy": a.policy,
+                "metric": a.task.metric_name(),
+                "metric_mean": metric.mean,
+                "metric_std": metric.std,
+                "collisions_mean": coll.mean,
+                "collisions_std": coll.std,
+                "episodes": a.episodes,
+                "seeds": a.seeds,
+                "per_seed": per_seed,
+            })
+        );
+    }
+    Ok(())
+}
+
+fn check_task(env: &EnvConfig, task: TaskKind) -> Result<()> {
+    anyhow::ensure!(
+        env.kind() == task,
+        "the policy was trained on `{}`, not `{task}`",
+        env.kind()
+    );
+    Ok(())
+}
+
+fn run_ctrl(
+    c: &mut dyn Controller,
+    env: &EnvConfig,
+    a: &EvalArgs,
+    s: usize,
+    bar: &ProgressBar,
+) -> Result<Vec<EpisodeInfo>> {
+    Ok(evaluate_controller(
+        c,
+        env,
+        a.episodes,
+        a.envs,
+        seed_base(s),
+        &mut |k| bar.inc(k as u64),
+    )?)
+}

@@ -90,3 +90,23 @@ fn pursuit_same_step_with_final_obs_is_bitwise_equal() {
         11,
     );
 }
+
+/// A batch is created already reset with seeds `seed + i` (docs/protocol.md):
+/// stepping right after creation equals stepping after an explicit reset
+/// with those seeds.
+#[test]
+fn creation_equals_reset_with_the_creation_seeds() {
+    let server = start_server();
+    let client = HttpClient::new(&server.url());
+    let mut req = CreateBatch::new(TaskKind::BoxPushing, 3);
+    req.seed = 77;
+    req.views = vec![View::Student, View::State];
+    let mut fresh = client.create(&req, Format::Safetensors).unwrap();
+    let mut reset = LocalBatch::new(req).unwrap();
+    reset.reset(Some(&[77, 78, 79]), None).unwrap();
+    let mut rng = Mix(5);
+    for t in 0..50 {
+        let a = rng.actions(3 * 3 * 2, 50.0);
+        assert_eq!(fresh.step(&a).unwrap(), reset.step(&a).unwrap(), "step {t}");
+    }
+}

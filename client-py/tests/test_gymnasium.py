@@ -33,8 +33,9 @@ def test_registered_team_env_passes_check_env(server_url: str, env_id: str) -> N
 
 def test_team_env_oracle_view_and_state(server_url: str) -> None:
     env = CodimadTeamEnv("pursuit", url=server_url, view="oracle", n_robots=2)
+    check_env(env, skip_render_check=True)
     obs, _ = env.reset(seed=0)
-    assert obs.shape == (2, 5, 32, 32)
+    assert obs.shape == (2, 5, 32, 32) and env.observation_space.contains(obs)
     assert env.state().shape == (1 + 4 * 2 + 4,)
     env.close()
 

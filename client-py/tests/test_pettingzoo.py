@@ -13,9 +13,12 @@ import codimad
 TASKS = ["coverage", "pursuit", "box"]
 
 
-@pytest.mark.parametrize("task", TASKS)
-def test_parallel_api(server_url: str, task: str) -> None:
-    env = codimad.parallel_env(task, url=server_url, seed=0, horizon=40)
+@pytest.mark.parametrize(
+    ("task", "view", "n"),
+    [(t, "student", 3) for t in TASKS] + [("box", "oracle", 2), ("coverage", "oracle", 5)],
+)
+def test_parallel_api(server_url: str, task: str, view: str, n: int) -> None:
+    env = codimad.parallel_env(task, url=server_url, view=view, n_agents=n, seed=0, horizon=40)
     try:
         parallel_api_test(env, num_cycles=100)
     finally:

@@ -34,7 +34,7 @@ def codimad_binary() -> Path | None:
     return p if p.is_file() else None
 
 
-def _free_port() -> int:
+def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return int(s.getsockname()[1])
@@ -49,7 +49,7 @@ def server_url() -> Iterator[str]:
     binary = codimad_binary()
     if binary is None:
         pytest.skip("no server: set CODIMAD_URL or build target/release/codimad")
-    url = f"http://127.0.0.1:{_free_port()}"
+    url = f"http://127.0.0.1:{free_port()}"
     proc = subprocess.Popen(
         [str(binary), "serve", "--http", url.removeprefix("http://")],
         stdout=subprocess.DEVNULL,

@@ -2,9 +2,14 @@
 
 from __future__ import annotations
 
+import subprocess
+import time
+from pathlib import Path
+
 import numpy as np
 import pytest
 import requests
+from conftest import free_port
 from safetensors.numpy import save as st_save
 
 from codimad import ErrorCode, HttpTransport, RemoteBatch, ServerError, TransportError, connect
@@ -124,3 +129,55 @@ def test_json_and_safetensors_bodies_carry_the_same_bits(server_url: str, task: 
         assert ended >= 2  # same_step finals went through both encodings
     binary.close()
     text.close()
+
+
+def test_requests_fallback_path(server_url: str) -> None:
+    # Through a proxy, reset and step go through requests instead of the
+    # urllib3 pool: same answers, same errors.
+    fast, slow = HttpTransport(server_url), HttpTransport(server_url)
+    slow._pool = None
+    with (
+        RemoteBatch("box", 2, transport=fast, seed=1, views=("student", "state")) as a,
+        RemoteBatch("box", 2, transport=slow, seed=1, views=("student", "state")) as b,
+    ):
+        for x, y in (
+            (a.reset(), b.reset()),
+            (a.step(np.ones((2, 3, 2))).tensors, b.step(np.ones((2, 3, 2))).tensors),
+        ):
+            assert x.keys() == y.keys()
+            for k in x:
+                np.testing.assert_array_equal(x[k], y[k])
+        with pytest.raises(ServerError) as e:
+            slow.step(b.session_id, np.zeros((1, 3, 2), np.float32))
+        assert e.value.code == "shape_mismatch"
+    fast.close()
+    slow.close()
+
+
+def test_token(binary: Path) -> None:
+    port = free_port()
+    url = f"http://127.0.0.1:{port}"
+    proc = subprocess.Popen(
+        [str(binary), "serve", "--http", f"127.0.0.1:{port}", "--token", "s3cret"],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    try:
+        anon = HttpTransport(url)
+        for _ in range(200):
+            if anon.health():  # /healthz needs no token
+                break
+            time.sleep(0.05)
+        with pytest.raises(ServerError) as e:
+            anon.server_info()
+        assert e.value.code == "unauthorized" and e.value.status == 401
+        with RemoteBatch("coverage", 1, url=url, token="s3cret", views=("state",)) as b:
+            b.reset()
+            b.step(np.zeros((1, 3, 2), np.float32))  # the urllib3 path sends it too
+            with pytest.raises(ServerError) as e:
+                anon.step(b.session_id, np.zeros((1, 3, 2), np.float32))
+            assert e.value.code == "unauthorized"
+        anon.close()
+    finally:
+        proc.terminate()
+        proc.wait(timeout=10)

@@ -13,6 +13,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 import requests
+import urllib3
 from safetensors.numpy import load as st_load
 from safetensors.numpy import save as st_save
 
@@ -68,8 +69,18 @@ class HttpTransport(Transport):
         # no_proxy rules; .netrc auth is not used (use ``token``).
         self._http.proxies = dict(requests.utils.get_environ_proxies(self.url))
         self._http.trust_env = False
+        self._auth: dict[str, str] = {}
         if token is not None:
-            self._http.headers["Authorization"] = f"Bearer {token}"
+            self._auth["Authorization"] = f"Bearer {token}"
+            self._http.headers.update(self._auth)
+        # Reset and step, the hot path, go straight to a urllib3 pool (the
+        # library under requests): requests' per-call machinery (prepare,
+        # merge settings, hooks) costs a third of an M = 1 step on loopback
+        # (measured: 1.20 -> 0.77 ms). Through a proxy, requests does it all.
+        self._pool: urllib3.connectionpool.HTTPConnectionPool | None = None
+        if not self._http.proxies:
+            self._pool = urllib3.connection_from_url(self.url, maxsize=1)
+        self._prefix = urllib3.util.parse_url(self.url).path or ""
 
     # ------------------------------------------------------------------ plumbing
 
@@ -101,6 +112,32 @@ class HttpTransport(Transport):
             raise _server_error(r)
         return r
 
+    def _post(self, path: str, body: bytes, content_type: str, accept: str) -> bytes:
+        """POSTs a reset/step body; returns the whole answer body."""
+        if self._pool is None:
+            r = self._request(
+                "POST", path, body=body, content_type=content_type, accept=accept, stream=True
+            )
+            return _read_body(r)
+        headers = {"Content-Type": content_type, "Accept": accept, **self._auth}
+        try:
+            r3 = self._pool.urlopen(
+                "POST",
+                self._prefix + path,
+                body=body,
+                headers=headers,
+                retries=False,  # a step is not idempotent
+                preload_content=False,
+                timeout=urllib3.Timeout(total=self.timeout),
+            )
+            data = bytes(r3.read(decode_content=False))
+            r3.release_conn()
+        except urllib3.exceptions.HTTPError as e:
+            raise TransportError(f"POST {path}: {e}") from e
+        if r3.status >= 400:
+            raise _error_from(r3.status, data)
+        return data
+
     def _json(self, method: str, path: str, payload: Any = None) -> Any:
         body = None if payload is None else json.dumps(payload).encode()
         r = self._request(method, path, body=body, content_type=_JSON if body else None)
@@ -111,20 +148,17 @@ class HttpTransport(Transport):
 
     def _tensors(self, path: str, tensors: dict[str, npt.NDArray[Any]]) -> Tensors:
         if self.encoding == "safetensors":
-            body = st_save(tensors) if tensors else b""
-            r = self._request("POST", path, body=body, content_type=_ST, accept=_ST, stream=True)
+            data = self._post(path, st_save(tensors) if tensors else b"", _ST, _ST)
             try:
-                return st_load(_read_body(r))
+                return st_load(data)
             except Exception as e:  # safetensors raises its own SafetensorError
                 raise TransportError(f"POST {path}: answer is not safetensors: {e}") from e
         payload = {k: v.tolist() for k, v in tensors.items()}
         if "mask" in payload:
             payload["mask"] = [bool(x) for x in payload["mask"]]
-        r = self._request(
-            "POST", path, body=json.dumps(payload).encode(), content_type=_JSON, accept=_JSON
-        )
+        data = self._post(path, json.dumps(payload).encode(), _JSON, _JSON)
         try:
-            return _tensors_from_json(r.json())
+            return _tensors_from_json(json.loads(data))
         except (ValueError, KeyError, TypeError) as e:
             raise TransportError(f"POST {path}: unexpected JSON answer: {e}") from e
 
@@ -174,8 +208,10 @@ class HttpTransport(Transport):
                 raise
 
     def close(self) -> None:
-        """Closes the keep-alive connection pool."""
+        """Closes the keep-alive connections."""
         self._http.close()
+        if self._pool is not None:
+            self._pool.close()
 
 
 def _read_body(r: requests.Response) -> bytes:
@@ -198,11 +234,17 @@ def _read_body(r: requests.Response) -> bytes:
 
 
 def _server_error(r: requests.Response) -> ServerError:
+    return _error_from(r.status_code, r.content)
+
+
+def _error_from(status: int, body: bytes) -> ServerError:
+    """The server's ``{"code", "message"}`` answer as an exception."""
     try:
-        body = r.json()
-        return ServerError(str(body["code"]), str(body["message"]), r.status_code)
+        err = json.loads(body)
+        return ServerError(str(err["code"]), str(err["message"]), status)
     except (ValueError, KeyError, TypeError):
-        return ServerError("internal", f"HTTP {r.status_code}: {r.text[:200]}", r.status_code)
+        text = body[:200].decode(errors="replace")
+        return ServerError("internal", f"HTTP {status}: {text}", status)
 
 
 def _array(t: dict[str, Any]) -> npt.NDArray[np.float32]:

@@ -1,4 +1,4 @@
-"""The HTTP transport: the server's ``/v1`` routes through one keep-alive session.
+"""The HTTP transport: the server's ``/v1`` routes over keep-alive connections.
 
 Reset and step bodies travel as safetensors by default (``encoding="safetensors"``),
 or as JSON (``encoding="json"``, slower, for debugging and for the
@@ -76,7 +76,7 @@ class HttpTransport(Transport):
         # Reset and step, the hot path, go straight to a urllib3 pool (the
         # library under requests): requests' per-call machinery (prepare,
         # merge settings, hooks) costs a third of an M = 1 step on loopback
-        # (measured: 1.20 -> 0.77 ms). Through a proxy, requests does it all.
+        # (measured: 1.20 -> 0.81 ms per step). Through a proxy, requests does it all.
         self._pool: urllib3.connectionpool.HTTPConnectionPool | None = None
         if not self._http.proxies:
             self._pool = urllib3.connection_from_url(self.url, maxsize=1)

@@ -1,7 +1,7 @@
 //! `codimad`: the one command line of the project.
 //!
 //! It is a thin layer: every subcommand parses flags and calls a library
-//! (the simulation today; the server, client and policies as they land).
+//! (the simulation, the server, the client and the policies).
 
 mod bench;
 mod eval;

@@ -94,3 +94,86 @@ impl TrainEnv for LocalEnv {
         self.inner.final_info()
     }
 }
+
+/// Any `codimad-client` batch (in-process or over the network) as a
+/// [`TrainEnv`]: the workers run unchanged against a remote server. The
+/// batch must be in `same_step` autoreset mode.
+pub struct ClientEnv<B: codimad_client::EnvBatch> {
+    batch: B,
+    obs: codimad_server::Observation,
+    last: codimad_server::StepOutput,
+}
+
+impl<B: codimad_client::EnvBatch> ClientEnv<B> {
+    /// Wraps a batch (resetting it with its creation seeds).
+    pub fn new(mut batch: B) -> PolicyResult<Self> {
+        if batch.spec().autoreset != AutoresetMode::SameStep {
+            return Err(crate::PolicyError::Config(
+                "workers need a same_step batch".into(),
+            ));
+        }
+        let obs = batch.reset(None, None).map_err(client_err)?;
+        Ok(Self {
+            batch,
+            obs,
+            last: Default::default(),
+        })
+    }
+
+    /// The wrapped batch.
+    pub fn batch(&self) -> &B {
+        &self.batch
+    }
+}
+
+fn client_err(e: codimad_client::ClientError) -> crate::PolicyError {
+    crate::PolicyError::Env(e.to_string())
+}
+
+fn view_of(o: &codimad_server::Observation, v: View) -> &[f32] {
+    o.get(v).map(|t| t.data.as_slice()).unwrap_or(&[])
+}
+
+impl<B: codimad_client::EnvBatch> TrainEnv for ClientEnv<B> {
+    fn num_envs(&self) -> usize {
+        self.batch.num_envs()
+    }
+    fn n_robots(&self) -> usize {
+        self.batch.n_robots()
+    }
+    fn state_dim(&self) -> usize {
+        self.batch.spec().state_dim
+    }
+    fn reset(&mut self, seed: u64) -> PolicyResult<()> {
+        let seeds: Vec<u64> = (0..self.num_envs() as u64)
+            .map(|i| seed.wrapping_add(i))
+            .collect();
+        self.obs = self.batch.reset(Some(&seeds), None).map_err(client_err)?;
+        self.last = Default::default();
+        Ok(())
+    }
+    fn step(&mut self, actions: &[f32]) -> PolicyResult<()> {
+        let mut out = self.batch.step(actions).map_err(client_err)?;
+        self.obs = std::mem::take(&mut out.obs);
+        self.last = out;
+        Ok(())
+    }
+    fn view(&self, v: View) -> &[f32] {
+        view_of(&self.obs, v)
+    }
+    fn final_view(&self, v: View) -> &[f32] {
+        view_of(&self.last.final_obs, v)
+    }
+    fn reward(&self) -> &[f32] {
+        &self.last.reward
+    }
+    fn terminated(&self) -> &[bool] {
+        &self.last.terminated
+    }
+    fn truncated(&self) -> &[bool] {
+        &self.last.truncated
+    }
+    fn final_info(&self) -> &[Option<EpisodeInfo>] {
+        &self.last.final_info
+    }
+}

@@ -85,7 +85,7 @@ impl Controller for StudentController {
 }
 
 /// Runs `episodes` episodes of `ctrl` on `env_cfg` in rounds of `num_envs`
-/// (seeds `seed + i`); one info per episode, in seed order.
+/// in-process envs (seeds `seed + i`); one info per episode, in seed order.
 pub fn evaluate_controller(
     ctrl: &mut dyn Controller,
     env_cfg: &EnvConfig,
@@ -96,6 +96,20 @@ pub fn evaluate_controller(
 ) -> PolicyResult<Vec<EpisodeInfo>> {
     let m = num_envs.min(episodes).max(1);
     let mut env = LocalEnv::new(env_cfg.clone(), m, seed, ctrl.views())?;
+    evaluate_on(ctrl, &mut env, episodes, seed, progress)
+}
+
+/// [`evaluate_controller`] on a given batch (in-process or remote; it must
+/// render `ctrl.views()`): rounds of `env.num_envs()` episodes with seeds
+/// `seed + round * M + i`.
+pub fn evaluate_on(
+    ctrl: &mut dyn Controller,
+    env: &mut dyn TrainEnv,
+    episodes: usize,
+    seed: u64,
+    progress: &mut dyn FnMut(usize),
+) -> PolicyResult<Vec<EpisodeInfo>> {
+    let m = env.num_envs();
     let n = env.n_robots();
     let mut infos = Vec::with_capacity(episodes);
     let mut round = 0u64;
@@ -105,7 +119,7 @@ pub fn evaluate_controller(
         let mut got: Vec<Option<EpisodeInfo>> = vec![None; m];
         let mut reset = vec![true; m * n];
         while got[..this].iter().any(Option::is_none) {
-            let act = ctrl.act(&env, &reset)?;
+            let act = ctrl.act(&*env, &reset)?;
             if act.len() != m * n * 2 {
                 return Err(PolicyError::Env(format!(
                     "controller gave {} values for {m} envs of {n} robots",

@@ -3,37 +3,11 @@
 
 #![allow(dead_code)]
 
-use std::net::SocketAddr;
-use std::thread::JoinHandle;
+use codimad_server::http::BackgroundServer;
+use codimad_server::Limits;
 
-use codimad_server::http::{serve, AppState};
-use codimad_server::{Limits, Service};
-
-/// A running server; dropping it shuts it down and joins its thread.
-pub struct TestServer {
-    pub addr: SocketAddr,
-    pub service: Service,
-    stop: Option<tokio::sync::oneshot::Sender<()>>,
-    thread: Option<JoinHandle<()>>,
-}
-
-impl TestServer {
-    /// The base URL, `http://127.0.0.1:PORT`.
-    pub fn url(&self) -> String {
-        format!("http://{}", self.addr)
-    }
-}
-
-impl Drop for TestServer {
-    fn drop(&mut self) {
-        if let Some(s) = self.stop.take() {
-            let _ = s.send(());
-        }
-        if let Some(t) = self.thread.take() {
-            let _ = t.join();
-        }
-    }
-}
+/// The shared loopback server of the tests (stopped on drop).
+pub type TestServer = BackgroundServer;
 
 /// Starts a server with default limits and no token.
 pub fn start_server() -> TestServer {
@@ -42,37 +16,7 @@ pub fn start_server() -> TestServer {
 
 /// Starts a server with the given limits and token.
 pub fn start_server_with(limits: Limits, token: Option<&str>) -> TestServer {
-    let service = Service::new(limits);
-    let state = AppState::new(service.clone()).with_token(token.map(str::to_string));
-    let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
-    let (addr_tx, addr_rx) = std::sync::mpsc::channel();
-    let thread = std::thread::spawn(move || {
-        let rt = tokio::runtime::Builder::new_multi_thread()
-            .worker_threads(2)
-            .enable_all()
-            .build()
-            .expect("tokio runtime");
-        rt.block_on(async move {
-            let listener = tokio::net::TcpListener::bind("127.0.0.1:0")
-                .await
-                .expect("bind 127.0.0.1:0");
-            addr_tx
-                .send(listener.local_addr().expect("local addr"))
-                .expect("send addr");
-            serve(listener, state, async {
-                let _ = stop_rx.await;
-            })
-            .await
-            .expect("serve");
-        });
-    });
-    let addr = addr_rx.recv().expect("server address");
-    TestServer {
-        addr,
-        service,
-        stop: Some(stop_tx),
-        thread: Some(thread),
-    }
+    BackgroundServer::spawn(limits, token).expect("start a loopback server")
 }
 
 /// A small deterministic generator (SplitMix64) for action sequences.

@@ -74,7 +74,8 @@ pub struct StudentConfig {
     pub ema_decay: f64,
     /// Epochs over the dataset (paper: 50).
     pub epochs: usize,
-    /// Windows per batch.
+    /// Robot-steps per batch (paper: 128): `batch / window` windows of
+    /// `window` consecutive steps (at least one window).
     pub batch: usize,
     /// Steps per training window (BPTT length).
     pub window: usize,

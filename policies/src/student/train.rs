@@ -161,7 +161,7 @@ pub fn train_student(
             order.swap(i, j);
         }
         let (mut loss_sum, mut nb, mut samples) = (0.0f64, 0usize, 0usize);
-        for mb in order.chunks(cfg.batch.max(1)) {
+        for mb in order.chunks((cfg.batch / w).max(1)) {
             let b = mb.len();
             let mut h = Tensor::zeros((b, hdim), DType::F32, &dev)?;
             let ones = Tensor::ones((b, 1), DType::F32, &dev)?;

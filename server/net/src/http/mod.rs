@@ -6,7 +6,10 @@
 //! encodes the answer. [`app`] builds the router without a socket so tests
 //! can call it directly; [`serve`] runs it on a listener until `shutdown`.
 
+mod background;
 pub mod metrics;
+
+pub use background::BackgroundServer;
 
 use std::future::Future;
 use std::sync::Arc;

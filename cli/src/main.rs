@@ -89,3 +89,25 @@ pub(crate) fn env_config(
     }
     Ok(codimad_sim::EnvConfig::with_overrides(task, &overrides)?)
 }
+
+/// Overrides top-level fields of `cfg` with a JSON object from the flag
+/// `flag`; unknown fields are errors (configs with `deny_unknown_fields`
+/// would reject them anyway, this names the flag).
+pub(crate) fn patch_config<T: serde::Serialize + serde::de::DeserializeOwned>(
+    cfg: T,
+    json: &str,
+    flag: &str,
+) -> Result<T> {
+    use anyhow::Context;
+    let patch: serde_json::Value =
+        serde_json::from_str(json).with_context(|| format!("{flag} is not JSON"))?;
+    let mut base = serde_json::to_value(&cfg)?;
+    for (k, v) in patch
+        .as_object()
+        .with_context(|| format!("{flag} must be a JSON object"))?
+    {
+        anyhow::ensure!(base.get(k).is_some(), "unknown field `{k}` in {flag}");
+        base[k] = v.clone();
+    }
+    Ok(serde_json::from_value(base)?)
+}

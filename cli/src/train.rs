@@ -2,7 +2,7 @@
 
 use std::path::PathBuf;
 
-use anyhow::{Context, Result};
+use anyhow::Result;
 use clap::Args;
 use codimad_policies::envs::LocalEnv;
 use codimad_policies::mappo::{self, ActorKind, MappoConfig, ObsLayout};
@@ -45,13 +45,7 @@ pub fn run(a: TrainArgs) -> Result<()> {
     let env_cfg = crate::env_config(a.task, None, a.config.as_deref())?;
     let mut cfg = MappoConfig::preset(&a.preset).map_err(anyhow::Error::msg)?;
     if let Some(s) = a.mappo.as_deref() {
-        let patch: serde_json::Value = serde_json::from_str(s).context("--mappo is not JSON")?;
-        let mut base = serde_json::to_value(&cfg)?;
-        for (k, v) in patch.as_object().context("--mappo must be a JSON object")? {
-            anyhow::ensure!(base.get(k).is_some(), "unknown MAPPO field `{k}`");
-            base[k] = v.clone();
-        }
-        cfg = serde_json::from_value(base)?;
+        cfg = crate::patch_config(cfg, s, "--mappo")?;
     }
     if let Some(s) = a.steps {
         cfg.total_env_steps = s;

@@ -2,7 +2,7 @@
 
 use std::path::PathBuf;
 
-use anyhow::{Context, Result};
+use anyhow::Result;
 use clap::Args;
 use codimad_policies::student::dataset::Dataset;
 use codimad_policies::student::{train_student, StudentConfig, StudentKind};
@@ -34,16 +34,7 @@ pub struct TrainStudentArgs {
 pub fn run(a: TrainStudentArgs) -> Result<()> {
     let mut cfg = StudentConfig::default();
     if let Some(s) = a.config.as_deref() {
-        let patch: serde_json::Value = serde_json::from_str(s).context("--config is not JSON")?;
-        let mut base = serde_json::to_value(&cfg)?;
-        for (k, v) in patch
-            .as_object()
-            .context("--config must be a JSON object")?
-        {
-            anyhow::ensure!(base.get(k).is_some(), "unknown student field `{k}`");
-            base[k] = v.clone();
-        }
-        cfg = serde_json::from_value(base)?;
+        cfg = crate::patch_config(cfg, s, "--config")?;
     }
     if let Some(e) = a.epochs {
         cfg.epochs = e;

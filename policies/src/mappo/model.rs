@@ -150,6 +150,9 @@ pub struct MappoModel {
     pub critic_vars: VarMap,
     /// Critic input width `S + N`.
     pub critic_in: usize,
+    /// Speed that scales the actor's normalised mean into arena units (the
+    /// env's `common.max_speed`; set by `train` and `load`).
+    pub max_speed: f32,
 }
 
 /// The JSON written beside the weights.
@@ -202,6 +205,8 @@ impl MappoModel {
             actor_vars,
             critic_vars,
             critic_in,
+            // The default speed until `train` or `load` sets the env's own.
+            max_speed: codimad_sim::CommonConfig::default().max_speed,
         })
     }
 
@@ -227,6 +232,7 @@ impl MappoModel {
             reason: e.to_string(),
         })?;
         let mut m = Self::new(meta.kind, &meta.config, meta.state_dim, meta.n_robots, 0)?;
+        m.max_speed = meta.env.common.max_speed;
         for (name, vm) in [("actor", &mut m.actor_vars), ("critic", &mut m.critic_vars)] {
             let path = dir.join(format!("{name}.safetensors"));
             if !path.exists() {

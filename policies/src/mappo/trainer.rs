@@ -180,7 +180,7 @@ pub fn evaluate(
     let k = m * n;
     let c = model.layout.channels();
     let hdim = model.actor.hidden();
-    let vmax = max_speed_of(env);
+    let vmax = model.max_speed;
     let mut infos = Vec::with_capacity(episodes);
     let mut round = 0u64;
     let mut obs = Vec::new();
@@ -221,12 +221,6 @@ pub fn evaluate(
     Ok(infos)
 }
 
-/// The env's max speed is not part of [`TrainEnv`]; the actor works in
-/// normalised units and commands are scaled by this.
-fn max_speed_of(_env: &dyn TrainEnv) -> f32 {
-    codimad_sim::CommonConfig::default().max_speed
-}
-
 /// Trains a MAPPO actor of `kind` on `env` (which must render
 /// `ObsLayout::views`), writing checkpoints and `metrics.jsonl` into
 /// `out_dir`; with `resume`, continues from `out_dir/checkpoint`.
@@ -256,7 +250,7 @@ pub fn train(
         n_robots: n,
         env: env_cfg.clone(),
     };
-    let (model, mut state) = if resume && ckpt.join("model.json").exists() {
+    let (mut model, mut state) = if resume && ckpt.join("model.json").exists() {
         let (model, _) = MappoModel::load(&ckpt)?;
         let p = ckpt.join("train_state.json");
         let text = std::fs::read_to_string(&p).map_err(io_err(&p))?;
@@ -278,6 +272,7 @@ pub fn train(
             },
         )
     };
+    model.max_speed = env_cfg.common.max_speed;
     let adam = |lr: f64| ParamsAdamW {
         lr,
         eps: cfg.adam_eps,
@@ -301,7 +296,7 @@ pub fn train(
     let obs_len = c * CELLS;
     let hdim = model.actor.hidden();
     let ci = model.critic_in;
-    let vmax = max_speed_of(env);
+    let vmax = model.max_speed;
     let mut rng = SimRng::new(seed ^ (state.iteration as u64).wrapping_mul(0x9E37_79B9));
     env.reset(seed.wrapping_add(1_000_003 * state.iteration as u64))?;
     let mut h = vec![0.0f32; k * hdim];

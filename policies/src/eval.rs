@@ -2,6 +2,7 @@
 //! over whole episodes through [`TrainEnv`]: every env contributes its
 //! first episode of each round, so short episodes are not over-counted.
 
+use std::borrow::Borrow;
 use std::path::Path;
 
 use candle_core::{DType, Device, Tensor};
@@ -21,45 +22,45 @@ pub trait Controller {
     fn act(&mut self, env: &dyn TrainEnv, reset: &[bool]) -> PolicyResult<Vec<f32>>;
 }
 
-/// A MAPPO actor used deterministically (the Gaussian mean).
-pub struct MappoController {
-    model: MappoModel,
+/// A MAPPO actor used deterministically (the Gaussian mean); owns its model
+/// or borrows one (`MappoController::new(&model)`, as the trainer does).
+pub struct MappoController<M: Borrow<MappoModel> = MappoModel> {
+    model: M,
     h: Option<Tensor>,
-    max_speed: f32,
 }
 
 impl MappoController {
     /// Loads a `train-mappo` checkpoint folder.
     pub fn load(dir: &Path) -> PolicyResult<(Self, EnvConfig)> {
         let (model, meta) = MappoModel::load(dir)?;
-        Ok((
-            Self {
-                model,
-                h: None,
-                max_speed: meta.env.common.max_speed,
-            },
-            meta.env,
-        ))
+        Ok((Self::new(model), meta.env))
     }
 }
 
-impl Controller for MappoController {
+impl<M: Borrow<MappoModel>> MappoController<M> {
+    /// A controller with a fresh hidden state.
+    pub fn new(model: M) -> Self {
+        Self { model, h: None }
+    }
+}
+
+impl<M: Borrow<MappoModel>> Controller for MappoController<M> {
     fn views(&self) -> ViewSet {
-        self.model.layout.views()
+        self.model.borrow().layout.views()
     }
     fn act(&mut self, env: &dyn TrainEnv, reset: &[bool]) -> PolicyResult<Vec<f32>> {
+        let model = self.model.borrow();
         let dev = Device::Cpu;
         let k = reset.len();
         let h = match &self.h {
             Some(h) if h.dims()[0] == k => h.clone(),
-            _ => Tensor::zeros((k, self.model.actor.hidden()), DType::F32, &dev)?,
+            _ => Tensor::zeros((k, model.actor.hidden()), DType::F32, &dev)?,
         };
         let mut obs = Vec::new();
-        self.model.layout.assemble(env, &mut obs);
-        let x = Tensor::from_vec(obs, (k, self.model.layout.channels(), GRID, GRID), &dev)?;
+        model.layout.assemble(env, &mut obs);
+        let x = Tensor::from_vec(obs, (k, model.layout.channels(), GRID, GRID), &dev)?;
         let mask: Vec<f32> = reset.iter().map(|&r| if r { 0.0 } else { 1.0 }).collect();
-        let (mean, h2) = self
-            .model
+        let (mean, h2) = model
             .actor
             .step(&x, &h, &Tensor::from_vec(mask, (k, 1), &dev)?)?;
         self.h = Some(h2);
@@ -67,7 +68,7 @@ impl Controller for MappoController {
             .flatten_all()?
             .to_vec1::<f32>()?
             .iter()
-            .map(|u| u * self.max_speed)
+            .map(|u| u * model.max_speed)
             .collect())
     }
 }

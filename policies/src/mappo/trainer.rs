@@ -175,50 +175,13 @@ pub fn evaluate(
     episodes: usize,
     seed: u64,
 ) -> PolicyResult<Vec<EpisodeInfo>> {
-    let dev = Device::Cpu;
-    let (m, n) = (env.num_envs(), env.n_robots());
-    let k = m * n;
-    let c = model.layout.channels();
-    let hdim = model.actor.hidden();
-    let vmax = model.max_speed;
-    let mut infos = Vec::with_capacity(episodes);
-    let mut round = 0u64;
-    let mut obs = Vec::new();
-    while infos.len() < episodes {
-        env.reset(seed.wrapping_add(round * m as u64))?;
-        let mut got: Vec<Option<EpisodeInfo>> = vec![None; m];
-        let mut h = Tensor::zeros((k, hdim), DType::F32, &dev)?;
-        let mut mask = vec![0.0f32; k];
-        while got.iter().any(Option::is_none) {
-            model.layout.assemble(&*env, &mut obs);
-            let x = Tensor::from_slice(&obs, (k, c, codimad_sim::GRID, codimad_sim::GRID), &dev)?;
-            let mk = Tensor::from_slice(&mask, (k, 1), &dev)?;
-            let (mean, h2) = model.actor.step(&x, &h, &mk)?;
-            h = h2;
-            let act: Vec<f32> = mean
-                .flatten_all()?
-                .to_vec1::<f32>()?
-                .iter()
-                .map(|u| u * vmax)
-                .collect();
-            env.step(&act)?;
-            for e in 0..m {
-                let ended = env.terminated()[e] || env.truncated()[e];
-                for a in 0..n {
-                    mask[e * n + a] = if ended { 0.0 } else { 1.0 };
-                }
-                if got[e].is_none() {
-                    if let Some(info) = env.final_info()[e] {
-                        got[e] = Some(info);
-                    }
-                }
-            }
-        }
-        infos.extend(got.into_iter().flatten());
-        round += 1;
-    }
-    infos.truncate(episodes);
-    Ok(infos)
+    crate::eval::evaluate_on(
+        &mut crate::eval::MappoController::new(model),
+        env,
+        episodes,
+        seed,
+        &mut |_| {},
+    )
 }
 
 /// Trains a MAPPO actor of `kind` on `env` (which must render

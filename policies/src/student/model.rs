@@ -187,16 +187,13 @@ impl StudentEncoder {
 /// `[sin(k ω_i), cos(k ω_i)]`, `ω_i = 10000^(−i/(dim/2 − 1))`.
 pub fn sinusoidal(k: &[f32], dim: usize) -> candle_core::Result<Tensor> {
     let half = dim / 2;
+    let freqs: Vec<f32> = (0..half)
+        .map(|i| (-(10000f32.ln()) * i as f32 / (half.max(2) - 1) as f32).exp())
+        .collect();
     let mut out = Vec::with_capacity(k.len() * dim);
     for &t in k {
-        for i in 0..half {
-            let w = (-(10000f32.ln()) * i as f32 / (half.max(2) - 1) as f32).exp();
-            out.push((t * w).sin());
-        }
-        for i in 0..half {
-            let w = (-(10000f32.ln()) * i as f32 / (half.max(2) - 1) as f32).exp();
-            out.push((t * w).cos());
-        }
+        out.extend(freqs.iter().map(|w| (t * w).sin()));
+        out.extend(freqs.iter().map(|w| (t * w).cos()));
     }
     Tensor::from_vec(out, (k.len(), 2 * half), &Device::Cpu)
 }

@@ -35,7 +35,7 @@ enum Command {
     Bench(bench::BenchCmd),
     /// Write every observation channel of one state of each task as PNG.
     RenderObs(images::RenderObsArgs),
-    /// Serve environments over HTTP (`/v1`, see docs/protocol.md).
+    /// Serve environments over HTTP (`/v1`) and zenoh (see docs/protocol.md).
     Serve(serve::ServeArgs),
     /// Train a recurrent MAPPO actor: the privileged oracle or MAPPO-Local.
     TrainMappo(train::TrainArgs),

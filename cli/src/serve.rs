@@ -1,10 +1,12 @@
-//! `codimad serve`: the environment server over HTTP, until SIGINT/SIGTERM.
+//! `codimad serve`: the environment server over HTTP and, with `--zenoh`,
+//! zenoh, until SIGINT/SIGTERM.
 
 use std::net::SocketAddr;
 use std::time::Duration;
 
 use anyhow::{Context, Result};
 use codimad_server::http::{serve, AppState};
+use codimad_server::zenoh::{NetConfig, ZenohState};
 use codimad_server::{Limits, Service};
 
 /// Flags of `codimad serve`.
@@ -32,6 +34,24 @@ pub struct ServeArgs {
     /// Seconds after which a request fails with `timeout`.
     #[arg(long, default_value_t = Limits::default().request_timeout.as_secs())]
     request_timeout_s: u64,
+    /// Also serve over zenoh, listening on this endpoint (repeatable), e.g.
+    /// `tcp/127.0.0.1:7447`; port 0 picks a free port.
+    #[arg(long, value_name = "ENDPOINT")]
+    zenoh: Vec<String>,
+    /// Zenoh endpoints to connect to (repeatable): another server or a
+    /// router, to join one zenoh network (see docs/scaling.md).
+    #[arg(long, value_name = "ENDPOINT")]
+    zenoh_connect: Vec<String>,
+    /// Zenoh mode of this server: peer, router or client.
+    #[arg(long, default_value = "peer")]
+    zenoh_mode: String,
+    /// This server's id, the `<server-id>` of its zenoh keys
+    /// `codimad/<server-id>/...` (random when not given).
+    #[arg(long)]
+    server_id: Option<String>,
+    /// Accept zenoh endpoints that are not loopback addresses.
+    #[arg(long)]
+    allow_remote: bool,
 }
 
 /// Resolves on the first SIGINT or SIGTERM.
@@ -86,9 +106,32 @@ pub fn run(a: ServeArgs) -> Result<()> {
         idle_ttl: Duration::from_secs(a.idle_ttl_s),
         request_timeout: Duration::from_secs(a.request_timeout_s),
     };
-    let service = Service::new(limits);
+    let service = match &a.server_id {
+        Some(id) => {
+            codimad_server::zenoh::check_server_id(id).map_err(anyhow::Error::msg)?;
+            Service::with_server_id(limits, id.clone())
+        }
+        None => Service::new(limits),
+    };
     let server_id = service.server_id().to_string();
-    let state = AppState::new(service).with_token(a.token);
+    let zenoh_net = (!a.zenoh.is_empty() || !a.zenoh_connect.is_empty()).then(|| NetConfig {
+        mode: a.zenoh_mode.clone(),
+        listen: a.zenoh.clone(),
+        connect: a.zenoh_connect.clone(),
+        multicast_scouting: false,
+        allow_remote: a.allow_remote,
+    });
+    if let Some(net) = &zenoh_net {
+        // Fail before binding anything.
+        net.to_zenoh().map_err(anyhow::Error::msg)?;
+        for e in net.listen.iter().chain(&net.connect) {
+            if !codimad_server::zenoh::is_loopback_endpoint(e) {
+                tracing::warn!(endpoint = %e, "zenoh endpoint off loopback: the server is reachable from the network{}",
+                    if a.token.is_none() { " and has no --token" } else { "" });
+            }
+        }
+    }
+    let state = AppState::new(service.clone()).with_token(a.token.clone());
     let rt = tokio::runtime::Builder::new_multi_thread()
         .enable_all()
         .build()
@@ -99,11 +142,47 @@ pub fn run(a: ServeArgs) -> Result<()> {
             .with_context(|| format!("cannot listen on {}", a.http))?;
         let addr = listener.local_addr()?;
         tracing::info!(%addr, server_id, "codimad server listening");
-        // One line on stdout for scripts that pass port 0.
+        let zenoh = match &zenoh_net {
+            Some(net) => Some(
+                codimad_server::zenoh::open(net)
+                    .await
+                    .map_err(anyhow::Error::msg)?,
+            ),
+            None => None,
+        };
+        // One line per transport on stdout, for scripts that pass port 0.
         println!("listening on http://{addr}");
-        serve(listener, state, shutdown_signal())
-            .await
-            .context("server failed")
+        if let Some((_, endpoint)) = &zenoh {
+            println!(
+                "zenoh server {server_id} on {}",
+                endpoint.as_deref().unwrap_or("(no listener)")
+            );
+        }
+        let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
+        let stopped = |mut rx: tokio::sync::watch::Receiver<bool>| async move {
+            let _ = rx.wait_for(|s| *s).await;
+        };
+        tokio::spawn(async move {
+            shutdown_signal().await;
+            let _ = stop_tx.send(true);
+        });
+        let http = serve(listener, state, stopped(stop_rx.clone()));
+        let z = async {
+            if let Some((session, _)) = &zenoh {
+                let zstate = ZenohState::new(service.clone()).with_token(a.token.clone());
+                codimad_server::zenoh::serve(session, zstate, stopped(stop_rx.clone()))
+                    .await
+                    .map_err(|e| anyhow::anyhow!("zenoh server failed: {e}"))?;
+                session
+                    .close()
+                    .await
+                    .map_err(|e| anyhow::anyhow!("closing the zenoh session: {e}"))?;
+            }
+            anyhow::Ok(())
+        };
+        let (h, z) = tokio::join!(http, z);
+        h.context("server failed")?;
+        z
     })?;
     tracing::info!("stopped");
     Ok(())

@@ -13,18 +13,23 @@
 //! ```
 //!
 //! A policy written against `&mut dyn EnvBatch` runs unchanged on
-//! [`LocalBatch`] (in-process `VecEnv`) and [`HttpBatch`] (a remote server),
-//! and gets the same bits from both.
+//! [`LocalBatch`] (in-process `VecEnv`), [`HttpBatch`] (a remote server over
+//! HTTP) and [`ZenohBatch`] (a server on a zenoh network), and gets the same
+//! bits from all three.
 //!
 //! # Layout
 //! - [`EnvBatch`]: the trait.
 //! - [`local`]: [`LocalBatch`], the simulation in this process.
 //! - [`http`]: [`HttpClient`] and [`HttpBatch`], the blocking HTTP back end.
+//! - [`zenoh`]: [`ZenohClient`] and [`ZenohBatch`], the zenoh back end, and
+//!   [`discover`] for the servers of a zenoh network.
 //! - [`ClientError`]: every failure, with the server's code and message.
 
 pub mod http;
 pub mod local;
+pub mod zenoh;
 
+pub use self::zenoh::{discover, open_session, ZenohBatch, ZenohClient};
 pub use codimad_server::{
     BatchInfo, BoxSpace, CreateBatch, ErrorCode, Format, Observation, StepOutput, Tensor, ViewSpec,
 };
@@ -38,7 +43,7 @@ pub enum ClientError {
     /// The server (or the in-process service) refused the request.
     #[error("{code}: {message}")]
     Api {
-        /// HTTP status, when it came over HTTP.
+        /// HTTP status, when it came over HTTP (`None` over zenoh).
         status: Option<u16>,
         /// The server's stable error code, e.g. `shape_mismatch`.
         code: String,

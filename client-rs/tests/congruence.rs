@@ -1,12 +1,12 @@
-//! One seeded action sequence through the in-process batch, HTTP with
-//! safetensors bodies and HTTP with JSON bodies: the same bits come back.
+//! One seeded action sequence through the in-process batch, HTTP and zenoh,
+//! each with safetensors and with JSON bodies: the same bits come back.
 
 mod util;
 
 use codimad_client::{EnvBatch, Format, HttpClient, LocalBatch, StepOutput};
 use codimad_server::CreateBatch;
 use codimad_sim::{AutoresetMode, TaskKind, View};
-use util::{start_server, Mix};
+use util::{start_dual_server, start_server, zenoh_client, Mix};
 
 const STEPS: usize = 250;
 
@@ -57,8 +57,9 @@ fn run(batches: &mut [Box<dyn EnvBatch>], seed: u64) {
 }
 
 fn check(task: TaskKind, autoreset: AutoresetMode, views: Vec<View>, seed: u64) {
-    let server = start_server();
+    let server = start_dual_server();
     let client = HttpClient::new(&server.url());
+    let zclient = zenoh_client(&server, None);
     let mut req = CreateBatch::new(task, 2);
     req.seed = seed;
     req.views = views;
@@ -67,8 +68,12 @@ fn check(task: TaskKind, autoreset: AutoresetMode, views: Vec<View>, seed: u64) 
         Box::new(LocalBatch::new(req.clone()).unwrap()),
         Box::new(client.create(&req, Format::Safetensors).unwrap()),
         Box::new(client.create(&req, Format::Json).unwrap()),
+        Box::new(zclient.create(&req, Format::Safetensors).unwrap()),
+        Box::new(zclient.create(&req, Format::Json).unwrap()),
     ];
     run(&mut batches, seed);
+    drop(batches);
+    assert_eq!(server.service.session_count(), 0, "dropped batches close");
 }
 
 #[test]

@@ -41,3 +41,43 @@ impl Mix {
         (0..len).map(|_| self.sym(a)).collect()
     }
 }
+
+/// Starts a server on HTTP and zenoh (a peer on a free loopback port).
+pub fn start_dual_server_with(limits: Limits, token: Option<&str>) -> TestServer {
+    BackgroundServer::spawn_with(codimad_server::http::BackgroundOptions {
+        limits,
+        token: token.map(str::to_string),
+        server_id: None,
+        zenoh: Some(codimad_server::zenoh::NetConfig::peer(
+            &["tcp/127.0.0.1:0"],
+            &[],
+        )),
+    })
+    .expect("start a loopback HTTP + zenoh server")
+}
+
+/// Starts a server on HTTP and zenoh with default limits and no token.
+pub fn start_dual_server() -> TestServer {
+    start_dual_server_with(Limits::default(), None)
+}
+
+/// A zenoh session in client mode connected to `server`'s zenoh listener.
+pub fn zenoh_session(server: &TestServer) -> zenoh::Session {
+    let ep = server
+        .zenoh_endpoint
+        .as_deref()
+        .expect("server serves zenoh");
+    codimad_client::open_session(&codimad_server::zenoh::NetConfig::client(&[ep]))
+        .expect("open a zenoh client session")
+}
+
+/// A zenoh client of `server`, its keys routed.
+pub fn zenoh_client(server: &TestServer, token: Option<&str>) -> codimad_client::ZenohClient {
+    codimad_client::ZenohClient::connect(
+        zenoh_session(server),
+        server.service.server_id(),
+        token.map(str::to_string),
+        std::time::Duration::from_secs(10),
+    )
+    .expect("reach the server over zenoh")
+}

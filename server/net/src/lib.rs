@@ -21,6 +21,8 @@
 //! - [`wire`]: the JSON control messages and the owned step results.
 //! - [`error`]: [`ApiError`] and its stable codes.
 //! - [`http`] (feature `http`): the axum adapter, metrics and OpenAPI document.
+//! - [`zenoh`] (feature `zenoh`): the zenoh adapter (queryables under
+//!   `codimad/<server-id>/...`) and the loopback-safe session config.
 
 pub mod codec;
 pub mod error;
@@ -28,6 +30,8 @@ pub mod error;
 pub mod http;
 pub mod service;
 pub mod wire;
+#[cfg(feature = "zenoh")]
+pub mod zenoh;
 
 pub use codec::Format;
 pub use error::{ApiError, ApiResult, ErrorCode};

@@ -101,10 +101,16 @@ impl Default for Service {
 impl Service {
     /// A service with no sessions.
     pub fn new(limits: Limits) -> Self {
+        Self::with_server_id(limits, format!("{:016x}", random_u64(0)))
+    }
+
+    /// A service with no sessions and a chosen id (it names the server's
+    /// zenoh keys, `codimad/<server-id>/...`).
+    pub fn with_server_id(limits: Limits, server_id: String) -> Self {
         Self {
             inner: Arc::new(Inner {
                 limits,
-                server_id: format!("{:016x}", random_u64(0)),
+                server_id,
                 started: Instant::now(),
                 counter: AtomicU64::new(0),
                 sessions: RwLock::new(HashMap::new()),

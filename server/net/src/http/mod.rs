@@ -9,7 +9,7 @@
 mod background;
 pub mod metrics;
 
-pub use background::BackgroundServer;
+pub use background::{BackgroundOptions, BackgroundServer};
 
 use std::future::Future;
 use std::sync::Arc;

@@ -1,0 +1,313 @@
+//! The zenoh back end: queries to a server's keys `codimad/<server-id>/...`.
+//!
+//! One zenoh [`Session`] can reach every server on its zenoh network: open
+//! it with [`open_session`], list the servers with [`discover`], and make a
+//! [`ZenohClient`] per server id. Steps and resets go through a declared
+//! querier per batch (its route is resolved once), with consolidation off so
+//! the reply is handed over as soon as it arrives.
+
+use std::time::{Duration, Instant};
+
+use codimad_server::zenoh::{encoding_of, NetConfig, QueryOptions, DISCOVERY_KEY, KEY_ROOT};
+use codimad_server::{
+    codec, BatchInfo, CreateBatch, Format, Observation, ResetRequest, ServerInfo, StepOutput,
+    TaskInfo,
+};
+use zenoh::bytes::ZBytes;
+use zenoh::query::{ConsolidationMode, Querier, QueryTarget, Reply};
+use zenoh::{Session, Wait};
+
+use crate::{ClientError, ClientResult, EnvBatch};
+
+/// Longest wait for one reply.
+const QUERY_TIMEOUT: Duration = Duration::from_secs(120);
+
+fn transport(e: impl std::fmt::Display) -> ClientError {
+    ClientError::Transport(e.to_string())
+}
+
+fn protocol(e: impl std::fmt::Display) -> ClientError {
+    ClientError::Protocol(e.to_string())
+}
+
+/// Opens a zenoh session (loopback-only unless `net.allow_remote`).
+pub fn open_session(net: &NetConfig) -> ClientResult<Session> {
+    let config = net.to_zenoh().map_err(ClientError::Transport)?;
+    zenoh::open(config).wait().map_err(transport)
+}
+
+/// The body of a reply, or the server's error.
+fn reply_body(key: &str, reply: Reply) -> ClientResult<ZBytes> {
+    match reply.into_result() {
+        Ok(sample) => Ok(sample.payload().clone()),
+        Err(err) => {
+            let bytes = err.payload().to_bytes();
+            let v: serde_json::Value = serde_json::from_slice(&bytes).map_err(|_| {
+                ClientError::Protocol(format!(
+                    "`{key}`: error reply that is not JSON: {}",
+                    String::from_utf8_lossy(&bytes)
+                ))
+            })?;
+            Err(ClientError::Api {
+                status: None,
+                code: v["code"].as_str().unwrap_or("unknown").to_string(),
+                message: v["message"].as_str().unwrap_or_default().to_string(),
+            })
+        }
+    }
+}
+
+fn no_reply(key: &str) -> ClientError {
+    ClientError::Transport(format!(
+        "no zenoh reply for `{key}`: no server answers this key (is it up, on these endpoints, with this server id?)"
+    ))
+}
+
+/// Every server that answers `codimad/*/info` within `wait`.
+pub fn discover(
+    session: &Session,
+    token: Option<&str>,
+    wait: Duration,
+) -> ClientResult<Vec<ServerInfo>> {
+    let mut get = session
+        .get(DISCOVERY_KEY)
+        .target(QueryTarget::All)
+        .consolidation(ConsolidationMode::None)
+        .timeout(wait);
+    if let Some(a) = attachment(token) {
+        get = get.attachment(a);
+    }
+    let rx = get.wait().map_err(transport)?;
+    let mut out = Vec::new();
+    while let Ok(reply) = rx.recv() {
+        let body = reply_body(DISCOVERY_KEY, reply)?;
+        out.push(serde_json::from_slice(&body.to_bytes()).map_err(protocol)?);
+    }
+    out.sort_by(|a: &ServerInfo, b| a.server_id.cmp(&b.server_id));
+    Ok(out)
+}
+
+fn attachment(token: Option<&str>) -> Option<Vec<u8>> {
+    token.map(|t| {
+        serde_json::to_vec(&QueryOptions {
+            token: Some(t.to_string()),
+            accept: None,
+        })
+        .expect("options serialize")
+    })
+}
+
+/// A connection to one server on a zenoh network.
+#[derive(Clone)]
+pub struct ZenohClient {
+    session: Session,
+    server_id: String,
+    attachment: Option<Vec<u8>>,
+}
+
+impl ZenohClient {
+    /// A client of server `server_id` reachable from `session`. Waits up to
+    /// `wait` for the server's keys to be routed (a query sent right after a
+    /// queryable appears may find no route yet).
+    pub fn connect(
+        session: Session,
+        server_id: &str,
+        token: Option<String>,
+        wait: Duration,
+    ) -> ClientResult<Self> {
+        codimad_server::zenoh::check_server_id(server_id).map_err(ClientError::Transport)?;
+        let c = Self {
+            session,
+            server_id: server_id.to_string(),
+            attachment: attachment(token.as_deref()),
+        };
+        let t0 = Instant::now();
+        loop {
+            match c.info() {
+                Ok(_) => return Ok(c),
+                Err(ClientError::Transport(_)) if t0.elapsed() < wait => {
+                    std::thread::sleep(Duration::from_millis(20));
+                }
+                Err(e) => return Err(e),
+            }
+        }
+    }
+
+    /// The server id.
+    pub fn server_id(&self) -> &str {
+        &self.server_id
+    }
+
+    fn key(&self, route: &str) -> String {
+        format!("{KEY_ROOT}/{}/{route}", self.server_id)
+    }
+
+    fn query(&self, route: &str, body: Option<(Format, Vec<u8>)>) -> ClientResult<ZBytes> {
+        let key = self.key(route);
+        let mut get = self
+            .session
+            .get(&key)
+            .consolidation(ConsolidationMode::None)
+            .timeout(QUERY_TIMEOUT);
+        if let Some((fmt, b)) = body {
+            get = get.payload(b).encoding(encoding_of(fmt));
+        }
+        if let Some(a) = &self.attachment {
+            get = get.attachment(a.clone());
+        }
+        let rx = get.wait().map_err(transport)?;
+        let reply = rx.recv().map_err(|_| no_reply(&key))?;
+        reply_body(&key, reply)
+    }
+
+    fn query_json<T: serde::de::DeserializeOwned>(
+        &self,
+        route: &str,
+        body: Option<Vec<u8>>,
+    ) -> ClientResult<T> {
+        let bytes = self.query(route, body.map(|b| (Format::Json, b)))?;
+        serde_json::from_slice(&bytes.to_bytes()).map_err(protocol)
+    }
+
+    /// `info`.
+    pub fn info(&self) -> ClientResult<ServerInfo> {
+        self.query_json("info", None)
+    }
+
+    /// `tasks`.
+    pub fn tasks(&self) -> ClientResult<Vec<TaskInfo>> {
+        #[derive(serde::Deserialize)]
+        struct Tasks {
+            tasks: Vec<TaskInfo>,
+        }
+        Ok(self.query_json::<Tasks>("tasks", None)?.tasks)
+    }
+
+    /// Creates a session; reset and step bodies then use `format`.
+    pub fn create(&self, req: &CreateBatch, format: Format) -> ClientResult<ZenohBatch> {
+        let body = serde_json::to_vec(req).map_err(protocol)?;
+        let info: BatchInfo = self.query_json("create", Some(body))?;
+        let querier = |op: &str| -> ClientResult<Querier<'static>> {
+            self.session
+                .declare_querier(self.key(&format!("sessions/{}/{op}", info.session_id)))
+                .consolidation(ConsolidationMode::None)
+                .timeout(QUERY_TIMEOUT)
+                .wait()
+                .map_err(transport)
+        };
+        Ok(ZenohBatch {
+            reset: querier("reset")?,
+            step: querier("step")?,
+            client: self.clone(),
+            info,
+            format,
+            closed: false,
+        })
+    }
+}
+
+/// A batch held by a server session, reached over zenoh.
+///
+/// Dropping it closes the session (best effort); call [`ZenohBatch::close`]
+/// to see the answer.
+pub struct ZenohBatch {
+    client: ZenohClient,
+    info: BatchInfo,
+    format: Format,
+    reset: Querier<'static>,
+    step: Querier<'static>,
+    closed: bool,
+}
+
+impl ZenohBatch {
+    /// The session id.
+    pub fn session_id(&self) -> &str {
+        &self.info.session_id
+    }
+
+    /// The server id.
+    pub fn server_id(&self) -> &str {
+        &self.client.server_id
+    }
+
+    /// The body encoding in use.
+    pub fn format(&self) -> Format {
+        self.format
+    }
+
+    /// Closes the session on the server.
+    pub fn close(&mut self) -> ClientResult<()> {
+        self.closed = true;
+        self.client
+            .query(&format!("sessions/{}/close", self.info.session_id), None)
+            .map(|_| ())
+    }
+
+    fn call(&self, q: &Querier<'static>, body: Vec<u8>) -> ClientResult<ZBytes> {
+        let mut get = q.get().payload(body).encoding(encoding_of(self.format));
+        if let Some(a) = &self.client.attachment {
+            get = get.attachment(a.clone());
+        }
+        let rx = get.wait().map_err(transport)?;
+        let key = q.key_expr().as_str();
+        let reply = rx.recv().map_err(|_| no_reply(key))?;
+        reply_body(key, reply)
+    }
+}
+
+impl std::fmt::Debug for ZenohClient {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("ZenohClient")
+            .field("server_id", &self.server_id)
+            .field("zid", &self.session.zid())
+            .field("token", &self.attachment.as_ref().map(|_| "***"))
+            .finish()
+    }
+}
+
+impl std::fmt::Debug for ZenohBatch {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("ZenohBatch")
+            .field("client", &self.client)
+            .field("session_id", &self.info.session_id)
+            .field("format", &self.format)
+            .field("closed", &self.closed)
+            .finish()
+    }
+}
+
+impl Drop for ZenohBatch {
+    fn drop(&mut self) {
+        if !self.closed {
+            let _ = self.close();
+        }
+    }
+}
+
+impl EnvBatch for ZenohBatch {
+    fn spec(&self) -> &BatchInfo {
+        &self.info
+    }
+
+    fn reset(&mut self, seeds: Option<&[u64]>, mask: Option<&[bool]>) -> ClientResult<Observation> {
+        let req = ResetRequest {
+            seeds: seeds.map(<[u64]>::to_vec),
+            mask: mask.map(<[bool]>::to_vec),
+        };
+        let body = codec::encode_reset_request(self.format, &req)?;
+        let bytes = self.call(&self.reset, body)?;
+        codec::decode_reset_response(self.format, &bytes.to_bytes())
+            .map_err(|e| protocol(e.message))
+    }
+
+    fn step(&mut self, actions: &[f32]) -> ClientResult<StepOutput> {
+        let body = codec::encode_step_request(
+            self.format,
+            actions,
+            self.info.num_envs,
+            self.info.n_robots,
+        )?;
+        let bytes = self.call(&self.step, body)?;
+        codec::decode_step_response(self.format, &bytes.to_bytes()).map_err(|e| protocol(e.message))
+    }
+}

@@ -1,0 +1,600 @@
+//! The zenoh adapter: the same service, bodies and errors as HTTP, as one
+//! queryable under `codimad/<server-id>/**`.
+//!
+//! Key space (all relative to `codimad/<server-id>/`):
+//!
+//! | key                        | query payload              | reply              |
+//! |----------------------------|----------------------------|--------------------|
+//! | `info`                     | none                       | `ServerInfo` JSON  |
+//! | `tasks`                    | none                       | `{"tasks": [...]}` |
+//! | `create`                   | `CreateBatch` JSON         | `BatchInfo` JSON   |
+//! | `sessions/<id>/info`       | none                       | `BatchInfo` JSON   |
+//! | `sessions/<id>/reset`      | reset body (JSON or st)    | observation body   |
+//! | `sessions/<id>/step`       | step body (JSON or st)     | step body          |
+//! | `sessions/<id>/close`      | none                       | `{}`               |
+//!
+//! A query on `codimad/*/info` reaches every server on the network: that is
+//! how a client discovers them. The query's encoding is the body's media
+//! type, as `Content-Type` over HTTP; an attachment, a JSON object
+//! `{"token": "...", "accept": "application/json"}` (both optional), carries
+//! the bearer token and the reply encoding. Errors are zenoh error replies
+//! whose payload is the HTTP error body `{code, message}`.
+//!
+//! The queryable hands every query to a tokio task at once (no work, and no
+//! network call, inside zenoh's callback), which runs the service call on the
+//! blocking pool and replies.
+
+use std::future::Future;
+use std::net::IpAddr;
+use std::sync::Arc;
+use std::time::Duration;
+
+use ::zenoh::bytes::Encoding;
+use ::zenoh::query::Query;
+use ::zenoh::Session;
+
+use crate::codec::{self, Format};
+use crate::error::{ApiError, ApiResult, ErrorCode};
+use crate::service::Service;
+use crate::wire::CreateBatch;
+
+/// First chunk of every key.
+pub const KEY_ROOT: &str = "codimad";
+
+/// The key every server answers for discovery: `codimad/*/info`.
+pub const DISCOVERY_KEY: &str = "codimad/*/info";
+
+/// How a zenoh session joins the network.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct NetConfig {
+    /// `peer` (default), `router` or `client`.
+    pub mode: String,
+    /// Endpoints to listen on, e.g. `tcp/127.0.0.1:7447`.
+    pub listen: Vec<String>,
+    /// Endpoints to connect to.
+    pub connect: Vec<String>,
+    /// Multicast scouting. Off unless asked: it sends UDP datagrams to
+    /// 224.0.0.224, off the loopback interface.
+    pub multicast_scouting: bool,
+    /// Accept endpoints that are not loopback addresses.
+    pub allow_remote: bool,
+}
+
+impl Default for NetConfig {
+    fn default() -> Self {
+        Self {
+            mode: "peer".into(),
+            listen: Vec::new(),
+            connect: Vec::new(),
+            multicast_scouting: false,
+            allow_remote: false,
+        }
+    }
+}
+
+/// Whether `endpoint` (`tcp/HOST:PORT`, maybe with `#...` options) names a
+/// loopback address. Host names other than `localhost` are not loopback.
+pub fn is_loopback_endpoint(endpoint: &str) -> bool {
+    let Some(addr) = endpoint
+        .split(['#', '?'])
+        .next()
+        .and_then(|e| e.split_once('/'))
+        .map(|(_, a)| a)
+    else {
+        return false;
+    };
+    let Some((host, _port)) = addr.rsplit_once(':') else {
+        return false;
+    };
+    let host = host.trim_start_matches('[').trim_end_matches(']');
+    host == "localhost" || host.parse::<IpAddr>().is_ok_and(|ip| ip.is_loopback())
+}
+
+impl NetConfig {
+    /// A peer listening on `listen` and connecting to `connect`.
+    pub fn peer(listen: &[&str], connect: &[&str]) -> Self {
+        Self {
+            listen: listen.iter().map(|s| s.to_string()).collect(),
+            connect: connect.iter().map(|s| s.to_string()).collect(),
+            ..Self::default()
+        }
+    }
+
+    /// A client (no listener) connecting to `connect`.
+    pub fn client(connect: &[&str]) -> Self {
+        Self {
+            mode: "client".into(),
+            connect: connect.iter().map(|s| s.to_string()).collect(),
+            ..Self::default()
+        }
+    }
+
+    /// The zenoh config: only the endpoints given, multicast scouting as set.
+    ///
+    /// Refuses endpoints that are not `tcp/...`, and non-loopback endpoints
+    /// unless [`NetConfig::allow_remote`] is set.
+    pub fn to_zenoh(&self) -> Result<::zenoh::Config, String> {
+        if !["peer", "router", "client"].contains(&self.mode.as_str()) {
+            return Err(format!(
+                "zenoh mode `{}` is not one of peer, router, client",
+                self.mode
+            ));
+        }
+        if self.mode == "client" && self.connect.is_empty() {
+            return Err("a zenoh client needs at least one endpoint to connect to".into());
+        }
+        for e in self.listen.iter().chain(&self.connect) {
+            if !e.starts_with("tcp/") {
+                return Err(format!(
+                    "zenoh endpoint `{e}` is not supported: use tcp/HOST:PORT (only TCP is built in)"
+                ));
+            }
+            if !self.allow_remote && !is_loopback_endpoint(e) {
+                return Err(format!(
+                    "zenoh endpoint `{e}` is not a loopback address; pass the allow-remote option to use it"
+                ));
+            }
+        }
+        let mut c = ::zenoh::Config::default();
+        let json = |v: &Vec<String>| serde_json::to_string(v).expect("strings serialize");
+        let set = |c: &mut ::zenoh::Config, k: &str, v: String| {
+            c.insert_json5(k, &v)
+                .map_err(|e| format!("zenoh config `{k}` = {v}: {e}"))
+        };
+        set(&mut c, "mode", format!("\"{}\"", self.mode))?;
+        set(&mut c, "listen/endpoints", json(&self.listen))?;
+        set(&mut c, "connect/endpoints", json(&self.connect))?;
+        set(
+            &mut c,
+            "scouting/multicast/enabled",
+            self.multicast_scouting.to_string(),
+        )?;
+        // Keep retrying a connect endpoint that is not up yet (a server
+        // started just before or after its peer).
+        set(&mut c, "connect/timeout_ms", "-1".into())?;
+        set(&mut c, "connect/exit_on_failure", "false".into())?;
+        // No administration space to answer for; no timestamps needed.
+        set(&mut c, "adminspace/enabled", "false".into())?;
+        Ok(c)
+    }
+}
+
+/// Replaces a port 0 in a `tcp/127.0.0.1:0` endpoint by a free port (zenoh
+/// does not tell loopback locators back), so the caller knows the address.
+fn pick_port(endpoint: &str) -> Result<String, String> {
+    let Some(addr) = endpoint.strip_prefix("tcp/") else {
+        return Ok(endpoint.to_string());
+    };
+    let (addr, opts) = match addr.split_once('#') {
+        Some((a, o)) => (a, format!("#{o}")),
+        None => (addr, String::new()),
+    };
+    match addr.parse::<std::net::SocketAddr>() {
+        Ok(sa) if sa.port() == 0 => {
+            let l = std::net::TcpListener::bind(sa)
+                .map_err(|e| format!("no free port on {}: {e}", sa.ip()))?;
+            let port = l.local_addr().map_err(|e| e.to_string())?.port();
+            Ok(format!(
+                "tcp/{}{opts}",
+                std::net::SocketAddr::new(sa.ip(), port)
+            ))
+        }
+        _ => Ok(endpoint.to_string()),
+    }
+}
+
+/// Opens a zenoh session with `net`; also returns its first listening
+/// endpoint, with the real port where `net` asked for port 0.
+pub async fn open(net: &NetConfig) -> Result<(Session, Option<String>), String> {
+    let mut net = net.clone();
+    net.listen = net
+        .listen
+        .iter()
+        .map(|e| pick_port(e))
+        .collect::<Result<_, _>>()?;
+    let config = net.to_zenoh()?;
+    let session = ::zenoh::open(config)
+        .await
+        .map_err(|e| format!("cannot open the zenoh session: {e}"))?;
+    Ok((session, net.listen.first().cloned()))
+}
+
+/// The per-query options carried in the attachment.
+#[derive(Debug, Default, serde::Deserialize, serde::Serialize)]
+pub struct QueryOptions {
+    /// The bearer token.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub token: Option<String>,
+    /// The reply's media type; the request's when absent.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub accept: Option<String>,
+}
+
+/// The body format named by a zenoh encoding; no encoding, or zenoh's
+/// default `zenoh/bytes`, means safetensors, as a missing `Content-Type`.
+pub fn format_of(encoding: Option<&Encoding>) -> ApiResult<Format> {
+    match encoding {
+        None => Ok(Format::Safetensors),
+        Some(e) if *e == Encoding::ZENOH_BYTES || *e == Encoding::default() => {
+            Ok(Format::Safetensors)
+        }
+        Some(e) => Format::from_content_type(Some(&e.to_string())),
+    }
+}
+
+/// The zenoh encoding of a body format.
+pub fn encoding_of(fmt: Format) -> Encoding {
+    match fmt {
+        Format::Json => Encoding::APPLICATION_JSON,
+        Format::Safetensors => Encoding::APPLICATION_OCTET_STREAM,
+    }
+}
+
+/// Checks a server id: it becomes a key chunk, so 1–64 of `[A-Za-z0-9_-]`.
+pub fn check_server_id(id: &str) -> Result<(), String> {
+    if id.is_empty()
+        || id.len() > 64
+        || !id
+            .bytes()
+            .all(|b| b.is_ascii_alphanumeric() || b == b'_' || b == b'-')
+    {
+        return Err(format!(
+            "server id `{id}` must be 1 to 64 characters of A-Z, a-z, 0-9, `_`, `-`"
+        ));
+    }
+    Ok(())
+}
+
+/// What the queryable shares.
+#[derive(Clone)]
+pub struct ZenohState {
+    service: Service,
+    token: Option<Arc<str>>,
+}
+
+impl ZenohState {
+    /// State over a service, with no token.
+    pub fn new(service: Service) -> Self {
+        Self {
+            service,
+            token: None,
+        }
+    }
+
+    /// Requires the token in every query's attachment.
+    pub fn with_token(mut self, token: Option<String>) -> Self {
+        self.token = token.filter(|t| !t.is_empty()).map(Arc::from);
+        self
+    }
+}
+
+/// One decoded route.
+enum Route<'a> {
+    Info,
+    Tasks,
+    Create,
+    Session(&'a str, &'a str),
+}
+
+fn route<'a>(server_id: &str, key: &'a str) -> ApiResult<Route<'a>> {
+    let not_found = || {
+        ApiError::new(
+            ErrorCode::NotFound,
+            format!("no such key `{key}` (see docs/protocol.md, zenoh key space)"),
+        )
+    };
+    let rest = key
+        .strip_prefix(KEY_ROOT)
+        .and_then(|r| r.strip_prefix('/'))
+        .ok_or_else(not_found)?;
+    let (id, rest) = rest.split_once('/').ok_or_else(not_found)?;
+    if id == "*" || id == "**" {
+        // Discovery: the one wildcard route.
+        return if rest == "info" {
+            Ok(Route::Info)
+        } else {
+            Err(not_found())
+        };
+    }
+    if id != server_id {
+        return Err(not_found());
+    }
+    let parts: Vec<&str> = rest.split('/').collect();
+    match parts.as_slice() {
+        ["info"] => Ok(Route::Info),
+        ["tasks"] => Ok(Route::Tasks),
+        ["create"] => Ok(Route::Create),
+        ["sessions", sid, op] if !sid.contains('*') => Ok(Route::Session(sid, op)),
+        _ => Err(not_found()),
+    }
+}
+
+fn same_secret(a: &[u8], b: &[u8]) -> bool {
+    a.len() == b.len() && a.iter().zip(b).fold(0u8, |acc, (x, y)| acc | (x ^ y)) == 0
+}
+
+async fn blocking<R: Send + 'static>(
+    f: impl FnOnce() -> ApiResult<R> + Send + 'static,
+) -> ApiResult<R> {
+    tokio::task::spawn_blocking(f)
+        .await
+        .map_err(|e| ApiError::new(ErrorCode::Internal, format!("worker task failed: {e}")))?
+}
+
+fn json_reply<T: serde::Serialize>(v: &T) -> ApiResult<(Format, Vec<u8>)> {
+    serde_json::to_vec(v)
+        .map(|b| (Format::Json, b))
+        .map_err(|e| ApiError::new(ErrorCode::Internal, e.to_string()))
+}
+
+/// Answers one query: the reply key (concrete) and body, or an error.
+async fn answer(state: &ZenohState, query: &Query) -> ApiResult<(String, Format, Vec<u8>)> {
+    let svc = &state.service;
+    let key = query.key_expr().as_str().to_owned();
+    let opts: QueryOptions = match query.attachment() {
+        None => QueryOptions::default(),
+        Some(a) => serde_json::from_slice(&a.to_bytes()).map_err(|e| {
+            ApiError::bad_request(format!(
+                "the query attachment must be a JSON object {{\"token\", \"accept\"}}: {e}"
+            ))
+        })?,
+    };
+    if let Some(token) = &state.token {
+        let given = opts.token.as_deref().unwrap_or("");
+        if !same_secret(given.as_bytes(), token.as_bytes()) {
+            return Err(ApiError::new(
+                ErrorCode::Unauthorized,
+                "missing or wrong token (send it in the query attachment {\"token\": ...})",
+            ));
+        }
+    }
+    let body: Vec<u8> = query
+        .payload()
+        .map(|p| p.to_bytes().into_owned())
+        .unwrap_or_default();
+    if body.len() > svc.limits().max_body_bytes {
+        return Err(ApiError::new(
+            ErrorCode::PayloadTooLarge,
+            format!(
+                "the query payload is {} bytes; this server accepts at most {}",
+                body.len(),
+                svc.limits().max_body_bytes
+            ),
+        ));
+    }
+    let req_fmt = format_of(query.encoding())?;
+    let resp_fmt = Format::for_response(opts.accept.as_deref(), req_fmt);
+    let prefix = format!("{KEY_ROOT}/{}", svc.server_id());
+    match route(svc.server_id(), &key)? {
+        Route::Info => {
+            let (f, b) = json_reply(&svc.info())?;
+            Ok((format!("{prefix}/info"), f, b))
+        }
+        Route::Tasks => {
+            let (f, b) = json_reply(&serde_json::json!({ "tasks": svc.tasks() }))?;
+            Ok((key, f, b))
+        }
+        Route::Create => {
+            if query
+                .encoding()
+                .is_some_and(|e| *e != Encoding::APPLICATION_JSON)
+            {
+                return Err(ApiError::new(
+                    ErrorCode::UnsupportedMediaType,
+                    "create takes a JSON body (encoding application/json)",
+                ));
+            }
+            let req: CreateBatch = serde_json::from_slice(&body)
+                .map_err(|e| ApiError::bad_request(format!("malformed create request: {e}")))?;
+            let svc = svc.clone();
+            let info = blocking(move || svc.create(req)).await?;
+            tracing::info!(session = %info.session_id, task = %info.task, envs = info.num_envs, "session created (zenoh)");
+            let (f, b) = json_reply(&info)?;
+            Ok((key, f, b))
+        }
+        Route::Session(id, op) => {
+            let id = id.to_owned();
+            let out = match op {
+                "info" => json_reply(&svc.batch_info(&id)?)?,
+                "close" => {
+                    svc.close(&id)?;
+                    tracing::info!(session = %id, "session closed (zenoh)");
+                    json_reply(&serde_json::json!({}))?
+                }
+                "reset" => {
+                    let svc = svc.clone();
+                    let bytes = blocking(move || {
+                        let req = codec::decode_reset_request(req_fmt, &body)?;
+                        svc.reset(&id, &req, |env| codec::encode_reset_response(env, resp_fmt))
+                    })
+                    .await?;
+                    (resp_fmt, bytes)
+                }
+                "step" => {
+                    let svc = svc.clone();
+                    let bytes = blocking(move || {
+                        let (m, n) = svc.dims(&id)?;
+                        let actions = codec::decode_step_request(req_fmt, &body, m, n)?;
+                        svc.step(&id, &actions, |env| {
+                            codec::encode_step_response(env, resp_fmt)
+                        })
+                    })
+                    .await?;
+                    (resp_fmt, bytes)
+                }
+                _ => {
+                    return Err(ApiError::new(
+                        ErrorCode::NotFound,
+                        format!("no such key `{key}`: a session answers info, reset, step, close"),
+                    ))
+                }
+            };
+            Ok((key, out.0, out.1))
+        }
+    }
+}
+
+async fn handle(state: ZenohState, query: Query) {
+    let limit = state.service.limits().request_timeout;
+    let result = match tokio::time::timeout(limit, answer(&state, &query)).await {
+        Ok(r) => r,
+        Err(_) => Err(ApiError::new(
+            ErrorCode::Timeout,
+            format!("the request took longer than {} ms", limit.as_millis()),
+        )),
+    };
+    let sent = match result {
+        Ok((key, fmt, bytes)) => query.reply(key, bytes).encoding(encoding_of(fmt)).await,
+        Err(e) => {
+            let e = if e.code == ErrorCode::Internal {
+                tracing::error!(message = %e.message, "internal error");
+                ApiError::new(
+                    ErrorCode::Internal,
+                    "internal server error (see the server log)",
+                )
+            } else {
+                tracing::debug!(key = %query.key_expr(), code = e.code.as_str(), "error answer");
+                e
+            };
+            query
+                .reply_err(e.to_json())
+                .encoding(Encoding::APPLICATION_JSON)
+                .await
+        }
+    };
+    if let Err(e) = sent {
+        tracing::warn!(key = %query.key_expr(), "could not send the zenoh reply: {e}");
+    }
+}
+
+/// Serves `state` on the open zenoh `session` until `shutdown` completes.
+/// Idle sessions are evicted in the background.
+pub async fn serve(
+    session: &Session,
+    state: ZenohState,
+    shutdown: impl Future<Output = ()> + Send,
+) -> ::zenoh::Result<()> {
+    let key = format!("{KEY_ROOT}/{}/**", state.service.server_id());
+    let queryable = session.declare_queryable(&key).await?;
+    tracing::info!(%key, zid = %session.zid(), "zenoh queryable declared");
+    let svc = state.service.clone();
+    let period =
+        (svc.limits().idle_ttl / 4).clamp(Duration::from_millis(100), Duration::from_secs(60));
+    let evictor = tokio::spawn(async move {
+        let mut tick = tokio::time::interval(period);
+        loop {
+            tick.tick().await;
+            let n = svc.evict_idle();
+            if n > 0 {
+                tracing::info!(sessions = n, "evicted idle sessions");
+            }
+        }
+    });
+    tokio::pin!(shutdown);
+    loop {
+        tokio::select! {
+            q = queryable.recv_async() => match q {
+                Ok(query) => {
+                    tokio::spawn(handle(state.clone(), query));
+                }
+                Err(_) => break,
+            },
+            () = &mut shutdown => break,
+        }
+    }
+    evictor.abort();
+    queryable.undeclare().await?;
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn loopback_endpoints() {
+        assert!(is_loopback_endpoint("tcp/127.0.0.1:7447"));
+        assert!(is_loopback_endpoint("tcp/127.5.0.1:1"));
+        assert!(is_loopback_endpoint("tcp/[::1]:7447"));
+        assert!(is_loopback_endpoint("tcp/localhost:7447"));
+        assert!(is_loopback_endpoint("tcp/127.0.0.1:7447#iface=lo"));
+        assert!(!is_loopback_endpoint("tcp/0.0.0.0:7447"));
+        assert!(!is_loopback_endpoint("tcp/[::]:7447"));
+        assert!(!is_loopback_endpoint("tcp/192.168.1.2:7447"));
+        assert!(!is_loopback_endpoint("tcp/example.org:7447"));
+        assert!(!is_loopback_endpoint("nonsense"));
+    }
+
+    #[test]
+    fn configs_refuse_what_leaves_loopback() {
+        let ok = NetConfig::peer(&["tcp/127.0.0.1:0"], &[]);
+        let c = ok.to_zenoh().unwrap();
+        let text = format!("{c}");
+        assert!(text.contains("127.0.0.1"), "{text}");
+        assert!(NetConfig::peer(&["tcp/0.0.0.0:7447"], &[])
+            .to_zenoh()
+            .is_err());
+        assert!(NetConfig::peer(&["udp/127.0.0.1:7447"], &[])
+            .to_zenoh()
+            .is_err());
+        assert!(NetConfig::client(&[]).to_zenoh().is_err());
+        let remote = NetConfig {
+            allow_remote: true,
+            ..NetConfig::peer(&["tcp/0.0.0.0:7447"], &[])
+        };
+        assert!(remote.to_zenoh().is_ok());
+        let bad_mode = NetConfig {
+            mode: "hub".into(),
+            ..NetConfig::default()
+        };
+        assert!(bad_mode.to_zenoh().is_err());
+    }
+
+    #[test]
+    fn routes_parse() {
+        assert!(matches!(route("s1", "codimad/s1/info"), Ok(Route::Info)));
+        assert!(matches!(route("s1", "codimad/*/info"), Ok(Route::Info)));
+        assert!(matches!(route("s1", "codimad/s1/tasks"), Ok(Route::Tasks)));
+        assert!(matches!(
+            route("s1", "codimad/s1/create"),
+            Ok(Route::Create)
+        ));
+        assert!(matches!(
+            route("s1", "codimad/s1/sessions/abc/step"),
+            Ok(Route::Session("abc", "step"))
+        ));
+        for bad in [
+            "codimad/s2/info",
+            "codimad/*/tasks",
+            "codimad/s1/sessions/*/step",
+            "codimad/s1/sessions/abc",
+            "other/s1/info",
+            "codimad/s1",
+        ] {
+            let e = route("s1", bad).err().unwrap();
+            assert_eq!(e.code, ErrorCode::NotFound, "{bad}");
+        }
+    }
+
+    #[test]
+    fn server_ids() {
+        assert!(check_server_id("lab-a_01").is_ok());
+        for bad in ["", "a/b", "a*", "x".repeat(65).as_str()] {
+            assert!(check_server_id(bad).is_err(), "{bad}");
+        }
+    }
+
+    #[test]
+    fn encodings_name_formats() {
+        assert_eq!(format_of(None).unwrap(), Format::Safetensors);
+        assert_eq!(
+            format_of(Some(&Encoding::ZENOH_BYTES)).unwrap(),
+            Format::Safetensors
+        );
+        for f in [Format::Json, Format::Safetensors] {
+            assert_eq!(format_of(Some(&encoding_of(f))).unwrap(), f);
+        }
+        let e = format_of(Some(&Encoding::TEXT_PLAIN)).unwrap_err();
+        assert_eq!(e.code, ErrorCode::UnsupportedMediaType);
+    }
+}

@@ -1,4 +1,4 @@
-//! `codimad bench env`: batched env-step throughput.
+//! `codimad bench env|mappo|transport`: throughput benchmarks.
 
 use std::time::Instant;
 
@@ -13,6 +13,9 @@ pub enum BenchCmd {
     Env(EnvBenchArgs),
     /// MAPPO training throughput: collection, PPO update, and both together.
     Mappo(MappoBenchArgs),
+    /// Steps/s and p50/p99 round trip of in-process, HTTP-JSON, HTTP-binary
+    /// and zenoh at M = 1 and M = 64 (student view).
+    Transport(crate::bench_transport::TransportBenchArgs),
 }
 
 /// Arguments of `codimad bench mappo`.
@@ -59,6 +62,7 @@ pub fn run(cmd: BenchCmd) -> Result<()> {
     match cmd {
         BenchCmd::Env(a) => env_bench(a),
         BenchCmd::Mappo(a) => mappo_bench(a),
+        BenchCmd::Transport(a) => crate::bench_transport::run(a),
     }
 }
 

@@ -4,6 +4,7 @@
 //! (the simulation, the server, the client and the policies).
 
 mod bench;
+mod bench_transport;
 mod eval;
 mod font;
 mod golden;

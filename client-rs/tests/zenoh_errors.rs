@@ -281,3 +281,40 @@ fn discovery_and_info() {
         http.info().unwrap().server_id
     );
 }
+
+/// A query slower than the request timeout gets `timeout`, as over HTTP.
+#[test]
+fn slow_queries_time_out() {
+    let server = start_dual_server_with(
+        Limits {
+            request_timeout: Duration::from_nanos(1),
+            ..Limits::default()
+        },
+        None,
+    );
+    let session = zenoh_session(&server);
+    let key = format!("codimad/{}/tasks", server.service.server_id());
+    // The first queries may find no route yet: retry on "no reply".
+    let t0 = std::time::Instant::now();
+    let code = loop {
+        let reply = session
+            .get(&key)
+            .consolidation(ConsolidationMode::None)
+            .timeout(Duration::from_secs(5))
+            .wait()
+            .unwrap()
+            .recv();
+        match reply {
+            Ok(r) => {
+                let e = r.into_result().expect_err("an error reply");
+                let v: serde_json::Value = serde_json::from_slice(&e.payload().to_bytes()).unwrap();
+                break v["code"].as_str().unwrap().to_string();
+            }
+            Err(_) if t0.elapsed() < Duration::from_secs(10) => {
+                std::thread::sleep(Duration::from_millis(20))
+            }
+            Err(_) => panic!("no reply within 10 s"),
+        }
+    };
+    assert_eq!(code, "timeout");
+}

@@ -20,18 +20,22 @@
 //! the bearer token and the reply encoding. Errors are zenoh error replies
 //! whose payload is the HTTP error body `{code, message}`.
 //!
-//! The queryable hands every query to a tokio task at once (no work, and no
-//! network call, inside zenoh's callback), which runs the service call on the
-//! blocking pool and replies.
+//! The queryable's FIFO channel feeds a small pool of worker threads (no work,
+//! and no network call, inside zenoh's callback): each takes a query, runs
+//! the service call and replies, synchronously. One hand-off per query keeps
+//! the round trip short (a tokio task plus the blocking pool cost two more
+//! thread wake-ups, about 200 µs per step on two cores).
 
 use std::future::Future;
 use std::net::IpAddr;
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 use ::zenoh::bytes::Encoding;
-use ::zenoh::query::Query;
-use ::zenoh::Session;
+use ::zenoh::handlers::FifoChannelHandler;
+use ::zenoh::query::{Query, Queryable};
+use ::zenoh::{Session, Wait};
 
 use crate::codec::{self, Format};
 use crate::error::{ApiError, ApiResult, ErrorCode};
@@ -155,6 +159,24 @@ impl NetConfig {
         set(&mut c, "connect/exit_on_failure", "false".into())?;
         // No administration space to answer for; no timestamps needed.
         set(&mut c, "adminspace/enabled", "false".into())?;
+        // Expert tuning: `CODIMAD_ZENOH_CONFIG="key=json5;key=json5"` sets
+        // any other zenoh config key (docs/protocol.md). Endpoints and
+        // scouting stay as checked above.
+        if let Ok(extra) = std::env::var("CODIMAD_ZENOH_CONFIG") {
+            for kv in extra.split(';').filter(|kv| !kv.trim().is_empty()) {
+                let (k, v) = kv
+                    .split_once('=')
+                    .ok_or_else(|| format!("CODIMAD_ZENOH_CONFIG: `{kv}` is not key=value"))?;
+                let k = k.trim();
+                if k.starts_with("listen") || k.starts_with("connect") || k.starts_with("scouting")
+                {
+                    return Err(format!(
+                        "CODIMAD_ZENOH_CONFIG may not set `{k}` (endpoints and scouting have their own options)"
+                    ));
+                }
+                set(&mut c, k, v.trim().to_string())?;
+            }
+        }
         Ok(c)
     }
 }
@@ -313,14 +335,6 @@ fn same_secret(a: &[u8], b: &[u8]) -> bool {
     a.len() == b.len() && a.iter().zip(b).fold(0u8, |acc, (x, y)| acc | (x ^ y)) == 0
 }
 
-async fn blocking<R: Send + 'static>(
-    f: impl FnOnce() -> ApiResult<R> + Send + 'static,
-) -> ApiResult<R> {
-    tokio::task::spawn_blocking(f)
-        .await
-        .map_err(|e| ApiError::new(ErrorCode::Internal, format!("worker task failed: {e}")))?
-}
-
 fn json_reply<T: serde::Serialize>(v: &T) -> ApiResult<(Format, Vec<u8>)> {
     serde_json::to_vec(v)
         .map(|b| (Format::Json, b))
@@ -328,7 +342,7 @@ fn json_reply<T: serde::Serialize>(v: &T) -> ApiResult<(Format, Vec<u8>)> {
 }
 
 /// Answers one query: the reply key (concrete) and body, or an error.
-async fn answer(state: &ZenohState, query: &Query) -> ApiResult<(String, Format, Vec<u8>)> {
+fn answer(state: &ZenohState, query: &Query) -> ApiResult<(String, Format, Vec<u8>)> {
     let svc = &state.service;
     let key = query.key_expr().as_str().to_owned();
     let opts: QueryOptions = match query.attachment() {
@@ -386,8 +400,7 @@ async fn answer(state: &ZenohState, query: &Query) -> ApiResult<(String, Format,
             }
             let req: CreateBatch = serde_json::from_slice(&body)
                 .map_err(|e| ApiError::bad_request(format!("malformed create request: {e}")))?;
-            let svc = svc.clone();
-            let info = blocking(move || svc.create(req)).await?;
+            let info = svc.create(req)?;
             tracing::info!(session = %info.session_id, task = %info.task, envs = info.num_envs, "session created (zenoh)");
             let (f, b) = json_reply(&info)?;
             Ok((key, f, b))
@@ -402,24 +415,17 @@ async fn answer(state: &ZenohState, query: &Query) -> ApiResult<(String, Format,
                     json_reply(&serde_json::json!({}))?
                 }
                 "reset" => {
-                    let svc = svc.clone();
-                    let bytes = blocking(move || {
-                        let req = codec::decode_reset_request(req_fmt, &body)?;
-                        svc.reset(&id, &req, |env| codec::encode_reset_response(env, resp_fmt))
-                    })
-                    .await?;
+                    let req = codec::decode_reset_request(req_fmt, &body)?;
+                    let bytes =
+                        svc.reset(&id, &req, |env| codec::encode_reset_response(env, resp_fmt))?;
                     (resp_fmt, bytes)
                 }
                 "step" => {
-                    let svc = svc.clone();
-                    let bytes = blocking(move || {
-                        let (m, n) = svc.dims(&id)?;
-                        let actions = codec::decode_step_request(req_fmt, &body, m, n)?;
-                        svc.step(&id, &actions, |env| {
-                            codec::encode_step_response(env, resp_fmt)
-                        })
-                    })
-                    .await?;
+                    let (m, n) = svc.dims(&id)?;
+                    let actions = codec::decode_step_request(req_fmt, &body, m, n)?;
+                    let bytes = svc.step(&id, &actions, |env| {
+                        codec::encode_step_response(env, resp_fmt)
+                    })?;
                     (resp_fmt, bytes)
                 }
                 _ => {
@@ -434,17 +440,20 @@ async fn answer(state: &ZenohState, query: &Query) -> ApiResult<(String, Format,
     }
 }
 
-async fn handle(state: ZenohState, query: Query) {
+fn handle(state: &ZenohState, query: Query) {
     let limit = state.service.limits().request_timeout;
-    let result = match tokio::time::timeout(limit, answer(&state, &query)).await {
-        Ok(r) => r,
-        Err(_) => Err(ApiError::new(
+    let t0 = Instant::now();
+    let mut result = answer(state, &query);
+    if t0.elapsed() > limit {
+        // As over HTTP: the work is done, but the client was promised an
+        // answer within the limit.
+        result = Err(ApiError::new(
             ErrorCode::Timeout,
             format!("the request took longer than {} ms", limit.as_millis()),
-        )),
-    };
+        ));
+    }
     let sent = match result {
-        Ok((key, fmt, bytes)) => query.reply(key, bytes).encoding(encoding_of(fmt)).await,
+        Ok((key, fmt, bytes)) => query.reply(key, bytes).encoding(encoding_of(fmt)).wait(),
         Err(e) => {
             let e = if e.code == ErrorCode::Internal {
                 tracing::error!(message = %e.message, "internal error");
@@ -459,11 +468,34 @@ async fn handle(state: ZenohState, query: Query) {
             query
                 .reply_err(e.to_json())
                 .encoding(Encoding::APPLICATION_JSON)
-                .await
+                .wait()
         }
     };
     if let Err(e) = sent {
         tracing::warn!(key = %query.key_expr(), "could not send the zenoh reply: {e}");
+    }
+    // Dropping the query sends the final message of the reply.
+}
+
+/// Worker threads answering queries: enough that a slow step of one session
+/// does not hold up the others.
+fn worker_count() -> usize {
+    std::thread::available_parallelism()
+        .map(|n| n.get())
+        .unwrap_or(2)
+        .clamp(2, 8)
+        * 2
+}
+
+type QueryChannel = Queryable<FifoChannelHandler<Query>>;
+
+fn worker(queryable: &QueryChannel, state: &ZenohState, stop: &AtomicBool) {
+    while !stop.load(Ordering::Relaxed) {
+        match queryable.recv_timeout(Duration::from_millis(50)) {
+            Ok(Some(query)) => handle(state, query),
+            Ok(None) => {}
+            Err(_) => break, // the queryable is gone
+        }
     }
 }
 
@@ -475,8 +507,18 @@ pub async fn serve(
     shutdown: impl Future<Output = ()> + Send,
 ) -> ::zenoh::Result<()> {
     let key = format!("{KEY_ROOT}/{}/**", state.service.server_id());
-    let queryable = session.declare_queryable(&key).await?;
+    let queryable = Arc::new(session.declare_queryable(&key).await?);
     tracing::info!(%key, zid = %session.zid(), "zenoh queryable declared");
+    let stop = Arc::new(AtomicBool::new(false));
+    let mut workers = Vec::new();
+    for i in 0..worker_count() {
+        let (q, st, stop) = (queryable.clone(), state.clone(), stop.clone());
+        workers.push(
+            std::thread::Builder::new()
+                .name(format!("codimad-zenoh-{i}"))
+                .spawn(move || worker(&q, &st, &stop))?,
+        );
+    }
     let svc = state.service.clone();
     let period =
         (svc.limits().idle_ttl / 4).clamp(Duration::from_millis(100), Duration::from_secs(60));
@@ -490,20 +532,23 @@ pub async fn serve(
             }
         }
     });
-    tokio::pin!(shutdown);
-    loop {
-        tokio::select! {
-            q = queryable.recv_async() => match q {
-                Ok(query) => {
-                    tokio::spawn(handle(state.clone(), query));
-                }
-                Err(_) => break,
-            },
-            () = &mut shutdown => break,
-        }
-    }
+    shutdown.await;
     evictor.abort();
-    queryable.undeclare().await?;
+    stop.store(true, Ordering::Relaxed);
+    let joined = tokio::task::spawn_blocking(move || {
+        for w in workers {
+            if w.join().is_err() {
+                tracing::error!("a zenoh worker thread panicked");
+            }
+        }
+    })
+    .await;
+    if let Err(e) = joined {
+        tracing::error!("joining the zenoh workers: {e}");
+    }
+    if let Ok(q) = Arc::try_unwrap(queryable) {
+        q.undeclare().await?;
+    }
     Ok(())
 }
 

@@ -1,0 +1,164 @@
+//! `codimad bench transport`: steps/s and round-trip latency of every
+//! back end of `EnvBatch` (in-process, HTTP-JSON, HTTP-binary, zenoh) on a
+//! server embedded in this process (loopback, its own runtime), so client
+//! and server share the machine's cores as on one host.
+
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, Result};
+use clap::Args;
+use codimad_client::{EnvBatch, Format, HttpClient, LocalBatch, ZenohClient};
+use codimad_server::http::{BackgroundOptions, BackgroundServer};
+use codimad_server::zenoh::NetConfig;
+use codimad_server::CreateBatch;
+use codimad_sim::TaskKind;
+
+/// Arguments of `codimad bench transport`.
+#[derive(Args)]
+pub struct TransportBenchArgs {
+    /// M, envs per batch; both 1 and 64 when not given.
+    #[arg(long)]
+    envs: Option<usize>,
+    /// coverage, pursuit or box.
+    #[arg(long, default_value = "coverage")]
+    task: TaskKind,
+    /// Timed steps per transport (default: 3000 at M = 1, 300 at M >= 64,
+    /// in between scaled; JSON gets a quarter).
+    #[arg(long)]
+    steps: Option<usize>,
+    /// Only these transports (comma separated): in-process, http-json,
+    /// http-binary, zenoh, zenoh-json.
+    #[arg(long, value_delimiter = ',')]
+    only: Vec<String>,
+    /// Print one JSON object `{"results": [...]}` as the last line.
+    #[arg(long)]
+    json: bool,
+}
+
+const TRANSPORTS: [&str; 5] = [
+    "in-process",
+    "http-json",
+    "http-binary",
+    "zenoh",
+    "zenoh-json",
+];
+
+fn percentile(sorted: &[f64], p: f64) -> f64 {
+    let i = ((sorted.len() as f64 - 1.0) * p).round() as usize;
+    sorted[i.min(sorted.len() - 1)]
+}
+
+fn measure(name: &str, b: &mut dyn EnvBatch, steps: usize) -> Result<serde_json::Value> {
+    let m = b.num_envs();
+    let len = m * b.n_robots() * 2;
+    let max = b.action_space().high;
+    let actions: Vec<f32> = (0..len)
+        .map(|i| ((i % 7) as f32 - 3.0) / 3.0 * max)
+        .collect();
+    for _ in 0..steps / 10 + 5 {
+        b.step(&actions).context("warm-up step")?;
+    }
+    let mut lat = Vec::with_capacity(steps);
+    let t0 = Instant::now();
+    for _ in 0..steps {
+        let t = Instant::now();
+        b.step(&actions).context("step")?;
+        lat.push(t.elapsed().as_secs_f64() * 1e6);
+    }
+    let dt = t0.elapsed().as_secs_f64();
+    lat.sort_by(f64::total_cmp);
+    let sps = (steps * m) as f64 / dt;
+    let (p50, p99) = (percentile(&lat, 0.5), percentile(&lat, 0.99));
+    Ok(serde_json::json!({
+        "transport": name, "envs": m, "steps_per_s": sps, "p50_us": p50, "p99_us": p99,
+    }))
+}
+
+/// Runs the benchmark.
+pub fn run(a: TransportBenchArgs) -> Result<()> {
+    for t in &a.only {
+        anyhow::ensure!(
+            TRANSPORTS.contains(&t.as_str()),
+            "unknown transport `{t}` in --only (one of {})",
+            TRANSPORTS.join(", ")
+        );
+    }
+    let wanted = |t: &str| a.only.is_empty() || a.only.iter().any(|o| o == t);
+    let sizes = match a.envs {
+        Some(0) => anyhow::bail!("--envs must be at least 1"),
+        Some(m) => vec![m],
+        None => vec![1, 64],
+    };
+    let server = BackgroundServer::spawn_with(BackgroundOptions {
+        zenoh: Some(NetConfig::peer(&["tcp/127.0.0.1:0"], &[])),
+        ..BackgroundOptions::default()
+    })
+    .context("cannot start the embedded server")?;
+    let http = HttpClient::new(&server.url());
+    let endpoint = server
+        .zenoh_endpoint
+        .clone()
+        .context("the embedded server has no zenoh endpoint")?;
+    let session = codimad_client::open_session(&NetConfig::client(&[&endpoint]))
+        .context("cannot open the zenoh session")?;
+    let zenoh = ZenohClient::connect(
+        session,
+        server.service.server_id(),
+        None,
+        Duration::from_secs(10),
+    )
+    .context("cannot reach the embedded server over zenoh")?;
+    let threads = std::env::var("RAYON_NUM_THREADS").unwrap_or_default();
+    println!(
+        "task {}, student view, server in this process (loopback), RAYON_NUM_THREADS={threads}",
+        a.task
+    );
+    let mut results = Vec::new();
+    for m in sizes {
+        let steps = a.steps.unwrap_or(((3000 / m.max(1)).max(300)).min(3000));
+        let req = CreateBatch::new(a.task, m);
+        for name in TRANSPORTS.iter().copied().filter(|t| wanted(t)) {
+            let mut batch: Box<dyn EnvBatch> = match name {
+                "in-process" => Box::new(LocalBatch::new(req.clone())?),
+                "http-json" => Box::new(http.create(&req, Format::Json)?),
+                "http-binary" => Box::new(http.create(&req, Format::Safetensors)?),
+                "zenoh" => Box::new(zenoh.create(&req, Format::Safetensors)?),
+                "zenoh-json" => Box::new(zenoh.create(&req, Format::Json)?),
+                _ => unreachable!("checked above"),
+            };
+            let n = if name.ends_with("json") {
+                (steps / 4).max(20)
+            } else {
+                steps
+            };
+            let r = measure(name, batch.as_mut(), n)?;
+            println!(
+                "{name:<12} M={m:<4} {:>10.0} env-steps/s  p50 {:>8.0} us  p99 {:>8.0} us",
+                r["steps_per_s"].as_f64().unwrap_or(0.0),
+                r["p50_us"].as_f64().unwrap_or(0.0),
+                r["p99_us"].as_f64().unwrap_or(0.0),
+            );
+            results.push(r);
+        }
+        let base = results
+            .iter()
+            .find(|r| r["transport"] == "in-process" && r["envs"] == m)
+            .and_then(|r| r["steps_per_s"].as_f64());
+        if let Some(base) = base {
+            for r in results
+                .iter()
+                .filter(|r| r["envs"] == m && r["transport"] != "in-process")
+            {
+                println!(
+                    "  {:<12} {:>5.1} % of in-process at M={m}",
+                    r["transport"].as_str().unwrap_or(""),
+                    100.0 * r["steps_per_s"].as_f64().unwrap_or(0.0) / base
+                );
+            }
+        }
+    }
+    if a.json {
+        println!("{}", serde_json::json!({ "results": results }));
+    }
+    Ok(())
+}

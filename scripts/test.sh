@@ -41,11 +41,16 @@ python_stage() {
     "$venv/bin/ruff" format --check client-py
     (cd client-py && .venv/bin/mypy)
 
-    local port
-    port="$("$venv/bin/python" -c 'import socket; s = socket.socket(); s.bind(("127.0.0.1", 0)); print(s.getsockname()[1])')"
-    local url="http://127.0.0.1:$port" log
+    # CODIMAD_BIN: test this server binary instead of the one just built.
+    local bin
+    bin="$(realpath "${CODIMAD_BIN:-target/release/codimad}")"
+    local port zport
+    # Two free loopback ports, HTTP and zenoh (both sockets held while
+    # picking, so the two differ).
+    read -r port zport < <("$venv/bin/python" -c 'import socket; s, t = socket.socket(), socket.socket(); s.bind(("127.0.0.1", 0)); t.bind(("127.0.0.1", 0)); print(s.getsockname()[1], t.getsockname()[1])')
+    local url="http://127.0.0.1:$port" zenoh="tcp/127.0.0.1:$zport" log
     log="$(mktemp)"
-    target/release/codimad serve --http "127.0.0.1:$port" 2>"$log" &
+    "$bin" serve --http "127.0.0.1:$port" --zenoh "$zenoh" 2>"$log" &
     local server=$!
     # Always stop the server, whatever pytest does.
     # shellcheck disable=SC2064 # expand now: the locals are gone at exit
@@ -61,7 +66,8 @@ for _ in range(200):
 sys.exit("codimad serve did not come up")
 PY
     then :; else cat "$log" >&2; return 1; fi
-    (cd client-py && CODIMAD_URL="$url" CODIMAD_BIN="$PWD/../target/release/codimad" \
+    # (the zenoh transport waits for the server's zenoh route by itself)
+    (cd client-py && CODIMAD_URL="$url" CODIMAD_ZENOH="$zenoh" CODIMAD_BIN="$bin" \
         .venv/bin/python -m pytest -q)
     kill "$server"
     wait "$server" 2>/dev/null || true

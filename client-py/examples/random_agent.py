@@ -1,7 +1,8 @@
 """A random team on each task, through the PettingZoo API and the batched VectorEnv.
 
-codimad serve &                     # 127.0.0.1:8765
+codimad serve &                     # 127.0.0.1:8765 (add --zenoh tcp/127.0.0.1:7447 for zenoh)
 python examples/random_agent.py [--url http://127.0.0.1:8765] [--episodes 2]
+python examples/random_agent.py --url zenoh:tcp/127.0.0.1:7447
 """
 
 from __future__ import annotations

@@ -23,8 +23,9 @@ def _run(server_url: str, script: str, *args: str) -> str:
     return p.stdout
 
 
-def test_random_agent(server_url: str) -> None:
-    out = _run(server_url, "random_agent.py", "--episodes", "1", "--envs", "2")
+def test_random_agent(url: str) -> None:
+    # Over both transports: an example's --url takes a zenoh address as well.
+    out = _run(url, "random_agent.py", "--episodes", "1", "--envs", "2")
     for task in ("coverage", "pursuit", "box"):
         assert f"pettingzoo {task}" in out and f"vector     {task}" in out
 

@@ -1,5 +1,8 @@
 """Congruence with Rust: a trajectory recorded in-process by `codimad golden`
-is reproduced bit for bit over every transport of ``conftest.TRANSPORTS``."""
+is reproduced bit for bit over every transport of ``conftest.TRANSPORTS``
+(HTTP and zenoh, safetensors and JSON bodies), so Python over HTTP, Python
+over zenoh and the Rust in-process env all give the same observations,
+rewards, flags and episode infos."""
 
 from __future__ import annotations
 
@@ -9,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import TRANSPORTS
+from conftest import TRANSPORTS, Servers, open_transport
 from safetensors import safe_open
 from safetensors.numpy import load_file
 
@@ -51,8 +54,8 @@ def _record(binary: Path, out: Path, task: str, autoreset: str) -> None:
         ("pursuit", "next_step"),
     ],
 )
-def test_http_reproduces_the_rust_trajectory(
-    binary: Path, server_url: str, tmp_path: Path, task: str, autoreset: str, kind: str
+def test_transport_reproduces_the_rust_trajectory(
+    binary: Path, servers: Servers, tmp_path: Path, task: str, autoreset: str, kind: str
 ) -> None:
     path = tmp_path / f"{task}-{autoreset}.safetensors"
     _record(binary, path, task, autoreset)
@@ -65,7 +68,7 @@ def test_http_reproduces_the_rust_trajectory(
     # Episodes of 12 steps: several end inside the recording.
     assert golden["final_mask"].sum() >= 4
 
-    with TRANSPORTS[kind](server_url) as t:
+    with open_transport(kind, servers) as t:
         sid = t.create(request)["session_id"]  # the very request the file was made from
         try:
             m = request["num_envs"]

@@ -14,8 +14,8 @@ from codimad.gym_env import CodimadTeamEnv, CodimadVectorEnv
 
 
 @pytest.mark.parametrize("env_id", sorted(codimad.GYM_IDS))
-def test_registered_team_env_passes_check_env(server_url: str, env_id: str) -> None:
-    env = gym.make(env_id, url=server_url, horizon=30)
+def test_registered_team_env_passes_check_env(url: str, env_id: str) -> None:
+    env = gym.make(env_id, url=url, horizon=30)
     try:
         assert isinstance(env.unwrapped, CodimadTeamEnv)
         check_env(env.unwrapped, skip_render_check=True)
@@ -31,8 +31,8 @@ def test_registered_team_env_passes_check_env(server_url: str, env_id: str) -> N
         env.close()
 
 
-def test_team_env_oracle_view_and_state(server_url: str) -> None:
-    env = CodimadTeamEnv("pursuit", url=server_url, view="oracle", n_robots=2)
+def test_team_env_oracle_view_and_state(url: str) -> None:
+    env = CodimadTeamEnv("pursuit", url=url, view="oracle", n_robots=2)
     check_env(env, skip_render_check=True)
     obs, _ = env.reset(seed=0)
     assert obs.shape == (2, 5, 32, 32) and env.observation_space.contains(obs)
@@ -40,12 +40,12 @@ def test_team_env_oracle_view_and_state(server_url: str) -> None:
     env.close()
 
 
-def test_make_vec_uses_the_server_batch(server_url: str) -> None:
+def test_make_vec_uses_the_server_batch(url: str) -> None:
     envs = gym.make_vec(
         "codimad/PursuitEvasion-v0",
         num_envs=4,
         vectorization_mode="vector_entry_point",
-        url=server_url,
+        url=url,
     )
     try:
         assert isinstance(envs.unwrapped, CodimadVectorEnv)
@@ -63,13 +63,13 @@ def _actions(rng: np.random.Generator, m: int) -> np.ndarray:
     return rng.uniform(-50, 50, (m, 3, 2)).astype(np.float32)
 
 
-def test_vector_spaces_and_metadata(server_url: str) -> None:
+def test_vector_spaces_and_metadata(url: str) -> None:
     for mode, enum in [
         ("next_step", AutoresetMode.NEXT_STEP),
         ("same_step", AutoresetMode.SAME_STEP),
         ("disabled", AutoresetMode.DISABLED),
     ]:
-        v = _vec(server_url, mode)
+        v = _vec(url, mode)
         assert v.metadata["autoreset_mode"] == enum
         assert v.num_envs == 3
         assert v.single_observation_space.shape == (3, 4, 32, 32)
@@ -81,11 +81,11 @@ def test_vector_spaces_and_metadata(server_url: str) -> None:
         v.close()
 
 
-def test_same_step_final_obs_matches_next_step(server_url: str) -> None:
+def test_same_step_final_obs_matches_next_step(url: str) -> None:
     # Same seeds, same actions: SameStep's final_obs is NextStep's last
     # observation, and SameStep's reset observation is what NextStep
     # returns one step later.
-    ns, ss = _vec(server_url, "next_step"), _vec(server_url, "same_step")
+    ns, ss = _vec(url, "next_step"), _vec(url, "same_step")
     rng = np.random.default_rng(1)
     ns.reset(seed=4)
     ss.reset(seed=4)
@@ -110,8 +110,8 @@ def test_same_step_final_obs_matches_next_step(server_url: str) -> None:
     ss.close()
 
 
-def test_disabled_reset_mask(server_url: str) -> None:
-    v = _vec(server_url, "disabled")
+def test_disabled_reset_mask(url: str) -> None:
+    v = _vec(url, "disabled")
     rng = np.random.default_rng(2)
     v.reset(seed=0)
     for _ in range(6):
@@ -123,7 +123,7 @@ def test_disabled_reset_mask(server_url: str) -> None:
     mask = np.array([True, False, True])
     obs2, _ = v.reset(seed=[10, 11, 12], options={"reset_mask": mask})
     np.testing.assert_array_equal(obs2[1], obs[1])  # outside the mask: unchanged
-    fresh = _vec(server_url, "disabled")
+    fresh = _vec(url, "disabled")
     ref, _ = fresh.reset(seed=[10, 11, 12])
     np.testing.assert_array_equal(obs2[0], ref[0])
     np.testing.assert_array_equal(obs2[2], ref[2])
@@ -135,8 +135,8 @@ def test_disabled_reset_mask(server_url: str) -> None:
     fresh.close()
 
 
-def test_vector_reset_seed_is_deterministic(server_url: str) -> None:
-    a, b = _vec(server_url, "next_step", m=2), _vec(server_url, "next_step", m=2)
+def test_vector_reset_seed_is_deterministic(url: str) -> None:
+    a, b = _vec(url, "next_step", m=2), _vec(url, "next_step", m=2)
     oa, _ = a.reset(seed=7)
     ob, _ = b.reset(seed=[7, 8])
     np.testing.assert_array_equal(oa, ob)
@@ -150,10 +150,10 @@ def test_vector_reset_seed_is_deterministic(server_url: str) -> None:
 
 
 @pytest.mark.parametrize("mode", ["next_step", "same_step"])
-def test_gymnasium_episode_statistics_wrapper(server_url: str, mode: str) -> None:
+def test_gymnasium_episode_statistics_wrapper(url: str, mode: str) -> None:
     from gymnasium.wrappers.vector import RecordEpisodeStatistics
 
-    v = RecordEpisodeStatistics(_vec(server_url, mode, m=2))
+    v = RecordEpisodeStatistics(_vec(url, mode, m=2))
     v.reset(seed=0)
     rng = np.random.default_rng(0)
     ours, theirs = [], []

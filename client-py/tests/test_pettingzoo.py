@@ -17,8 +17,8 @@ TASKS = ["coverage", "pursuit", "box"]
     ("task", "view", "n"),
     [(t, "student", 3) for t in TASKS] + [("box", "oracle", 2), ("coverage", "oracle", 5)],
 )
-def test_parallel_api(server_url: str, task: str, view: str, n: int) -> None:
-    env = codimad.parallel_env(task, url=server_url, view=view, n_agents=n, seed=0, horizon=40)
+def test_parallel_api(url: str, task: str, view: str, n: int) -> None:
+    env = codimad.parallel_env(task, url=url, view=view, n_agents=n, seed=0, horizon=40)
     try:
         parallel_api_test(env, num_cycles=100)
     finally:
@@ -26,9 +26,9 @@ def test_parallel_api(server_url: str, task: str, view: str, n: int) -> None:
 
 
 @pytest.mark.parametrize(("view", "channels"), [("student", 4), ("oracle", 5)])
-def test_observations_lie_in_their_spaces(server_url: str, view: str, channels: int) -> None:
+def test_observations_lie_in_their_spaces(url: str, view: str, channels: int) -> None:
     # parallel_api_test does not check this (shared/PITFALLS.md).
-    env = codimad.parallel_env("box", url=server_url, view=view, n_agents=2, seed=1, horizon=30)
+    env = codimad.parallel_env("box", url=url, view=view, n_agents=2, seed=1, horizon=30)
     obs, infos = env.reset()
     assert env.agents == ["robot_0", "robot_1"] and set(infos) == set(env.agents)
     assert env.state().shape == env.state_space.shape == (1 + 4 * 2 + 6,)
@@ -79,13 +79,12 @@ def _assert_equal(a: Any, b: Any, where: str) -> None:
 
 
 @pytest.mark.parametrize("task", TASKS)
-def test_whole_episodes_are_deterministic(server_url: str, task: str) -> None:
+def test_whole_episodes_are_deterministic(url: str, task: str) -> None:
     # PettingZoo 1.26's parallel_seed_test stops after one step: compare
     # every step of whole episodes instead (several, so that the seedless
     # resets after the first are covered too).
     envs = [
-        codimad.parallel_env(task, url=server_url, view="oracle", seed=11, horizon=25)
-        for _ in range(2)
+        codimad.parallel_env(task, url=url, view="oracle", seed=11, horizon=25) for _ in range(2)
     ]
     try:
         a = _run(envs[0], seed=None, episodes=3, rng_seed=7)
@@ -103,8 +102,8 @@ def test_whole_episodes_are_deterministic(server_url: str, task: str) -> None:
             env.close()
 
 
-def test_task_config_keywords(server_url: str) -> None:
-    env = codimad.parallel_env("pursuit", url=server_url, n_agents=4, horizon=5, capture_radius=8.0)
+def test_task_config_keywords(url: str) -> None:
+    env = codimad.parallel_env("pursuit", url=url, n_agents=4, horizon=5, capture_radius=8.0)
     assert env.spec["config"]["common"]["horizon"] == 5
     assert env.spec["config"]["task"]["capture_radius"] == 8.0
     assert len(env.possible_agents) == 4
@@ -117,6 +116,6 @@ def test_task_config_keywords(server_url: str) -> None:
         env.step({})
     env.close()
     with pytest.raises(ValueError, match="unknown config key"):
-        codimad.parallel_env("pursuit", url=server_url, box_half=3)
+        codimad.parallel_env("pursuit", url=url, box_half=3)
     with pytest.raises(ValueError):
-        codimad.parallel_env("pursuit", url=server_url, view="god")
+        codimad.parallel_env("pursuit", url=url, view="god")

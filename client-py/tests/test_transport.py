@@ -1,39 +1,57 @@
-"""The HTTP transport: routes, server errors as exceptions, both body encodings."""
+"""Both transports (HTTP, zenoh): routes, server errors as exceptions, both body
+encodings, the token; and what is particular to HTTP (the requests fallback).
+
+The zenoh transport's own matters (addresses, discovery, choosing a server)
+are in test_zenoh.py."""
 
 from __future__ import annotations
 
-import subprocess
-import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 import requests
-from conftest import free_port
+from conftest import ServerProcess, Servers, open_transport
 from safetensors.numpy import save as st_save
 
-from codimad import ErrorCode, HttpTransport, RemoteBatch, ServerError, TransportError, connect
+from codimad import (
+    ErrorCode,
+    HttpTransport,
+    RemoteBatch,
+    ServerError,
+    Transport,
+    TransportError,
+    connect,
+)
 
 
-def test_info_and_tasks(transport: HttpTransport) -> None:
-    assert transport.health()
+def _status(url: str, http_status: int) -> int | None:
+    """The status a ServerError carries: HTTP's, or none over zenoh."""
+    return http_status if url.startswith("http") else None
+
+
+def test_info_and_tasks(transport: Transport) -> None:
     info = transport.server_info()
+    if isinstance(transport, HttpTransport):
+        assert transport.health()
+    else:
+        assert info["server_id"] == transport.server_id  # type: ignore[attr-defined]
     assert info["protocol"] == 1
     assert set(info["tasks"]) == {"coverage", "pursuit", "box"}
     tasks = {t["name"]: t for t in transport.tasks()}
     assert tasks["coverage"]["default_config"]["common"]["horizon"] == 200
 
 
-def test_server_errors_carry_code_and_message(server_url: str) -> None:
+def test_server_errors_carry_code_and_message(url: str) -> None:
     with pytest.raises(ServerError) as e:
-        RemoteBatch("coverage", 1, url=server_url, config={"common": {"n_robots": 99}})
-    assert e.value.code == "invalid_config" and e.value.status == 422
+        RemoteBatch("coverage", 1, url=url, config={"common": {"n_robots": 99}})
+    assert e.value.code == "invalid_config" and e.value.status == _status(url, 422)
     assert "n_robots" in e.value.message
     with pytest.raises(ServerError) as e:
-        RemoteBatch("coverage", 0, url=server_url)
+        RemoteBatch("coverage", 0, url=url)
     assert e.value.is_code(ErrorCode.LIMIT_EXCEEDED)
 
-    with RemoteBatch("pursuit", 2, url=server_url, views=("state",)) as b:
+    with RemoteBatch("pursuit", 2, url=url, views=("state",)) as b:
         with pytest.raises(ServerError) as e:
             b.transport.step(b.session_id, np.zeros((3, 3, 2), np.float32))
         assert e.value.code == "shape_mismatch"
@@ -43,19 +61,30 @@ def test_server_errors_carry_code_and_message(server_url: str) -> None:
             b.step(bad)
         assert e.value.code == "non_finite_action"
         # A body the Python client would never send: f64 actions.
-        r = requests.post(
-            f"{server_url}/v1/sessions/{b.session_id}/step",
-            data=st_save({"actions": np.zeros((2, 3, 2), np.float64)}),
-            headers={"Content-Type": "application/octet-stream"},
-            timeout=10,
-        )
-        assert r.status_code == 422 and r.json()["code"] == "wrong_dtype"
-    with HttpTransport(server_url) as t, pytest.raises(ServerError) as e:
+        f64 = {"actions": np.zeros((2, 3, 2), np.float64)}
+        if url.startswith("http"):
+            r = requests.post(
+                f"{url}/v1/sessions/{b.session_id}/step",
+                data=st_save(f64),
+                headers={"Content-Type": "application/octet-stream"},
+                timeout=10,
+            )
+            assert r.status_code == 422 and r.json()["code"] == "wrong_dtype"
+        else:
+            with pytest.raises(ServerError) as e:
+                b.transport._tensors(b.session_id, 1, f64)  # type: ignore[attr-defined]
+            assert e.value.code == "wrong_dtype" and e.value.status is None
+    with connect(url) as t, pytest.raises(ServerError) as e:
         t.session_info(b.session_id)
     assert e.value.code in ("unknown_session", "session_closed")
+    with connect(url) as t:
+        t.close_session(b.session_id)  # closing again is not an error
+        with pytest.raises(ServerError) as e:
+            t.step(b.session_id, np.zeros((2, 3, 2), np.float32))
+        assert e.value.code in ("unknown_session", "session_closed")
 
 
-def test_unknown_task_is_refused_by_the_client_and_the_server(transport: HttpTransport) -> None:
+def test_unknown_task_is_refused_by_the_client_and_the_server(transport: Transport) -> None:
     with pytest.raises(ValueError):
         RemoteBatch("soccer", 1, transport=transport)
     with pytest.raises(ServerError) as e:
@@ -63,7 +92,7 @@ def test_unknown_task_is_refused_by_the_client_and_the_server(transport: HttpTra
     assert e.value.code == "unknown_task"
 
 
-def test_disabled_autoreset_needs_reset(transport: HttpTransport) -> None:
+def test_disabled_autoreset_needs_reset(transport: Transport) -> None:
     with RemoteBatch(
         "coverage",
         1,
@@ -79,7 +108,8 @@ def test_disabled_autoreset_needs_reset(transport: HttpTransport) -> None:
         assert out.episodes[0] is not None and out.episodes[0].length == 3
         with pytest.raises(ServerError) as e:
             b.step(a)
-        assert e.value.code == "needs_reset" and e.value.status == 409
+        http = isinstance(transport, HttpTransport)
+        assert e.value.code == "needs_reset" and e.value.status == (409 if http else None)
         b.reset(mask=[True])
         b.step(a)
 
@@ -91,20 +121,29 @@ def test_connection_refused_is_a_transport_error() -> None:
     assert not t.health()
 
 
-def test_zenoh_is_not_there_yet() -> None:
-    with pytest.raises(NotImplementedError):
-        connect("tcp/127.0.0.1:7447")
-    with pytest.raises(ValueError):
+def test_connect_picks_the_transport_by_address() -> None:
+    with pytest.raises(ValueError, match="unsupported server address"):
         connect("ftp://x")
+    with pytest.raises(ValueError, match="unsupported server address"):
+        connect("127.0.0.1:8765")
+    # zenoh addresses, in each spelling, reach the zenoh transport.
+    for addr in ("tcp/127.0.0.1:9", "zenoh:tcp/127.0.0.1:9", "zenoh://127.0.0.1:9"):
+        with pytest.raises(TransportError, match="cannot reach a zenoh server"):
+            connect(addr, connect_timeout=0.1)
+    with pytest.raises(ValueError, match="TCP only"):
+        connect("udp/127.0.0.1:7447")
 
 
+@pytest.mark.parametrize("kind", ["http", "zenoh"])
 @pytest.mark.parametrize("task", ["coverage", "pursuit", "box"])
-def test_json_and_safetensors_bodies_carry_the_same_bits(server_url: str, task: str) -> None:
+def test_json_and_safetensors_bodies_carry_the_same_bits(
+    servers: Servers, kind: str, task: str
+) -> None:
     views = ("oracle_local", "oracle_global", "student", "state")
     cfg = {"common": {"horizon": 7}}
     rng = np.random.default_rng(0)
-    binary = HttpTransport(server_url, encoding="safetensors")
-    text = HttpTransport(server_url, encoding="json")
+    binary = open_transport(f"{kind}-safetensors", servers)
+    text = open_transport(f"{kind}-json", servers)
     with (
         RemoteBatch(
             task, 2, transport=binary, seed=5, views=views, autoreset="same_step", config=cfg
@@ -154,30 +193,39 @@ def test_requests_fallback_path(server_url: str) -> None:
     slow.close()
 
 
-def test_token(binary: Path) -> None:
-    port = free_port()
-    url = f"http://127.0.0.1:{port}"
-    proc = subprocess.Popen(
-        [str(binary), "serve", "--http", f"127.0.0.1:{port}", "--token", "s3cret"],
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-    )
-    try:
-        anon = HttpTransport(url)
-        for _ in range(200):
-            if anon.health():  # /healthz needs no token
-                break
-            time.sleep(0.05)
-        with pytest.raises(ServerError) as e:
-            anon.server_info()
-        assert e.value.code == "unauthorized" and e.value.status == 401
+@pytest.mark.parametrize("kind", ["http", "zenoh"])
+def test_token(binary: Path, kind: str) -> None:
+    with ServerProcess(binary, "--token", "s3cret") as server:
+        url = server.url if kind == "http" else server.zenoh
+        if kind == "http":
+            anon: Transport = HttpTransport(url)
+            assert anon.health()  # type: ignore[attr-defined] # /healthz needs no token
+            with pytest.raises(ServerError) as e:
+                anon.server_info()
+            assert e.value.code == "unauthorized" and e.value.status == 401
+        else:
+            # Finding the server needs the token already (discovery answers
+            # `unauthorized` too); a known server id skips discovery.
+            with pytest.raises(ServerError) as e:
+                connect(url)
+            assert e.value.code == "unauthorized" and e.value.status is None
+            with pytest.raises(ServerError) as e:
+                connect(url, token="wrong")
+            assert e.value.code == "unauthorized"
+            with connect(url, token="s3cret") as t:
+                sid = t.server_info()["server_id"]
+            with pytest.raises(ServerError) as e:
+                connect(f"{url}?server={sid}")
+            assert e.value.code == "unauthorized"
+            anon = connect(f"{url}?server={sid}", token="s3cret")
+            anon._attachment = None  # type: ignore[attr-defined]
+            with pytest.raises(ServerError) as e:
+                anon.server_info()
+            assert e.value.code == "unauthorized"
         with RemoteBatch("coverage", 1, url=url, token="s3cret", views=("state",)) as b:
             b.reset()
-            b.step(np.zeros((1, 3, 2), np.float32))  # the urllib3 path sends it too
+            b.step(np.zeros((1, 3, 2), np.float32))  # the hot path sends it too
             with pytest.raises(ServerError) as e:
                 anon.step(b.session_id, np.zeros((1, 3, 2), np.float32))
             assert e.value.code == "unauthorized"
         anon.close()
-    finally:
-        proc.terminate()
-        proc.wait(timeout=10)

@@ -1,5 +1,7 @@
 """CoDiMAD: Gymnasium, PettingZoo and TorchRL access to the CoDiMAD environment server.
 
+Over HTTP or zenoh: ``url="http://127.0.0.1:8765"`` or ``url="zenoh:tcp/127.0.0.1:7447"``.
+
 Start a server (``codimad serve``, see docs/protocol.md), then::
 
     import codimad
@@ -14,6 +16,8 @@ Start a server (``codimad serve``, see docs/protocol.md), then::
 Layout:
     - :mod:`codimad.transport`: the :class:`Transport` interface and :func:`connect`.
     - :mod:`codimad.http`: :class:`HttpTransport` (safetensors or JSON bodies).
+    - :mod:`codimad.zenoh`: ``ZenohTransport`` (needs the ``zenoh`` extra; imported
+      on demand by :func:`connect` for ``zenoh:tcp/...`` addresses).
     - :mod:`codimad.batch`: :class:`RemoteBatch`, a server session as numpy arrays.
     - :mod:`codimad.pettingzoo_env`: :class:`CodimadParallelEnv` (:func:`parallel_env`).
     - :mod:`codimad.gym_env`: :class:`CodimadTeamEnv` and :class:`CodimadVectorEnv`,
@@ -77,7 +81,9 @@ def parallel_env(
 
     Args:
         task: ``coverage``, ``pursuit`` (``pursuit_evasion``) or ``box`` (``box_pushing``).
-        url: Server address (default ``$CODIMAD_URL`` or ``http://127.0.0.1:8765``).
+        url: Server address, HTTP (``http://HOST:PORT``) or zenoh
+            (``zenoh:tcp/HOST:PORT``, see :func:`connect`); default
+            ``$CODIMAD_URL`` or ``http://127.0.0.1:8765``.
         view: ``student`` (4 local channels per robot) or ``oracle``
             (5 privileged channels: oracle_local then oracle_global).
         n_agents: N, the number of robots (1 to 8).

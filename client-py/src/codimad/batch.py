@@ -131,7 +131,8 @@ class RemoteBatch:
     Args:
         task: ``coverage``, ``pursuit`` or ``box`` (aliases accepted).
         num_envs: M.
-        url: The server's address (default: :func:`default_url`). Ignored
+        url: The server's address, HTTP or zenoh (:func:`~codimad.transport.connect`;
+            default: :func:`default_url`). Ignored
             when ``transport`` is given.
         transport: An open transport to share between batches.
         n_robots: N (default: the task's, 3).

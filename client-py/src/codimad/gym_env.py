@@ -88,7 +88,8 @@ class CodimadTeamEnv(gym.Env[npt.NDArray[np.float32], npt.NDArray[np.float32]]):
 
     Args:
         task: ``coverage``, ``pursuit`` or ``box``.
-        url: Server address (default ``$CODIMAD_URL`` or ``http://127.0.0.1:8765``).
+        url: Server address, HTTP or zenoh (see :func:`codimad.connect`); default
+            ``$CODIMAD_URL`` or ``http://127.0.0.1:8765``.
         view: ``student`` (4 channels per robot) or ``oracle`` (5: local then global).
         n_robots: N.
         transport: An open transport to use instead of ``url``.
@@ -201,7 +202,7 @@ class CodimadVectorEnv(VectorEnv[npt.NDArray[np.float32], npt.NDArray[np.float32
     Args:
         task: ``coverage``, ``pursuit`` or ``box``.
         num_envs: M.
-        url: Server address.
+        url: Server address, HTTP or zenoh (see :func:`codimad.connect`).
         view: ``student`` or ``oracle``.
         n_robots: N.
         autoreset_mode: An ``AutoresetMode`` or ``"next_step"``, ``"same_step"``, ``"disabled"``.

@@ -14,24 +14,12 @@ import numpy as np
 import numpy.typing as npt
 import requests
 import urllib3
-from safetensors.numpy import load as st_load
-from safetensors.numpy import save as st_save
 
+from codimad import _wire
 from codimad.errors import ServerError, TransportError
 from codimad.transport import Tensors, Transport
 
-_ST = "application/octet-stream"
-_JSON = "application/json"
-
-# The per-episode fields of a step and their tensor dtypes (docs/protocol.md, "Step").
-_FINAL_FIELDS: dict[str, tuple[str, type[np.generic]]] = {
-    "metric": ("final_metric", np.float32),
-    "success": ("final_success", np.uint8),
-    "collisions": ("final_collisions", np.uint32),
-    "length": ("final_length", np.uint32),
-    "episode_return": ("final_return", np.float32),
-    "terminated": ("final_terminated", np.uint8),
-}
+_JSON = _wire.JSON
 
 
 class HttpTransport(Transport):
@@ -57,8 +45,7 @@ class HttpTransport(Transport):
         timeout: float = 60.0,
         encoding: str = "safetensors",
     ) -> None:
-        if encoding not in ("safetensors", "json"):
-            raise ValueError(f"encoding must be 'safetensors' or 'json', got {encoding!r}")
+        _wire.check_encoding(encoding)
         self.url = url.rstrip("/")
         self.encoding = encoding
         self.timeout = timeout
@@ -147,20 +134,9 @@ class HttpTransport(Transport):
             raise TransportError(f"{method} {path}: answer is not JSON: {e}") from e
 
     def _tensors(self, path: str, tensors: dict[str, npt.NDArray[Any]]) -> Tensors:
-        if self.encoding == "safetensors":
-            data = self._post(path, st_save(tensors) if tensors else b"", _ST, _ST)
-            try:
-                return st_load(data)
-            except Exception as e:  # safetensors raises its own SafetensorError
-                raise TransportError(f"POST {path}: answer is not safetensors: {e}") from e
-        payload = {k: v.tolist() for k, v in tensors.items()}
-        if "mask" in payload:
-            payload["mask"] = [bool(x) for x in payload["mask"]]
-        data = self._post(path, json.dumps(payload).encode(), _JSON, _JSON)
-        try:
-            return _tensors_from_json(json.loads(data))
-        except (ValueError, KeyError, TypeError) as e:
-            raise TransportError(f"POST {path}: unexpected JSON answer: {e}") from e
+        media = _wire.media_type(self.encoding)
+        data = self._post(path, _wire.encode_request(tensors, self.encoding), media, media)
+        return _wire.decode_answer(data, self.encoding, f"POST {path}")
 
     # ------------------------------------------------------------------ routes
 
@@ -189,16 +165,11 @@ class HttpTransport(Transport):
         seeds: npt.NDArray[np.uint64] | None = None,
         mask: npt.NDArray[np.bool_] | None = None,
     ) -> Tensors:
-        t: dict[str, npt.NDArray[Any]] = {}
-        if seeds is not None:
-            t["seeds"] = np.ascontiguousarray(seeds, dtype=np.uint64)
-        if mask is not None:
-            t["mask"] = np.ascontiguousarray(mask, dtype=np.uint8)
+        t = _wire.reset_tensors(seeds, mask)
         return self._tensors(f"/v1/sessions/{session_id}/reset", t)
 
     def step(self, session_id: str, actions: npt.NDArray[np.float32]) -> Tensors:  # noqa: D102
-        a = np.ascontiguousarray(actions, dtype=np.float32)
-        return self._tensors(f"/v1/sessions/{session_id}/step", {"actions": a})
+        return self._tensors(f"/v1/sessions/{session_id}/step", _wire.step_tensors(actions))
 
     def close_session(self, session_id: str) -> None:  # noqa: D102
         try:
@@ -239,41 +210,8 @@ def _server_error(r: requests.Response) -> ServerError:
 
 def _error_from(status: int, body: bytes) -> ServerError:
     """The server's ``{"code", "message"}`` answer as an exception."""
-    try:
-        err = json.loads(body)
-        return ServerError(str(err["code"]), str(err["message"]), status)
-    except (ValueError, KeyError, TypeError):
-        text = body[:200].decode(errors="replace")
-        return ServerError("internal", f"HTTP {status}: {text}", status)
-
-
-def _array(t: dict[str, Any]) -> npt.NDArray[np.float32]:
-    # JSON carries each f32 in its shortest round-trip form: float32(float64(x))
-    # gives back the exact bits.
-    out: npt.NDArray[np.float32] = (
-        np.asarray(t["data"], dtype=np.float64).astype(np.float32).reshape(t["shape"])
-    )
-    return out
-
-
-def _tensors_from_json(body: dict[str, Any]) -> Tensors:
-    """Turns a JSON reset/step answer into the tensors of the safetensors answer."""
-    out: Tensors = {name: _array(t) for name, t in body["obs"].items()}
-    if "reward" not in body:
-        return out
-    out["reward"] = np.asarray(body["reward"], dtype=np.float64).astype(np.float32)
-    out["terminated"] = np.asarray(body["terminated"], dtype=np.uint8)
-    out["truncated"] = np.asarray(body["truncated"], dtype=np.uint8)
-    out["collisions"] = np.asarray(body["collisions"], dtype=np.uint32)
-    infos = body["final_info"]
-    m = len(infos)
-    out["final_mask"] = np.asarray([i is not None for i in infos], dtype=np.uint8)
-    for key, (name, dtype) in _FINAL_FIELDS.items():
-        col = np.zeros(m, dtype=np.float64 if dtype is np.float32 else dtype)
-        for e, info in enumerate(infos):
-            if info is not None:
-                col[e] = info[key]
-        out[name] = col.astype(dtype)
-    for name, t in body.get("final_obs", {}).items():
-        out[f"final_{name}"] = _array(t)
-    return out
+    err = _wire.error_from(body, status)
+    if err is not None:
+        return err
+    text = body[:200].decode(errors="replace")
+    return ServerError("internal", f"HTTP {status}: {text}", status)

@@ -1,9 +1,9 @@
 """The transport interface: how a batch's requests reach a server.
 
 Everything above this module (batches, Gymnasium and PettingZoo envs) talks
-to a :class:`Transport` and never to a network library, so an HTTP and a
-zenoh back end are interchangeable (the zenoh one is not written yet: the
-server has no zenoh adapter). Every transport returns reset and step
+to a :class:`Transport` and never to a network library, so the HTTP
+(:mod:`codimad.http`) and zenoh (:mod:`codimad.zenoh`) back ends are
+interchangeable: :func:`connect` picks one from the address. Every transport returns reset and step
 results in one neutral form, a :data:`Tensors` dict named and typed exactly
 like the safetensors body of docs/protocol.md (``reward`` ``float32[M]``,
 ``terminated`` ``uint8[M]``, ``final_student`` ...), so the code that
@@ -13,6 +13,7 @@ interprets them exists once.
 from __future__ import annotations
 
 import abc
+import re
 from typing import Any
 
 import numpy as np
@@ -85,21 +86,34 @@ def connect(url: str, *, token: str | None = None, **kwargs: Any) -> Transport:
     """Opens the transport that ``url`` names.
 
     Args:
-        url: ``http://host:port`` (the server's HTTP address). A zenoh
-            locator (``tcp/...``, ``zenoh://...``) is refused for now.
+        url: ``http://host:port`` (the server's HTTP address), or a zenoh
+            endpoint the server listens on: ``zenoh:tcp/127.0.0.1:7447``,
+            ``tcp/127.0.0.1:7447`` or ``zenoh://127.0.0.1:7447``, optionally
+            followed by ``?server=ID`` when several servers are reachable
+            there (needs the ``zenoh`` extra).
         token: The server's ``--token``, if it was started with one.
         **kwargs: Passed to the transport's constructor (e.g. ``timeout``,
-            ``encoding`` for HTTP).
+            ``encoding``; ``server_id`` for zenoh).
 
     Returns:
         A transport connected to ``url``.
+
+    Raises:
+        ValueError: ``url`` is neither an HTTP nor a zenoh address.
     """
     if url.startswith(("http://", "https://")):
         from codimad.http import HttpTransport
 
         return HttpTransport(url, token=token, **kwargs)
-    if url.startswith(("zenoh://", "tcp/", "udp/")):
-        raise NotImplementedError(
-            "the zenoh transport is not implemented yet (the server serves HTTP only)"
-        )
-    raise ValueError(f"unsupported server address {url!r}: expected http://host:port")
+    if url.startswith("zenoh:") or _ZENOH_ENDPOINT.match(url):
+        from codimad.zenoh import ZenohTransport
+
+        return ZenohTransport(url, token=token, **kwargs)
+    raise ValueError(
+        f"unsupported server address {url!r}: expected http://HOST:PORT or zenoh:tcp/HOST:PORT"
+    )
+
+
+# A zenoh endpoint without the `zenoh:` prefix: `tcp/...` (the ZenohTransport
+# refuses protocols other than TCP with a message that says so).
+_ZENOH_ENDPOINT = re.compile(r"[a-z][a-z0-9-]*/")

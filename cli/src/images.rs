@@ -43,6 +43,24 @@ impl Image {
         }
     }
 
+    pub fn width(&self) -> usize {
+        self.w
+    }
+
+    pub fn height(&self) -> usize {
+        self.h
+    }
+
+    /// Copies `src` with its top-left corner at (x, y), clipped.
+    pub fn blit(&mut self, src: &Image, x: usize, y: usize) {
+        for sy in 0..src.h {
+            for sx in 0..src.w {
+                let k = (sy * src.w + sx) * 3;
+                self.set(x + sx, y + sy, [src.px[k], src.px[k + 1], src.px[k + 2]]);
+            }
+        }
+    }
+
     pub fn set(&mut self, x: usize, y: usize, c: [u8; 3]) {
         if x < self.w && y < self.h {
             let k = (y * self.w + x) * 3;

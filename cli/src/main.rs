@@ -6,9 +6,11 @@
 mod bench;
 mod bench_transport;
 mod eval;
+mod figures;
 mod font;
 mod golden;
 mod images;
+mod pipeline;
 mod plot;
 mod record;
 mod rollout;
@@ -48,6 +50,9 @@ enum Command {
     TrainStudent(train_student::TrainStudentArgs),
     /// Evaluate a policy over seeds × episodes (task metric and collisions).
     Eval(eval::EvalArgs),
+    /// The whole flow: oracle, MAPPO-Local, dataset, students, evaluation,
+    /// figures and results.md (Table II), resumable.
+    Pipeline(pipeline::PipelineArgs),
     /// Record a seeded in-process trajectory (safetensors) for client congruence tests.
     Golden(golden::GoldenArgs),
 }
@@ -70,6 +75,7 @@ fn main() -> Result<()> {
         Command::TrainStudent(a) => train_student::run(a),
         Command::Eval(a) => eval::run(a),
         Command::Golden(a) => golden::run(a),
+        Command::Pipeline(a) => pipeline::run(a),
     }
 }
 

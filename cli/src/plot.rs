@@ -1,6 +1,6 @@
 //! `codimad plot-training RUN_DIR`: learning curves of a MAPPO run as PNG.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result};
 use clap::Args;
@@ -178,8 +178,19 @@ fn fmt_tick(v: f64, step: f64) -> String {
 }
 
 pub fn run(a: PlotArgs) -> Result<()> {
+    let out = a
+        .out
+        .clone()
+        .unwrap_or_else(|| a.runs[0].join("training.png"));
+    training_figure(&a.runs, &out)?;
+    println!("wrote {}", out.display());
+    Ok(())
+}
+
+/// The learning curves of the runs in `dirs` (their metrics.jsonl) as one PNG.
+pub fn training_figure(dirs: &[PathBuf], out: &Path) -> Result<()> {
     let mut runs = Vec::new();
-    for dir in &a.runs {
+    for dir in dirs {
         let p = dir.join("metrics.jsonl");
         let text =
             std::fs::read_to_string(&p).with_context(|| format!("reading {}", p.display()))?;
@@ -251,9 +262,5 @@ pub fn run(a: PlotArgs) -> Result<()> {
         panel("approx kl", "approx_kl", false, true),
         panel("env steps / s", "steps_per_s", false, true),
     ];
-    let img = draw_panels(&panels, 4, "env steps");
-    let out = a.out.unwrap_or_else(|| a.runs[0].join("training.png"));
-    img.save(&out)?;
-    println!("wrote {}", out.display());
-    Ok(())
+    draw_panels(&panels, 4, "env steps").save(out)
 }

@@ -155,9 +155,37 @@ pub fn record(
     progress: &mut dyn FnMut(usize, usize),
 ) -> PolicyResult<Manifest> {
     let (model, meta) = MappoModel::load(oracle_dir)?;
-    let views = model.layout.views().union(ViewSet::of(&[View::Student]));
     let m = num_envs.min(episodes).max(1);
-    let mut env = LocalEnv::new(meta.env.clone(), m, seed, views)?;
+    let mut env = LocalEnv::new(meta.env.clone(), m, seed, record_views(&model))?;
+    record_on(
+        &mut env,
+        oracle_dir,
+        episodes,
+        seed,
+        episodes_per_shard,
+        out,
+        progress,
+    )
+}
+
+/// The views a recording batch must render for the oracle in `model`.
+pub fn record_views(model: &MappoModel) -> ViewSet {
+    model.layout.views().union(ViewSet::of(&[View::Student]))
+}
+
+/// [`record`] on a given batch (in-process or remote, SameStep autoreset,
+/// rendering [`record_views`] of the oracle, of the oracle's task config).
+pub fn record_on(
+    env: &mut dyn TrainEnv,
+    oracle_dir: &Path,
+    episodes: usize,
+    seed: u64,
+    episodes_per_shard: usize,
+    out: &Path,
+    progress: &mut dyn FnMut(usize, usize),
+) -> PolicyResult<Manifest> {
+    let (model, meta) = MappoModel::load(oracle_dir)?;
+    let m = env.num_envs();
     let n = env.n_robots();
     std::fs::create_dir_all(out).map_err(io_err(out))?;
     let tag = format!(
@@ -190,7 +218,7 @@ pub fn record(
         let mut h = Tensor::zeros((m * n, hdim), DType::F32, &dev)?;
         let mut mask = vec![0.0f32; m * n];
         while finished[..this].iter().any(Option::is_none) {
-            model.layout.assemble(&env, &mut obs);
+            model.layout.assemble(&*env, &mut obs);
             let x = Tensor::from_slice(&obs, (m * n, model.layout.channels(), GRID, GRID), &dev)?;
             let (mean, h2) =
                 model

@@ -39,6 +39,15 @@ impl std::str::FromStr for StudentKind {
 }
 
 impl StudentKind {
+    /// The CLI name: `codimad`, `bc-rnn`, `codimad-no-rnn`.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Codimad => "codimad",
+            Self::BcRnn => "bc-rnn",
+            Self::CodimadNoRnn => "codimad-no-rnn",
+        }
+    }
+
     /// Whether the encoder has a GRU.
     pub fn recurrent(self) -> bool {
         !matches!(self, Self::CodimadNoRnn)

@@ -1,0 +1,333 @@
+//! The paper's Fig. 4 (multi-modal oracle actions and what each student
+//! makes of them) and Fig. 5 (five rollouts from one initial state).
+
+use std::path::Path;
+
+use anyhow::{Context, Result};
+use codimad_policies::envs::{LocalEnv, TrainEnv};
+use codimad_policies::student::dataset::Dataset;
+use codimad_policies::student::StudentPolicy;
+use codimad_sim::{View, ViewSet, CELLS};
+
+use crate::font::{draw_text, text_width};
+use crate::images::{draw_arena, Image};
+
+/// Student observations pooled to 4 x 8 x 8 (mean of 4 x 4 cells): the
+/// space the nearest-neighbour search runs in.
+fn pooled(obs: &[f32]) -> Vec<f32> {
+    let mut out = vec![0.0f32; 4 * 64];
+    for c in 0..4 {
+        for y in 0..32 {
+            for x in 0..32 {
+                out[c * 64 + (y / 4) * 8 + x / 4] += obs[c * CELLS + y * 32 + x] / 16.0;
+            }
+        }
+    }
+    out
+}
+
+/// Two-means on 2D points: (labels, centres), started from the two points
+/// farthest apart along the first principal direction.
+fn two_means(p: &[[f32; 2]]) -> (Vec<usize>, [[f32; 2]; 2]) {
+    let n = p.len() as f32;
+    let m = p
+        .iter()
+        .fold([0.0, 0.0], |a, q| [a[0] + q[0] / n, a[1] + q[1] / n]);
+    let far = |from: [f32; 2]| {
+        *p.iter()
+            .max_by(|a, b| {
+                let da = (a[0] - from[0]).powi(2) + (a[1] - from[1]).powi(2);
+                let db = (b[0] - from[0]).powi(2) + (b[1] - from[1]).powi(2);
+                da.total_cmp(&db)
+            })
+            .expect("points")
+    };
+    let a = far(m);
+    let mut c = [a, far(a)];
+    let mut lab = vec![0usize; p.len()];
+    for _ in 0..20 {
+        for (i, q) in p.iter().enumerate() {
+            let d = |k: usize| (q[0] - c[k][0]).powi(2) + (q[1] - c[k][1]).powi(2);
+            lab[i] = usize::from(d(1) < d(0));
+        }
+        for (k, ck) in c.iter_mut().enumerate() {
+            let pts: Vec<&[f32; 2]> = p
+                .iter()
+                .zip(&lab)
+                .filter(|(_, l)| **l == k)
+                .map(|(q, _)| q)
+                .collect();
+            if !pts.is_empty() {
+                let l = pts.len() as f32;
+                *ck = pts
+                    .iter()
+                    .fold([0.0, 0.0], |a, q| [a[0] + q[0] / l, a[1] + q[1] / l]);
+            }
+        }
+    }
+    (lab, c)
+}
+
+/// Ashman's D of a two-means split (separation over pooled spread), and the
+/// smaller cluster's share.
+fn bimodality(p: &[[f32; 2]]) -> (f32, f32, Vec<usize>, [[f32; 2]; 2]) {
+    let (lab, c) = two_means(p);
+    let mut var = [0.0f32; 2];
+    let mut cnt = [0usize; 2];
+    for (q, &l) in p.iter().zip(&lab) {
+        var[l] += (q[0] - c[l][0]).powi(2) + (q[1] - c[l][1]).powi(2);
+        cnt[l] += 1;
+    }
+    let v = |k: usize| var[k] / cnt[k].max(1) as f32 / 2.0;
+    let sep = ((c[0][0] - c[1][0]).powi(2) + (c[0][1] - c[1][1]).powi(2)).sqrt();
+    let d = std::f32::consts::SQRT_2 * sep / (v(0) + v(1)).max(1e-6).sqrt();
+    let share = cnt[0].min(cnt[1]) as f32 / p.len() as f32;
+    (d, share, lab, c)
+}
+
+/// A scatter panel of actions in `[-vmax, vmax]^2`.
+struct Scatter {
+    img: Image,
+    ox: usize,
+    size: usize,
+    vmax: f32,
+}
+
+impl Scatter {
+    /// A point; actions outside the square (an untrained student's) are
+    /// drawn on its border.
+    fn point(&mut self, a: [f32; 2], r: f32, c: [u8; 3]) {
+        let a = [
+            a[0].clamp(-self.vmax, self.vmax),
+            a[1].clamp(-self.vmax, self.vmax),
+        ];
+        let s = self.size as f32 / (2.0 * self.vmax);
+        let x = self.ox as f32 + 20.0 + (a[0] + self.vmax) * s;
+        let y = 40.0 + (self.vmax - a[1]) * s;
+        self.img.disc(x, y, r, c, false);
+    }
+
+    fn frame(&mut self, title: &str) {
+        let (x0, y0, sz) = (self.ox + 20, 40, self.size);
+        for k in 0..=sz {
+            for (x, y) in [
+                (x0 + k, y0),
+                (x0 + k, y0 + sz),
+                (x0, y0 + k),
+                (x0 + sz, y0 + k),
+            ] {
+                self.img.set(x, y, [0, 0, 0]);
+            }
+            self.img.set(x0 + sz / 2, y0 + k, [210, 210, 210]);
+            self.img.set(x0 + k, y0 + sz / 2, [210, 210, 210]);
+        }
+        let w = text_width(title, 2);
+        draw_text(
+            &mut self.img,
+            self.ox + 20 + sz.saturating_sub(w) / 2,
+            12,
+            title,
+            2,
+            [0, 0, 0],
+        );
+        let lab = format!("vx, vy in [-{0:.0}, {0:.0}]", self.vmax);
+        draw_text(
+            &mut self.img,
+            self.ox + 20,
+            y0 + sz + 8,
+            &lab,
+            1,
+            [80, 80, 80],
+        );
+    }
+}
+
+/// Runs `pol` over the first `upto + 1` rows of a sequence with `copies`
+/// copies in a batch; the actions of the last step.
+fn act_after_history(
+    pol: &mut StudentPolicy,
+    hist: &[&[f32]],
+    copies: usize,
+) -> Result<Vec<[f32; 2]>> {
+    let mut last = Vec::new();
+    for (t, o) in hist.iter().enumerate() {
+        let mut batch = Vec::with_capacity(copies * 4 * CELLS);
+        for _ in 0..copies {
+            batch.extend_from_slice(o);
+        }
+        let a = pol.act(&batch, &vec![t == 0; copies])?;
+        last = a.chunks(2).map(|c| [c[0], c[1]]).collect();
+    }
+    Ok(last)
+}
+
+/// Fig. 4: finds a dataset observation whose 200 nearest neighbours (in
+/// other sequences) have the most bimodal oracle actions, and plots (a)
+/// those actions, (b) 200 CoDiMAD samples for that observation (its own
+/// history, independent noise), (c) the BC-RNN output. Writes the figure
+/// and a JSON of the numbers beside it; returns a one-line summary.
+pub fn fig4(data: &Dataset, codimad: &Path, bc: &Path, out: &Path) -> Result<String> {
+    let rows = data.rows();
+    anyhow::ensure!(
+        rows >= 50,
+        "the dataset has {rows} rows: too few for Fig. 4"
+    );
+    let k = 200.min(rows / 4);
+    let feats: Vec<Vec<f32>> = (0..rows)
+        .map(|r| pooled(&data.obs[r * 4 * CELLS..(r + 1) * 4 * CELLS]))
+        .collect();
+    let n_cand = 150.min(rows);
+    let mut best: Option<(f32, usize, Vec<usize>)> = None;
+    for ci in 0..n_cand {
+        let r = ci * rows / n_cand;
+        let mut d: Vec<(f32, usize)> = (0..rows)
+            .filter(|&j| data.seq[j] != data.seq[r])
+            .map(|j| {
+                (
+                    feats[j]
+                        .iter()
+                        .zip(&feats[r])
+                        .map(|(a, b)| (a - b) * (a - b))
+                        .sum(),
+                    j,
+                )
+            })
+            .collect();
+        if d.len() < k {
+            continue;
+        }
+        d.select_nth_unstable_by(k - 1, |a, b| a.0.total_cmp(&b.0));
+        let nn: Vec<usize> = d[..k].iter().map(|x| x.1).collect();
+        let acts: Vec<[f32; 2]> = nn
+            .iter()
+            .map(|&j| [data.action[2 * j], data.action[2 * j + 1]])
+            .collect();
+        let (score, share, _, _) = bimodality(&acts);
+        if share >= 0.2 && best.as_ref().is_none_or(|b| score > b.0) {
+            best = Some((score, r, nn));
+        }
+    }
+    let (score, row, nn) =
+        best.context("no observation has neighbours with two balanced action clusters")?;
+    let oracle: Vec<[f32; 2]> = nn
+        .iter()
+        .map(|&j| [data.action[2 * j], data.action[2 * j + 1]])
+        .collect();
+    let (_, share, lab, centres) = bimodality(&oracle);
+    // The row's own history: earlier rows of its sequence, in order.
+    let hist: Vec<&[f32]> = (0..=row)
+        .filter(|&j| data.seq[j] == data.seq[row])
+        .map(|j| &data.obs[j * 4 * CELLS..(j + 1) * 4 * CELLS])
+        .collect();
+    let mut cd = StudentPolicy::load(codimad, 4)
+        .with_context(|| format!("loading {}", codimad.display()))?;
+    let samples = act_after_history(&mut cd, &hist, 200)?;
+    let mut bcp =
+        StudentPolicy::load(bc, 0).with_context(|| format!("loading {}", bc.display()))?;
+    let bc_out = act_after_history(&mut bcp, &hist, 1)?[0];
+    let nearest = |a: &[f32; 2]| {
+        let d = |c: usize| (a[0] - centres[c][0]).powi(2) + (a[1] - centres[c][1]).powi(2);
+        usize::from(d(1) < d(0))
+    };
+    let in1 = samples.iter().filter(|a| nearest(a) == 1).count();
+    let vmax = data.manifest.env.common.max_speed;
+    let size = 300;
+    let mut sc = Scatter {
+        img: Image::new(3 * (size + 40), size + 70, [255, 255, 255]),
+        ox: 0,
+        size,
+        vmax,
+    };
+    let cols = [[31, 119, 180], [255, 127, 14]];
+    let faint = [[170, 200, 225], [250, 205, 160]];
+    for (title, panel) in [
+        ("(a) oracle: 200 neighbours", 0),
+        ("(b) CoDiMAD: 200 samples", 1),
+        ("(c) BC-RNN output", 2),
+    ] {
+        sc.ox = panel * (size + 40);
+        sc.frame(title);
+        for (a, &l) in oracle.iter().zip(&lab) {
+            sc.point(*a, 2.5, if panel == 0 { cols[l] } else { faint[l] });
+        }
+        match panel {
+            1 => samples.iter().for_each(|a| sc.point(*a, 2.0, [40, 40, 40])),
+            2 => sc.point(bc_out, 6.0, [214, 39, 40]),
+            _ => {}
+        }
+    }
+    sc.img.save(out)?;
+    let note = serde_json::json!({
+        "row": row, "neighbours": k, "ashman_d": score, "minor_cluster_share": share,
+        "cluster_centres": centres, "codimad_samples": samples.len(),
+        "codimad_in_cluster": [samples.len() - in1, in1], "bc_rnn_output": bc_out,
+        "oracle_in_cluster": [lab.iter().filter(|l| **l == 0).count(), lab.iter().filter(|l| **l == 1).count()],
+    });
+    std::fs::write(
+        out.with_extension("json"),
+        serde_json::to_vec_pretty(&note)?,
+    )?;
+    Ok(format!(
+        "row {row}: oracle clusters {}/{} (Ashman's D {score:.2}), CoDiMAD samples {}/{} in them, BC-RNN at ({:.1}, {:.1})",
+        note["oracle_in_cluster"][0], note["oracle_in_cluster"][1], samples.len() - in1, in1, bc_out[0], bc_out[1]
+    ))
+}
+
+/// Fig. 5: five rollouts of each student (sampling seeds 0..5) from one
+/// initial state (env seed 4_000_000), drawn over that state.
+pub fn fig5(codimad: &Path, bc: &Path, out: &Path) -> Result<()> {
+    let mut panels = Vec::new();
+    for (name, dir) in [("CoDiMAD", codimad), ("BC-RNN", bc)] {
+        let env_cfg = StudentPolicy::load(dir, 0)?.meta().env.clone();
+        let mut start =
+            LocalEnv::new(env_cfg.clone(), 1, 4_000_000, ViewSet::of(&[View::Student]))?;
+        start.reset(4_000_000)?;
+        let mut img = draw_arena(&start.inner().envs()[0], None);
+        let s = 3.0;
+        let side = env_cfg.common.arena_size;
+        let colors = [
+            [31, 119, 180],
+            [255, 127, 14],
+            [44, 160, 44],
+            [148, 103, 189],
+            [140, 86, 75],
+        ];
+        let mut metrics = Vec::new();
+        for k in 0..5u64 {
+            let mut pol = StudentPolicy::load(dir, k)?;
+            let mut env =
+                LocalEnv::new(env_cfg.clone(), 1, 4_000_000, ViewSet::of(&[View::Student]))?;
+            env.reset(4_000_000)?;
+            let n = env.n_robots();
+            let mut reset = vec![true; n];
+            loop {
+                let a = pol.act(env.view(View::Student), &reset)?;
+                env.step(&a)?;
+                reset = vec![false; n];
+                if let Some(info) = env.final_info()[0] {
+                    metrics.push(info.metric);
+                    break;
+                }
+                for p in env.inner().envs()[0].robot_positions() {
+                    img.disc(p.x * s, (side - p.y) * s, 1.2, colors[k as usize], false);
+                }
+            }
+        }
+        let label = format!(
+            "{name}: 5 rollouts, metric {}",
+            metrics
+                .iter()
+                .map(|m| format!("{m:.0}"))
+                .collect::<Vec<_>>()
+                .join(" ")
+        );
+        draw_text(&mut img, 6, 6, &label, 2, [0, 0, 0]);
+        panels.push(img);
+    }
+    let (w, h) = (panels[0].width(), panels[0].height());
+    let mut all = Image::new(2 * w + 10, h, [255, 255, 255]);
+    for (i, p) in panels.iter().enumerate() {
+        all.blit(p, i * (w + 10), 0);
+    }
+    all.save(out)
+}

@@ -1,0 +1,852 @@
+//! `codimad pipeline`: the whole paper flow for one task or all three —
+//! Stage 1 (MAPPO oracle and MAPPO-Local), Stage 2 (the dataset), Stage 3
+//! (CoDiMAD, BC-RNN, CoDiMAD w/o RNN over seeds), evaluation, figures, and
+//! `results.md` / `results.json` in Table II layout.
+//!
+//! Every stage writes its artifact folder and, last, a `stage.json` with the
+//! hash of everything it depends on (its config and its inputs' hashes). A
+//! stage whose `stage.json` matches is skipped, so a run can be stopped and
+//! continued; an interrupted MAPPO stage resumes from its checkpoint.
+//!
+//! The workers step their environments through the embedded server (a
+//! loopback HTTP server in this process) unless `--server` names another
+//! one or `in-process`.
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::{bail, Context, Result};
+use clap::Args;
+use codimad_client::{Format, HttpClient};
+use codimad_policies::envs::{ClientEnv, LocalEnv, TrainEnv};
+use codimad_policies::eval::{
+    evaluate_on, Controller, MappoController, MeanStd, StudentController,
+};
+use codimad_policies::mappo::{self, ActorKind, MappoConfig, ObsLayout};
+use codimad_policies::student::dataset::{record_on, record_views, Dataset};
+use codimad_policies::student::{train_student, StudentConfig, StudentKind, StudentPolicy};
+use codimad_server::http::BackgroundServer;
+use codimad_server::{CreateBatch, Limits};
+use codimad_sim::{AutoresetMode, EnvConfig, RolloutSummary, TaskKind, ViewSet};
+use indicatif::{ProgressBar, ProgressStyle};
+use serde::{Deserialize, Serialize};
+
+/// Arguments of `codimad pipeline`.
+#[derive(Args)]
+pub struct PipelineArgs {
+    /// coverage, pursuit, box or all.
+    #[arg(long, default_value = "pursuit")]
+    task: String,
+    /// demo (one task end to end in minutes, small budgets), cpu (the
+    /// reproduction on a laptop-class CPU) or paper (the paper's budgets).
+    #[arg(long, default_value = "demo")]
+    preset: String,
+    /// Output folder (one sub-folder per task, results.md, results.json).
+    #[arg(long, default_value = "runs/pipeline-demo")]
+    out: PathBuf,
+    /// Where the environments run: `embedded` (a loopback server in this
+    /// process), `in-process`, or a server URL such as http://127.0.0.1:8765.
+    #[arg(long, default_value = "embedded")]
+    server: String,
+    /// Use this oracle checkpoint (a train-mappo `checkpoint/` folder)
+    /// instead of training Stage 1's oracle (one task only).
+    #[arg(long)]
+    oracle: Option<PathBuf>,
+    /// Budget overrides as JSON, e.g. '{"oracle_steps": 200000}' (see
+    /// docs/results.md for the fields).
+    #[arg(long)]
+    budget: Option<String>,
+}
+
+/// The budgets of a preset.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct Budget {
+    /// MAPPO preset (network sizes, rollout shape).
+    pub mappo_preset: String,
+    /// Oracle training env steps.
+    pub oracle_steps: u64,
+    /// MAPPO-Local training env steps.
+    pub local_steps: u64,
+    /// Oracle episodes recorded (more, up to `record_max_episodes`, while
+    /// fewer than `min_kept` are kept).
+    pub record_episodes: usize,
+    /// Upper bound on recorded episodes.
+    pub record_max_episodes: usize,
+    /// Kept episodes the students need at least.
+    pub min_kept: usize,
+    /// Student epochs.
+    pub student_epochs: usize,
+    /// Student training seeds (each evaluated with its own episodes).
+    pub student_seeds: usize,
+    /// Evaluation seeds of the MAPPO policies.
+    pub eval_seeds: usize,
+    /// Episodes per evaluation seed.
+    pub eval_episodes: usize,
+}
+
+impl Budget {
+    /// The budgets of `preset`.
+    pub fn preset(preset: &str) -> Result<Self> {
+        Ok(match preset {
+            "demo" => Self {
+                mappo_preset: "demo".into(),
+                oracle_steps: 150_000,
+                local_steps: 30_000,
+                record_episodes: 150,
+                record_max_episodes: 600,
+                min_kept: 8,
+                student_epochs: 4,
+                student_seeds: 1,
+                eval_seeds: 1,
+                eval_episodes: 50,
+            },
+            "cpu" => Self {
+                mappo_preset: "cpu".into(),
+                oracle_steps: 800_000,
+                local_steps: 400_000,
+                record_episodes: 400,
+                record_max_episodes: 1600,
+                min_kept: 100,
+                student_epochs: 10,
+                student_seeds: 3,
+                eval_seeds: 3,
+                eval_episodes: 200,
+            },
+            "paper" => Self {
+                mappo_preset: "paper".into(),
+                oracle_steps: 5_000_000,
+                local_steps: 5_000_000,
+                record_episodes: 1000,
+                record_max_episodes: 4000,
+                min_kept: 300,
+                student_epochs: 50,
+                student_seeds: 3,
+                eval_seeds: 3,
+                eval_episodes: 200,
+            },
+            o => bail!("unknown preset `{o}` (demo, cpu, paper)"),
+        })
+    }
+}
+
+/// The paper's Table II: (metric mean, std, collisions mean, std) per
+/// policy and task (coverage, pursuit, box).
+pub const PAPER: [(&str, [(f64, f64, f64, f64); 3]); 5] = [
+    (
+        "oracle",
+        [
+            (97.6, 0.3, 0.42, 0.22),
+            (99.1, 0.6, 0.83, 0.15),
+            (98.2, 1.4, 1.18, 0.05),
+        ],
+    ),
+    (
+        "mappo-local",
+        [
+            (83.7, 1.0, 0.71, 0.22),
+            (14.2, 1.0, 1.89, 0.40),
+            (18.0, 4.3, 1.17, 0.13),
+        ],
+    ),
+    (
+        "bc-rnn",
+        [
+            (80.9, 0.9, 10.37, 1.15),
+            (90.3, 1.7, 3.41, 0.48),
+            (6.5, 2.5, 10.32, 0.67),
+        ],
+    ),
+    (
+        "codimad-no-rnn",
+        [
+            (94.8, 0.3, 0.81, 0.10),
+            (84.0, 3.5, 1.41, 0.27),
+            (68.9, 0.5, 2.39, 0.27),
+        ],
+    ),
+    (
+        "codimad",
+        [
+            (95.7, 0.7, 0.55, 0.08),
+            (90.6, 1.8, 0.80, 0.06),
+            (72.2, 0.5, 2.37, 0.20),
+        ],
+    ),
+];
+
+/// Display names, in table order.
+pub const POLICIES: [(&str, &str); 5] = [
+    ("oracle", "MAPPO-Oracle (privileged)"),
+    ("mappo-local", "MAPPO-Local"),
+    ("bc-rnn", "BC-RNN"),
+    ("codimad-no-rnn", "CoDiMAD w/o RNN"),
+    ("codimad", "CoDiMAD"),
+];
+
+const STUDENTS: [StudentKind; 3] = [
+    StudentKind::Codimad,
+    StudentKind::BcRnn,
+    StudentKind::CodimadNoRnn,
+];
+
+/// FNV-1a of a JSON value's text: stable across runs and platforms.
+fn hash(v: &serde_json::Value) -> String {
+    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    for b in v.to_string().bytes() {
+        h ^= u64::from(b);
+        h = h.wrapping_mul(0x0100_0000_01b3);
+    }
+    format!("{h:016x}")
+}
+
+/// A stage's record, written last.
+#[derive(Serialize, Deserialize)]
+struct StageRecord {
+    stage: String,
+    hash: String,
+    inputs: serde_json::Value,
+    wall_s: f64,
+    #[serde(default)]
+    result: serde_json::Value,
+}
+
+/// Where the environments of the workers run.
+enum Backend {
+    InProcess,
+    Remote(HttpClient, Option<BackgroundServer>),
+}
+
+impl Backend {
+    fn new(spec: &str) -> Result<Self> {
+        Ok(match spec {
+            "in-process" => Backend::InProcess,
+            "embedded" => {
+                let server = BackgroundServer::spawn(
+                    Limits {
+                        max_envs_per_batch: 4096,
+                        ..Limits::default()
+                    },
+                    None,
+                )
+                .context("cannot start the embedded server")?;
+                Backend::Remote(HttpClient::new(&server.url()), Some(server))
+            }
+            url if url.starts_with("http://") => {
+                let c = HttpClient::new(url);
+                c.info()
+                    .with_context(|| format!("the server at {url} does not answer"))?;
+                Backend::Remote(c, None)
+            }
+            o => bail!("--server `{o}`: use embedded, in-process or http://HOST:PORT"),
+        })
+    }
+
+    fn describe(&self) -> String {
+        match self {
+            Backend::InProcess => "in-process".into(),
+            Backend::Remote(_, Some(s)) => format!("embedded server {}", s.url()),
+            Backend::Remote(c, None) => format!("server {c:?}"),
+        }
+    }
+
+    /// A SameStep batch of `m` envs of `cfg` (seeds `seed + i`) rendering `views`.
+    fn env(
+        &self,
+        cfg: &EnvConfig,
+        m: usize,
+        seed: u64,
+        views: ViewSet,
+    ) -> Result<Box<dyn TrainEnv>> {
+        Ok(match self {
+            Backend::InProcess => Box::new(LocalEnv::new(cfg.clone(), m, seed, views)?),
+            Backend::Remote(client, _) => {
+                let req = CreateBatch {
+                    task: cfg.kind().name().into(),
+                    config: serde_json::to_value(cfg)?,
+                    num_envs: m,
+                    n_robots: None,
+                    seed,
+                    views: views.iter().collect(),
+                    autoreset: AutoresetMode::SameStep,
+                };
+                let batch = client.create(&req, Format::Safetensors)?;
+                anyhow::ensure!(
+                    codimad_client::EnvBatch::spec(&batch).config == *cfg,
+                    "the server built another config than asked for"
+                );
+                Box::new(ClientEnv::new(batch)?)
+            }
+        })
+    }
+}
+
+/// What every stage reads.
+#[derive(Clone, Copy)]
+struct Ctx<'a> {
+    budget: &'a Budget,
+    backend: &'a Backend,
+}
+
+fn read_record(dir: &Path) -> Option<StageRecord> {
+    let text = std::fs::read_to_string(dir.join("stage.json")).ok()?;
+    serde_json::from_str(&text).ok()
+}
+
+fn write_record(dir: &Path, rec: &StageRecord) -> Result<()> {
+    std::fs::create_dir_all(dir)?;
+    let tmp = dir.join(".stage.json.tmp");
+    std::fs::write(&tmp, serde_json::to_vec_pretty(rec)?)?;
+    std::fs::rename(&tmp, dir.join("stage.json"))?;
+    Ok(())
+}
+
+/// Runs `work` unless `dir` holds a record of the same inputs; returns the
+/// stage's hash and result.
+fn stage(
+    log: &mut Vec<String>,
+    label: &str,
+    dir: &Path,
+    inputs: serde_json::Value,
+    work: impl FnOnce(&Path, bool) -> Result<serde_json::Value>,
+) -> Result<(String, serde_json::Value)> {
+    let h = hash(&inputs);
+    if let Some(rec) = read_record(dir) {
+        if rec.hash == h {
+            let line = format!("{label}: up to date ({}), skipped", dir.display());
+            println!("{line}");
+            log.push(format!("{line}; it took {:.0} s when it ran", rec.wall_s));
+            return Ok((h, rec.result));
+        }
+        println!("{label}: inputs changed, redoing {}", dir.display());
+        std::fs::remove_dir_all(dir).with_context(|| format!("clearing {}", dir.display()))?;
+    }
+    // Same inputs but no record: an interrupted run, resumable where the
+    // stage supports it.
+    let pending = dir.join("pending.json");
+    let resume = std::fs::read_to_string(&pending)
+        .ok()
+        .is_some_and(|p| p.trim() == h);
+    if !resume && dir.exists() {
+        std::fs::remove_dir_all(dir).with_context(|| format!("clearing {}", dir.display()))?;
+    }
+    std::fs::create_dir_all(dir)?;
+    std::fs::write(&pending, &h)?;
+    println!(
+        "{label}: running{} -> {}",
+        if resume { " (resuming)" } else { "" },
+        dir.display()
+    );
+    let t0 = Instant::now();
+    let result = work(dir, resume).with_context(|| format!("{label} failed"))?;
+    let wall_s = t0.elapsed().as_secs_f64();
+    write_record(
+        dir,
+        &StageRecord {
+            stage: label.into(),
+            hash: h.clone(),
+            inputs,
+            wall_s,
+            result: result.clone(),
+        },
+    )?;
+    std::fs::remove_file(&pending).ok();
+    let line = format!("{label}: done in {wall_s:.0} s");
+    println!("{line}");
+    log.push(line);
+    Ok((h, result))
+}
+
+fn bar(len: u64, unit: &str) -> Result<ProgressBar> {
+    let b = ProgressBar::new(len);
+    b.set_style(ProgressStyle::with_template(&format!(
+        "  {{msg:36}} [{{bar:30}}] {{pos}}/{{len}} {unit}, eta {{eta}}"
+    ))?);
+    Ok(b)
+}
+
+fn train_mappo_stage(
+    ctx: Ctx<'_>,
+    env_cfg: &EnvConfig,
+    kind: ActorKind,
+    steps: u64,
+    dir: &Path,
+    resume: bool,
+) -> Result<serde_json::Value> {
+    let mut cfg = MappoConfig::preset(&ctx.budget.mappo_preset).map_err(anyhow::Error::msg)?;
+    cfg.total_env_steps = steps;
+    let layout = ObsLayout { kind };
+    let mut env = ctx.backend.env(env_cfg, cfg.num_envs, 0, layout.views())?;
+    let mut eval_env = ctx
+        .backend
+        .env(env_cfg, cfg.eval_episodes.min(100), 0, layout.views())?;
+    let iters = steps.div_ceil((cfg.num_envs * cfg.rollout_len) as u64);
+    let b = bar(iters, "iters")?;
+    let metric = env_cfg.kind().metric_name();
+    mappo::train(
+        env.as_mut(),
+        eval_env.as_mut(),
+        env_cfg,
+        kind,
+        &cfg,
+        0,
+        dir,
+        resume,
+        &mut |s: &mappo::IterStats| {
+            b.set_position(s.iteration as u64);
+            b.set_message(format!(
+                "{:.0} steps/s, {metric} {:.1}",
+                s.steps_per_s, s.metric_mean
+            ));
+        },
+    )?;
+    b.finish_and_clear();
+    Ok(serde_json::json!({ "env_steps": steps }))
+}
+
+/// Evaluates `ctrl` over `episodes` episodes with eval seed `s`.
+fn eval_one(
+    ctx: Ctx<'_>,
+    ctrl: &mut dyn Controller,
+    env_cfg: &EnvConfig,
+    s: usize,
+    b: &ProgressBar,
+) -> Result<RolloutSummary> {
+    let episodes = ctx.budget.eval_episodes;
+    let mut env = ctx
+        .backend
+        .env(env_cfg, episodes.min(50), 0, ctrl.views())?;
+    let infos = evaluate_on(
+        ctrl,
+        env.as_mut(),
+        episodes,
+        3_000_000 + 100_000 * s as u64,
+        &mut |k| b.inc(k as u64),
+    )?;
+    Ok(RolloutSummary::from_infos(&infos))
+}
+
+fn summary(per_seed: &[RolloutSummary]) -> serde_json::Value {
+    let m = MeanStd::of(&per_seed.iter().map(|r| r.metric_mean).collect::<Vec<_>>());
+    let c = MeanStd::of(
+        &per_seed
+            .iter()
+            .map(|r| r.collisions_mean)
+            .collect::<Vec<_>>(),
+    );
+    serde_json::json!({
+        "metric_mean": m.mean, "metric_std": m.std,
+        "collisions_mean": c.mean, "collisions_std": c.std,
+        "seeds": per_seed.len(),
+        "episodes": per_seed.first().map(|r| r.episodes).unwrap_or(0),
+        "per_seed": per_seed,
+    })
+}
+
+/// One task through every stage; returns its evaluation.
+fn run_task(
+    ctx: Ctx<'_>,
+    log: &mut Vec<String>,
+    task: TaskKind,
+    out: &Path,
+    oracle: Option<&Path>,
+) -> Result<serde_json::Value> {
+    let budget = ctx.budget.clone();
+    let env_cfg = EnvConfig::new(task);
+    let tdir = out.join(task.name());
+    let n_stages = 6;
+    let label = |k: usize, what: &str| format!("[{} {k}/{n_stages}] {what}", task.name());
+    let cfg_json = serde_json::to_value(&env_cfg)?;
+
+    // Stage 1: the oracle (or the one given) and MAPPO-Local.
+    let (oracle_hash, oracle_dir) = match oracle {
+        Some(p) => {
+            let actor = std::fs::read(p.join("actor.safetensors"))
+                .with_context(|| format!("--oracle {}: no actor.safetensors", p.display()))?;
+            let (_, meta) = codimad_policies::mappo::MappoModel::load(p)?;
+            anyhow::ensure!(
+                meta.env.kind() == task,
+                "--oracle {} is a {} oracle",
+                p.display(),
+                meta.env.kind()
+            );
+            println!("{}: using {}", label(1, "oracle"), p.display());
+            log.push(format!("{}: given ({})", label(1, "oracle"), p.display()));
+            let mut h = 0xcbf2_9ce4_8422_2325u64;
+            for b in actor {
+                h ^= u64::from(b);
+                h = h.wrapping_mul(0x0100_0000_01b3);
+            }
+            (format!("{h:016x}"), p.to_path_buf())
+        }
+        None => {
+            let dir = tdir.join("oracle");
+            let inputs = serde_json::json!({"stage": "oracle", "env": cfg_json, "mappo": budget.mappo_preset, "steps": budget.oracle_steps});
+            let (h, _) = stage(
+                log,
+                &label(1, "oracle (MAPPO, privileged)"),
+                &dir,
+                inputs,
+                |d, resume| {
+                    train_mappo_stage(
+                        ctx,
+                        &env_cfg,
+                        ActorKind::Oracle,
+                        budget.oracle_steps,
+                        d,
+                        resume,
+                    )
+                },
+            )?;
+            (h, dir.join("checkpoint"))
+        }
+    };
+    let local_dir = tdir.join("mappo-local");
+    let inputs = serde_json::json!({"stage": "mappo-local", "env": cfg_json, "mappo": budget.mappo_preset, "steps": budget.local_steps});
+    let (local_hash, _) = stage(
+        log,
+        &label(2, "MAPPO-Local"),
+        &local_dir,
+        inputs,
+        |d, resume| {
+            train_mappo_stage(
+                ctx,
+                &env_cfg,
+                ActorKind::Local,
+                budget.local_steps,
+                d,
+                resume,
+            )
+        },
+    )?;
+
+    // Stage 2: the dataset.
+    let data_dir = tdir.join("dataset");
+    let inputs = serde_json::json!({"stage": "dataset", "oracle": oracle_hash, "episodes": budget.record_episodes, "max": budget.record_max_episodes, "min_kept": budget.min_kept});
+    let (data_hash, data) = stage(
+        log,
+        &label(3, "dataset (oracle rollouts)"),
+        &data_dir,
+        inputs,
+        |d, _| {
+            let (model, _) = codimad_policies::mappo::MappoModel::load(&oracle_dir)?;
+            let mut episodes = budget.record_episodes;
+            loop {
+                let b = bar(episodes as u64, "episodes")?;
+                let mut env =
+                    ctx.backend
+                        .env(&env_cfg, episodes.min(32), 2_000_000, record_views(&model))?;
+                let m = record_on(
+                    env.as_mut(),
+                    &oracle_dir,
+                    episodes,
+                    2_000_000,
+                    50,
+                    d,
+                    &mut |done, kept| {
+                        b.set_position(done as u64);
+                        b.set_message(format!("kept {kept}"));
+                    },
+                )?;
+                b.finish_and_clear();
+                println!(
+                    "  {} episodes, kept {} ({} failed, {} with collisions), {} rows",
+                    m.episodes_run,
+                    m.episodes_kept,
+                    m.discarded_failed,
+                    m.discarded_collision,
+                    m.rows
+                );
+                if m.episodes_kept >= budget.min_kept {
+                    return Ok(serde_json::to_value(&m)?);
+                }
+                if episodes >= budget.record_max_episodes {
+                    bail!(
+                    "the oracle kept only {} of {} episodes (successful and collision-free), fewer than the {} the students need: train the oracle longer (budget oracle_steps) or pass --oracle",
+                    m.episodes_kept, m.episodes_run, budget.min_kept
+                );
+                }
+                episodes = (episodes * 2).min(budget.record_max_episodes);
+                println!("  too few kept: recording {episodes} episodes");
+            }
+        },
+    )?;
+    let _ = data;
+
+    // Stage 3: the students.
+    let dataset = Dataset::load(&data_dir)?;
+    let mut student_hashes = Vec::new();
+    for kind in STUDENTS {
+        for seed in 0..budget.student_seeds as u64 {
+            let name = format!("{}-s{seed}", kind.name());
+            let dir = tdir.join(&name);
+            let inputs = serde_json::json!({"stage": "student", "data": data_hash, "kind": kind.name(), "seed": seed, "epochs": budget.student_epochs});
+            let (h, _) = stage(
+                log,
+                &label(4, &format!("student {name}")),
+                &dir,
+                inputs,
+                |d, _| {
+                    let cfg = StudentConfig {
+                        epochs: budget.student_epochs,
+                        ..StudentConfig::default()
+                    };
+                    let b = bar(cfg.epochs as u64, "epochs")?;
+                    train_student(&dataset, &data_dir, kind, &cfg, seed, d, &mut |s| {
+                        b.set_position(s.epoch as u64);
+                        b.set_message(format!("loss {:.4}", s.loss));
+                    })?;
+                    b.finish_and_clear();
+                    Ok(serde_json::json!({}))
+                },
+            )?;
+            student_hashes.push(h);
+        }
+    }
+
+    // Evaluation.
+    let eval_dir = tdir.join("eval");
+    let inputs = serde_json::json!({"stage": "eval", "oracle": oracle_hash, "local": local_hash, "students": student_hashes, "seeds": budget.eval_seeds, "episodes": budget.eval_episodes});
+    let (_, eval) = stage(log, &label(5, "evaluation"), &eval_dir, inputs, |_, _| {
+        let mut out = serde_json::Map::new();
+        let total = (2 * budget.eval_seeds + 3 * budget.student_seeds) * budget.eval_episodes;
+        let b = bar(total as u64, "episodes")?;
+        for (name, dir) in [
+            ("oracle", oracle_dir.clone()),
+            ("mappo-local", local_dir.join("checkpoint")),
+        ] {
+            b.set_message(name.to_string());
+            let (mut c, cfg) = MappoController::load(&dir)?;
+            let per: Vec<RolloutSummary> = (0..budget.eval_seeds)
+                .map(|s| eval_one(ctx, &mut c, &cfg, s, &b))
+                .collect::<Result<_>>()?;
+            out.insert(name.into(), summary(&per));
+        }
+        for kind in STUDENTS {
+            b.set_message(kind.name().to_string());
+            let per: Vec<RolloutSummary> = (0..budget.student_seeds)
+                .map(|s| {
+                    let dir = tdir.join(format!("{}-s{s}", kind.name()));
+                    let pol = StudentPolicy::load(&dir, s as u64)?;
+                    let cfg = pol.meta().env.clone();
+                    eval_one(ctx, &mut StudentController(pol), &cfg, s, &b)
+                })
+                .collect::<Result<_>>()?;
+            out.insert(kind.name().into(), summary(&per));
+        }
+        b.finish_and_clear();
+        Ok(serde_json::Value::Object(out))
+    })?;
+
+    // Figures.
+    let fig_dir = tdir.join("figures");
+    std::fs::create_dir_all(&fig_dir)?;
+    let t0 = Instant::now();
+    let mut runs = Vec::new();
+    if oracle.is_none() {
+        runs.push(tdir.join("oracle"));
+    }
+    runs.push(local_dir.clone());
+    crate::plot::training_figure(&runs, &fig_dir.join("training.png"))?;
+    let mut figs = vec!["training.png".to_string()];
+    let s0 = |k: StudentKind| tdir.join(format!("{}-s0", k.name()));
+    if task == TaskKind::Pursuit {
+        let note = crate::figures::fig4(
+            &dataset,
+            &s0(StudentKind::Codimad),
+            &s0(StudentKind::BcRnn),
+            &fig_dir.join("fig4_modes.png"),
+        )?;
+        println!("  fig 4: {note}");
+        figs.push("fig4_modes.png".into());
+    }
+    if task != TaskKind::BoxPushing {
+        crate::figures::fig5(
+            &s0(StudentKind::Codimad),
+            &s0(StudentKind::BcRnn),
+            &fig_dir.join("fig5_rollouts.png"),
+        )?;
+        figs.push("fig5_rollouts.png".into());
+    }
+    let line = format!(
+        "{}: {} in {:.0} s",
+        label(6, "figures"),
+        figs.join(", "),
+        t0.elapsed().as_secs_f64()
+    );
+    println!("{line}");
+    log.push(line);
+    Ok(eval)
+}
+
+fn fmt_cell(v: &serde_json::Value) -> (String, String) {
+    let f = |k: &str| v[k].as_f64().unwrap_or(f64::NAN);
+    (
+        format!("{:.1} ± {:.1}", f("metric_mean"), f("metric_std")),
+        format!("{:.2} ± {:.2}", f("collisions_mean"), f("collisions_std")),
+    )
+}
+
+/// `results.md` in Table II layout, ours beside the paper's.
+fn results_md(preset: &str, results: &serde_json::Value, log: &[String], backend: &str) -> String {
+    let tasks = [TaskKind::Coverage, TaskKind::Pursuit, TaskKind::BoxPushing];
+    let mut s = String::new();
+    s.push_str(&format!(
+        "# Table II, reproduced (preset `{preset}`)\n\nWritten by `codimad pipeline --preset {preset}`; environments on the {backend}.\n"
+    ));
+    if preset == "demo" {
+        s.push_str("\n**Demo budgets**: a few minutes of training per stage. These numbers show that the flow runs end to end; they are not a reproduction of the paper (use `--preset cpu`).\n");
+    }
+    s.push_str("\nEach cell: ours (mean ± std across seeds) / paper. Metric: coverage rate, capture rate, success rate (%); collisions per episode (inter-robot + obstacle).\n\n");
+    s.push_str("| Method | Coverage % | Collisions | Pursuit capture % | Collisions | Box success % | Collisions |\n|---|---|---|---|---|---|---|\n");
+    for (i, (key, name)) in POLICIES.iter().enumerate() {
+        s.push_str(&format!("| {name} |"));
+        for (t, task) in tasks.iter().enumerate() {
+            let p = PAPER[i].1[t];
+            match results.get(task.name()).and_then(|r| r.get(*key)) {
+                Some(v) => {
+                    let (m, c) = fmt_cell(v);
+                    s.push_str(&format!(" {m} / {:.1} | {c} / {:.2} |", p.0, p.2));
+                }
+                None => s.push_str(&format!(" – / {:.1} | – / {:.2} |", p.0, p.2)),
+            }
+        }
+        s.push('\n');
+    }
+    s.push_str("\n## The paper's claims on our environments\n\n");
+    for task in tasks {
+        let Some(r) = results.get(task.name()) else {
+            continue;
+        };
+        let g = |k: &str, f: &str| r.get(k).and_then(|v| v[f].as_f64());
+        let claim = |ok: Option<bool>, text: String| {
+            format!(
+                "- {}: {text}\n",
+                match ok {
+                    Some(true) => "holds",
+                    Some(false) => "does NOT hold",
+                    None => "n/a",
+                }
+            )
+        };
+        let (cm, bm) = (g("codimad", "metric_mean"), g("bc-rnn", "metric_mean"));
+        let (cc, bc) = (
+            g("codimad", "collisions_mean"),
+            g("bc-rnn", "collisions_mean"),
+        );
+        s.push_str(&format!("**{}**\n", task.name()));
+        s.push_str(&claim(
+            cm.zip(bm).map(|(a, b)| a >= b),
+            format!(
+                "CoDiMAD metric ≥ BC-RNN ({:.1} vs {:.1})",
+                cm.unwrap_or(f64::NAN),
+                bm.unwrap_or(f64::NAN)
+            ),
+        ));
+        s.push_str(&claim(
+            cc.zip(bc).map(|(a, b)| a < b),
+            format!(
+                "CoDiMAD collisions < BC-RNN ({:.2} vs {:.2})",
+                cc.unwrap_or(f64::NAN),
+                bc.unwrap_or(f64::NAN)
+            ),
+        ));
+        if task != TaskKind::Coverage {
+            let lm = g("mappo-local", "metric_mean");
+            s.push_str(&claim(
+                cm.zip(lm).map(|(a, b)| a > b),
+                format!(
+                    "CoDiMAD metric > MAPPO-Local ({:.1} vs {:.1})",
+                    cm.unwrap_or(f64::NAN),
+                    lm.unwrap_or(f64::NAN)
+                ),
+            ));
+        }
+        if task == TaskKind::Pursuit {
+            let nm = g("codimad-no-rnn", "metric_mean");
+            s.push_str(&claim(
+                cm.zip(nm).map(|(a, b)| a >= b),
+                format!(
+                    "CoDiMAD metric ≥ CoDiMAD w/o RNN ({:.1} vs {:.1})",
+                    cm.unwrap_or(f64::NAN),
+                    nm.unwrap_or(f64::NAN)
+                ),
+            ));
+        }
+        s.push('\n');
+    }
+    s.push_str("## Stages\n\n");
+    for l in log {
+        s.push_str(&format!("- {l}\n"));
+    }
+    s
+}
+
+/// Runs the pipeline.
+pub fn run(a: PipelineArgs) -> Result<()> {
+    let tasks: Vec<TaskKind> = match a.task.as_str() {
+        "all" => TaskKind::ALL.to_vec(),
+        t => vec![t
+            .parse()
+            .map_err(|e| anyhow::anyhow!("--task: {e} (or all)"))?],
+    };
+    anyhow::ensure!(
+        a.oracle.is_none() || tasks.len() == 1,
+        "--oracle names one oracle: use it with one --task"
+    );
+    let mut budget = Budget::preset(&a.preset)?;
+    if let Some(s) = a.budget.as_deref() {
+        budget = crate::patch_config(budget, s, "--budget")?;
+    }
+    anyhow::ensure!(
+        budget.student_seeds >= 1 && budget.eval_seeds >= 1 && budget.eval_episodes >= 1,
+        "--budget: student_seeds, eval_seeds and eval_episodes must be at least 1"
+    );
+    let backend = Backend::new(&a.server)?;
+    println!(
+        "pipeline: preset {} ({}), tasks {}, environments on the {}, output {}",
+        a.preset,
+        serde_json::to_string(&budget)?,
+        tasks
+            .iter()
+            .map(|t| t.name())
+            .collect::<Vec<_>>()
+            .join(", "),
+        backend.describe(),
+        a.out.display()
+    );
+    std::fs::create_dir_all(&a.out)?;
+    let ctx = Ctx {
+        budget: &budget,
+        backend: &backend,
+    };
+    let mut log = Vec::new();
+    let t0 = Instant::now();
+    let results_path = a.out.join("results.json");
+    let mut all: serde_json::Value = std::fs::read_to_string(&results_path)
+        .ok()
+        .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
+        .and_then(|v| v.get("results").cloned())
+        .unwrap_or_else(|| serde_json::json!({}));
+    for task in tasks {
+        let r = run_task(ctx, &mut log, task, &a.out, a.oracle.as_deref())?;
+        all[task.name()] = r;
+    }
+    let json = serde_json::json!({
+        "preset": a.preset,
+        "budget": budget,
+        "results": all,
+        "paper": PAPER.iter().map(|(k, v)| (k.to_string(), serde_json::Value::Array(v.iter().map(|c| serde_json::json!({"metric_mean": c.0, "metric_std": c.1, "collisions_mean": c.2, "collisions_std": c.3})).collect()))).collect::<serde_json::Map<_, _>>(),
+    });
+    std::fs::write(&results_path, serde_json::to_vec_pretty(&json)?)?;
+    let md = results_md(&a.preset, &all, &log, &backend.describe());
+    std::fs::write(a.out.join("results.md"), &md)?;
+    println!("\n{md}");
+    println!(
+        "pipeline finished in {:.0} s: {} and {}",
+        t0.elapsed().as_secs_f64(),
+        a.out.join("results.md").display(),
+        results_path.display()
+    );
+    Ok(())
+}

@@ -1,0 +1,112 @@
+//! `codimad pipeline` end to end on pursuit with the shipped oracle and tiny
+//! budgets: every stage runs, results.json has every policy, the figures are
+//! written, a second run skips every stage, and a changed budget redoes only
+//! the stages that depend on it.
+
+use std::path::Path;
+use std::process::Command;
+
+fn pipeline(out: &Path, budget: &str) -> String {
+    let repo = Path::new(env!("CARGO_MANIFEST_DIR")).parent().unwrap();
+    let o = Command::new(env!("CARGO_BIN_EXE_codimad"))
+        .args([
+            "pipeline", "--task", "pursuit", "--preset", "demo", "--oracle",
+        ])
+        .arg(repo.join("checkpoints/pursuit/oracle"))
+        .arg("--budget")
+        .arg(budget)
+        .arg("--out")
+        .arg(out)
+        .output()
+        .expect("run codimad pipeline");
+    let stdout = String::from_utf8_lossy(&o.stdout).into_owned();
+    assert!(
+        o.status.success(),
+        "pipeline failed:\n{stdout}\n{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    stdout
+}
+
+#[test]
+fn pipeline_runs_every_stage_and_resumes() {
+    let dir = std::env::temp_dir().join(format!("codimad-pipeline-test-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let budget = r#"{"local_steps": 1600, "record_episodes": 16, "min_kept": 3, "student_epochs": 1, "eval_episodes": 4}"#;
+    let first = pipeline(&dir, budget);
+    for stage in [
+        "MAPPO-Local",
+        "dataset",
+        "student codimad-s0",
+        "student bc-rnn-s0",
+        "student codimad-no-rnn-s0",
+        "evaluation",
+    ] {
+        assert!(
+            first
+                .lines()
+                .any(|l| l.contains(stage) && l.contains("done in")),
+            "{stage} did not run:\n{first}"
+        );
+    }
+    let results: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(dir.join("results.json")).unwrap()).unwrap();
+    let pursuit = &results["results"]["pursuit"];
+    for p in [
+        "oracle",
+        "mappo-local",
+        "codimad",
+        "bc-rnn",
+        "codimad-no-rnn",
+    ] {
+        let m = pursuit[p]["metric_mean"].as_f64().unwrap_or(-1.0);
+        assert!((0.0..=100.0).contains(&m), "{p}: {m}");
+        assert_eq!(pursuit[p]["episodes"], 4, "{p}");
+    }
+    // The shipped oracle captures nearly always, even in 4 episodes.
+    assert!(pursuit["oracle"]["metric_mean"].as_f64().unwrap() >= 50.0);
+    let md = std::fs::read_to_string(dir.join("results.md")).unwrap();
+    assert!(md.contains("| CoDiMAD |") && md.contains("90.6"), "{md}");
+    for f in [
+        "training.png",
+        "fig4_modes.png",
+        "fig4_modes.json",
+        "fig5_rollouts.png",
+    ] {
+        let p = dir.join("pursuit/figures").join(f);
+        assert!(
+            std::fs::metadata(&p)
+                .map(|m| m.len() > 100)
+                .unwrap_or(false),
+            "{}",
+            p.display()
+        );
+    }
+    let fig4: serde_json::Value = serde_json::from_slice(
+        &std::fs::read(dir.join("pursuit/figures/fig4_modes.json")).unwrap(),
+    )
+    .unwrap();
+    assert_eq!(fig4["codimad_samples"], 200);
+
+    // Up to date: nothing reruns.
+    let second = pipeline(&dir, budget);
+    assert!(!second.contains("done in"), "a stage reran:\n{second}");
+    let skipped = second
+        .lines()
+        .filter(|l| l.starts_with("[pursuit") && l.contains("up to date"))
+        .count();
+    assert_eq!(skipped, 6, "{second}");
+
+    // More evaluation episodes: only the evaluation reruns.
+    let third = pipeline(
+        &dir,
+        &budget.replace(r#""eval_episodes": 4"#, r#""eval_episodes": 6"#),
+    );
+    let reran: Vec<&str> = third
+        .lines()
+        .filter(|l| l.starts_with("[pursuit") && l.contains("done in"))
+        .collect();
+    assert_eq!(reran.len(), 1, "{third}");
+    assert!(reran[0].contains("evaluation"), "{third}");
+    std::fs::remove_dir_all(&dir).ok();
+}

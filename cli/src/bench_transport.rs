@@ -115,7 +115,7 @@ pub fn run(a: TransportBenchArgs) -> Result<()> {
     );
     let mut results = Vec::new();
     for m in sizes {
-        let steps = a.steps.unwrap_or(((3000 / m.max(1)).max(300)).min(3000));
+        let steps = a.steps.unwrap_or((3000 / m.max(1)).clamp(300, 3000));
         let req = CreateBatch::new(a.task, m);
         for name in TRANSPORTS.iter().copied().filter(|t| wanted(t)) {
             let mut batch: Box<dyn EnvBatch> = match name {

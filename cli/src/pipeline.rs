@@ -130,9 +130,11 @@ impl Budget {
     }
 }
 
-/// The paper's Table II: (metric mean, std, collisions mean, std) per
-/// policy and task (coverage, pursuit, box).
-pub const PAPER: [(&str, [(f64, f64, f64, f64); 3]); 5] = [
+/// One Table II cell: (metric mean, std, collisions mean, std).
+pub type Cell = (f64, f64, f64, f64);
+
+/// The paper's Table II per policy and task (coverage, pursuit, box).
+pub const PAPER: [(&str, [Cell; 3]); 5] = [
     (
         "oracle",
         [

@@ -324,6 +324,28 @@ impl Service {
         })
     }
 
+    /// Runs `f` on a session's batch for reading only (the live viewer):
+    /// it waits for a step in progress, never steps or resets, and does not
+    /// refresh the idle clock, so watching a session does not keep it alive.
+    pub fn inspect<R>(&self, id: &str, f: impl FnOnce(&VecEnv) -> R) -> ApiResult<R> {
+        let s = self.session(id)?;
+        let guard = s.lock().map_err(|_| {
+            ApiError::new(
+                ErrorCode::Internal,
+                format!("session `{id}` is broken by an earlier failure: close it"),
+            )
+        })?;
+        Ok(f(&guard.env))
+    }
+
+    /// The descriptions of every live session, ordered by id.
+    pub fn sessions(&self) -> Vec<BatchInfo> {
+        let all: Vec<Arc<Mutex<Session>>> = self.read_sessions().values().cloned().collect();
+        let mut out: Vec<BatchInfo> = all.iter().map(|s| lock(s).info.clone()).collect();
+        out.sort_by(|a, b| a.session_id.cmp(&b.session_id));
+        out
+    }
+
     /// `(M, N)` of a session, to check an action array's shape while decoding.
     pub fn dims(&self, id: &str) -> ApiResult<(usize, usize)> {
         self.with_session(id, |s| Ok((s.info.num_envs, s.info.n_robots)))

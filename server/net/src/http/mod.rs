@@ -1,5 +1,6 @@
 //! The HTTP adapter: axum routes under `/v1` over the [`Service`], plus
-//! `/healthz`, `/metrics` and the OpenAPI document.
+//! `/healthz`, `/metrics`, the OpenAPI document and the live viewer
+//! ([`viewer`]: the page at `/`, frames, event streams and replays).
 //!
 //! Thin on purpose: each handler picks the body encodings from the headers,
 //! runs one service call on the blocking pool (steps are CPU work), and
@@ -8,6 +9,7 @@
 
 mod background;
 pub mod metrics;
+pub mod viewer;
 
 pub use background::{BackgroundOptions, BackgroundServer};
 
@@ -42,6 +44,7 @@ pub struct AppState {
     service: Service,
     token: Option<Arc<str>>,
     metrics: Arc<Metrics>,
+    viewer: Arc<viewer::ViewerState>,
 }
 
 impl AppState {
@@ -51,7 +54,15 @@ impl AppState {
             service,
             token: None,
             metrics: Arc::new(Metrics::default()),
+            viewer: Arc::new(viewer::ViewerState::default()),
         }
+    }
+
+    /// Lists and serves the replay files of `dir` to the viewer
+    /// (`GET /v1/replays`); without it the list is empty.
+    pub fn with_replays(mut self, dir: Option<std::path::PathBuf>) -> Self {
+        self.viewer = viewer::ViewerState::with_replays(dir);
+        self
     }
 
     /// Requires `Authorization: Bearer <token>` on every route but `/healthz`.
@@ -244,15 +255,26 @@ async fn step(
     Ok(encoded(resp_fmt, bytes))
 }
 
-async fn not_found() -> ApiError {
-    ApiError::new(ErrorCode::NotFound, "no such route (see /v1/openapi.json)")
+/// Marks the answers of the fallbacks, so a test can tell a route that
+/// answers `not_found` itself (an unknown replay) from an unrouted path.
+#[derive(Clone, Copy, Debug)]
+struct Fallback;
+
+async fn not_found() -> Response {
+    let mut r =
+        ApiError::new(ErrorCode::NotFound, "no such route (see /v1/openapi.json)").into_response();
+    r.extensions_mut().insert(Fallback);
+    r
 }
 
-async fn method_not_allowed() -> ApiError {
-    ApiError::new(
+async fn method_not_allowed() -> Response {
+    let mut r = ApiError::new(
         ErrorCode::MethodNotAllowed,
         "this route does not take that method (see /v1/openapi.json)",
     )
+    .into_response();
+    r.extensions_mut().insert(Fallback);
+    r
 }
 
 /// Compares in time independent of where the first difference is.
@@ -338,12 +360,38 @@ fn build(state: AppState) -> (Router, Vec<(Method, &'static str)>) {
         .add(Method::DELETE, "/v1/sessions/{id}", delete(close))
         .add(Method::POST, "/v1/sessions/{id}/reset", post(reset))
         .add(Method::POST, "/v1/sessions/{id}/step", post(step));
-    let public = Table::new().add(Method::GET, "/healthz", get(healthz));
+    // Read-only routes of the viewer: the token may also come as `?token=`.
+    let viewing = Table::new()
+        .add(Method::GET, "/v1/sessions", get(viewer::sessions))
+        .add(
+            Method::GET,
+            "/v1/sessions/{id}/envs/{i}/frame",
+            get(viewer::frame),
+        )
+        .add(
+            Method::GET,
+            "/v1/sessions/{id}/envs/{i}/stream",
+            get(viewer::stream),
+        )
+        .add(Method::GET, "/v1/replays", get(viewer::replays))
+        .add(Method::GET, "/v1/replays/{name}", get(viewer::replay_file));
+    // The page and its assets hold no data: no token, so a browser can open them.
+    let public = Table::new()
+        .add(Method::GET, "/healthz", get(healthz))
+        .add(Method::GET, "/", get(viewer::index))
+        .add(Method::GET, "/viewer/app.js", get(viewer::app_js))
+        .add(Method::GET, "/viewer/style.css", get(viewer::style_css));
     let mut routes = protected.routes;
+    routes.extend(viewing.routes);
     routes.extend(public.routes);
     let router = protected
         .router
         .route_layer(middleware::from_fn_with_state(state.clone(), auth))
+        .merge(
+            viewing
+                .router
+                .route_layer(middleware::from_fn_with_state(state.clone(), viewer::auth)),
+        )
         .merge(public.router)
         .fallback(not_found)
         .method_not_allowed_fallback(method_not_allowed)
@@ -364,8 +412,9 @@ pub fn routes() -> Vec<(Method, &'static str)> {
     build(AppState::new(Service::default())).1
 }
 
-/// Serves `state` on `listener` until `shutdown` completes, then lets
-/// in-flight requests finish. Idle sessions are evicted in the background.
+/// Serves `state` on `listener` until `shutdown` completes, then ends the
+/// viewer's event streams and lets in-flight requests finish. Idle
+/// sessions are evicted in the background.
 pub async fn serve(
     listener: tokio::net::TcpListener,
     state: AppState,
@@ -392,6 +441,13 @@ pub async fn serve(
             tracing::warn!("could not set TCP_NODELAY: {e}");
         }
     });
+    // Open event streams never end by themselves: end them when shutting
+    // down, or the graceful shutdown would wait for them forever.
+    let viewer = state.viewer.clone();
+    let shutdown = async move {
+        shutdown.await;
+        viewer.stop.send_replace(true);
+    };
     let r = axum::serve(listener, app(state))
         .with_graceful_shutdown(shutdown)
         .await;
@@ -444,17 +500,32 @@ mod tests {
     async fn every_listed_route_is_routed() {
         let app = app(AppState::new(Service::default()));
         for (method, path) in routes() {
-            let uri = path.replace("{id}", "nosuchsession");
+            let uri = path
+                .replace("{id}", "nosuchsession")
+                .replace("{i}", "0")
+                .replace("{name}", "nosuchfile.jsonl");
             let req = Request::builder()
                 .method(method.clone())
                 .uri(&uri)
                 .body(axum::body::Body::empty())
                 .unwrap();
             let resp = app.clone().oneshot(req).await.unwrap();
-            let code = resp.extensions().get::<ErrorCode>().copied();
             assert!(
-                code != Some(ErrorCode::NotFound) && code != Some(ErrorCode::MethodNotAllowed),
+                resp.extensions().get::<Fallback>().is_none(),
                 "{method} {uri} fell through to a fallback"
+            );
+        }
+        // (and the marker does mark the fallbacks)
+        for (method, uri) in [("GET", "/nope"), ("PUT", "/v1/info")] {
+            let req = Request::builder()
+                .method(method)
+                .uri(uri)
+                .body(axum::body::Body::empty())
+                .unwrap();
+            let resp = app.clone().oneshot(req).await.unwrap();
+            assert!(
+                resp.extensions().get::<Fallback>().is_some(),
+                "{method} {uri}"
             );
         }
     }

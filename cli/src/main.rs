@@ -3,6 +3,7 @@
 //! It is a thin layer: every subcommand parses flags and calls a library
 //! (the simulation, the server, the client and the policies).
 
+mod backend;
 mod bench;
 mod bench_transport;
 mod eval;

@@ -17,17 +17,15 @@ use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
 use clap::Args;
-use codimad_client::{Format, HttpClient};
-use codimad_policies::envs::{ClientEnv, LocalEnv, TrainEnv};
 use codimad_policies::eval::{
     evaluate_on, Controller, MappoController, MeanStd, StudentController,
 };
 use codimad_policies::mappo::{self, ActorKind, MappoConfig, ObsLayout};
 use codimad_policies::student::dataset::{record_on, record_views, Dataset};
 use codimad_policies::student::{train_student, StudentConfig, StudentKind, StudentPolicy};
-use codimad_server::http::BackgroundServer;
-use codimad_server::{CreateBatch, Limits};
-use codimad_sim::{AutoresetMode, EnvConfig, RolloutSummary, TaskKind, ViewSet};
+use codimad_sim::{EnvConfig, RolloutSummary, TaskKind};
+
+use crate::backend::Backend;
 use indicatif::{ProgressBar, ProgressStyle};
 use serde::{Deserialize, Serialize};
 
@@ -45,7 +43,8 @@ pub struct PipelineArgs {
     #[arg(long, default_value = "runs/pipeline-demo")]
     out: PathBuf,
     /// Where the environments run: `embedded` (a loopback server in this
-    /// process), `in-process`, or a server URL such as http://127.0.0.1:8765.
+    /// process), `in-process`, a server URL such as http://127.0.0.1:8765,
+    /// or a zenoh endpoint `zenoh:tcp/127.0.0.1:7447[?server=ID]`.
     #[arg(long, default_value = "embedded")]
     server: String,
     /// Use this oracle checkpoint (a train-mappo `checkpoint/` folder)
@@ -96,7 +95,7 @@ impl Budget {
                 record_episodes: 150,
                 record_max_episodes: 600,
                 min_kept: 8,
-                student_epochs: 4,
+                student_epochs: 20,
                 student_seeds: 1,
                 eval_seeds: 1,
                 eval_episodes: 50,
@@ -105,10 +104,10 @@ impl Budget {
                 mappo_preset: "cpu".into(),
                 oracle_steps: 800_000,
                 local_steps: 400_000,
-                record_episodes: 400,
-                record_max_episodes: 1600,
+                record_episodes: 600,
+                record_max_episodes: 2400,
                 min_kept: 100,
-                student_epochs: 10,
+                student_epochs: 15,
                 student_seeds: 3,
                 eval_seeds: 3,
                 eval_episodes: 200,
@@ -211,76 +210,6 @@ struct StageRecord {
     wall_s: f64,
     #[serde(default)]
     result: serde_json::Value,
-}
-
-/// Where the environments of the workers run.
-enum Backend {
-    InProcess,
-    Remote(HttpClient, Option<BackgroundServer>),
-}
-
-impl Backend {
-    fn new(spec: &str) -> Result<Self> {
-        Ok(match spec {
-            "in-process" => Backend::InProcess,
-            "embedded" => {
-                let server = BackgroundServer::spawn(
-                    Limits {
-                        max_envs_per_batch: 4096,
-                        ..Limits::default()
-                    },
-                    None,
-                )
-                .context("cannot start the embedded server")?;
-                Backend::Remote(HttpClient::new(&server.url()), Some(server))
-            }
-            url if url.starts_with("http://") => {
-                let c = HttpClient::new(url);
-                c.info()
-                    .with_context(|| format!("the server at {url} does not answer"))?;
-                Backend::Remote(c, None)
-            }
-            o => bail!("--server `{o}`: use embedded, in-process or http://HOST:PORT"),
-        })
-    }
-
-    fn describe(&self) -> String {
-        match self {
-            Backend::InProcess => "in-process".into(),
-            Backend::Remote(_, Some(s)) => format!("embedded server {}", s.url()),
-            Backend::Remote(c, None) => format!("server {c:?}"),
-        }
-    }
-
-    /// A SameStep batch of `m` envs of `cfg` (seeds `seed + i`) rendering `views`.
-    fn env(
-        &self,
-        cfg: &EnvConfig,
-        m: usize,
-        seed: u64,
-        views: ViewSet,
-    ) -> Result<Box<dyn TrainEnv>> {
-        Ok(match self {
-            Backend::InProcess => Box::new(LocalEnv::new(cfg.clone(), m, seed, views)?),
-            Backend::Remote(client, _) => {
-                let req = CreateBatch {
-                    task: cfg.kind().name().into(),
-                    config: serde_json::to_value(cfg)?,
-                    num_envs: m,
-                    n_robots: None,
-                    seed,
-                    views: views.iter().collect(),
-                    autoreset: AutoresetMode::SameStep,
-                };
-                let batch = client.create(&req, Format::Safetensors)?;
-                anyhow::ensure!(
-                    codimad_client::EnvBatch::spec(&batch).config == *cfg,
-                    "the server built another config than asked for"
-                );
-                Box::new(ClientEnv::new(batch)?)
-            }
-        })
-    }
 }
 
 /// What every stage reads.

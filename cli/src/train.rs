@@ -4,7 +4,6 @@ use std::path::PathBuf;
 
 use anyhow::Result;
 use clap::Args;
-use codimad_policies::envs::LocalEnv;
 use codimad_policies::mappo::{self, ActorKind, MappoConfig, ObsLayout};
 use codimad_sim::TaskKind;
 use indicatif::{ProgressBar, ProgressStyle};
@@ -39,6 +38,10 @@ pub struct TrainArgs {
     /// Continue the run in --out from its last checkpoint.
     #[arg(long)]
     resume: bool,
+    /// Where the envs run: in-process (default), embedded, http://HOST:PORT
+    /// or zenoh:tcp/HOST:PORT[?server=ID]. Same seed, same run on each.
+    #[arg(long, default_value = "in-process")]
+    server: String,
 }
 
 pub fn run(a: TrainArgs) -> Result<()> {
@@ -52,18 +55,14 @@ pub fn run(a: TrainArgs) -> Result<()> {
     }
     cfg.validate().map_err(anyhow::Error::msg)?;
     let layout = ObsLayout { kind: a.actor };
-    let mut env = LocalEnv::new(
-        env_cfg.clone(),
+    let backend = crate::backend::Backend::new(&a.server)?;
+    let mut env = backend.env(
+        &env_cfg,
         cfg.num_envs,
         a.seed.wrapping_mul(7919),
         layout.views(),
     )?;
-    let mut eval_env = LocalEnv::new(
-        env_cfg.clone(),
-        cfg.eval_episodes.min(100),
-        0,
-        layout.views(),
-    )?;
+    let mut eval_env = backend.env(&env_cfg, cfg.eval_episodes.min(100), 0, layout.views())?;
     let iters = cfg
         .total_env_steps
         .div_ceil((cfg.num_envs * cfg.rollout_len) as u64);
@@ -85,9 +84,10 @@ pub fn run(a: TrainArgs) -> Result<()> {
             ));
         }
     };
+    println!("training on {}", backend.describe());
     mappo::train(
-        &mut env,
-        &mut eval_env,
+        env.as_mut(),
+        eval_env.as_mut(),
         &env_cfg,
         a.actor,
         &cfg,

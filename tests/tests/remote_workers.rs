@@ -1,12 +1,16 @@
 //! The learning workers run unchanged against a remote server: the shipped
 //! pursuit oracle evaluates to the same episodes over HTTP as in-process,
-//! and a short MAPPO run over HTTP ends with bit-identical weights.
+//! and a short MAPPO run over HTTP and over zenoh ends with weights
+//! bit-identical to the in-process run.
 
-use codimad_client::{HttpClient, LocalBatch};
-use codimad_policies::envs::{ClientEnv, LocalEnv};
+use std::time::Duration;
+
+use codimad_client::{HttpClient, LocalBatch, ZenohClient};
+use codimad_policies::envs::{ClientEnv, LocalEnv, TrainEnv};
 use codimad_policies::eval::{evaluate_controller, evaluate_on, MappoController};
 use codimad_policies::mappo::{self, ActorKind, MappoConfig, ObsLayout};
-use codimad_server::http::BackgroundServer;
+use codimad_server::http::{BackgroundOptions, BackgroundServer};
+use codimad_server::zenoh::NetConfig;
 use codimad_server::{CreateBatch, Format, Limits};
 use codimad_sim::{AutoresetMode, EnvConfig, TaskKind, View};
 
@@ -57,8 +61,13 @@ fn shipped_oracle_gives_the_same_episodes_over_http() {
     );
 }
 
-#[test]
-fn a_mappo_run_over_http_matches_the_in_process_run_bit_for_bit() {
+/// A short MAPPO-Local run on `env`/`eval_env`: the model and the
+/// per-iteration mean returns.
+fn short_run(
+    env: &mut dyn TrainEnv,
+    eval_env: &mut dyn TrainEnv,
+    dir: &std::path::Path,
+) -> (mappo::MappoModel, Vec<f64>) {
     let overrides = serde_json::json!({"common": {"horizon": 20}});
     let env_cfg = EnvConfig::with_overrides(TaskKind::Coverage, &overrides).unwrap();
     let cfg = MappoConfig {
@@ -70,85 +79,94 @@ fn a_mappo_run_over_http_matches_the_in_process_run_bit_for_bit() {
         checkpoint_every: 100,
         ..MappoConfig::default()
     };
+    let mut stats = Vec::new();
+    let model = mappo::train(
+        env,
+        eval_env,
+        &env_cfg,
+        ActorKind::Local,
+        &cfg,
+        3,
+        dir,
+        false,
+        &mut |s| stats.push(s.mean_return),
+    )
+    .unwrap();
+    (model, stats)
+}
+
+fn weights(m: &mappo::MappoModel) -> Vec<(String, Vec<u32>)> {
+    let data = m.actor_vars.data().lock().unwrap();
+    let mut out: Vec<(String, Vec<u32>)> = data
+        .iter()
+        .map(|(name, var)| {
+            let v = var
+                .as_tensor()
+                .flatten_all()
+                .unwrap()
+                .to_vec1::<f32>()
+                .unwrap();
+            (name.clone(), v.iter().map(|x| x.to_bits()).collect())
+        })
+        .collect();
+    out.sort();
+    out
+}
+
+/// The same MAPPO run over HTTP, over zenoh and in-process ends with
+/// bit-identical weights and statistics.
+#[test]
+fn a_mappo_run_is_bit_identical_in_process_over_http_and_over_zenoh() {
+    let overrides = serde_json::json!({"common": {"horizon": 20}});
     let layout = ObsLayout {
         kind: ActorKind::Local,
     };
     let views: Vec<View> = layout.views().iter().collect();
-    let server = BackgroundServer::spawn(Limits::default(), None).unwrap();
-    let client = HttpClient::new(&server.url());
-    let mut env = ClientEnv::new(
-        client
-            .create(
-                &create(TaskKind::Coverage, 2, 5, views.clone(), overrides.clone()),
-                Format::Safetensors,
-            )
-            .unwrap(),
-    )
-    .unwrap();
-    let mut eval_env = ClientEnv::new(
-        client
-            .create(
-                &create(TaskKind::Coverage, 2, 0, views.clone(), overrides.clone()),
-                Format::Json,
-            )
-            .unwrap(),
-    )
+    let server = BackgroundServer::spawn_with(BackgroundOptions {
+        zenoh: Some(NetConfig::peer(&["tcp/127.0.0.1:0"], &[])),
+        ..BackgroundOptions::default()
+    })
     .unwrap();
     let base = std::env::temp_dir().join(format!("codimad-e2e-{}", std::process::id()));
-    let mut remote_stats = Vec::new();
-    let remote = mappo::train(
-        &mut env,
-        &mut eval_env,
-        &env_cfg,
-        ActorKind::Local,
-        &cfg,
-        3,
-        &base.join("http"),
-        false,
-        &mut |s| remote_stats.push(s.mean_return),
-    )
-    .unwrap();
+    let req = |seed| {
+        create(
+            TaskKind::Coverage,
+            2,
+            seed,
+            views.clone(),
+            overrides.clone(),
+        )
+    };
 
-    // The same run on the in-process back ends (LocalEnv and LocalBatch).
-    let mut lenv = LocalEnv::new(env_cfg.clone(), 2, 5, layout.views()).unwrap();
-    let mut leval = ClientEnv::new(
-        LocalBatch::new(create(TaskKind::Coverage, 2, 0, views, overrides)).unwrap(),
-    )
-    .unwrap();
-    let mut local_stats = Vec::new();
-    let local = mappo::train(
-        &mut lenv,
-        &mut leval,
-        &env_cfg,
-        ActorKind::Local,
-        &cfg,
-        3,
-        &base.join("local"),
-        false,
-        &mut |s| local_stats.push(s.mean_return),
-    )
-    .unwrap();
+    let client = HttpClient::new(&server.url());
+    let mut env = ClientEnv::new(client.create(&req(5), Format::Safetensors).unwrap()).unwrap();
+    let mut eval_env = ClientEnv::new(client.create(&req(0), Format::Json).unwrap()).unwrap();
+    let (http, http_stats) = short_run(&mut env, &mut eval_env, &base.join("http"));
 
-    assert_eq!(remote_stats.len(), 3);
-    assert_eq!(format!("{remote_stats:?}"), format!("{local_stats:?}"));
-    for (name, var) in remote.actor_vars.data().lock().unwrap().iter() {
-        let other = &local.actor_vars.data().lock().unwrap()[name];
-        let a = var
-            .as_tensor()
-            .flatten_all()
-            .unwrap()
-            .to_vec1::<f32>()
-            .unwrap();
-        let b = other
-            .as_tensor()
-            .flatten_all()
-            .unwrap()
-            .to_vec1::<f32>()
-            .unwrap();
-        assert!(
-            a.iter().zip(&b).all(|(x, y)| x.to_bits() == y.to_bits()),
-            "{name} differs"
-        );
-    }
+    let ep = server.zenoh_endpoint.clone().unwrap();
+    let session = codimad_client::open_session(&NetConfig::client(&[&ep])).unwrap();
+    let z = ZenohClient::connect(
+        session,
+        server.service.server_id(),
+        None,
+        Duration::from_secs(10),
+    )
+    .unwrap();
+    let mut env = ClientEnv::new(z.create(&req(5), Format::Safetensors).unwrap()).unwrap();
+    let mut eval_env = ClientEnv::new(z.create(&req(0), Format::Safetensors).unwrap()).unwrap();
+    let (zenoh, zenoh_stats) = short_run(&mut env, &mut eval_env, &base.join("zenoh"));
+
+    let env_cfg = EnvConfig::with_overrides(TaskKind::Coverage, &overrides).unwrap();
+    let mut lenv = LocalEnv::new(env_cfg, 2, 5, layout.views()).unwrap();
+    let mut leval = ClientEnv::new(LocalBatch::new(req(0)).unwrap()).unwrap();
+    let (local, local_stats) = short_run(&mut lenv, &mut leval, &base.join("local"));
+
+    assert_eq!(local_stats.len(), 3);
+    assert_eq!(format!("{http_stats:?}"), format!("{local_stats:?}"));
+    assert_eq!(format!("{zenoh_stats:?}"), format!("{local_stats:?}"));
+    let w = weights(&local);
+    assert!(!w.is_empty());
+    assert!(weights(&http) == w, "HTTP run differs");
+    assert!(weights(&zenoh) == w, "zenoh run differs");
     std::fs::remove_dir_all(base).ok();
 }

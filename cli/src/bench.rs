@@ -1,4 +1,4 @@
-//! `codimad bench env|mappo|transport`: throughput benchmarks.
+//! `codimad bench env|mappo|transport|student`: throughput and latency benchmarks.
 
 use std::time::Instant;
 
@@ -16,6 +16,31 @@ pub enum BenchCmd {
     /// Steps/s and p50/p99 round trip of in-process, HTTP-JSON, HTTP-binary
     /// and zenoh at M = 1 and M = 64 (student view).
     Transport(crate::bench_transport::TransportBenchArgs),
+    /// One control step of a trained student (encoder + DDIM): p50/mean
+    /// latency of the candle and the fused path at a few robots, and
+    /// robots/s of both at a large batch.
+    Student(StudentBenchArgs),
+}
+
+/// Arguments of `codimad bench student`.
+#[derive(Args)]
+pub struct StudentBenchArgs {
+    /// A `train-student` checkpoint folder.
+    #[arg(long, default_value = "checkpoints/pursuit/codimad-s0")]
+    checkpoint: std::path::PathBuf,
+    /// Robots per control step for the latency figures.
+    #[arg(long, default_value_t = 3)]
+    robots: usize,
+    /// Robots per control step for the throughput figures.
+    #[arg(long, default_value_t = 192)]
+    batch_robots: usize,
+    /// Timed control steps at `--robots` (after 10 warm-up steps); a tenth
+    /// of them (at least 5) at `--batch-robots`.
+    #[arg(long, default_value_t = 300)]
+    steps: usize,
+    /// Print one JSON object as the last line.
+    #[arg(long)]
+    json: bool,
 }
 
 /// Arguments of `codimad bench mappo`.
@@ -63,6 +88,7 @@ pub fn run(cmd: BenchCmd) -> Result<()> {
         BenchCmd::Env(a) => env_bench(a),
         BenchCmd::Mappo(a) => mappo_bench(a),
         BenchCmd::Transport(a) => crate::bench_transport::run(a),
+        BenchCmd::Student(a) => student_bench(a),
     }
 }
 
@@ -186,6 +212,168 @@ fn env_bench(a: EnvBenchArgs) -> Result<()> {
                 "env_steps_per_s": env_steps,
                 "agent_steps_per_s": env_steps * n as f64,
                 "threads": threads,
+            })
+        );
+    }
+    Ok(())
+}
+
+/// Timings of one student path at one batch size.
+struct StudentTiming {
+    p50_ms: f64,
+    mean_ms: f64,
+    robots_per_s: f64,
+}
+
+/// Times `steps` control steps of the candle and the fused path on `b`
+/// robots, alternating call by call so that a load change on a shared
+/// machine hits both alike; the views cycle through the recorded `frames`
+/// (`[robots, 4, 32, 32]` each, the first `b` robots used) and every robot
+/// resets on the first call. Returns both timings and the largest
+/// difference between their actions.
+fn time_both<C, F>(
+    mut candle: C,
+    mut fused: F,
+    frames: &[Vec<f32>],
+    b: usize,
+    steps: usize,
+) -> Result<([StudentTiming; 2], f32)>
+where
+    C: FnMut(&[f32], &[bool]) -> codimad_policies::PolicyResult<Vec<f32>>,
+    F: FnMut(&[f32], &[bool]) -> codimad_policies::PolicyResult<Vec<f32>>,
+{
+    let per = 4 * codimad_sim::CELLS;
+    let mut reset = vec![true; b];
+    for s in 0..10 {
+        let obs = &frames[s % frames.len()][..b * per];
+        candle(obs, &reset)?;
+        fused(obs, &reset)?;
+        reset.fill(false);
+    }
+    let mut times = [Vec::with_capacity(steps), Vec::with_capacity(steps)];
+    let mut max_diff = 0.0f32;
+    for s in 0..steps {
+        let obs = &frames[s % frames.len()][..b * per];
+        let t = Instant::now();
+        let ac = candle(obs, &reset)?;
+        times[0].push(t.elapsed().as_secs_f64());
+        let t = Instant::now();
+        let af = fused(obs, &reset)?;
+        times[1].push(t.elapsed().as_secs_f64());
+        // Same seed, same views, same resets: the two paths must agree.
+        for (x, y) in ac.iter().zip(&af) {
+            max_diff = max_diff.max((x - y).abs());
+        }
+    }
+    let timing = |t: &mut Vec<f64>| {
+        t.sort_by(f64::total_cmp);
+        let total: f64 = t.iter().sum();
+        StudentTiming {
+            p50_ms: t[t.len() / 2] * 1e3,
+            mean_ms: total / t.len() as f64 * 1e3,
+            robots_per_s: (t.len() * b) as f64 / total,
+        }
+    };
+    let [tc, tf] = &mut times;
+    Ok(([timing(tc), timing(tf)], max_diff))
+}
+
+fn student_bench(a: StudentBenchArgs) -> Result<()> {
+    use codimad_policies::student::{FusedStudent, StudentPolicy};
+    anyhow::ensure!(
+        a.robots >= 1 && a.batch_robots >= 1 && a.steps >= 1,
+        "--robots, --batch-robots and --steps must be positive"
+    );
+    let seed = 0;
+    let mut candle = StudentPolicy::load(&a.checkpoint, seed)?;
+    let mut fused = FusedStudent::load(&a.checkpoint, seed)?;
+    let kind = candle.meta().kind;
+    // Real student views: a batch of the checkpoint's task driven by a
+    // random team, recorded before any timing.
+    let env = candle.meta().env.clone();
+    let n = env.common.n_robots;
+    let robots = a.robots.max(a.batch_robots);
+    let mut vec = VecEnv::new(BatchConfig {
+        env,
+        num_envs: robots.div_ceil(n),
+        seed: 0,
+        views: ViewSet::student(),
+        autoreset: AutoresetMode::NextStep,
+    })?;
+    let mut team = RandomTeam::new(1);
+    let mut actions = vec![0.0f32; vec.num_envs() * n * 2];
+    let mut frames = Vec::new();
+    for _ in 0..8 {
+        for chunk in actions.chunks_mut(n * 2) {
+            team.act(&vec.envs()[0], chunk);
+        }
+        vec.step(&actions)?;
+        frames.push(vec.buffers().view(codimad_sim::View::Student).to_vec());
+    }
+    let big_steps = (a.steps / 10).max(5);
+    let ([c_small, f_small], max_diff) = time_both(
+        |o, r| candle.act(o, r),
+        |o, r| fused.act(o, r),
+        &frames,
+        a.robots,
+        a.steps,
+    )?;
+    let b = a.batch_robots;
+    let ([c_big, f_big], _) = time_both(
+        |o, r| candle.act(o, r),
+        |o, r| fused.act(o, r),
+        &frames,
+        b,
+        big_steps,
+    )?;
+    let threads = std::env::var("RAYON_NUM_THREADS").unwrap_or_default();
+    println!(
+        "student {} ({}), {} robots, {} steps: candle p50 {:.3} ms mean {:.3} ms; fused p50 {:.3} ms mean {:.3} ms ({:.1}x); max |candle - fused| {:.2e}",
+        kind.name(),
+        a.checkpoint.display(),
+        a.robots,
+        a.steps,
+        c_small.p50_ms,
+        c_small.mean_ms,
+        f_small.p50_ms,
+        f_small.mean_ms,
+        c_small.mean_ms / f_small.mean_ms,
+        max_diff,
+    );
+    println!(
+        "student {}, {} robots, {} steps: candle {:.0} robots/s ({:.2} ms/step); fused {:.0} robots/s ({:.2} ms/step) ({:.1}x); RAYON_NUM_THREADS={}",
+        kind.name(),
+        b,
+        big_steps,
+        c_big.robots_per_s,
+        c_big.mean_ms,
+        f_big.robots_per_s,
+        f_big.mean_ms,
+        f_big.robots_per_s / c_big.robots_per_s,
+        threads
+    );
+    if a.json {
+        println!(
+            "{}",
+            serde_json::json!({
+                "kind": kind.name(),
+                "checkpoint": a.checkpoint.display().to_string(),
+                "robots": a.robots,
+                "steps": a.steps,
+                "candle_p50_ms": c_small.p50_ms,
+                "candle_mean_ms": c_small.mean_ms,
+                "fused_p50_ms": f_small.p50_ms,
+                "fused_mean_ms": f_small.mean_ms,
+                "max_abs_diff": max_diff,
+                "batch_robots": b,
+                "batch_steps": big_steps,
+                "candle_robots_per_s": c_big.robots_per_s,
+                "fused_robots_per_s": f_big.robots_per_s,
+                "candle_batch_p50_ms": c_big.p50_ms,
+                "candle_batch_mean_ms": c_big.mean_ms,
+                "fused_batch_p50_ms": f_big.p50_ms,
+                "fused_batch_mean_ms": f_big.mean_ms,
+                "rayon_threads": threads,
             })
         );
     }

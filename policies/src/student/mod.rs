@@ -3,10 +3,12 @@
 //! DDIM sampling), BC-RNN (same encoder, MSE head) and CoDiMAD w/o RNN.
 
 pub mod dataset;
+pub mod fused;
 pub mod model;
 pub mod schedule;
 pub mod train;
 
+pub use fused::FusedStudent;
 pub use model::{
     ddim_sample, diffusion_loss, diffusion_loss_rows, sample_actions, BcHead, NoisePredictor,
     StudentConfig, StudentEncoder, StudentKind, StudentObs,

@@ -1,0 +1,137 @@
+//! The fused inference path against the candle student, on every shipped
+//! pursuit checkpoint: both run side by side on the same real student
+//! observations of an in-process batch driven by the candle actions, with
+//! episode resets, and must give the same actions.
+//!
+//! Not bitwise: the fused path sums the matrix products in another order
+//! than candle's gemm (which also uses FMA), adds biases first, splits
+//! `U (c + t_k)` into `U c + (U t_k + b)` and has its own `exp` (within
+//! 1e-7 relative), so single roundings differ by about 1e-7 relative; the
+//! 20 DDIM steps, the GRU and the denormalisation (x 35) carry those along.
+//! Measured here: at most 7.6e-5 (BC-RNN), 8.2e-5 (CoDiMAD) and 9.5e-5
+//! (w/o RNN) arena units over a run, for actions of mean magnitude 23-29.
+//! The tolerance, 1e-3 arena units over the whole run, is ten times that;
+//! the same comparison with another noise seed, or with the GRU resets
+//! dropped, misses it by far (checked below), and an `exp` that is off by
+//! 2e-4 relative (the low part of ln 2 left out) fails it by 10-35x.
+
+use std::path::PathBuf;
+
+use codimad_policies::envs::{LocalEnv, TrainEnv};
+use codimad_policies::student::{FusedStudent, StudentKind, StudentPolicy};
+use codimad_sim::{View, ViewSet};
+
+/// Max abs difference between candle and fused actions, arena units.
+const TOL: f32 = 1e-3;
+/// Control steps per run (the horizon is 200: every env resets at least once).
+const STEPS: usize = 300;
+/// Envs of 3 robots.
+const ENVS: usize = 4;
+
+fn checkpoint(name: &str) -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .join("../checkpoints/pursuit")
+        .join(name)
+}
+
+fn max_abs_diff(a: &[f32], b: &[f32]) -> f32 {
+    assert_eq!(a.len(), b.len());
+    a.iter()
+        .zip(b)
+        .map(|(x, y)| (x - y).abs())
+        .fold(0.0, f32::max)
+}
+
+/// Runs candle and fused side by side; returns (max diff, max diff of the
+/// other-seed fused student, max diff of the fused student that never sees
+/// a reset after the first step, robot resets seen, mean |action|).
+fn compare(name: &str, kind: StudentKind) -> (f32, f32, f32, usize, f32) {
+    let dir = checkpoint(name);
+    let seed = 11;
+    let mut candle = StudentPolicy::load(&dir, seed).expect("candle student");
+    let mut fused = FusedStudent::load(&dir, seed).expect("fused student");
+    let mut other_seed = FusedStudent::load(&dir, seed + 1).expect("fused student");
+    let mut no_reset = FusedStudent::load(&dir, seed).expect("fused student");
+    assert_eq!(fused.kind(), kind);
+    let env_cfg = candle.meta().env.clone();
+    let mut env = LocalEnv::new(env_cfg, ENVS, 100, ViewSet::of(&[View::Student])).expect("env");
+    env.reset(100).expect("reset");
+    let n = env.n_robots();
+    let mut reset = vec![true; ENVS * n];
+    let (mut diff, mut diff_seed, mut diff_reset) = (0.0f32, 0.0f32, 0.0f32);
+    let (mut resets, mut abs_sum) = (0usize, 0.0f64);
+    for step in 0..STEPS {
+        let obs = env.view(View::Student).to_vec();
+        let a = candle.act(&obs, &reset).expect("candle act");
+        let f = fused.act(&obs, &reset).expect("fused act");
+        diff = diff.max(max_abs_diff(&a, &f));
+        diff_seed = diff_seed.max(max_abs_diff(&a, &other_seed.act(&obs, &reset).unwrap()));
+        let first = vec![step == 0; reset.len()];
+        diff_reset = diff_reset.max(max_abs_diff(&a, &no_reset.act(&obs, &first).unwrap()));
+        abs_sum += a.iter().map(|x| x.abs() as f64).sum::<f64>();
+        env.step(&a).expect("step");
+        for e in 0..ENVS {
+            let ended = env.terminated()[e] || env.truncated()[e];
+            reset[e * n..(e + 1) * n].fill(ended);
+        }
+        if step > 0 {
+            resets += reset.iter().filter(|&&r| r).count();
+        }
+    }
+    let mean_abs = (abs_sum / (STEPS * ENVS * n * 2) as f64) as f32;
+    eprintln!(
+        "{name}: max |candle - fused| = {diff:.3e}; other seed {diff_seed:.3e}; \
+         resets dropped {diff_reset:.3e}; {resets} robot resets; mean |a| = {mean_abs:.2}"
+    );
+    (diff, diff_seed, diff_reset, resets, mean_abs)
+}
+
+fn check(name: &str, kind: StudentKind) {
+    let (diff, diff_seed, diff_reset, resets, mean_abs) = compare(name, kind);
+    assert!(resets >= ENVS * 3, "{name}: only {resets} robot resets");
+    assert!(mean_abs > 1.0, "{name}: actions near zero ({mean_abs})");
+    assert!(
+        diff <= TOL,
+        "{name}: fused differs from candle by {diff} > {TOL}"
+    );
+    if kind.diffusion() {
+        assert!(
+            diff_seed > 100.0 * TOL,
+            "{name}: another noise seed gives the same actions ({diff_seed})"
+        );
+    } else {
+        assert!(diff_seed <= TOL, "{name}: BC-RNN draws no noise");
+    }
+    if kind.recurrent() {
+        assert!(
+            diff_reset > 100.0 * TOL,
+            "{name}: dropping the GRU resets changes nothing ({diff_reset})"
+        );
+    }
+}
+
+#[test]
+fn fused_codimad_matches_candle() {
+    check("codimad-s0", StudentKind::Codimad);
+}
+
+#[test]
+fn fused_bc_rnn_matches_candle() {
+    check("bc-rnn-s0", StudentKind::BcRnn);
+}
+
+#[test]
+fn fused_codimad_no_rnn_matches_candle() {
+    check("codimad-no-rnn-s0", StudentKind::CodimadNoRnn);
+}
+
+#[test]
+fn fused_rejects_a_view_of_the_wrong_size() {
+    let mut fused = FusedStudent::load(&checkpoint("codimad-s0"), 0).expect("fused student");
+    assert!(fused.act(&vec![0.0; 4 * 32 * 32 + 1], &[false]).is_err());
+    assert!(fused.act(&vec![0.0; 2 * 4 * 32 * 32], &[false]).is_err());
+    assert_eq!(
+        fused.act(&vec![0.0; 4 * 32 * 32], &[true]).unwrap().len(),
+        2
+    );
+}

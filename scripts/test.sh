@@ -15,6 +15,20 @@ cargo fmt --all -- --check
 step "clippy"
 cargo clippy --release --workspace --all-targets -- -D warnings
 
+step "chromium (for the viewer's browser test)"
+# cli/tests/viewer.rs drives headless Chromium and fails without it: install
+# Debian's package where it is missing (CI is a fresh Debian with root or sudo).
+if command -v chromium >/dev/null 2>&1; then
+    echo "found $(command -v chromium)"
+else
+    sudo=""
+    if [[ "$(id -u)" != 0 ]]; then sudo="sudo"; fi
+    $sudo apt-get update -qq
+    # (fonts-dejavu-core: the page's text in the screenshot)
+    $sudo env DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends \
+        chromium fonts-dejavu-core
+fi
+
 step "tests"
 cargo test --release --workspace
 

@@ -5,7 +5,7 @@ use std::path::PathBuf;
 use anyhow::{bail, Context, Result};
 use clap::Args;
 use codimad_policies::eval::{
-    evaluate_controller, Controller, MappoController, MeanStd, StudentController,
+    evaluate_controller, evaluate_on, Controller, MappoController, MeanStd, StudentController,
 };
 use codimad_policies::student::StudentPolicy;
 use codimad_sim::{rollout_team, EnvConfig, EpisodeInfo, RolloutSummary, TaskKind, TeamKind};
@@ -34,6 +34,8 @@ pub struct EvalArgs {
     /// Print one JSON object as the last line.
     #[arg(long)]
     json: bool,
+    #[command(flatten)]
+    save: crate::replay::SaveArgs,
 }
 
 fn seed_base(s: usize) -> u64 {
@@ -50,17 +52,22 @@ pub fn run(a: EvalArgs) -> Result<()> {
         "{msg} [{bar:30}] {pos}/{len} episodes, eta {eta}",
     )?);
     bar.set_message(format!("{} {}", a.task, kind));
+    let mut saver = a.save.saver("codimad eval", &a.policy)?;
     let mut per_seed: Vec<RolloutSummary> = Vec::new();
     for s in 0..a.seeds {
         let infos: Vec<EpisodeInfo> = match (kind.as_str(), &path) {
             ("scripted" | "random", None) => {
                 let team: TeamKind = kind.parse().map_err(anyhow::Error::msg)?;
-                rollout_team(&EnvConfig::new(a.task), team, a.episodes, seed_base(s), a.envs, |k| bar.inc(k as u64))?
+                let cfg = EnvConfig::new(a.task);
+                match saver.as_mut() {
+                    Some(sv) => crate::replay::rollout_team_saving(&cfg, team, a.episodes, seed_base(s), a.envs, sv, |k| bar.inc(k as u64))?,
+                    None => rollout_team(&cfg, team, a.episodes, seed_base(s), a.envs, |k| bar.inc(k as u64))?,
+                }
             }
             ("oracle" | "mappo-local", Some(p)) => {
                 let (mut c, env) = MappoController::load(p).with_context(|| format!("loading {}", p.display()))?;
                 check_task(&env, a.task)?;
-                run_ctrl(&mut c, &env, &a, s, &bar)?
+                run_ctrl(&mut c, &env, &a, s, &bar, saver.as_mut())?
             }
             ("codimad" | "bc-rnn" | "codimad-no-rnn", Some(p)) => {
                 let pol = StudentPolicy::load(p, s as u64).with_context(|| format!("loading {}", p.display()))?;
@@ -68,7 +75,7 @@ pub fn run(a: EvalArgs) -> Result<()> {
                 anyhow::ensure!(pol.meta().kind == want, "{} holds a {:?} student, not {kind}", p.display(), pol.meta().kind);
                 let env = pol.meta().env.clone();
                 check_task(&env, a.task)?;
-                run_ctrl(&mut StudentController(pol), &env, &a, s, &bar)?
+                run_ctrl(&mut StudentController(pol), &env, &a, s, &bar, saver.as_mut())?
             }
             (k, None) if k != "scripted" && k != "random" => bail!("--policy {k} needs a path: {k}:PATH"),
             (k, _) => bail!("unknown policy kind `{k}` (oracle, mappo-local, codimad, bc-rnn, codimad-no-rnn, scripted, random)"),
@@ -76,6 +83,9 @@ pub fn run(a: EvalArgs) -> Result<()> {
         per_seed.push(RolloutSummary::from_infos(&infos));
     }
     bar.finish_and_clear();
+    if let (Some(sv), Some(dir)) = (&saver, &a.save.save_episodes) {
+        println!("saved {} episodes to {}", sv.saved().len(), dir.display());
+    }
     for (s, r) in per_seed.iter().enumerate() {
         println!(
             "seed {s}: {} {:.1} %, success {:.1} %, collisions/episode {:.2} ({} episodes)",
@@ -140,13 +150,18 @@ fn run_ctrl(
     a: &EvalArgs,
     s: usize,
     bar: &ProgressBar,
+    saver: Option<&mut crate::replay::EpisodeSaver>,
 ) -> Result<Vec<EpisodeInfo>> {
-    Ok(evaluate_controller(
-        c,
-        env,
-        a.episodes,
-        a.envs,
-        seed_base(s),
-        &mut |k| bar.inc(k as u64),
-    )?)
+    let progress = &mut |k: usize| bar.inc(k as u64);
+    Ok(match saver {
+        None => evaluate_controller(c, env, a.episodes, a.envs, seed_base(s), progress)?,
+        Some(sv) => {
+            // The batch evaluate_controller would build, saving episodes.
+            let m = a.envs.min(a.episodes).max(1);
+            let views = c.views();
+            let mut renv =
+                crate::replay::RecordingEnv::new(env, m, seed_base(s), views, a.episodes, sv)?;
+            evaluate_on(c, &mut renv, a.episodes, seed_base(s), progress)?
+        }
+    })
 }

@@ -14,10 +14,12 @@ mod images;
 mod pipeline;
 mod plot;
 mod record;
+mod replay;
 mod rollout;
 mod serve;
 mod train;
 mod train_student;
+mod watch;
 
 use anyhow::Result;
 use clap::{Parser, Subcommand};
@@ -56,6 +58,9 @@ enum Command {
     Pipeline(pipeline::PipelineArgs),
     /// Record a seeded in-process trajectory (safetensors) for client congruence tests.
     Golden(golden::GoldenArgs),
+    /// Run a policy on the embedded server and watch it live in the browser
+    /// (the viewer, docs/viewer.md) until Ctrl-C.
+    Watch(watch::WatchArgs),
 }
 
 fn main() -> Result<()> {
@@ -77,6 +82,7 @@ fn main() -> Result<()> {
         Command::Eval(a) => eval::run(a),
         Command::Golden(a) => golden::run(a),
         Command::Pipeline(a) => pipeline::run(a),
+        Command::Watch(a) => watch::run(a),
     }
 }
 

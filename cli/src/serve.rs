@@ -52,6 +52,10 @@ pub struct ServeArgs {
     /// Accept zenoh endpoints that are not loopback addresses.
     #[arg(long)]
     allow_remote: bool,
+    /// Folder of replay files (`--save-episodes` of eval and record) that
+    /// the viewer at `/` lists and plays (docs/viewer.md).
+    #[arg(long, value_name = "DIR")]
+    replays: Option<std::path::PathBuf>,
 }
 
 /// Resolves on the first SIGINT or SIGTERM.
@@ -131,7 +135,12 @@ pub fn run(a: ServeArgs) -> Result<()> {
             }
         }
     }
-    let state = AppState::new(service.clone()).with_token(a.token.clone());
+    if let Some(dir) = &a.replays {
+        anyhow::ensure!(dir.is_dir(), "--replays {} is not a folder", dir.display());
+    }
+    let state = AppState::new(service.clone())
+        .with_token(a.token.clone())
+        .with_replays(a.replays.clone());
     let rt = tokio::runtime::Builder::new_multi_thread()
         .enable_all()
         .build()

@@ -1,10 +1,12 @@
-//! A server on `127.0.0.1:0` in a background thread with its own runtime,
-//! stopped and joined on drop: for tests, examples and embedding the server
-//! in a synchronous program (the `codimad` workers use it as the "embedded
-//! server"). With [`BackgroundOptions::zenoh`] it also answers on a zenoh
+//! A server on `127.0.0.1` (a free port unless told) in a background
+//! thread with its own runtime, stopped and joined on drop: for tests,
+//! examples and embedding the server in a synchronous program (the
+//! `codimad` workers use it as the "embedded server", `codimad watch` for
+//! its viewer). With [`BackgroundOptions::zenoh`] it also answers on a zenoh
 //! session (feature `zenoh`).
 
 use std::net::SocketAddr;
+use std::path::PathBuf;
 use std::thread::JoinHandle;
 
 use crate::http::{serve, AppState};
@@ -22,6 +24,16 @@ pub struct BackgroundOptions {
     /// Also serve on a zenoh session with this config.
     #[cfg(feature = "zenoh")]
     pub zenoh: Option<crate::zenoh::NetConfig>,
+}
+
+/// The viewer's settings of a background server (apart from
+/// [`BackgroundOptions`], which callers spell out field by field).
+#[derive(Clone, Debug, Default)]
+pub struct ViewerOptions {
+    /// Loopback port to listen on (0: any free port).
+    pub port: u16,
+    /// Folder whose replay files the viewer lists.
+    pub replays: Option<PathBuf>,
 }
 
 /// A running loopback server; dropping it shuts it down and joins its thread.
@@ -53,11 +65,23 @@ impl BackgroundServer {
     /// Starts a server with `opts`: HTTP on a free loopback port, and zenoh
     /// when asked.
     pub fn spawn_with(opts: BackgroundOptions) -> std::io::Result<Self> {
+        Self::spawn_with_viewer(opts, ViewerOptions::default())
+    }
+
+    /// Starts a server with `opts` on `127.0.0.1:viewer.port`, its viewer
+    /// listing the replays of `viewer.replays` (what `codimad watch` runs).
+    pub fn spawn_with_viewer(
+        opts: BackgroundOptions,
+        viewer: ViewerOptions,
+    ) -> std::io::Result<Self> {
         let service = match &opts.server_id {
             Some(id) => Service::with_server_id(opts.limits.clone(), id.clone()),
             None => Service::new(opts.limits.clone()),
         };
-        let state = AppState::new(service.clone()).with_token(opts.token.clone());
+        let state = AppState::new(service.clone())
+            .with_token(opts.token.clone())
+            .with_replays(viewer.replays.clone());
+        let port = viewer.port;
         let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
         let (addr_tx, addr_rx) = std::sync::mpsc::channel::<Bound>();
         let thread = std::thread::spawn(move || {
@@ -72,7 +96,7 @@ impl BackgroundServer {
                     return;
                 }
             };
-            rt.block_on(run(opts, state, addr_tx, stop_rx));
+            rt.block_on(run(opts, port, state, addr_tx, stop_rx));
         });
         let (addr, zenoh_endpoint) = addr_rx
             .recv()
@@ -99,11 +123,12 @@ async fn stopped(mut rx: tokio::sync::watch::Receiver<bool>) {
 
 async fn run(
     opts: BackgroundOptions,
+    port: u16,
     state: AppState,
     addr_tx: std::sync::mpsc::Sender<Bound>,
     stop_rx: tokio::sync::watch::Receiver<bool>,
 ) {
-    let listener = match tokio::net::TcpListener::bind("127.0.0.1:0").await {
+    let listener = match tokio::net::TcpListener::bind(("127.0.0.1", port)).await {
         Ok(l) => l,
         Err(e) => {
             let _ = addr_tx.send(Err(e));

@@ -11,7 +11,7 @@ mod background;
 pub mod metrics;
 pub mod viewer;
 
-pub use background::{BackgroundOptions, BackgroundServer};
+pub use background::{BackgroundOptions, BackgroundServer, ViewerOptions};
 
 use std::future::Future;
 use std::sync::Arc;

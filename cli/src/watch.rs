@@ -1,0 +1,437 @@
+//! `codimad watch`: a policy stepping episodes on the embedded server, in
+//! real time, with the viewer at `/` following it, until Ctrl-C.
+//!
+//! The policy steps the session through the service in-process (the same
+//! service the HTTP server and the viewer read); the page only watches.
+
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use anyhow::{bail, Context, Result};
+use clap::Args;
+use codimad_policies::envs::TrainEnv;
+use codimad_policies::eval::{Controller, MappoController, StudentController};
+use codimad_policies::student::{StudentKind, StudentPolicy};
+use codimad_policies::PolicyResult;
+use codimad_server::http::{BackgroundOptions, BackgroundServer, ViewerOptions};
+use codimad_server::{ApiError, CreateBatch, Limits, Service};
+use codimad_sim::{
+    AutoresetMode, EnvConfig, EpisodeInfo, RandomTeam, ScriptedTeam, TaskKind, Team, View,
+};
+
+/// Arguments of `codimad watch`.
+#[derive(Args)]
+pub struct WatchArgs {
+    /// coverage, pursuit or box.
+    #[arg(long)]
+    task: TaskKind,
+    /// KIND:PATH as in `codimad eval` (oracle, mappo-local, codimad, bc-rnn,
+    /// codimad-no-rnn), or `scripted` / `random`.
+    #[arg(long)]
+    policy: String,
+    /// Envs stepped together (the page shows one at a time).
+    #[arg(long, default_value_t = 1)]
+    envs: usize,
+    /// Env i starts from seed `seed + i`.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Steps per second (default: real time, 1 / dt).
+    #[arg(long)]
+    fps: Option<f32>,
+    /// Loopback port of the server and its viewer (0: any free port).
+    #[arg(long, default_value_t = 0)]
+    port: u16,
+    /// Also list the replay files of DIR on the page.
+    #[arg(long, value_name = "DIR")]
+    replays: Option<PathBuf>,
+    /// Require this bearer token (the printed address carries it).
+    #[arg(long)]
+    token: Option<String>,
+    /// Stop after this many episodes (0: run until Ctrl-C).
+    #[arg(long, default_value_t = 0)]
+    episodes: usize,
+    /// Do not try to open a browser (xdg-open).
+    #[arg(long)]
+    no_open: bool,
+}
+
+/// What chooses the commands.
+enum Driver {
+    /// A hand-written team per env, reading the envs' states.
+    Teams(Vec<Box<dyn Team>>),
+    /// A learned policy, reading the views.
+    Policy(Box<dyn Controller>),
+}
+
+fn load_driver(a: &WatchArgs) -> Result<(Driver, EnvConfig)> {
+    let (kind, path) = match a.policy.split_once(':') {
+        Some((k, p)) => (k.to_string(), Some(PathBuf::from(p))),
+        None => (a.policy.clone(), None),
+    };
+    let (driver, env): (Driver, EnvConfig) = match (kind.as_str(), &path) {
+        ("scripted" | "random", None) => {
+            let teams = (0..a.envs as u64)
+                .map(|i| -> Box<dyn Team> {
+                    if kind == "scripted" {
+                        Box::new(ScriptedTeam)
+                    } else {
+                        Box::new(RandomTeam::new(a.seed.wrapping_add(i)))
+                    }
+                })
+                .collect();
+            (Driver::Teams(teams), EnvConfig::new(a.task))
+        }
+        ("oracle" | "mappo-local", Some(p)) => {
+            let (c, env) =
+                MappoController::load(p).with_context(|| format!("loading {}", p.display()))?;
+            (Driver::Policy(Box::new(c)), env)
+        }
+        ("codimad" | "bc-rnn" | "codimad-no-rnn", Some(p)) => {
+            let pol = StudentPolicy::load(p, a.seed)
+                .with_context(|| format!("loading {}", p.display()))?;
+            let want: StudentKind = kind.parse().map_err(anyhow::Error::msg)?;
+            anyhow::ensure!(
+                pol.meta().kind == want,
+                "{} holds a {:?} student, not {kind}",
+                p.display(),
+                pol.meta().kind
+            );
+            let env = pol.meta().env.clone();
+            (Driver::Policy(Box::new(StudentController(pol))), env)
+        }
+        (k, None) if k != "scripted" && k != "random" => {
+            bail!("--policy {k} needs a path: {k}:PATH")
+        }
+        (k, _) => bail!(
+            "unknown policy kind `{k}` (oracle, mappo-local, codimad, bc-rnn, codimad-no-rnn, scripted, random)"
+        ),
+    };
+    anyhow::ensure!(
+        env.kind() == a.task,
+        "the policy was trained on `{}`, not `{}`",
+        env.kind(),
+        a.task
+    );
+    Ok((driver, env))
+}
+
+fn api_err(e: ApiError) -> codimad_policies::PolicyError {
+    codimad_policies::PolicyError::Env(e.to_string())
+}
+
+/// A same-step session of the service as a [`TrainEnv`], for the learned
+/// policies (the outputs of each step are copied out under the lock).
+struct ServiceEnv {
+    svc: Service,
+    id: String,
+    m: usize,
+    n: usize,
+    state_dim: usize,
+    views: [Vec<f32>; 4],
+    final_views: [Vec<f32>; 4],
+    reward: Vec<f32>,
+    terminated: Vec<bool>,
+    truncated: Vec<bool>,
+    final_info: Vec<Option<EpisodeInfo>>,
+}
+
+impl ServiceEnv {
+    fn new(svc: Service, id: String) -> Result<Self> {
+        let info = svc.batch_info(&id)?;
+        let mut me = Self {
+            svc,
+            id,
+            m: info.num_envs,
+            n: info.n_robots,
+            state_dim: info.state_dim,
+            views: Default::default(),
+            final_views: Default::default(),
+            reward: vec![0.0; info.num_envs],
+            terminated: vec![false; info.num_envs],
+            truncated: vec![false; info.num_envs],
+            final_info: vec![None; info.num_envs],
+        };
+        me.svc.inspect(&me.id, |b| {
+            for v in View::ALL {
+                me.views[v as usize] = b.buffers().view(v).to_vec();
+            }
+        })?;
+        Ok(me)
+    }
+}
+
+impl TrainEnv for ServiceEnv {
+    fn num_envs(&self) -> usize {
+        self.m
+    }
+    fn n_robots(&self) -> usize {
+        self.n
+    }
+    fn state_dim(&self) -> usize {
+        self.state_dim
+    }
+    fn reset(&mut self, seed: u64) -> PolicyResult<()> {
+        let seeds: Vec<u64> = (0..self.m as u64).map(|i| seed.wrapping_add(i)).collect();
+        let req = codimad_server::ResetRequest {
+            seeds: Some(seeds),
+            mask: None,
+        };
+        let views = self
+            .svc
+            .reset(&self.id, &req, |b| {
+                Ok(View::ALL.map(|v| b.buffers().view(v).to_vec()))
+            })
+            .map_err(api_err)?;
+        self.views = views;
+        self.reward.fill(0.0);
+        self.terminated.fill(false);
+        self.truncated.fill(false);
+        self.final_info.fill(None);
+        Ok(())
+    }
+    fn step(&mut self, actions: &[f32]) -> PolicyResult<()> {
+        let out = self
+            .svc
+            .step(&self.id, actions, |b| {
+                let o = b.buffers();
+                Ok((
+                    View::ALL.map(|v| o.view(v).to_vec()),
+                    View::ALL.map(|v| b.final_obs().view(v).to_vec()),
+                    o.reward.clone(),
+                    o.terminated.clone(),
+                    o.truncated.clone(),
+                    b.final_info().to_vec(),
+                ))
+            })
+            .map_err(api_err)?;
+        (
+            self.views,
+            self.final_views,
+            self.reward,
+            self.terminated,
+            self.truncated,
+            self.final_info,
+        ) = out;
+        Ok(())
+    }
+    fn view(&self, v: View) -> &[f32] {
+        &self.views[v as usize]
+    }
+    fn final_view(&self, v: View) -> &[f32] {
+        &self.final_views[v as usize]
+    }
+    fn reward(&self) -> &[f32] {
+        &self.reward
+    }
+    fn terminated(&self) -> &[bool] {
+        &self.terminated
+    }
+    fn truncated(&self) -> &[bool] {
+        &self.truncated
+    }
+    fn final_info(&self) -> &[Option<EpisodeInfo>] {
+        &self.final_info
+    }
+}
+
+/// Sets the flag on the first SIGINT or SIGTERM.
+fn stop_on_signals() -> Arc<AtomicBool> {
+    let flag = Arc::new(AtomicBool::new(false));
+    let f = flag.clone();
+    std::thread::spawn(move || {
+        let Ok(rt) = tokio::runtime::Builder::new_current_thread()
+            .enable_all()
+            .build()
+        else {
+            return;
+        };
+        rt.block_on(async {
+            #[cfg(unix)]
+            {
+                use tokio::signal::unix::{signal, SignalKind};
+                match signal(SignalKind::terminate()) {
+                    Ok(mut term) => {
+                        tokio::select! {
+                            _ = tokio::signal::ctrl_c() => {}
+                            _ = term.recv() => {}
+                        }
+                    }
+                    Err(_) => {
+                        let _ = tokio::signal::ctrl_c().await;
+                    }
+                }
+            }
+            #[cfg(not(unix))]
+            let _ = tokio::signal::ctrl_c().await;
+        });
+        f.store(true, Ordering::SeqCst);
+    });
+    flag
+}
+
+/// Tries `xdg-open URL` when it is on the PATH; never fails.
+fn try_open(url: &str) {
+    let found = std::env::var_os("PATH")
+        .is_some_and(|p| std::env::split_paths(&p).any(|d| d.join("xdg-open").is_file()));
+    if !found {
+        return;
+    }
+    match std::process::Command::new("xdg-open")
+        .arg(url)
+        .stdin(std::process::Stdio::null())
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+    {
+        // Reaped in the background; its exit status does not matter.
+        Ok(mut child) => {
+            std::thread::spawn(move || child.wait());
+        }
+        Err(e) => eprintln!("(could not run xdg-open: {e})"),
+    }
+}
+
+pub fn run(a: WatchArgs) -> Result<()> {
+    anyhow::ensure!((1..=64).contains(&a.envs), "--envs must be in 1..=64");
+    let (mut driver, env_cfg) = load_driver(&a)?;
+    let fps = a.fps.unwrap_or(1.0 / env_cfg.common.dt);
+    anyhow::ensure!(fps.is_finite() && fps > 0.0, "--fps must be positive");
+    let server = BackgroundServer::spawn_with_viewer(
+        BackgroundOptions {
+            limits: Limits::default(),
+            token: a.token.clone(),
+            ..BackgroundOptions::default()
+        },
+        ViewerOptions {
+            port: a.port,
+            replays: a.replays.clone(),
+        },
+    )
+    .with_context(|| format!("cannot listen on 127.0.0.1:{}", a.port))?;
+    let svc = server.service.clone();
+    let views = match &driver {
+        Driver::Teams(_) => crate::replay::grid_views(),
+        Driver::Policy(c) => c.views().union(crate::replay::grid_views()),
+    };
+    let info = svc.create(CreateBatch {
+        task: a.task.name().to_string(),
+        config: serde_json::to_value(&env_cfg)?,
+        num_envs: a.envs,
+        n_robots: None,
+        seed: a.seed,
+        views: views.iter().collect(),
+        autoreset: AutoresetMode::SameStep,
+    })?;
+    let id = info.session_id.clone();
+    let query = a
+        .token
+        .as_ref()
+        .map(|t| format!("?token={}", percent_encode(t)))
+        .unwrap_or_default();
+    let url = format!("{}/{query}#/live/{id}/0", server.url());
+    println!("viewer: {url}");
+    println!(
+        "{} on {} env(s) of {}, {fps:.1} steps/s; Ctrl-C to stop",
+        a.policy, a.envs, a.task
+    );
+    if !a.no_open {
+        try_open(&url);
+    }
+    let stop = stop_on_signals();
+    let (m, n) = (info.num_envs, info.n_robots);
+    let mut senv = match &driver {
+        Driver::Policy(_) => Some(ServiceEnv::new(svc.clone(), id.clone())?),
+        Driver::Teams(_) => None,
+    };
+    let mut reset = vec![true; m * n];
+    let mut actions = vec![0.0f32; m * n * 2];
+    let period = Duration::from_secs_f64(1.0 / fps as f64);
+    let mut next = Instant::now();
+    let mut done = 0usize;
+    let mut seeds: Vec<u64> = svc.inspect(&id, |b| b.envs().iter().map(|e| e.seed()).collect())?;
+    while !stop.load(Ordering::SeqCst) {
+        match (&mut driver, &mut senv) {
+            (Driver::Teams(teams), _) => svc.inspect(&id, |b| {
+                for ((e, t), out) in b
+                    .envs()
+                    .iter()
+                    .zip(teams.iter_mut())
+                    .zip(actions.chunks_mut(n * 2))
+                {
+                    t.act(e, out);
+                }
+            })?,
+            (Driver::Policy(c), Some(env)) => actions = c.act(env, &reset)?,
+            (Driver::Policy(_), None) => unreachable!("a policy always has its env"),
+        }
+        let (ended, now_seeds): (Vec<Option<EpisodeInfo>>, Vec<u64>) = match &mut senv {
+            Some(env) => {
+                env.step(&actions)?;
+                let s = svc.inspect(&id, |b| b.envs().iter().map(|e| e.seed()).collect())?;
+                (env.final_info().to_vec(), s)
+            }
+            None => svc.step(&id, &actions, |b| {
+                Ok((
+                    b.final_info().to_vec(),
+                    b.envs().iter().map(|e| e.seed()).collect(),
+                ))
+            })?,
+        };
+        for (e, info) in ended.iter().enumerate() {
+            let ended_now = info.is_some();
+            reset[e * n..(e + 1) * n]
+                .iter_mut()
+                .for_each(|r| *r = ended_now);
+            if let Some(i) = info {
+                done += 1;
+                println!(
+                    "episode {done} (env {e}, seed {}): {} {:.1}, {}, {} collisions, {} steps, return {:.2}",
+                    seeds[e],
+                    a.task.metric_name(),
+                    i.metric,
+                    if i.success { "success" } else { "failure" },
+                    i.collisions,
+                    i.length,
+                    i.episode_return
+                );
+            }
+        }
+        seeds = now_seeds;
+        if a.episodes > 0 && done >= a.episodes {
+            break;
+        }
+        next += period;
+        let now = Instant::now();
+        if next > now {
+            std::thread::sleep(next - now);
+        } else {
+            // Behind (a slow policy): do not try to catch up.
+            next = now;
+        }
+    }
+    println!("stopped after {done} episodes");
+    drop(server);
+    Ok(())
+}
+
+fn percent_encode(s: &str) -> String {
+    s.bytes()
+        .map(|b| {
+            if b.is_ascii_alphanumeric() || b"-._~".contains(&b) {
+                (b as char).to_string()
+            } else {
+                format!("%{b:02X}")
+            }
+        })
+        .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn tokens_are_percent_encoded() {
+        assert_eq!(super::percent_encode("a b/c~"), "a%20b%2Fc~");
+    }
+}

@@ -3,7 +3,8 @@
 //! real headless Chromium against `codimad watch`: robots are drawn (DOM and
 //! pixels), the live stream advances, the inspector draws every channel, a
 //! replay plays, the token in the address works and its absence is shown.
-//! The screenshot goes to docs/img/viewer.png.
+//! The screenshot goes to docs/img/viewer.png with CODIMAD_UPDATE_DOCS=1
+//! (to a temp file otherwise).
 //!
 //! Chromium is driven over its DevTools pipe (`--remote-debugging-pipe`:
 //! fds 3 and 4, no socket), which reads the page in real time; a
@@ -632,8 +633,15 @@ fn the_viewer_works_in_a_real_browser() {
         count_colour(&png, rect, [205, 230, 205]) > 200,
         "no coverage map drawn"
     );
-    let shot = repo().join("docs/img/viewer.png");
+    // The screenshot of docs/viewer.md is refreshed on request only, so a
+    // test run leaves the working tree clean; every run keeps one in target/.
+    let shot = if std::env::var_os("CODIMAD_UPDATE_DOCS").is_some() {
+        repo().join("docs/img/viewer.png")
+    } else {
+        std::env::temp_dir().join(format!("codimad-viewer-{}.png", std::process::id()))
+    };
     std::fs::write(&shot, &png).unwrap();
+    println!("screenshot: {}", shot.display());
 
     // Another env of the session, through the env selector's route.
     let env1 = format!("{}/1", watch.url.strip_suffix("/0").unwrap());

@@ -175,10 +175,13 @@ pub fn run(a: ServeArgs) -> Result<()> {
             shutdown_signal().await;
             let _ = stop_tx.send(true);
         });
+        let metrics = state.metrics_handle();
         let http = serve(listener, state, stopped(stop_rx.clone()));
         let z = async {
             if let Some((session, _)) = &zenoh {
-                let zstate = ZenohState::new(service.clone()).with_token(a.token.clone());
+                let zstate = ZenohState::new(service.clone())
+                    .with_token(a.token.clone())
+                    .with_metrics(metrics.clone());
                 codimad_server::zenoh::serve(session, zstate, stopped(stop_rx.clone()))
                     .await
                     .map_err(|e| anyhow::anyhow!("zenoh server failed: {e}"))?;

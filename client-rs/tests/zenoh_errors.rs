@@ -259,6 +259,24 @@ fn bad_queries_get_structured_errors_and_do_not_disturb_others() {
     expect_client(victim.close().unwrap_err(), ErrorCode::SessionClosed);
     w.step();
 
+    // The queries were counted in the HTTP server's /metrics.
+    let metrics = ureq::get(format!("{}/metrics", server.url()))
+        .header("Authorization", "Bearer s3cret")
+        .call()
+        .unwrap()
+        .into_body()
+        .read_to_string()
+        .unwrap();
+    for needle in [
+        "route=\"zenoh:sessions/{id}/step\",method=\"QUERY\",status=\"200\"",
+        "route=\"zenoh:sessions/{id}/step\",method=\"QUERY\",status=\"422\"",
+        "route=\"zenoh:create\"",
+        "codimad_errors_total{code=\"non_finite_action\"}",
+        "codimad_errors_total{code=\"unauthorized\"}",
+    ] {
+        assert!(metrics.contains(needle), "{needle} not in:\n{metrics}");
+    }
+
     // A server id nobody serves: a transport error, not a hang.
     let e = ZenohClient::connect(session, "nobody", None, Duration::from_millis(300)).unwrap_err();
     assert!(matches!(e, ClientError::Transport(_)), "{e}");

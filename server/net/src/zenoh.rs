@@ -272,6 +272,8 @@ pub fn check_server_id(id: &str) -> Result<(), String> {
 pub struct ZenohState {
     service: Service,
     token: Option<Arc<str>>,
+    #[cfg(feature = "http")]
+    metrics: Option<Arc<crate::http::metrics::Metrics>>,
 }
 
 impl ZenohState {
@@ -280,7 +282,17 @@ impl ZenohState {
         Self {
             service,
             token: None,
+            #[cfg(feature = "http")]
+            metrics: None,
         }
+    }
+
+    /// Counts every query in the HTTP server's `/metrics` (route
+    /// `zenoh:<key pattern>`, method `QUERY`, the HTTP status of the answer).
+    #[cfg(feature = "http")]
+    pub fn with_metrics(mut self, metrics: Arc<crate::http::metrics::Metrics>) -> Self {
+        self.metrics = Some(metrics);
+        self
     }
 
     /// Requires the token in every query's attachment.
@@ -451,6 +463,30 @@ fn handle(state: &ZenohState, query: Query) {
             ErrorCode::Timeout,
             format!("the request took longer than {} ms", limit.as_millis()),
         ));
+    }
+    #[cfg(feature = "http")]
+    if let Some(m) = &state.metrics {
+        let label = match route(state.service.server_id(), query.key_expr().as_str()) {
+            Ok(Route::Info) => "zenoh:info",
+            Ok(Route::Tasks) => "zenoh:tasks",
+            Ok(Route::Create) => "zenoh:create",
+            Ok(Route::Session(_, "step")) => "zenoh:sessions/{id}/step",
+            Ok(Route::Session(_, "reset")) => "zenoh:sessions/{id}/reset",
+            Ok(Route::Session(_, "info")) => "zenoh:sessions/{id}/info",
+            Ok(Route::Session(_, "close")) => "zenoh:sessions/{id}/close",
+            _ => "zenoh:unmatched",
+        };
+        let status = match &result {
+            Ok(_) => 200,
+            Err(e) => {
+                m.error(e.code.as_str());
+                e.code.http_status()
+            }
+        };
+        m.request(label, "QUERY", status);
+        if label == "zenoh:sessions/{id}/step" && status == 200 {
+            m.step_latency(t0.elapsed());
+        }
     }
     let sent = match result {
         Ok((key, fmt, bytes)) => query.reply(key, bytes).encoding(encoding_of(fmt)).wait(),

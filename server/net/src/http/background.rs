@@ -167,7 +167,8 @@ async fn run(
     let z = async {
         if let Some((session, _)) = &zenoh {
             let zstate = crate::zenoh::ZenohState::new(state.service().clone())
-                .with_token(opts.token.clone());
+                .with_token(opts.token.clone())
+                .with_metrics(state.metrics_handle());
             if let Err(e) = crate::zenoh::serve(session, zstate, stopped(stop_rx.clone())).await {
                 tracing::error!("background zenoh server stopped: {e}");
             }

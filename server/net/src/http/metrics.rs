@@ -57,7 +57,7 @@ impl Metrics {
     /// The Prometheus text exposition (version 0.0.4).
     pub fn render(&self, sessions: usize) -> String {
         let mut o = String::new();
-        o.push_str("# HELP codimad_requests_total HTTP requests answered.\n");
+        o.push_str("# HELP codimad_requests_total Requests answered (HTTP; zenoh queries as route zenoh:..., method QUERY).\n");
         o.push_str("# TYPE codimad_requests_total counter\n");
         for ((route, method, status), n) in self
             .requests

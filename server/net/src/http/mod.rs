@@ -76,6 +76,11 @@ impl AppState {
         &self.service
     }
 
+    /// The shared metrics (the zenoh adapter counts its queries there too).
+    pub fn metrics_handle(&self) -> Arc<Metrics> {
+        self.metrics.clone()
+    }
+
     /// The metrics.
     pub fn metrics(&self) -> &Metrics {
         &self.metrics

@@ -410,6 +410,30 @@ impl Service {
     }
 }
 
+/// Compares a given secret with the expected one in time independent of
+/// where the first difference is (both transports check tokens with it).
+pub(crate) fn same_secret(a: &[u8], b: &[u8]) -> bool {
+    a.len() == b.len() && a.iter().zip(b).fold(0u8, |acc, (x, y)| acc | (x ^ y)) == 0
+}
+
+/// Closes idle sessions of `svc` every quarter of the idle TTL (between
+/// 0.1 s and 60 s), forever: run it as a task next to a transport.
+#[cfg(any(feature = "http", feature = "zenoh"))]
+pub(crate) async fn evict_idle_forever(svc: Service) {
+    let period = (svc.limits().idle_ttl / 4).clamp(
+        std::time::Duration::from_millis(100),
+        std::time::Duration::from_secs(60),
+    );
+    let mut tick = tokio::time::interval(period);
+    loop {
+        tick.tick().await;
+        let n = svc.evict_idle();
+        if n > 0 {
+            tracing::info!(sessions = n, "evicted idle sessions");
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

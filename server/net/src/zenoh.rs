@@ -343,10 +343,6 @@ fn route<'a>(server_id: &str, key: &'a str) -> ApiResult<Route<'a>> {
     }
 }
 
-fn same_secret(a: &[u8], b: &[u8]) -> bool {
-    a.len() == b.len() && a.iter().zip(b).fold(0u8, |acc, (x, y)| acc | (x ^ y)) == 0
-}
-
 fn json_reply<T: serde::Serialize>(v: &T) -> ApiResult<(Format, Vec<u8>)> {
     serde_json::to_vec(v)
         .map(|b| (Format::Json, b))
@@ -367,7 +363,7 @@ fn answer(state: &ZenohState, query: &Query) -> ApiResult<(String, Format, Vec<u
     };
     if let Some(token) = &state.token {
         let given = opts.token.as_deref().unwrap_or("");
-        if !same_secret(given.as_bytes(), token.as_bytes()) {
+        if !crate::service::same_secret(given.as_bytes(), token.as_bytes()) {
             return Err(ApiError::new(
                 ErrorCode::Unauthorized,
                 "missing or wrong token (send it in the query attachment {\"token\": ...})",
@@ -555,19 +551,7 @@ pub async fn serve(
                 .spawn(move || worker(&q, &st, &stop))?,
         );
     }
-    let svc = state.service.clone();
-    let period =
-        (svc.limits().idle_ttl / 4).clamp(Duration::from_millis(100), Duration::from_secs(60));
-    let evictor = tokio::spawn(async move {
-        let mut tick = tokio::time::interval(period);
-        loop {
-            tick.tick().await;
-            let n = svc.evict_idle();
-            if n > 0 {
-                tracing::info!(sessions = n, "evicted idle sessions");
-            }
-        }
-    });
+    let evictor = tokio::spawn(crate::service::evict_idle_forever(state.service.clone()));
     shutdown.await;
     evictor.abort();
     stop.store(true, Ordering::Relaxed);

@@ -15,7 +15,7 @@ pub use background::{BackgroundOptions, BackgroundServer, ViewerOptions};
 
 use std::future::Future;
 use std::sync::Arc;
-use std::time::{Duration, Instant};
+use std::time::Instant;
 
 use axum::body::Bytes;
 use axum::extract::{
@@ -282,10 +282,7 @@ async fn method_not_allowed() -> Response {
     r
 }
 
-/// Compares in time independent of where the first difference is.
-fn same_secret(a: &[u8], b: &[u8]) -> bool {
-    a.len() == b.len() && a.iter().zip(b).fold(0u8, |acc, (x, y)| acc | (x ^ y)) == 0
-}
+use crate::service::same_secret;
 
 async fn auth(State(s): State<AppState>, req: Request, next: Next) -> Response {
     if let Some(token) = &s.token {
@@ -427,19 +424,7 @@ pub async fn serve(
 ) -> std::io::Result<()> {
     use axum::serve::ListenerExt;
 
-    let svc = state.service.clone();
-    let period =
-        (svc.limits().idle_ttl / 4).clamp(Duration::from_millis(100), Duration::from_secs(60));
-    let evictor = tokio::spawn(async move {
-        let mut tick = tokio::time::interval(period);
-        loop {
-            tick.tick().await;
-            let n = svc.evict_idle();
-            if n > 0 {
-                tracing::info!(sessions = n, "evicted idle sessions");
-            }
-        }
-    });
+    let evictor = tokio::spawn(crate::service::evict_idle_forever(state.service.clone()));
     // Small answers must not wait for Nagle's algorithm.
     let listener = listener.tap_io(|tcp| {
         if let Err(e) = tcp.set_nodelay(true) {
@@ -464,6 +449,7 @@ pub async fn serve(
 mod tests {
     use super::*;
     use std::collections::BTreeSet;
+    use std::time::Duration;
     use tower::ServiceExt;
 
     fn documented() -> BTreeSet<(String, String)> {

@@ -34,7 +34,7 @@ use codimad_sim::rng::SimRng;
 use codimad_sim::{View, ViewSet, CELLS, GRID};
 
 use crate::envs::TrainEnv;
-use crate::error::{io_err, PolicyError, PolicyResult};
+use crate::error::{PolicyError, PolicyResult};
 use crate::eval::Controller;
 use crate::student::model::{StudentKind, StudentObs};
 use crate::student::schedule::Schedule;
@@ -301,12 +301,7 @@ impl FusedStudent {
     /// Loads `student.safetensors` + `student.json` from `dir` (the files
     /// of [`StudentPolicy::load`]); `seed` seeds the diffusion noise.
     pub fn load(dir: &Path, seed: u64) -> PolicyResult<Self> {
-        let mp = dir.join("student.json");
-        let text = std::fs::read_to_string(&mp).map_err(io_err(&mp))?;
-        let meta: StudentMeta = serde_json::from_str(&text).map_err(|e| PolicyError::BadFile {
-            path: mp.clone(),
-            reason: e.to_string(),
-        })?;
+        let meta = StudentMeta::load(dir)?;
         let wp = dir.join("student.safetensors");
         let map = candle_core::safetensors::load(&wp, &Device::Cpu).map_err(|e| {
             PolicyError::BadFile {

@@ -280,15 +280,22 @@ pub struct StudentPolicy {
     _vars: VarMap,
 }
 
+impl StudentMeta {
+    /// Reads `dir/student.json`.
+    pub fn load(dir: &Path) -> PolicyResult<Self> {
+        let mp = dir.join("student.json");
+        let text = std::fs::read_to_string(&mp).map_err(io_err(&mp))?;
+        serde_json::from_str(&text).map_err(|e| PolicyError::BadFile {
+            path: mp.clone(),
+            reason: e.to_string(),
+        })
+    }
+}
+
 impl StudentPolicy {
     /// Loads `student.safetensors` + `student.json` from `dir`; `seed` seeds the diffusion noise.
     pub fn load(dir: &Path, seed: u64) -> PolicyResult<Self> {
-        let mp = dir.join("student.json");
-        let text = std::fs::read_to_string(&mp).map_err(io_err(&mp))?;
-        let meta: StudentMeta = serde_json::from_str(&text).map_err(|e| PolicyError::BadFile {
-            path: mp.clone(),
-            reason: e.to_string(),
-        })?;
+        let meta = StudentMeta::load(dir)?;
         let mut vm = VarMap::new();
         let net = StudentNet::new(
             meta.kind,

@@ -213,6 +213,18 @@ impl Default for PursuitConfig {
     }
 }
 
+/// How a robot touching the box pushes it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum PushNormal {
+    /// Along the line from the robot to the box centre (a robot behind the
+    /// box pushes it away from itself in any direction).
+    Centre,
+    /// Along the normal of the nearest face (axis-aligned, or diagonal at a
+    /// corner): the box only moves along x or y unless pushed at a corner.
+    Face,
+}
+
 /// Box-pushing task parameters.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -238,6 +250,11 @@ pub struct BoxConfig {
     pub contact_bonus: f32,
     /// Reward per unit decrease of the mean robot-to-box gap (approach shaping).
     pub approach_coef: f32,
+    /// Reward per unit decrease of the mean robot distance to the push point
+    /// behind the box (the side away from the goal): potential-based shaping.
+    pub slot_coef: f32,
+    /// Direction in which a touching robot pushes the box.
+    pub push_normal: PushNormal,
     /// Reward on success.
     pub success_bonus: f32,
 }
@@ -246,15 +263,17 @@ impl Default for BoxConfig {
     fn default() -> Self {
         Self {
             box_half: 8.0,
-            friction_ratio: 1.4,
-            box_mobility: 0.6,
+            friction_ratio: 1.2,
+            box_mobility: 0.8,
             goal_radius: 15.0,
             goal_distance_min: 50.0,
             goal_distance_max: 100.0,
             box_wall_margin: 30.0,
-            progress_coef: 0.5,
+            progress_coef: 1.0,
             contact_bonus: 0.05,
-            approach_coef: 0.02,
+            approach_coef: 0.0,
+            slot_coef: 0.1,
+            push_normal: PushNormal::Centre,
             success_bonus: 10.0,
         }
     }
@@ -476,6 +495,7 @@ impl EnvConfig {
                 if !(t.progress_coef.is_finite()
                     && t.contact_bonus.is_finite()
                     && t.approach_coef.is_finite()
+                    && t.slot_coef.is_finite()
                     && t.success_bonus.is_finite())
                 {
                     return bad("task.progress_coef", "rewards must be finite");

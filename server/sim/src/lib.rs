@@ -46,8 +46,8 @@ pub type Vec2 = rapier2d::math::Vector;
 pub use arena::{Arena, Rect};
 pub use batch::{AutoresetMode, BatchConfig, Buffers, VecEnv, MAX_ENVS};
 pub use config::{
-    BoxConfig, CommonConfig, CoverageConfig, EnvConfig, PursuitConfig, TaskKind, TaskParams,
-    MAX_ROBOTS,
+    BoxConfig, CommonConfig, CoverageConfig, EnvConfig, PursuitConfig, PushNormal, TaskKind,
+    TaskParams, MAX_ROBOTS,
 };
 pub use env::{Env, EpisodeInfo, StepOutcome};
 pub use error::{SimError, SimResult};

@@ -4,6 +4,7 @@
 //! not trivial (`docs/tasks.md`).
 
 use crate::arena::Arena;
+use crate::config::PushNormal;
 use crate::env::Env;
 use crate::rng::SimRng;
 use crate::tasks::TaskState;
@@ -179,16 +180,24 @@ fn box_commands(env: &Env, b: &crate::tasks::BoxPushing, out: &mut [f32]) {
     };
     let perp = Vec2::new(-dir.y, dir.x);
     let n = env.robot_positions().len();
+    // Lateral slots along the face. When pushes act toward the box centre,
+    // an outer slot pushes at an angle, so the slots sit as close together
+    // as the robots allow (a 2-unit gap).
+    let spread = match b.push_normal() {
+        PushNormal::Face => half - 1.0,
+        PushNormal::Centre => ((n as f32 - 1.0) * 0.5 * (2.0 * r + 2.0)).min(half - 1.0),
+    };
     for (i, &p) in env.robot_positions().iter().enumerate() {
         let lateral = if n == 1 {
             0.0
         } else {
-            (i as f32 / (n - 1) as f32 - 0.5) * 2.0 * (half - 1.0)
+            (i as f32 / (n - 1) as f32 - 0.5) * 2.0 * spread
         };
         let spot = bp - dir * (half + r + 0.3) + perp * lateral;
         let rel = p - bp;
         let err = spot - p;
-        let behind = rel.dot(dir) < -(half + r * 0.5);
+        // The contact solver lets a pusher sink a little into the moving box.
+        let behind = rel.dot(dir) < -half * 0.5;
         // Slow down near a target instead of overshooting it.
         let arrive = |d: f32| (d / (c.max_speed * c.dt)).min(1.0);
         let v = if behind && err.length() < 1.5 {

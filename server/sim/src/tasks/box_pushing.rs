@@ -4,7 +4,7 @@
 use rapier2d::prelude::RigidBodyHandle;
 
 use crate::arena::Rect;
-use crate::config::{BoxConfig, CommonConfig};
+use crate::config::{BoxConfig, CommonConfig, PushNormal};
 use crate::obs::GridMap;
 use crate::physics::Physics;
 use crate::tasks::{Ctx, TaskStep};
@@ -20,6 +20,7 @@ pub struct BoxPushing {
     goal: Vec2,
     prev_dist: f32,
     prev_gap: f32,
+    prev_slot: f32,
     success: bool,
     touching: usize,
 }
@@ -45,6 +46,7 @@ impl BoxPushing {
             goal,
             prev_dist: (goal - pos).length(),
             prev_gap: mean_gap(&rect, robot_pos, robot_radius),
+            prev_slot: mean_slot_distance(&rect, goal, robot_pos, robot_radius),
             success: false,
             touching: 0,
         }
@@ -73,6 +75,11 @@ impl BoxPushing {
         self.cfg.goal_radius
     }
 
+    /// How touching robots push the box.
+    pub fn push_normal(&self) -> PushNormal {
+        self.cfg.push_normal
+    }
+
     /// Robots touching the box after the last step.
     pub fn touching(&self) -> usize {
         self.touching
@@ -80,7 +87,8 @@ impl BoxPushing {
 
     /// Quasi-static pushing with Coulomb ground friction. Every robot that
     /// touches the box and whose command points into it pushes with its
-    /// command's component along the contact normal; the box moves only if
+    /// command's component along the push normal (toward the box centre, or
+    /// the nearest face's normal: `push_normal`); the box moves only if
     /// the summed push exceeds `friction_ratio * max_speed` (so one robot
     /// alone never moves it at the default 1.4), with speed
     /// `box_mobility * (|push| - threshold)`, capped at the fastest pusher.
@@ -96,7 +104,11 @@ impl BoxPushing {
             if rect.distance(p) > reach {
                 continue;
             }
-            let n = (rect.closest_point(p) - p).normalize_or_zero();
+            let n = match self.cfg.push_normal {
+                PushNormal::Centre => rect.center - p,
+                PushNormal::Face => rect.closest_point(p) - p,
+            }
+            .normalize_or_zero();
             let s = a.dot(n).max(0.0);
             push += n * s;
             fastest = fastest.max(s);
@@ -141,6 +153,9 @@ impl BoxPushing {
         let gap = mean_gap(&rect, ctx.robot_pos, ctx.common.robot_radius);
         reward += self.cfg.approach_coef * (self.prev_gap - gap);
         self.prev_gap = gap;
+        let slot = mean_slot_distance(&rect, self.goal, ctx.robot_pos, ctx.common.robot_radius);
+        reward += self.cfg.slot_coef * (self.prev_slot - slot);
+        self.prev_slot = slot;
         let reach = ctx.common.robot_radius + ctx.common.contact_tolerance;
         self.touching = ctx
             .robot_pos
@@ -204,4 +219,83 @@ fn mean_gap(rect: &Rect, robot_pos: &[Vec2], robot_radius: f32) -> f32 {
         .map(|&p| (rect.distance(p) - robot_radius).max(0.0))
         .sum::<f32>()
         / robot_pos.len().max(1) as f32
+}
+
+/// The point a pusher aims for: behind the box on the line from the goal
+/// through the box centre, one robot radius (plus a margin) off the face.
+pub(crate) fn push_point(rect: &Rect, goal: Vec2, robot_radius: f32) -> Vec2 {
+    let dir = (goal - rect.center).normalize_or_zero();
+    // Where the ray from the centre away from the goal leaves the square.
+    let exit = rect.half.x / dir.x.abs().max(dir.y.abs()).max(1e-6);
+    rect.center - dir * (exit + robot_radius + 0.5)
+}
+
+/// Mean path length of the robots to the push point, less one robot
+/// diameter of slack (two or three robots side by side behind the face all
+/// count as there). A robot on the goal side of the box goes round it: its
+/// path runs through the waypoint beside the box on its own side, so the
+/// potential does not pull it into the face it must not push.
+fn mean_slot_distance(rect: &Rect, goal: Vec2, robot_pos: &[Vec2], robot_radius: f32) -> f32 {
+    let p = push_point(rect, goal, robot_radius);
+    let dir = (goal - rect.center).normalize_or_zero();
+    let perp = Vec2::new(-dir.y, dir.x);
+    let clear = rect.half.x * std::f32::consts::SQRT_2 + 2.0 * robot_radius;
+    robot_pos
+        .iter()
+        .map(|&q| {
+            let rel = q - rect.center;
+            let path = if rel.dot(dir) > 0.0 {
+                let side = if rel.dot(perp) >= 0.0 { 1.0 } else { -1.0 };
+                let w = rect.center + perp * side * clear;
+                (q - w).length() + (w - p).length()
+            } else {
+                (q - p).length()
+            };
+            (path - 2.0 * robot_radius).max(0.0)
+        })
+        .sum::<f32>()
+        / robot_pos.len().max(1) as f32
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn square() -> Rect {
+        Rect {
+            center: Vec2::new(100.0, 100.0),
+            half: Vec2::splat(8.0),
+        }
+    }
+
+    #[test]
+    fn push_point_is_behind_the_box_away_from_the_goal() {
+        let r = square();
+        let p = push_point(&r, Vec2::new(160.0, 100.0), 3.0);
+        assert!((p - Vec2::new(100.0 - 11.5, 100.0)).length() < 1e-4, "{p:?}");
+        // Diagonal goal: behind the far corner, clear of it.
+        let d = push_point(&r, Vec2::new(150.0, 150.0), 3.0);
+        assert!(d.x < 92.0 && d.y < 92.0 && (d.x - d.y).abs() < 1e-4, "{d:?}");
+        assert!(r.distance(d) >= 3.0, "push point inside the box: {d:?}");
+    }
+
+    #[test]
+    fn slot_distance_routes_robots_on_the_goal_side_round_the_box() {
+        let r = square();
+        let goal = Vec2::new(160.0, 100.0);
+        let p = push_point(&r, goal, 3.0);
+        // At the push point: zero. Behind the box: the straight distance.
+        assert_eq!(mean_slot_distance(&r, goal, &[p], 3.0), 0.0);
+        let behind = Vec2::new(60.0, 100.0);
+        let d_behind = mean_slot_distance(&r, goal, &[behind], 3.0);
+        assert!((d_behind - ((behind - p).length() - 6.0)).abs() < 1e-3);
+        // Just in front of the goal-side face: much further than the straight
+        // line through the box (which is 23 units).
+        let front = Vec2::new(112.0, 100.0);
+        let d_front = mean_slot_distance(&r, goal, &[front], 3.0);
+        assert!(d_front > 30.0, "{d_front}");
+        // Moving round the box lowers the path; moving into the face does not.
+        let side = Vec2::new(100.0, 118.0);
+        assert!(mean_slot_distance(&r, goal, &[side], 3.0) < d_front);
+    }
 }

@@ -272,7 +272,7 @@ impl Default for BoxConfig {
             progress_coef: 1.0,
             contact_bonus: 0.05,
             approach_coef: 0.0,
-            slot_coef: 0.1,
+            slot_coef: 0.3,
             push_normal: PushNormal::Centre,
             success_bonus: 10.0,
         }

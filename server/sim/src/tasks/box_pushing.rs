@@ -230,9 +230,9 @@ pub(crate) fn push_point(rect: &Rect, goal: Vec2, robot_radius: f32) -> Vec2 {
     rect.center - dir * (exit + robot_radius + 0.5)
 }
 
-/// Mean path length of the robots to the push point, less one robot
-/// diameter of slack (two or three robots side by side behind the face all
-/// count as there). A robot on the goal side of the box goes round it: its
+/// Mean path length of the robots to the push point, less one robot radius
+/// and a unit of slack (two robots side by side behind the face both count
+/// as nearly there). A robot on the goal side of the box goes round it: its
 /// path runs through the waypoint beside the box on its own side, so the
 /// potential does not pull it into the face it must not push.
 fn mean_slot_distance(rect: &Rect, goal: Vec2, robot_pos: &[Vec2], robot_radius: f32) -> f32 {
@@ -251,7 +251,7 @@ fn mean_slot_distance(rect: &Rect, goal: Vec2, robot_pos: &[Vec2], robot_radius:
             } else {
                 (q - p).length()
             };
-            (path - 2.0 * robot_radius).max(0.0)
+            (path - robot_radius - 1.0).max(0.0)
         })
         .sum::<f32>()
         / robot_pos.len().max(1) as f32
@@ -272,10 +272,16 @@ mod tests {
     fn push_point_is_behind_the_box_away_from_the_goal() {
         let r = square();
         let p = push_point(&r, Vec2::new(160.0, 100.0), 3.0);
-        assert!((p - Vec2::new(100.0 - 11.5, 100.0)).length() < 1e-4, "{p:?}");
+        assert!(
+            (p - Vec2::new(100.0 - 11.5, 100.0)).length() < 1e-4,
+            "{p:?}"
+        );
         // Diagonal goal: behind the far corner, clear of it.
         let d = push_point(&r, Vec2::new(150.0, 150.0), 3.0);
-        assert!(d.x < 92.0 && d.y < 92.0 && (d.x - d.y).abs() < 1e-4, "{d:?}");
+        assert!(
+            d.x < 92.0 && d.y < 92.0 && (d.x - d.y).abs() < 1e-4,
+            "{d:?}"
+        );
         assert!(r.distance(d) >= 3.0, "push point inside the box: {d:?}");
     }
 
@@ -288,7 +294,7 @@ mod tests {
         assert_eq!(mean_slot_distance(&r, goal, &[p], 3.0), 0.0);
         let behind = Vec2::new(60.0, 100.0);
         let d_behind = mean_slot_distance(&r, goal, &[behind], 3.0);
-        assert!((d_behind - ((behind - p).length() - 6.0)).abs() < 1e-3);
+        assert!((d_behind - ((behind - p).length() - 4.0)).abs() < 1e-3);
         // Just in front of the goal-side face: much further than the straight
         // line through the box (which is 23 units).
         let front = Vec2::new(112.0, 100.0);

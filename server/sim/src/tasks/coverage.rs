@@ -136,7 +136,13 @@ impl Coverage {
         self.cfg.coverage_radius
     }
 
+    /// Uncovered cells into `out`. A grid finer than the coverage cells (the
+    /// student's, 3 units) samples the cell under each centre; a coarser one
+    /// (the arena-scale global map, 6.25 units) takes the uncovered share of
+    /// its area, since sampling at its centres would never show two of every
+    /// eight coverage columns and rows (36 % of the cells).
     pub(crate) fn render(&self, map: &GridMap, clip: Option<(Vec2, f32)>, out: &mut [f32]) {
+        let coarse = map.cell() > self.cfg.cell_size;
         for (k, slot) in out.iter_mut().enumerate() {
             let p = map.center(k / crate::obs::GRID, k % crate::obs::GRID);
             if let Some((c, r)) = clip {
@@ -144,8 +150,36 @@ impl Coverage {
                     continue;
                 }
             }
-            *slot = self.uncovered_at(p);
+            *slot = if coarse {
+                self.uncovered_share(p, map.cell())
+            } else {
+                self.uncovered_at(p)
+            };
         }
+    }
+
+    /// Share of the square of side `side` centred on `p` that is free and
+    /// still uncovered.
+    fn uncovered_share(&self, p: Vec2, side: f32) -> f32 {
+        let cs = self.cfg.cell_size;
+        let (lo, hi) = (p - Vec2::splat(side * 0.5), p + Vec2::splat(side * 0.5));
+        let range = |a: f32, b: f32| {
+            let first = (a.max(0.0) / cs) as usize;
+            let last = ((b / cs).ceil().max(0.0) as usize).min(self.side);
+            first..last
+        };
+        let mut sum = 0.0;
+        for gy in range(lo.y, hi.y) {
+            let oy = (hi.y.min((gy + 1) as f32 * cs) - lo.y.max(gy as f32 * cs)).max(0.0);
+            for gx in range(lo.x, hi.x) {
+                let i = gy * self.side + gx;
+                if self.free[i] && !self.covered[i] {
+                    let ox = (hi.x.min((gx + 1) as f32 * cs) - lo.x.max(gx as f32 * cs)).max(0.0);
+                    sum += ox * oy;
+                }
+            }
+        }
+        sum / (side * side)
     }
 
     pub(crate) const STATE_COARSE: usize = 8;
@@ -179,6 +213,44 @@ impl Coverage {
             } else {
                 0.0
             };
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use crate::config::{EnvConfig, TaskKind};
+    use crate::env::Env;
+    use crate::obs::GridMap;
+    use crate::tasks::TaskState;
+    use std::sync::Arc;
+
+    #[test]
+    fn the_global_map_shows_every_uncovered_cell() {
+        let env = Env::new(Arc::new(EnvConfig::new(TaskKind::Coverage)), 5);
+        let TaskState::Coverage(c) = env.task() else {
+            panic!("not coverage");
+        };
+        let map = GridMap::global(env.config().common.arena_size);
+        let mut out = vec![0.0f32; crate::obs::CELLS];
+        c.render(&map, None, &mut out);
+        // The map's total equals the uncovered free area in global cells.
+        let cs = c.cfg.cell_size;
+        let uncovered = c.uncovered_cells().count() as f32 * cs * cs;
+        let total: f32 = out.iter().sum::<f32>() * map.cell() * map.cell();
+        assert!(
+            (total - uncovered).abs() < 1e-2 * uncovered,
+            "{total} vs {uncovered}"
+        );
+        assert!(out.iter().all(|v| (0.0..=1.0).contains(v)));
+        // Every uncovered cell lies under a non-zero map cell.
+        for q in c.uncovered_cells() {
+            let col = (q.x / map.cell()) as usize;
+            let row = ((env.config().common.arena_size - q.y) / map.cell()) as usize;
+            assert!(
+                out[row * crate::obs::GRID + col] > 0.0,
+                "cell at {q:?} not shown"
+            );
         }
     }
 }

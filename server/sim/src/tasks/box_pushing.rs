@@ -221,28 +221,76 @@ fn mean_gap(rect: &Rect, robot_pos: &[Vec2], robot_radius: f32) -> f32 {
         / robot_pos.len().max(1) as f32
 }
 
-/// The point a pusher aims for: behind the box on the line from the goal
-/// through the box centre, one robot radius (plus a margin) off the face.
-pub(crate) fn push_point(rect: &Rect, goal: Vec2, robot_radius: f32) -> Vec2 {
-    let dir = (goal - rect.center).normalize_or_zero();
-    // Where the ray from the centre away from the goal leaves the square.
-    let exit = rect.half.x / dir.x.abs().max(dir.y.abs()).max(1e-6);
-    rect.center - dir * (exit + robot_radius + 0.5)
+/// The point a lone pusher aims for: behind the box on the line from the
+/// goal through the box centre, one robot radius (plus a margin) off the box.
+#[cfg(test)]
+fn push_point(rect: &Rect, goal: Vec2, robot_radius: f32) -> Vec2 {
+    push_slots(rect, goal, 1, robot_radius)[0]
 }
 
-/// Mean path length of the robots to the push point, less one robot radius
-/// and a unit of slack (two robots side by side behind the face both count
-/// as nearly there). A robot on the goal side of the box goes round it: its
-/// path runs through the waypoint beside the box on its own side, so the
-/// potential does not pull it into the face it must not push.
+/// `n` pushing slots side by side behind the box (the face or corner away
+/// from the goal), ordered along `perp` = the goal direction turned left, one
+/// robot diameter plus a unit apart, each a robot radius plus half a unit off
+/// the surface it pushes.
+pub(crate) fn push_slots(rect: &Rect, goal: Vec2, n: usize, robot_radius: f32) -> Vec<Vec2> {
+    let dir = (goal - rect.center).normalize_or_zero();
+    let dir = if dir == Vec2::ZERO { Vec2::X } else { dir };
+    let perp = Vec2::new(-dir.y, dir.x);
+    let u = -dir;
+    let half = rect.half.x;
+    let spacing = 2.0 * robot_radius + 1.0;
+    let off = robot_radius + 0.5;
+    (0..n)
+        .map(|j| {
+            let l = ((j as f32 - (n as f32 - 1.0) * 0.5) * spacing).clamp(-0.9 * half, 0.9 * half);
+            // Leave the square along u from the lateral offset l.
+            let o = perp * l;
+            let t = |k: usize| {
+                if u[k].abs() > 1e-6 {
+                    (half * u[k].signum() - o[k]) / u[k]
+                } else {
+                    f32::INFINITY
+                }
+            };
+            let (tx, ty) = (t(0), t(1));
+            let exit = o + u * tx.min(ty);
+            let outward = if (tx - ty).abs() < 1e-3 {
+                u
+            } else if tx < ty {
+                Vec2::new(u.x.signum(), 0.0)
+            } else {
+                Vec2::new(0.0, u.y.signum())
+            };
+            rect.center + exit + outward * off
+        })
+        .collect()
+}
+
+/// Mean path length of the robots to their push slots (robots and slots
+/// matched in order across the push direction, so the potential never asks
+/// two robots for one place), less a unit of slack. A robot on the goal side
+/// of the box goes round it: its path runs through the waypoint beside the
+/// box on its own side, so the potential does not pull it into the face it
+/// must not push.
 fn mean_slot_distance(rect: &Rect, goal: Vec2, robot_pos: &[Vec2], robot_radius: f32) -> f32 {
-    let p = push_point(rect, goal, robot_radius);
+    let n = robot_pos.len();
+    let slots = push_slots(rect, goal, n, robot_radius);
     let dir = (goal - rect.center).normalize_or_zero();
     let perp = Vec2::new(-dir.y, dir.x);
     let clear = rect.half.x * std::f32::consts::SQRT_2 + 2.0 * robot_radius;
-    robot_pos
+    let mut order: Vec<usize> = (0..n).collect();
+    order.sort_by(|&a, &b| {
+        let (la, lb) = (
+            (robot_pos[a] - rect.center).dot(perp),
+            (robot_pos[b] - rect.center).dot(perp),
+        );
+        la.total_cmp(&lb).then(a.cmp(&b))
+    });
+    order
         .iter()
-        .map(|&q| {
+        .zip(&slots)
+        .map(|(&i, &p)| {
+            let q = robot_pos[i];
             let rel = q - rect.center;
             let path = if rel.dot(dir) > 0.0 {
                 let side = if rel.dot(perp) >= 0.0 { 1.0 } else { -1.0 };
@@ -251,10 +299,10 @@ fn mean_slot_distance(rect: &Rect, goal: Vec2, robot_pos: &[Vec2], robot_radius:
             } else {
                 (q - p).length()
             };
-            (path - robot_radius - 1.0).max(0.0)
+            (path - 1.0).max(0.0)
         })
         .sum::<f32>()
-        / robot_pos.len().max(1) as f32
+        / n.max(1) as f32
 }
 
 #[cfg(test)]
@@ -294,7 +342,7 @@ mod tests {
         assert_eq!(mean_slot_distance(&r, goal, &[p], 3.0), 0.0);
         let behind = Vec2::new(60.0, 100.0);
         let d_behind = mean_slot_distance(&r, goal, &[behind], 3.0);
-        assert!((d_behind - ((behind - p).length() - 4.0)).abs() < 1e-3);
+        assert!((d_behind - ((behind - p).length() - 1.0)).abs() < 1e-3);
         // Just in front of the goal-side face: much further than the straight
         // line through the box (which is 23 units).
         let front = Vec2::new(112.0, 100.0);
@@ -303,5 +351,35 @@ mod tests {
         // Moving round the box lowers the path; moving into the face does not.
         let side = Vec2::new(100.0, 118.0);
         assert!(mean_slot_distance(&r, goal, &[side], 3.0) < d_front);
+    }
+
+    #[test]
+    fn slots_sit_side_by_side_off_the_back_surface() {
+        let r = square();
+        for goal in [
+            Vec2::new(160.0, 100.0),
+            Vec2::new(150.0, 150.0),
+            Vec2::new(90.0, 30.0),
+        ] {
+            let slots = push_slots(&r, goal, 3, 3.0);
+            for (j, s) in slots.iter().enumerate() {
+                let gap = r.distance(*s);
+                assert!(
+                    (3.0..=3.6).contains(&gap),
+                    "goal {goal:?} slot {j} {s:?} gap {gap}"
+                );
+                assert!(
+                    (*s - r.center).dot(goal - r.center) < 0.0,
+                    "slot {j} not behind"
+                );
+            }
+            for w in slots.windows(2) {
+                assert!((w[0] - w[1]).length() >= 6.0, "slots overlap: {w:?}");
+            }
+            // Filling the slots gives zero; swapping two robots does not change it.
+            assert_eq!(mean_slot_distance(&r, goal, &slots, 3.0), 0.0);
+            let swapped = [slots[2], slots[0], slots[1]];
+            assert_eq!(mean_slot_distance(&r, goal, &swapped, 3.0), 0.0);
+        }
     }
 }

@@ -67,6 +67,11 @@ pub struct MappoConfig {
     pub init_log_std: f32,
     /// Image encoder.
     pub encoder: EncoderConfig,
+    /// Oracle only: also encode the global stream re-centred on the robot
+    /// (a third branch; see `docs/mappo.md`). Checkpoints written before it
+    /// existed load without it.
+    #[serde(default)]
+    pub ego_global: bool,
     /// GRU width.
     pub gru_hidden: usize,
     /// Critic MLP width.
@@ -101,6 +106,7 @@ impl Default for MappoConfig {
             value_norm: true,
             init_log_std: -0.5,
             encoder: EncoderConfig::default(),
+            ego_global: true,
             gru_hidden: 128,
             critic_hidden: 128,
             eval_every: 50,

@@ -68,6 +68,8 @@ impl ObsLayout {
 pub struct Actor {
     branches: Vec<(usize, usize)>,
     encoders: Vec<PatchEncoder>,
+    /// Encoder of the re-centred global stream (oracle with `ego_global`).
+    ego: Option<PatchEncoder>,
     fuse: Linear,
     gru: GruCell,
     mean: Linear,
@@ -84,8 +86,15 @@ impl Actor {
             .map(|(i, &(_, c))| PatchEncoder::new(c, &cfg.encoder, vb.pp(format!("enc{i}"))))
             .collect::<PolicyResult<Vec<_>>>()?;
         let h = cfg.gru_hidden;
+        let ego = if cfg.ego_global && layout.kind == ActorKind::Oracle {
+            Some(PatchEncoder::new(3, &cfg.encoder, vb.pp("ego"))?)
+        } else {
+            None
+        };
+        let width = (branches.len() + ego.is_some() as usize) * cfg.encoder.hidden;
         Ok(Self {
-            fuse: linear(branches.len() * cfg.encoder.hidden, h, vb.pp("fuse"))?,
+            fuse: linear(width, h, vb.pp("fuse"))?,
+            ego,
             gru: GruCell::new(h, h, vb.pp("gru"))?,
             mean: linear(h, 2, vb.pp("mean"))?,
             log_std: vb.get_with_hints(2, "log_std", Init::Const(cfg.init_log_std as f64))?,
@@ -102,12 +111,15 @@ impl Actor {
         h: &Tensor,
         mask: &Tensor,
     ) -> candle_core::Result<(Tensor, Tensor)> {
-        let feats = self
+        let mut feats = self
             .branches
             .iter()
             .zip(&self.encoders)
             .map(|(&(c0, c), e)| e.forward(&obs.narrow(1, c0, c)?))
             .collect::<candle_core::Result<Vec<_>>>()?;
+        if let Some(e) = &self.ego {
+            feats.push(e.forward(&recentre(&obs.narrow(1, 2, 3)?)?)?);
+        }
         let f = if feats.len() == 1 {
             feats[0].clone()
         } else {
@@ -122,6 +134,45 @@ impl Actor {
     pub fn hidden(&self) -> usize {
         self.gru.hidden()
     }
+}
+
+/// The oracle's global stream `[B, 3, 32, 32]` (ego heatmap, teammates,
+/// task) re-centred on the robot: the cell of the ego heatmap's peak moves
+/// to (16, 16). Channel 0 becomes the in-arena mask (1 where the shifted cell
+/// lies inside the arena, so walls show), channels 1 and 2 are the shifted
+/// teammate and task maps (0 outside the arena). A pure function of the
+/// input: no gradient flows through it.
+pub fn recentre(g: &Tensor) -> candle_core::Result<Tensor> {
+    const G: usize = codimad_sim::GRID;
+    let b = g.dim(0)?;
+    let v = g.contiguous()?.flatten_all()?.to_vec1::<f32>()?;
+    let mut out = vec![0.0f32; b * 3 * CELLS];
+    for (src, dst) in v
+        .chunks_exact(3 * CELLS)
+        .zip(out.chunks_exact_mut(3 * CELLS))
+    {
+        let ego = &src[..CELLS];
+        let peak = (0..CELLS).fold(0, |best, k| if ego[k] > ego[best] { k } else { best });
+        let (r0, c0) = ((peak / G) as isize, (peak % G) as isize);
+        let half = (G / 2) as isize;
+        for i in 0..G {
+            let si = i as isize + r0 - half;
+            if !(0..G as isize).contains(&si) {
+                continue;
+            }
+            for j in 0..G {
+                let sj = j as isize + c0 - half;
+                if !(0..G as isize).contains(&sj) {
+                    continue;
+                }
+                let (d, s) = (i * G + j, si as usize * G + sj as usize);
+                dst[d] = 1.0;
+                dst[CELLS + d] = src[CELLS + s];
+                dst[2 * CELLS + d] = src[2 * CELLS + s];
+            }
+        }
+    }
+    Tensor::from_vec(out, (b, 3, G, G), g.device())
 }
 
 /// Centralised critic: MLP on `[global state, one-hot robot id]`.
@@ -257,4 +308,47 @@ pub fn write_json_atomic<T: Serialize>(path: &Path, value: &T) -> PolicyResult<(
         serde_json::to_string_pretty(value).map_err(|e| PolicyError::Config(e.to_string()))?;
     std::fs::write(&tmp, text).map_err(io_err(&tmp))?;
     std::fs::rename(&tmp, path).map_err(io_err(path))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn recentre_moves_the_ego_cell_to_the_middle() {
+        const G: usize = codimad_sim::GRID;
+        let mut g = vec![0.0f32; 2 * 3 * CELLS];
+        // Sample 0: robot at (3, 5), a teammate at (4, 7), task at (0, 0).
+        g[3 * G + 5] = 1.0;
+        g[3 * G + 4] = 0.6;
+        g[CELLS + 4 * G + 7] = 1.0;
+        g[2 * CELLS] = 0.5;
+        // Sample 1: robot at (31, 31), task at (30, 30).
+        let s1 = 3 * CELLS;
+        g[s1 + 31 * G + 31] = 1.0;
+        g[s1 + 2 * CELLS + 30 * G + 30] = 1.0;
+        let t = Tensor::from_vec(g, (2, 3, G, G), &Device::Cpu).unwrap();
+        let e = recentre(&t)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap();
+        // Teammate one row down and two columns right of the robot.
+        assert_eq!(e[CELLS + 17 * G + 18], 1.0);
+        assert_eq!(e[2 * CELLS + (16 - 3) * G + (16 - 5)], 0.5);
+        // In-arena mask: rows above row 16 - 3 are outside the arena.
+        assert_eq!(e[12 * G + 16], 0.0);
+        assert_eq!(e[13 * G + 16], 1.0);
+        assert_eq!(e[13 * G + 11], 1.0);
+        assert_eq!(e[13 * G + 10], 0.0);
+        let masked: f32 = e[..CELLS].iter().sum();
+        assert_eq!(masked, ((G - 13) * (G - 11)) as f32);
+        // Sample 1: the task cell one up-left of the robot; right and below
+        // are outside.
+        assert_eq!(e[3 * CELLS + 2 * CELLS + 15 * G + 15], 1.0);
+        assert_eq!(e[3 * CELLS + 16 * G + 16], 1.0);
+        assert_eq!(e[3 * CELLS + 17 * G + 16], 0.0);
+        assert_eq!(e[3 * CELLS + 16 * G + 17], 0.0);
+    }
 }

@@ -253,6 +253,9 @@ pub struct BoxConfig {
     /// Reward per unit decrease of the mean robot distance to the push point
     /// behind the box (the side away from the goal): potential-based shaping.
     pub slot_coef: f32,
+    /// Reward per step per unit of the robots' summed push toward the goal
+    /// (in full-speed pushes), whether or not it beats the friction.
+    pub press_coef: f32,
     /// Direction in which a touching robot pushes the box.
     pub push_normal: PushNormal,
     /// Reward on success.
@@ -273,6 +276,7 @@ impl Default for BoxConfig {
             contact_bonus: 0.05,
             approach_coef: 0.0,
             slot_coef: 0.3,
+            press_coef: 0.02,
             push_normal: PushNormal::Centre,
             success_bonus: 10.0,
         }
@@ -496,6 +500,7 @@ impl EnvConfig {
                     && t.contact_bonus.is_finite()
                     && t.approach_coef.is_finite()
                     && t.slot_coef.is_finite()
+                    && t.press_coef.is_finite()
                     && t.success_bonus.is_finite())
                 {
                     return bad("task.progress_coef", "rewards must be finite");

@@ -23,6 +23,8 @@ pub struct BoxPushing {
     prev_slot: f32,
     success: bool,
     touching: usize,
+    /// Summed push of the robots in the last sub-step (before friction).
+    push: Vec2,
 }
 
 impl BoxPushing {
@@ -49,6 +51,7 @@ impl BoxPushing {
             prev_slot: mean_slot_distance(&rect, goal, robot_pos, robot_radius),
             success: false,
             touching: 0,
+            push: Vec2::ZERO,
         }
     }
 
@@ -94,7 +97,7 @@ impl BoxPushing {
     /// `box_mobility * (|push| - threshold)`, capped at the fastest pusher.
     /// The box is a kinematic body: rapier moves it and lets it shove robots;
     /// it is stopped (per axis) where it would enter an obstacle or a wall.
-    pub(crate) fn drive(&self, ctx: &Ctx<'_>, commands: &[Vec2], phys: &mut Physics, dt: f32) {
+    pub(crate) fn drive(&mut self, ctx: &Ctx<'_>, commands: &[Vec2], phys: &mut Physics, dt: f32) {
         let c = ctx.common;
         let rect = self.box_rect();
         let reach = c.robot_radius + c.contact_tolerance.max(0.5);
@@ -113,6 +116,7 @@ impl BoxPushing {
             push += n * s;
             fastest = fastest.max(s);
         }
+        self.push = push;
         let threshold = self.cfg.friction_ratio * c.max_speed;
         let mag = push.length();
         let mut v = if mag > threshold && mag > 0.0 {
@@ -165,6 +169,8 @@ impl BoxPushing {
         if self.touching >= 2 {
             reward += self.cfg.contact_bonus;
         }
+        let to_goal = (self.goal - self.pos).normalize_or_zero();
+        reward += self.cfg.press_coef * self.push.dot(to_goal).max(0.0) / ctx.common.max_speed;
         self.success = d <= self.cfg.goal_radius;
         if self.success {
             reward += self.cfg.success_bonus;
@@ -228,17 +234,22 @@ fn push_point(rect: &Rect, goal: Vec2, robot_radius: f32) -> Vec2 {
     push_slots(rect, goal, 1, robot_radius)[0]
 }
 
+/// Robots the box-pushing shaping guides into push slots: two are enough to
+/// beat the friction, and a third slot behind the same face would put the
+/// pushers within a unit of each other.
+pub(crate) const PUSH_SLOTS: usize = 2;
+
 /// `n` pushing slots side by side behind the box (the face or corner away
 /// from the goal), ordered along `perp` = the goal direction turned left, one
-/// robot diameter plus a unit apart, each a robot radius plus half a unit off
-/// the surface it pushes.
+/// robot diameter plus three units apart, each a robot radius plus half a
+/// unit off the surface it pushes.
 pub(crate) fn push_slots(rect: &Rect, goal: Vec2, n: usize, robot_radius: f32) -> Vec<Vec2> {
     let dir = (goal - rect.center).normalize_or_zero();
     let dir = if dir == Vec2::ZERO { Vec2::X } else { dir };
     let perp = Vec2::new(-dir.y, dir.x);
     let u = -dir;
     let half = rect.half.x;
-    let spacing = 2.0 * robot_radius + 1.0;
+    let spacing = 2.0 * robot_radius + 3.0;
     let off = robot_radius + 0.5;
     (0..n)
         .map(|j| {
@@ -266,43 +277,50 @@ pub(crate) fn push_slots(rect: &Rect, goal: Vec2, n: usize, robot_radius: f32) -
         .collect()
 }
 
-/// Mean path length of the robots to their push slots (robots and slots
-/// matched in order across the push direction, so the potential never asks
-/// two robots for one place), less a unit of slack. A robot on the goal side
-/// of the box goes round it: its path runs through the waypoint beside the
-/// box on its own side, so the potential does not pull it into the face it
-/// must not push.
+/// Path length from `q` to the slot `p`: straight from behind the box; from
+/// the goal side round the box through the waypoint beside it on `q`'s side,
+/// so the potential never pulls a robot into the face it must not push.
+fn path_to_slot(rect: &Rect, dir: Vec2, q: Vec2, p: Vec2, robot_radius: f32) -> f32 {
+    let perp = Vec2::new(-dir.y, dir.x);
+    let rel = q - rect.center;
+    if rel.dot(dir) > 0.0 {
+        let clear = rect.half.x * std::f32::consts::SQRT_2 + 2.0 * robot_radius;
+        let side = if rel.dot(perp) >= 0.0 { 1.0 } else { -1.0 };
+        let w = rect.center + perp * side * clear;
+        (q - w).length() + (w - p).length()
+    } else {
+        (q - p).length()
+    }
+}
+
+/// Mean path length (less a unit of slack) of the robots that fill the push
+/// slots, under the assignment of distinct robots to slots that makes it
+/// shortest (the others are free to do as they like).
 fn mean_slot_distance(rect: &Rect, goal: Vec2, robot_pos: &[Vec2], robot_radius: f32) -> f32 {
     let n = robot_pos.len();
-    let slots = push_slots(rect, goal, n, robot_radius);
+    let k = n.min(PUSH_SLOTS);
+    if k == 0 {
+        return 0.0;
+    }
+    let slots = push_slots(rect, goal, k, robot_radius);
     let dir = (goal - rect.center).normalize_or_zero();
-    let perp = Vec2::new(-dir.y, dir.x);
-    let clear = rect.half.x * std::f32::consts::SQRT_2 + 2.0 * robot_radius;
-    let mut order: Vec<usize> = (0..n).collect();
-    order.sort_by(|&a, &b| {
-        let (la, lb) = (
-            (robot_pos[a] - rect.center).dot(perp),
-            (robot_pos[b] - rect.center).dot(perp),
-        );
-        la.total_cmp(&lb).then(a.cmp(&b))
-    });
-    order
-        .iter()
-        .zip(&slots)
-        .map(|(&i, &p)| {
-            let q = robot_pos[i];
-            let rel = q - rect.center;
-            let path = if rel.dot(dir) > 0.0 {
-                let side = if rel.dot(perp) >= 0.0 { 1.0 } else { -1.0 };
-                let w = rect.center + perp * side * clear;
-                (q - w).length() + (w - p).length()
-            } else {
-                (q - p).length()
-            };
-            (path - 1.0).max(0.0)
-        })
-        .sum::<f32>()
-        / n.max(1) as f32
+    let cost = |i: usize, j: usize| {
+        (path_to_slot(rect, dir, robot_pos[i], slots[j], robot_radius) - 1.0).max(0.0)
+    };
+    let best = if k == 1 {
+        (0..n).map(|i| cost(i, 0)).fold(f32::INFINITY, f32::min)
+    } else {
+        let mut best = f32::INFINITY;
+        for a in 0..n {
+            for b in 0..n {
+                if a != b {
+                    best = best.min(cost(a, 0) + cost(b, 1));
+                }
+            }
+        }
+        best
+    };
+    best / k as f32
 }
 
 #[cfg(test)]
@@ -361,7 +379,7 @@ mod tests {
             Vec2::new(150.0, 150.0),
             Vec2::new(90.0, 30.0),
         ] {
-            let slots = push_slots(&r, goal, 3, 3.0);
+            let slots = push_slots(&r, goal, 2, 3.0);
             for (j, s) in slots.iter().enumerate() {
                 let gap = r.distance(*s);
                 assert!(
@@ -373,13 +391,22 @@ mod tests {
                     "slot {j} not behind"
                 );
             }
-            for w in slots.windows(2) {
-                assert!((w[0] - w[1]).length() >= 6.0, "slots overlap: {w:?}");
-            }
-            // Filling the slots gives zero; swapping two robots does not change it.
-            assert_eq!(mean_slot_distance(&r, goal, &slots, 3.0), 0.0);
-            let swapped = [slots[2], slots[0], slots[1]];
-            assert_eq!(mean_slot_distance(&r, goal, &swapped, 3.0), 0.0);
+            assert!(
+                (slots[0] - slots[1]).length() >= 8.0,
+                "slots too close: {slots:?}"
+            );
+            // Two robots in the slots give zero, in either order, whatever the
+            // third robot does.
+            let far = Vec2::new(10.0, 10.0);
+            assert_eq!(
+                mean_slot_distance(&r, goal, &[slots[0], far, slots[1]], 3.0),
+                0.0
+            );
+            assert_eq!(
+                mean_slot_distance(&r, goal, &[slots[1], slots[0], far], 3.0),
+                0.0
+            );
+            assert!(mean_slot_distance(&r, goal, &[slots[0], far, far], 3.0) > 10.0);
         }
     }
 }

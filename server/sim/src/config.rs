@@ -266,7 +266,7 @@ impl Default for BoxConfig {
     fn default() -> Self {
         Self {
             box_half: 8.0,
-            friction_ratio: 1.2,
+            friction_ratio: 0.9,
             box_mobility: 0.8,
             goal_radius: 15.0,
             goal_distance_min: 50.0,

@@ -1,5 +1,5 @@
 //! Each task is solvable and not trivial: over 200 seeds the scripted team
-//! is clearly above random, and one robot alone cannot push the box.
+//! is clearly above random, and one robot alone rarely delivers the box.
 
 use codimad_sim::*;
 
@@ -35,10 +35,14 @@ fn scripted_teams_beat_random_on_every_task() {
 }
 
 #[test]
-fn one_robot_cannot_push_the_box_but_the_team_can() {
+fn one_robot_alone_rarely_delivers_the_box_but_the_team_does() {
     let solo = summary(TaskKind::BoxPushing, TeamKind::Scripted, 1);
     let team = summary(TaskKind::BoxPushing, TeamKind::Scripted, 3);
     eprintln!("box solo {solo:?}\nbox team {team:?}");
-    assert_eq!(solo.success_rate, 0.0);
-    assert!(team.success_rate >= 80.0);
+    // Friction 0.9: one robot pressing at full speed creeps the box at
+    // 4 units/s (so the task gives a learning signal before the team
+    // coordinates); two push it at about 34. Alone it rarely arrives in time.
+    assert!(solo.success_rate <= 15.0, "solo {}", solo.success_rate);
+    assert!(team.success_rate >= 80.0, "team {}", team.success_rate);
+    assert!(team.success_rate >= solo.success_rate + 60.0);
 }

@@ -275,8 +275,8 @@ impl Default for BoxConfig {
             progress_coef: 1.0,
             contact_bonus: 0.05,
             approach_coef: 0.0,
-            slot_coef: 0.3,
-            press_coef: 0.02,
+            slot_coef: 1.0,
+            press_coef: 0.2,
             push_normal: PushNormal::Centre,
             success_bonus: 10.0,
         }

@@ -63,7 +63,10 @@ impl<M: Borrow<MappoModel>> Controller for MappoController<M> {
         let (mean, h2) = model
             .actor
             .step(&x, &h, &Tensor::from_vec(mask, (k, 1), &dev)?)?;
-        self.h = Some(h2);
+        // Detached: otherwise every step's graph stays reachable from the
+        // hidden state, and an evaluation's memory grows with its length
+        // (the cpu pipeline's coverage evaluation was killed at 22 GiB).
+        self.h = Some(h2.detach());
         Ok(mean
             .flatten_all()?
             .to_vec1::<f32>()?
@@ -165,5 +168,36 @@ impl MeanStd {
             mean,
             std: (xs.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / n).sqrt(),
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::envs::LocalEnv;
+    use crate::mappo::{ActorKind, MappoConfig, ObsLayout};
+    use codimad_sim::{EnvConfig, TaskKind};
+
+    #[test]
+    fn the_controller_keeps_no_graph_between_steps() {
+        let env_cfg = EnvConfig::new(TaskKind::Pursuit);
+        let views = ObsLayout {
+            kind: ActorKind::Oracle,
+        }
+        .views();
+        let mut env = LocalEnv::new(env_cfg.clone(), 2, 0, views).unwrap();
+        env.reset(0).unwrap();
+        let cfg = MappoConfig::default();
+        let state_dim = codimad_sim::Env::state_dim(&env_cfg);
+        let model = MappoModel::new(ActorKind::Oracle, &cfg, state_dim, 3, 0).unwrap();
+        let mut c = MappoController::new(model);
+        let reset = vec![true; 6];
+        for _ in 0..3 {
+            let a = c.act(&env, &reset).unwrap();
+            env.step(&a).unwrap();
+        }
+        // A hidden state that tracked ops would hold every earlier step's
+        // tensors alive (memory growing with the evaluation's length).
+        assert!(!c.h.as_ref().unwrap().track_op());
     }
 }

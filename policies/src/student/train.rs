@@ -337,7 +337,10 @@ impl StudentPolicy {
             .net
             .encoder
             .step(&obs, &h, &Tensor::from_vec(mask, (b, 1), &dev)?)?;
-        self.h = Some(h2);
+        // Detached: otherwise every step's graph stays reachable from the
+        // hidden state, and an evaluation's memory grows with its length
+        // (the cpu pipeline's coverage evaluation was killed at 22 GiB).
+        self.h = Some(h2.detach());
         let a = match (&self.net.eps, &self.net.bc) {
             (Some(eps), _) => sample_actions(
                 eps,

@@ -1,4 +1,4 @@
-//! Box pushing: a heavy box with ground friction that one robot cannot move,
+//! Box pushing: a heavy box with ground friction that one robot barely moves,
 //! pushed by the team into a random goal zone.
 
 use rapier2d::prelude::RigidBodyHandle;
@@ -92,8 +92,8 @@ impl BoxPushing {
     /// touches the box and whose command points into it pushes with its
     /// command's component along the push normal (toward the box centre, or
     /// the nearest face's normal: `push_normal`); the box moves only if
-    /// the summed push exceeds `friction_ratio * max_speed` (so one robot
-    /// alone never moves it at the default 1.4), with speed
+    /// the summed push exceeds `friction_ratio * max_speed` (at the default
+    /// 0.9 one robot pressing at full speed only creeps it), with speed
     /// `box_mobility * (|push| - threshold)`, capped at the fastest pusher.
     /// The box is a kinematic body: rapier moves it and lets it shove robots;
     /// it is stopped (per axis) where it would enter an obstacle or a wall.
@@ -237,13 +237,13 @@ fn push_point(rect: &Rect, goal: Vec2, robot_radius: f32) -> Vec2 {
 /// Robots the box-pushing shaping guides into push slots: two are enough to
 /// beat the friction, and a third slot behind the same face would put the
 /// pushers within a unit of each other.
-pub(crate) const PUSH_SLOTS: usize = 2;
+const PUSH_SLOTS: usize = 2;
 
 /// `n` pushing slots side by side behind the box (the face or corner away
 /// from the goal), ordered along `perp` = the goal direction turned left, one
 /// robot diameter plus three units apart, each a robot radius plus half a
 /// unit off the surface it pushes.
-pub(crate) fn push_slots(rect: &Rect, goal: Vec2, n: usize, robot_radius: f32) -> Vec<Vec2> {
+fn push_slots(rect: &Rect, goal: Vec2, n: usize, robot_radius: f32) -> Vec<Vec2> {
     let dir = (goal - rect.center).normalize_or_zero();
     let dir = if dir == Vec2::ZERO { Vec2::X } else { dir };
     let perp = Vec2::new(-dir.y, dir.x);

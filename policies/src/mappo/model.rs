@@ -155,20 +155,21 @@ pub fn recentre(g: &Tensor) -> candle_core::Result<Tensor> {
         let peak = (0..CELLS).fold(0, |best, k| if ego[k] > ego[best] { k } else { best });
         let (r0, c0) = ((peak / G) as isize, (peak % G) as isize);
         let half = (G / 2) as isize;
+        // Destination columns j whose source column j + c0 - half is inside.
+        let j0 = (half - c0).max(0) as usize;
+        let j1 = (G as isize + half - c0).min(G as isize) as usize;
+        let sj0 = (j0 as isize + c0 - half) as usize;
         for i in 0..G {
             let si = i as isize + r0 - half;
             if !(0..G as isize).contains(&si) {
                 continue;
             }
-            for j in 0..G {
-                let sj = j as isize + c0 - half;
-                if !(0..G as isize).contains(&sj) {
-                    continue;
-                }
-                let (d, s) = (i * G + j, si as usize * G + sj as usize);
-                dst[d] = 1.0;
-                dst[CELLS + d] = src[CELLS + s];
-                dst[2 * CELLS + d] = src[2 * CELLS + s];
+            let (d, s) = (i * G + j0, si as usize * G + sj0);
+            let w = j1 - j0;
+            dst[d..d + w].fill(1.0);
+            for ch in 1..3 {
+                let o = ch * CELLS;
+                dst[o + d..o + d + w].copy_from_slice(&src[o + s..o + s + w]);
             }
         }
     }

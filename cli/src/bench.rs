@@ -105,7 +105,7 @@ fn mappo_bench(a: MappoBenchArgs) -> Result<()> {
         checkpoint_every: 1_000_000,
         ..base
     };
-    let views = ObsLayout { kind: a.actor }.views();
+    let views = ObsLayout::new(a.actor).views();
     let mut env = LocalEnv::new(env_cfg.clone(), cfg.num_envs, 0, views)?;
     let mut eval_env = LocalEnv::new(env_cfg.clone(), 1, 0, views)?;
     let dir = std::env::temp_dir().join(format!("codimad-bench-mappo-{}", std::process::id()));

@@ -304,9 +304,10 @@ fn train_mappo_stage(
     dir: &Path,
     resume: bool,
 ) -> Result<serde_json::Value> {
-    let mut cfg = MappoConfig::preset(&ctx.budget.mappo_preset).map_err(anyhow::Error::msg)?;
+    let mut cfg = MappoConfig::preset_for(&ctx.budget.mappo_preset, env_cfg.kind())
+        .map_err(anyhow::Error::msg)?;
     cfg.total_env_steps = steps;
-    let layout = ObsLayout { kind };
+    let layout = ObsLayout::new(kind);
     let mut env = ctx.backend.env(env_cfg, cfg.num_envs, 0, layout.views())?;
     let mut eval_env = ctx
         .backend

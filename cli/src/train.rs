@@ -46,7 +46,7 @@ pub struct TrainArgs {
 
 pub fn run(a: TrainArgs) -> Result<()> {
     let env_cfg = crate::env_config(a.task, None, a.config.as_deref())?;
-    let mut cfg = MappoConfig::preset(&a.preset).map_err(anyhow::Error::msg)?;
+    let mut cfg = MappoConfig::preset_for(&a.preset, a.task).map_err(anyhow::Error::msg)?;
     if let Some(s) = a.mappo.as_deref() {
         cfg = crate::patch_config(cfg, s, "--mappo")?;
     }
@@ -54,7 +54,7 @@ pub fn run(a: TrainArgs) -> Result<()> {
         cfg.total_env_steps = s;
     }
     cfg.validate().map_err(anyhow::Error::msg)?;
-    let layout = ObsLayout { kind: a.actor };
+    let layout = ObsLayout::new(a.actor);
     let backend = crate::backend::Backend::new(&a.server)?;
     let mut env = backend.env(
         &env_cfg,

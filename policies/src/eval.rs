@@ -181,10 +181,7 @@ mod tests {
     #[test]
     fn the_controller_keeps_no_graph_between_steps() {
         let env_cfg = EnvConfig::new(TaskKind::Pursuit);
-        let views = ObsLayout {
-            kind: ActorKind::Oracle,
-        }
-        .views();
+        let views = ObsLayout::new(ActorKind::Oracle).views();
         let mut env = LocalEnv::new(env_cfg.clone(), 2, 0, views).unwrap();
         env.reset(0).unwrap();
         let cfg = MappoConfig::default();

@@ -18,8 +18,15 @@ fn small_cfg() -> MappoConfig {
 #[test]
 fn every_parameter_gets_a_nonzero_gradient() {
     let dev = Device::Cpu;
-    for kind in [ActorKind::Oracle, ActorKind::Local] {
-        let cfg = small_cfg();
+    for (kind, state_input) in [
+        (ActorKind::Oracle, false),
+        (ActorKind::Oracle, true),
+        (ActorKind::Local, false),
+    ] {
+        let cfg = MappoConfig {
+            state_input,
+            ..small_cfg()
+        };
         let model = MappoModel::new(kind, &cfg, 17, 3, 1).unwrap();
         let c = model.layout.channels();
         let b = 4;
@@ -121,7 +128,11 @@ fn ppo_losses_match_hand_computed_values() {
 fn save_load_gives_identical_actions() {
     let dir = std::env::temp_dir().join(format!("codimad-mappo-ckpt-{}", std::process::id()));
     let env_cfg = EnvConfig::new(TaskKind::Pursuit);
-    let cfg = small_cfg();
+    // With the state branch, so its input assembly and weights round-trip too.
+    let cfg = MappoConfig {
+        state_input: true,
+        ..small_cfg()
+    };
     let model = MappoModel::new(ActorKind::Oracle, &cfg, 17, 3, 7).unwrap();
     let meta = codimad_policies::mappo::model::ModelMeta {
         kind: ActorKind::Oracle,
@@ -133,16 +144,7 @@ fn save_load_gives_identical_actions() {
     model.save(&dir, &meta).unwrap();
     let (back, meta2) = MappoModel::load(&dir).unwrap();
     assert_eq!(meta2.kind, ActorKind::Oracle);
-    let mut env = LocalEnv::new(
-        env_cfg,
-        3,
-        5,
-        ObsLayout {
-            kind: ActorKind::Oracle,
-        }
-        .views(),
-    )
-    .unwrap();
+    let mut env = LocalEnv::new(env_cfg, 3, 5, ObsLayout::new(ActorKind::Oracle).views()).unwrap();
     let a = mappo::evaluate(&model, &mut env, 3, 11).unwrap();
     let b = mappo::evaluate(&back, &mut env, 3, 11).unwrap();
     assert_eq!(a, b);
@@ -167,10 +169,7 @@ fn a_short_run_on_an_easy_config_improves_the_return() {
         checkpoint_every: 1000,
         ..MappoConfig::default()
     };
-    let views = ObsLayout {
-        kind: ActorKind::Local,
-    }
-    .views();
+    let views = ObsLayout::new(ActorKind::Local).views();
     let mut env = LocalEnv::new(env_cfg.clone(), cfg.num_envs, 1, views).unwrap();
     let mut eval_env = LocalEnv::new(env_cfg.clone(), 16, 0, views).unwrap();
     let before = {

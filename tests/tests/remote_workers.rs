@@ -37,12 +37,7 @@ fn shipped_oracle_gives_the_same_episodes_over_http() {
     let dir = codimad_e2e::repo().join("checkpoints/pursuit/oracle");
     let server = BackgroundServer::spawn(Limits::default(), None).unwrap();
     let (mut ctrl, env_cfg) = MappoController::load(&dir).unwrap();
-    let views: Vec<View> = ObsLayout {
-        kind: ActorKind::Oracle,
-    }
-    .views()
-    .iter()
-    .collect();
+    let views: Vec<View> = ObsLayout::new(ActorKind::Oracle).views().iter().collect();
     let batch = HttpClient::new(&server.url())
         .create(
             &create(TaskKind::Pursuit, 4, 77, views, serde_json::json!({})),
@@ -118,9 +113,7 @@ fn weights(m: &mappo::MappoModel) -> Vec<(String, Vec<u32>)> {
 #[test]
 fn a_mappo_run_is_bit_identical_in_process_over_http_and_over_zenoh() {
     let overrides = serde_json::json!({"common": {"horizon": 20}});
-    let layout = ObsLayout {
-        kind: ActorKind::Local,
-    };
+    let layout = ObsLayout::new(ActorKind::Local);
     let views: Vec<View> = layout.views().iter().collect();
     let server = BackgroundServer::spawn_with(BackgroundOptions {
         zenoh: Some(NetConfig::peer(&["tcp/127.0.0.1:0"], &[])),

@@ -72,6 +72,13 @@ pub struct MappoConfig {
     /// existed load without it.
     #[serde(default)]
     pub ego_global: bool,
+    /// Oracle only: also feed the actor the global state vector, reordered
+    /// so that the robot's own entries come first, with its teammates'
+    /// offsets (a fourth, MLP branch; see `docs/mappo.md`). On for the box
+    /// task in every preset ([`MappoConfig::preset_for`]); checkpoints
+    /// written before it existed load without it.
+    #[serde(default)]
+    pub state_input: bool,
     /// GRU width.
     pub gru_hidden: usize,
     /// Critic MLP width.
@@ -107,6 +114,7 @@ impl Default for MappoConfig {
             init_log_std: -0.5,
             encoder: EncoderConfig::default(),
             ego_global: true,
+            state_input: false,
             gru_hidden: 128,
             critic_hidden: 128,
             eval_every: 50,
@@ -137,6 +145,15 @@ impl MappoConfig {
             }),
             o => Err(format!("unknown preset `{o}` (demo, cpu, paper)")),
         }
+    }
+
+    /// The preset `name` as used for `task`: the box oracle also reads the
+    /// global state vector (`state_input`). From maps alone it did not learn
+    /// to bring two robots to the box within the cpu budget (docs/mappo.md).
+    pub fn preset_for(name: &str, task: codimad_sim::TaskKind) -> Result<Self, String> {
+        let mut c = Self::preset(name)?;
+        c.state_input = task == codimad_sim::TaskKind::BoxPushing;
+        Ok(c)
     }
 
     /// Checks the values that would make training ill-defined.

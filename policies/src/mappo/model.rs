@@ -16,15 +16,35 @@ use crate::nn::{init_seeded, GruCell, Mlp, PatchEncoder};
 pub struct ObsLayout {
     /// Oracle or local.
     pub kind: ActorKind,
+    /// Oracle with `state_input`: the global state length S and the team
+    /// size N; the ego-ordered state rides in one extra channel.
+    pub state: Option<(usize, usize)>,
 }
 
 impl ObsLayout {
+    /// The map-only layout of `kind` (what the views depend on).
+    pub fn new(kind: ActorKind) -> Self {
+        Self { kind, state: None }
+    }
+
+    /// The layout of a model: `state` only for an oracle with `state_input`.
+    pub fn of(kind: ActorKind, cfg: &MappoConfig, state_dim: usize, n_robots: usize) -> Self {
+        let state = (cfg.state_input && kind == ActorKind::Oracle).then_some((state_dim, n_robots));
+        Self { kind, state }
+    }
+
     /// Channels of the actor input.
     pub fn channels(self) -> usize {
-        match self.kind {
+        let maps = match self.kind {
             ActorKind::Oracle => 5,
             ActorKind::Local => 4,
-        }
+        };
+        maps + self.state.is_some() as usize
+    }
+
+    /// Length of the ego-ordered state vector (`S + 2 (N - 1)`), if any.
+    pub fn ego_state_len(self) -> Option<usize> {
+        self.state.map(|(s, n)| s + 2 * n.saturating_sub(1))
     }
 
     /// The branches `(first channel, channels)` encoded separately.
@@ -54,12 +74,40 @@ impl ObsLayout {
             ActorKind::Oracle => {
                 let l = env.view(View::OracleLocal);
                 let g = env.view(View::OracleGlobal);
-                for a in 0..env.num_envs() * env.n_robots() {
+                let n = env.n_robots();
+                let state = self.state.map(|(s, _)| (env.view(View::State), s));
+                for a in 0..env.num_envs() * n {
                     out.extend_from_slice(&l[a * 2 * CELLS..(a + 1) * 2 * CELLS]);
                     out.extend_from_slice(&g[a * 3 * CELLS..(a + 1) * 3 * CELLS]);
+                    if let Some((st, s)) = state {
+                        let start = out.len();
+                        ego_state(&st[(a / n) * s..(a / n + 1) * s], n, a % n, out);
+                        out.resize(start + CELLS, 0.0);
+                    }
                 }
             }
         }
+    }
+}
+
+/// Appends robot `ego`'s view of one env's global state (`docs/observations.md`
+/// layout `[t, N x (x, y, vx, vy), task part]`): `t`, its own four entries,
+/// its teammates' four entries in team order, the task part, then each
+/// teammate's position offset `(dx, dy)` from the robot. A robot's input
+/// does not depend on its index, so the shared actor sees every robot alike.
+pub fn ego_state(state: &[f32], n: usize, ego: usize, out: &mut Vec<f32>) {
+    let robot = |i: usize| &state[1 + 4 * i..5 + 4 * i];
+    out.push(state[0]);
+    out.extend_from_slice(robot(ego));
+    for i in (0..n).filter(|&i| i != ego) {
+        out.extend_from_slice(robot(i));
+    }
+    out.extend_from_slice(&state[1 + 4 * n..]);
+    let me = robot(ego);
+    for i in (0..n).filter(|&i| i != ego) {
+        let r = robot(i);
+        out.push(r[0] - me[0]);
+        out.push(r[1] - me[1]);
     }
 }
 
@@ -70,6 +118,9 @@ pub struct Actor {
     encoders: Vec<PatchEncoder>,
     /// Encoder of the re-centred global stream (oracle with `ego_global`).
     ego: Option<PatchEncoder>,
+    /// Oracle with `state_input`: (channel, length) of the ego-ordered
+    /// state and its one-layer encoder.
+    state: Option<(usize, usize, Linear)>,
     fuse: Linear,
     gru: GruCell,
     mean: Linear,
@@ -91,10 +142,20 @@ impl Actor {
         } else {
             None
         };
-        let width = (branches.len() + ego.is_some() as usize) * cfg.encoder.hidden;
+        let state = match layout.ego_state_len() {
+            Some(len) => Some((
+                layout.channels() - 1,
+                len,
+                linear(len, cfg.encoder.hidden, vb.pp("state"))?,
+            )),
+            None => None,
+        };
+        let streams = branches.len() + ego.is_some() as usize + state.is_some() as usize;
+        let width = streams * cfg.encoder.hidden;
         Ok(Self {
             fuse: linear(width, h, vb.pp("fuse"))?,
             ego,
+            state,
             gru: GruCell::new(h, h, vb.pp("gru"))?,
             mean: linear(h, 2, vb.pp("mean"))?,
             log_std: vb.get_with_hints(2, "log_std", Init::Const(cfg.init_log_std as f64))?,
@@ -119,6 +180,10 @@ impl Actor {
             .collect::<candle_core::Result<Vec<_>>>()?;
         if let Some(e) = &self.ego {
             feats.push(e.forward(&recentre(&obs.narrow(1, 2, 3)?)?)?);
+        }
+        if let Some((ch, len, l)) = &self.state {
+            let v = obs.narrow(1, *ch, 1)?.flatten_from(1)?.narrow(1, 0, *len)?;
+            feats.push(l.forward(&v)?.relu()?);
         }
         let f = if feats.len() == 1 {
             feats[0].clone()
@@ -232,7 +297,7 @@ impl MappoModel {
         seed: u64,
     ) -> PolicyResult<Self> {
         let dev = Device::Cpu;
-        let layout = ObsLayout { kind };
+        let layout = ObsLayout::of(kind, cfg, state_dim, n_robots);
         let actor_vars = VarMap::new();
         let critic_vars = VarMap::new();
         let actor = Actor::new(
@@ -314,6 +379,46 @@ pub fn write_json_atomic<T: Serialize>(path: &Path, value: &T) -> PolicyResult<(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn ego_state_puts_the_robot_first_and_adds_teammate_offsets() {
+        // t, three robots (x, y, vx, vy), a two-value task part.
+        let st = [
+            0.5, 0.1, 0.2, 1.0, 2.0, 0.3, 0.4, 3.0, 4.0, 0.6, 0.9, 5.0, 6.0, 7.0, 8.0,
+        ];
+        let mut out = Vec::new();
+        ego_state(&st, 3, 1, &mut out);
+        let want = [
+            0.5, 0.3, 0.4, 3.0, 4.0, 0.1, 0.2, 1.0, 2.0, 0.6, 0.9, 5.0, 6.0, 7.0, 8.0, -0.2, -0.2,
+            0.3, 0.5,
+        ];
+        assert_eq!(out.len(), want.len());
+        for (a, b) in out.iter().zip(want) {
+            assert!((a - b).abs() < 1e-6, "{out:?}");
+        }
+        let layout = ObsLayout::of(
+            ActorKind::Oracle,
+            &MappoConfig {
+                state_input: true,
+                ..MappoConfig::default()
+            },
+            15,
+            3,
+        );
+        assert_eq!(layout.ego_state_len(), Some(19));
+        assert_eq!(layout.channels(), 6);
+        // MAPPO-Local never reads the state, whatever the config says.
+        let local = ObsLayout::of(
+            ActorKind::Local,
+            &MappoConfig {
+                state_input: true,
+                ..MappoConfig::default()
+            },
+            15,
+            3,
+        );
+        assert_eq!((local.channels(), local.ego_state_len()), (4, None));
+    }
 
     #[test]
     fn recentre_moves_the_ego_cell_to_the_middle() {

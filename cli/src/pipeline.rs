@@ -413,7 +413,12 @@ fn run_task(
         }
         None => {
             let dir = tdir.join("oracle");
-            let inputs = serde_json::json!({"stage": "oracle", "env": cfg_json, "mappo": budget.mappo_preset, "steps": budget.oracle_steps});
+            let mut inputs = serde_json::json!({"stage": "oracle", "env": cfg_json, "mappo": budget.mappo_preset, "steps": budget.oracle_steps});
+            // The box oracle reads the state (`MappoConfig::preset_for`): a
+            // map-only box oracle of an older version is not reused.
+            if MappoConfig::preset_for(&budget.mappo_preset, task).is_ok_and(|c| c.state_input) {
+                inputs["state_input"] = true.into();
+            }
             let (h, _) = stage(
                 log,
                 &label(1, "oracle (MAPPO, privileged)"),

@@ -223,6 +223,11 @@ pub enum PushNormal {
     /// Along the normal of the nearest face (axis-aligned, or diagonal at a
     /// corner): the box only moves along x or y unless pushed at a corner.
     Face,
+    /// Toward the box centre (as `centre`), with the strength of the
+    /// command's component along the nearest face's normal (as `face`): the
+    /// strongest push is straight into the face, which does not slide the
+    /// robot along it into a teammate.
+    CentreFace,
 }
 
 /// Box-pushing task parameters.

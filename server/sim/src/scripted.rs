@@ -184,7 +184,7 @@ fn box_commands(env: &Env, b: &crate::tasks::BoxPushing, out: &mut [f32]) {
     // an outer slot pushes at an angle, so the slots sit as close together
     // as the robots allow (a 2-unit gap).
     let spread = match b.push_normal() {
-        PushNormal::Face => half - 1.0,
+        PushNormal::Face | PushNormal::CentreFace => half - 1.0,
         PushNormal::Centre => ((n as f32 - 1.0) * 0.5 * (2.0 * r + 2.0)).min(half - 1.0),
     };
     for (i, &p) in env.robot_positions().iter().enumerate() {

@@ -91,7 +91,8 @@ impl BoxPushing {
     /// Quasi-static pushing with Coulomb ground friction. Every robot that
     /// touches the box and whose command points into it pushes with its
     /// command's component along the push normal (toward the box centre, or
-    /// the nearest face's normal: `push_normal`); the box moves only if
+    /// the nearest face's normal, or toward the centre with the strength
+    /// measured along the face normal: `push_normal`); the box moves only if
     /// the summed push exceeds `friction_ratio * max_speed` (at the default
     /// 0.9 one robot pressing at full speed only creeps it), with speed
     /// `box_mobility * (|push| - threshold)`, capped at the fastest pusher.
@@ -107,12 +108,7 @@ impl BoxPushing {
             if rect.distance(p) > reach {
                 continue;
             }
-            let n = match self.cfg.push_normal {
-                PushNormal::Centre => rect.center - p,
-                PushNormal::Face => rect.closest_point(p) - p,
-            }
-            .normalize_or_zero();
-            let s = a.dot(n).max(0.0);
+            let (n, s) = push_of(&rect, p, a, self.cfg.push_normal);
             push += n * s;
             fastest = fastest.max(s);
         }
@@ -216,6 +212,20 @@ impl BoxPushing {
             self.goal.y / l,
         ]);
     }
+}
+
+/// The push of one robot at `p` touching the box, commanding `a`, as (unit
+/// direction, strength): both follow `model`; a command pointing away
+/// pushes nothing.
+fn push_of(rect: &Rect, p: Vec2, a: Vec2, model: PushNormal) -> (Vec2, f32) {
+    let centre = (rect.center - p).normalize_or_zero();
+    let face = (rect.closest_point(p) - p).normalize_or_zero();
+    let (n, s) = match model {
+        PushNormal::Centre => (centre, a.dot(centre)),
+        PushNormal::Face => (face, a.dot(face)),
+        PushNormal::CentreFace => (centre, a.dot(face)),
+    };
+    (n, s.max(0.0))
 }
 
 /// Mean distance from the robots' rims to the box.
@@ -331,6 +341,35 @@ mod tests {
         Rect {
             center: Vec2::new(100.0, 100.0),
             half: Vec2::splat(8.0),
+        }
+    }
+
+    #[test]
+    fn each_push_model_sets_direction_and_strength() {
+        let r = square();
+        let push_of = |r: &Rect, p, a, m| {
+            let (n, s) = super::push_of(r, p, a, m);
+            n * s
+        };
+        // A robot under the bottom face, 6 units left of its middle.
+        let p = Vec2::new(94.0, 100.0 - 11.0);
+        let up = Vec2::new(0.0, 50.0);
+        let centre = (r.center - p).normalize();
+        // Face: straight up, full strength.
+        let f = push_of(&r, p, up, PushNormal::Face);
+        assert!((f - up).length() < 1e-4, "{f:?}");
+        // Centre: toward the centre, only the command's share along that line.
+        let c = push_of(&r, p, up, PushNormal::Centre);
+        assert!((c - centre * up.dot(centre)).length() < 1e-4, "{c:?}");
+        // Centre-face: toward the centre at full strength, so pressing
+        // straight into the face (no sliding along it) is the strongest push.
+        let cf = push_of(&r, p, up, PushNormal::CentreFace);
+        assert!((cf - centre * 50.0).length() < 1e-3, "{cf:?}");
+        let at_centre = push_of(&r, p, centre * 50.0, PushNormal::CentreFace);
+        assert!(at_centre.length() < cf.length());
+        // Pulling away pushes nothing, in every model.
+        for m in [PushNormal::Centre, PushNormal::Face, PushNormal::CentreFace] {
+            assert_eq!(push_of(&r, p, -up, m), Vec2::ZERO);
         }
     }
 

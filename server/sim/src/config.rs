@@ -270,7 +270,7 @@ pub struct BoxConfig {
 impl Default for BoxConfig {
     fn default() -> Self {
         Self {
-            box_half: 8.0,
+            box_half: 12.0,
             friction_ratio: 0.9,
             box_mobility: 0.8,
             goal_radius: 15.0,
@@ -320,10 +320,14 @@ impl EnvConfig {
             TaskKind::Pursuit => TaskParams::Pursuit(PursuitConfig::default()),
             TaskKind::BoxPushing => TaskParams::BoxPushing(BoxConfig::default()),
         };
-        Self {
-            common: CommonConfig::default(),
-            task,
+        let mut common = CommonConfig::default();
+        if kind == TaskKind::BoxPushing {
+            // Pushers side by side touch easily; at 1.0 the box oracle
+            // collided 5-9 times per episode and almost no episode passed
+            // the recorder's collision-free filter (docs/tasks.md).
+            common.collision_penalty = 3.0;
         }
+        Self { common, task }
     }
 
     /// Which task this config describes.

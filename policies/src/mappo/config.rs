@@ -179,3 +179,33 @@ impl MappoConfig {
         Ok(())
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use codimad_sim::TaskKind;
+
+    #[test]
+    fn only_the_box_presets_read_the_state() {
+        for name in ["demo", "cpu", "paper"] {
+            let base = MappoConfig::preset(name).unwrap();
+            for task in [TaskKind::Coverage, TaskKind::Pursuit, TaskKind::BoxPushing] {
+                let c = MappoConfig::preset_for(name, task).unwrap();
+                assert_eq!(
+                    c.state_input,
+                    task == TaskKind::BoxPushing,
+                    "{name} {task:?}"
+                );
+                // Nothing else differs from the task-free preset.
+                assert_eq!(
+                    MappoConfig {
+                        state_input: base.state_input,
+                        ..c
+                    },
+                    base
+                );
+            }
+        }
+        assert!(MappoConfig::preset_for("huge", TaskKind::BoxPushing).is_err());
+    }
+}

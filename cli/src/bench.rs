@@ -96,7 +96,8 @@ fn mappo_bench(a: MappoBenchArgs) -> Result<()> {
     use codimad_policies::envs::LocalEnv;
     use codimad_policies::mappo::{self, MappoConfig, ObsLayout};
     let env_cfg = crate::env_config(a.task, None, None)?;
-    let base = MappoConfig::default();
+    // The cpu preset as training uses it for this task (the box oracle reads the state).
+    let base = MappoConfig::preset_for("cpu", a.task).map_err(anyhow::Error::msg)?;
     let per_iter = (base.num_envs * base.rollout_len) as u64;
     let cfg = MappoConfig {
         total_env_steps: per_iter * (a.iters as u64 + 1),

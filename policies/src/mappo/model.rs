@@ -143,6 +143,12 @@ impl Actor {
             None
         };
         let state = match layout.ego_state_len() {
+            Some(len) if len > CELLS => {
+                return Err(PolicyError::Config(format!(
+                    "state_input: the ego-ordered state ({len} values) does not fit one \
+                     {CELLS}-cell input channel"
+                )))
+            }
             Some(len) => Some((
                 layout.channels() - 1,
                 len,
@@ -407,6 +413,15 @@ mod tests {
         );
         assert_eq!(layout.ego_state_len(), Some(19));
         assert_eq!(layout.channels(), 6);
+        // A state too long for one channel is refused, not truncated.
+        let big = MappoConfig {
+            state_input: true,
+            ..MappoConfig::default()
+        };
+        assert!(matches!(
+            MappoModel::new(ActorKind::Oracle, &big, 2000, 3, 0),
+            Err(PolicyError::Config(_))
+        ));
         // MAPPO-Local never reads the state, whatever the config says.
         let local = ObsLayout::of(
             ActorKind::Local,

@@ -402,36 +402,20 @@ mod tests {
         for (a, b) in out.iter().zip(want) {
             assert!((a - b).abs() < 1e-6, "{out:?}");
         }
-        let layout = ObsLayout::of(
-            ActorKind::Oracle,
-            &MappoConfig {
-                state_input: true,
-                ..MappoConfig::default()
-            },
-            15,
-            3,
-        );
-        assert_eq!(layout.ego_state_len(), Some(19));
-        assert_eq!(layout.channels(), 6);
-        // A state too long for one channel is refused, not truncated.
-        let big = MappoConfig {
+        let cfg = MappoConfig {
             state_input: true,
             ..MappoConfig::default()
         };
+        let layout = ObsLayout::of(ActorKind::Oracle, &cfg, 15, 3);
+        assert_eq!(layout.ego_state_len(), Some(19));
+        assert_eq!(layout.channels(), 6);
+        // A state too long for one channel is refused, not truncated.
         assert!(matches!(
-            MappoModel::new(ActorKind::Oracle, &big, 2000, 3, 0),
+            MappoModel::new(ActorKind::Oracle, &cfg, 2000, 3, 0),
             Err(PolicyError::Config(_))
         ));
         // MAPPO-Local never reads the state, whatever the config says.
-        let local = ObsLayout::of(
-            ActorKind::Local,
-            &MappoConfig {
-                state_input: true,
-                ..MappoConfig::default()
-            },
-            15,
-            3,
-        );
+        let local = ObsLayout::of(ActorKind::Local, &cfg, 15, 3);
         assert_eq!((local.channels(), local.ego_state_len()), (4, None));
     }
 

@@ -22,6 +22,13 @@ mod train_student;
 mod watch;
 
 use anyhow::Result;
+
+/// mimalloc rather than the system allocator: a step at M = 64 moves
+/// several 3 MiB buffers (observations, encoded bodies, socket reads), and
+/// glibc returns such blocks to the kernel on free, so each step paid for
+/// page faults on fresh pages (about a third of the HTTP step at M = 64).
+#[global_allocator]
+static ALLOC: mimalloc::MiMalloc = mimalloc::MiMalloc;
 use clap::{Parser, Subcommand};
 
 /// CoDiMAD: diffusion-based privileged distillation for multi-robot coordination.

@@ -6,6 +6,7 @@
 //! querier per batch (its route is resolved once), with consolidation off so
 //! the reply is handed over as soon as it arrives.
 
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::{Duration, Instant};
 
 use codimad_server::zenoh::{encoding_of, NetConfig, QueryOptions, DISCOVERY_KEY, KEY_ROOT};
@@ -14,6 +15,7 @@ use codimad_server::{
     TaskInfo,
 };
 use zenoh::bytes::ZBytes;
+use zenoh::handlers::FifoChannelHandler;
 use zenoh::query::{ConsolidationMode, Querier, QueryTarget, Reply};
 use zenoh::{Session, Wait};
 
@@ -21,6 +23,56 @@ use crate::{ClientError, ClientResult, EnvBatch};
 
 /// Longest wait for one reply.
 const QUERY_TIMEOUT: Duration = Duration::from_secs(120);
+
+/// Default of [`ZenohClient::with_spin`].
+pub const DEFAULT_SPIN: Duration = Duration::from_micros(500);
+
+/// How long a batch polls for its reply before it sleeps, learnt from its
+/// last round trip: a batch whose replies come back within `max` polls for
+/// up to twice its last round trip (capped at `max`); one with slower
+/// replies (a large M) sleeps at once and costs no CPU. Waking a sleeping
+/// thread took about 130 µs of a 350 µs step at M = 1 on two cores.
+#[derive(Debug)]
+struct Spin {
+    max: Duration,
+    /// The last round trip in nanoseconds; `u64::MAX` before the first.
+    last_ns: AtomicU64,
+}
+
+impl Spin {
+    fn new(max: Duration) -> Self {
+        Self {
+            max,
+            last_ns: AtomicU64::new(u64::MAX),
+        }
+    }
+
+    fn budget(&self) -> Duration {
+        match self.last_ns.load(Ordering::Relaxed) {
+            u64::MAX => self.max,
+            ns if Duration::from_nanos(ns) < self.max => {
+                (Duration::from_nanos(ns) * 2).min(self.max)
+            }
+            _ => Duration::ZERO,
+        }
+    }
+
+    /// The next reply on `rx`: polled for the budget, then waited for.
+    fn recv(&self, rx: &FifoChannelHandler<Reply>, t0: Instant) -> Option<Reply> {
+        let budget = self.budget();
+        let reply = loop {
+            match rx.try_recv() {
+                Ok(Some(r)) => break Some(r),
+                Ok(None) if t0.elapsed() < budget => std::hint::spin_loop(),
+                // Out of budget, or closed: the blocking call tells which.
+                _ => break rx.recv().ok(),
+            }
+        };
+        let ns = u64::try_from(t0.elapsed().as_nanos()).unwrap_or(u64::MAX - 1);
+        self.last_ns.store(ns, Ordering::Relaxed);
+        reply
+    }
+}
 
 fn transport(e: impl std::fmt::Display) -> ClientError {
     ClientError::Transport(e.to_string())
@@ -103,6 +155,7 @@ pub struct ZenohClient {
     session: Session,
     server_id: String,
     attachment: Option<Vec<u8>>,
+    spin: Duration,
 }
 
 impl ZenohClient {
@@ -120,6 +173,7 @@ impl ZenohClient {
             session,
             server_id: server_id.to_string(),
             attachment: attachment(token.as_deref()),
+            spin: DEFAULT_SPIN,
         };
         let t0 = Instant::now();
         loop {
@@ -136,6 +190,15 @@ impl ZenohClient {
     /// The server id.
     pub fn server_id(&self) -> &str {
         &self.server_id
+    }
+
+    /// Batches made after this poll for a reply for up to `max` (default
+    /// [`DEFAULT_SPIN`]) before they sleep, while their round trips stay
+    /// under `max`: on one host, polling saves the wake-up of the client
+    /// thread. `Duration::ZERO` turns polling off (every wait sleeps).
+    pub fn with_spin(mut self, max: Duration) -> Self {
+        self.spin = max;
+        self
     }
 
     fn key(&self, route: &str) -> String {
@@ -192,12 +255,14 @@ impl ZenohClient {
                 .declare_querier(self.key(&format!("sessions/{}/{op}", info.session_id)))
                 .consolidation(ConsolidationMode::None)
                 .timeout(QUERY_TIMEOUT)
+                .express(true)
                 .wait()
                 .map_err(transport)
         };
         Ok(ZenohBatch {
             reset: querier("reset")?,
             step: querier("step")?,
+            spin: Spin::new(self.spin),
             client: self.clone(),
             info,
             format,
@@ -216,6 +281,7 @@ pub struct ZenohBatch {
     format: Format,
     reset: Querier<'static>,
     step: Querier<'static>,
+    spin: Spin,
     closed: bool,
 }
 
@@ -248,9 +314,10 @@ impl ZenohBatch {
         if let Some(a) = &self.client.attachment {
             get = get.attachment(a.clone());
         }
+        let t0 = Instant::now();
         let rx = get.wait().map_err(transport)?;
         let key = q.key_expr().as_str();
-        let reply = rx.recv().map_err(|_| no_reply(key))?;
+        let reply = self.spin.recv(&rx, t0).ok_or_else(|| no_reply(key))?;
         reply_body(key, reply)
     }
 }
@@ -309,5 +376,27 @@ impl EnvBatch for ZenohBatch {
         )?;
         let bytes = self.call(&self.step, body)?;
         codec::decode_step_response(self.format, &bytes.to_bytes()).map_err(|e| protocol(e.message))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_spin_budget_follows_the_last_round_trip() {
+        let us = Duration::from_micros;
+        let spin = Spin::new(us(500));
+        assert_eq!(spin.budget(), us(500), "before any reply: the cap");
+        spin.last_ns.store(200_000, Ordering::Relaxed);
+        assert_eq!(spin.budget(), us(400), "twice a fast round trip");
+        spin.last_ns.store(300_000, Ordering::Relaxed);
+        assert_eq!(spin.budget(), us(500), "never above the cap");
+        spin.last_ns.store(5_000_000, Ordering::Relaxed);
+        assert_eq!(spin.budget(), Duration::ZERO, "slow replies: sleep at once");
+        let off = Spin::new(Duration::ZERO);
+        assert_eq!(off.budget(), Duration::ZERO);
+        off.last_ns.store(1_000, Ordering::Relaxed);
+        assert_eq!(off.budget(), Duration::ZERO);
     }
 }

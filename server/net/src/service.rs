@@ -351,6 +351,19 @@ impl Service {
         self.with_session(id, |s| Ok((s.info.num_envs, s.info.n_robots)))
     }
 
+    /// `(M, N)` of a session without waiting: `Ok(None)` while another
+    /// call holds it (or an earlier failure broke it), an error for an
+    /// unknown or closed session. The zenoh adapter uses it to decide, on
+    /// zenoh's own thread, whether a query is cheap enough to answer there.
+    pub fn dims_now(&self, id: &str) -> ApiResult<Option<(usize, usize)>> {
+        let s = self.session(id)?;
+        let dims = s
+            .try_lock()
+            .ok()
+            .map(|g| (g.info.num_envs, g.info.n_robots));
+        Ok(dims)
+    }
+
     /// Closes a session; its id then answers `session_closed`.
     pub fn close(&self, id: &str) -> ApiResult<()> {
         let removed = self.write_sessions().remove(id);

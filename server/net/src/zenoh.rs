@@ -20,11 +20,16 @@
 //! the bearer token and the reply encoding. Errors are zenoh error replies
 //! whose payload is the HTTP error body `{code, message}`.
 //!
-//! The queryable's FIFO channel feeds a small pool of worker threads (no work,
-//! and no network call, inside zenoh's callback): each takes a query, runs
-//! the service call and replies, synchronously. One hand-off per query keeps
-//! the round trip short (a tokio task plus the blocking pool cost two more
-//! thread wake-ups, about 200 µs per step on two cores).
+//! Queries arrive in a callback on zenoh's receiving thread. Cheap ones are
+//! answered right there, with no thread hand-off: `info`, `tasks`, session
+//! `info` and `close`, errors found before any work, and the `reset` and
+//! `step` of a small batch (at most [`ZenohState::inline_agents`] robots in
+//! all, default [`INLINE_AGENTS`]: a few tens of microseconds). The rest
+//! (`create`, larger steps) go through a channel to a small pool of worker
+//! threads, so a long step never holds up zenoh's reception for other
+//! sessions. Replies are sent `express` (not held back for batching). On two
+//! cores the hand-off to a worker cost about 130 µs of a 350 µs round trip at
+//! M = 1, see docs/benchmarks.md.
 
 use std::future::Future;
 use std::net::IpAddr;
@@ -33,8 +38,7 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use ::zenoh::bytes::Encoding;
-use ::zenoh::handlers::FifoChannelHandler;
-use ::zenoh::query::{Query, Queryable};
+use ::zenoh::query::Query;
 use ::zenoh::{Session, Wait};
 
 use crate::codec::{self, Format};
@@ -267,11 +271,15 @@ pub fn check_server_id(id: &str) -> Result<(), String> {
     Ok(())
 }
 
+/// Default of [`ZenohState::inline_agents`].
+pub const INLINE_AGENTS: usize = 16;
+
 /// What the queryable shares.
 #[derive(Clone)]
 pub struct ZenohState {
     service: Service,
     token: Option<Arc<str>>,
+    inline_agents: usize,
     #[cfg(feature = "http")]
     metrics: Option<Arc<crate::http::metrics::Metrics>>,
 }
@@ -282,8 +290,35 @@ impl ZenohState {
         Self {
             service,
             token: None,
+            inline_agents: INLINE_AGENTS,
             #[cfg(feature = "http")]
             metrics: None,
+        }
+    }
+
+    /// Steps and resets of batches with at most `agents` robots in all
+    /// (envs × robots) are answered on zenoh's receiving thread; larger ones
+    /// on the worker pool. 0 sends every step and reset to the pool.
+    pub fn with_inline_agents(mut self, agents: usize) -> Self {
+        self.inline_agents = agents;
+        self
+    }
+
+    /// Whether a query on `key` is cheap enough to answer on zenoh's thread.
+    fn answers_inline(&self, key: &str) -> bool {
+        match route(self.service.server_id(), key) {
+            Err(_) | Ok(Route::Info | Route::Tasks) => true,
+            Ok(Route::Create) => false,
+            Ok(Route::Session(id, op)) => match op {
+                "step" | "reset" => match self.service.dims_now(id) {
+                    // An unknown session is an error answer: cheap.
+                    Err(_) => true,
+                    Ok(Some((m, n))) => m * n <= self.inline_agents,
+                    // Busy: waiting for it belongs on the pool.
+                    Ok(None) => false,
+                },
+                _ => true,
+            },
         }
     }
 
@@ -485,7 +520,11 @@ fn handle(state: &ZenohState, query: Query) {
         }
     }
     let sent = match result {
-        Ok((key, fmt, bytes)) => query.reply(key, bytes).encoding(encoding_of(fmt)).wait(),
+        Ok((key, fmt, bytes)) => query
+            .reply(key, bytes)
+            .encoding(encoding_of(fmt))
+            .express(true)
+            .wait(),
         Err(e) => {
             let e = if e.code == ErrorCode::Internal {
                 tracing::error!(message = %e.message, "internal error");
@@ -519,14 +558,12 @@ fn worker_count() -> usize {
         * 2
 }
 
-type QueryChannel = Queryable<FifoChannelHandler<Query>>;
-
-fn worker(queryable: &QueryChannel, state: &ZenohState, stop: &AtomicBool) {
+fn worker(queries: &flume::Receiver<Query>, state: &ZenohState, stop: &AtomicBool) {
     while !stop.load(Ordering::Relaxed) {
-        match queryable.recv_timeout(Duration::from_millis(50)) {
-            Ok(Some(query)) => handle(state, query),
-            Ok(None) => {}
-            Err(_) => break, // the queryable is gone
+        match queries.recv_timeout(Duration::from_millis(50)) {
+            Ok(query) => handle(state, query),
+            Err(flume::RecvTimeoutError::Timeout) => {}
+            Err(flume::RecvTimeoutError::Disconnected) => break, // the queryable is gone
         }
     }
 }
@@ -539,12 +576,24 @@ pub async fn serve(
     shutdown: impl Future<Output = ()> + Send,
 ) -> ::zenoh::Result<()> {
     let key = format!("{KEY_ROOT}/{}/**", state.service.server_id());
-    let queryable = Arc::new(session.declare_queryable(&key).await?);
+    let (to_pool, from_zenoh) = flume::unbounded::<Query>();
+    let st = state.clone();
+    let queryable = session
+        .declare_queryable(&key)
+        .callback(move |query| {
+            if st.answers_inline(query.key_expr().as_str()) {
+                handle(&st, query);
+            } else if let Err(flume::SendError(query)) = to_pool.send(query) {
+                // Only while shutting down: answer here rather than drop it.
+                handle(&st, query);
+            }
+        })
+        .await?;
     tracing::info!(%key, zid = %session.zid(), "zenoh queryable declared");
     let stop = Arc::new(AtomicBool::new(false));
     let mut workers = Vec::new();
     for i in 0..worker_count() {
-        let (q, st, stop) = (queryable.clone(), state.clone(), stop.clone());
+        let (q, st, stop) = (from_zenoh.clone(), state.clone(), stop.clone());
         workers.push(
             std::thread::Builder::new()
                 .name(format!("codimad-zenoh-{i}"))
@@ -566,15 +615,52 @@ pub async fn serve(
     if let Err(e) = joined {
         tracing::error!("joining the zenoh workers: {e}");
     }
-    if let Ok(q) = Arc::try_unwrap(queryable) {
-        q.undeclare().await?;
-    }
+    queryable.undeclare().await?;
     Ok(())
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn only_cheap_queries_are_answered_on_zenohs_thread() {
+        use crate::service::Limits;
+        use codimad_sim::TaskKind;
+        let svc = Service::with_server_id(Limits::default(), "s1".into());
+        let small = svc.create(CreateBatch::new(TaskKind::Coverage, 2)).unwrap();
+        let large = svc.create(CreateBatch::new(TaskKind::Coverage, 6)).unwrap();
+        let st = ZenohState::new(svc.clone());
+        let key = |s: &str, op: &str| format!("codimad/s1/sessions/{s}/{op}");
+        // 2 envs x 3 robots = 6 <= 16; 6 x 3 = 18 > 16.
+        assert!(st.answers_inline(&key(&small.session_id, "step")));
+        assert!(st.answers_inline(&key(&small.session_id, "reset")));
+        assert!(!st.answers_inline(&key(&large.session_id, "step")));
+        assert!(!st.answers_inline(&key(&large.session_id, "reset")));
+        assert!(st.answers_inline(&key(&large.session_id, "info")));
+        assert!(st.answers_inline(&key(&large.session_id, "close")));
+        assert!(!st.answers_inline("codimad/s1/create"));
+        for cheap in [
+            "codimad/s1/info",
+            "codimad/s1/tasks",
+            "codimad/*/info",
+            "codimad/s1/nope",
+        ] {
+            assert!(st.answers_inline(cheap), "{cheap}");
+        }
+        // An unknown session's step is an error answer.
+        assert!(st.answers_inline(&key("nope", "step")));
+        // While a call holds the session, its step waits on the pool.
+        svc.inspect(&small.session_id, |_| {
+            assert!(!st.answers_inline(&key(&small.session_id, "step")));
+        })
+        .unwrap();
+        // The threshold is a setting; 0 sends every step to the pool.
+        let none = ZenohState::new(svc.clone()).with_inline_agents(0);
+        assert!(!none.answers_inline(&key(&small.session_id, "step")));
+        let all = ZenohState::new(svc).with_inline_agents(18);
+        assert!(all.answers_inline(&key(&large.session_id, "step")));
+    }
 
     #[test]
     fn loopback_endpoints() {

@@ -30,6 +30,11 @@ pub struct TransportBenchArgs {
     /// http-binary, zenoh, zenoh-json.
     #[arg(long, value_delimiter = ',')]
     only: Vec<String>,
+    /// The timed steps of each transport are split over this many rounds,
+    /// every transport taking its turn in each (so that a slow spell of a
+    /// shared machine does not fall on one transport only).
+    #[arg(long, default_value_t = 5, value_parser = clap::value_parser!(u32).range(1..))]
+    rounds: u32,
     /// Print one JSON object `{"results": [...]}` as the last line.
     #[arg(long)]
     json: bool,
@@ -48,30 +53,60 @@ fn percentile(sorted: &[f64], p: f64) -> f64 {
     sorted[i.min(sorted.len() - 1)]
 }
 
-fn measure(name: &str, b: &mut dyn EnvBatch, steps: usize) -> Result<serde_json::Value> {
-    let m = b.num_envs();
-    let len = m * b.n_robots() * 2;
-    let max = b.action_space().high;
-    let actions: Vec<f32> = (0..len)
-        .map(|i| ((i % 7) as f32 - 3.0) / 3.0 * max)
-        .collect();
-    for _ in 0..steps / 10 + 5 {
-        b.step(&actions).context("warm-up step")?;
+/// One transport's batch and what its timed steps gave so far.
+struct Run {
+    name: &'static str,
+    batch: Box<dyn EnvBatch>,
+    actions: Vec<f32>,
+    steps: usize,
+    lat_us: Vec<f64>,
+    secs: f64,
+}
+
+impl Run {
+    fn new(name: &'static str, mut batch: Box<dyn EnvBatch>, steps: usize) -> Result<Self> {
+        let len = batch.num_envs() * batch.n_robots() * 2;
+        let max = batch.action_space().high;
+        let actions: Vec<f32> = (0..len)
+            .map(|i| ((i % 7) as f32 - 3.0) / 3.0 * max)
+            .collect();
+        for _ in 0..steps / 10 + 5 {
+            batch.step(&actions).context("warm-up step")?;
+        }
+        Ok(Self {
+            name,
+            batch,
+            actions,
+            steps,
+            lat_us: Vec::with_capacity(steps),
+            secs: 0.0,
+        })
     }
-    let mut lat = Vec::with_capacity(steps);
-    let t0 = Instant::now();
-    for _ in 0..steps {
-        let t = Instant::now();
-        b.step(&actions).context("step")?;
-        lat.push(t.elapsed().as_secs_f64() * 1e6);
+
+    /// Times `n` more steps.
+    fn time(&mut self, n: usize) -> Result<()> {
+        let t0 = Instant::now();
+        for _ in 0..n {
+            let t = Instant::now();
+            self.batch.step(&self.actions).context("step")?;
+            self.lat_us.push(t.elapsed().as_secs_f64() * 1e6);
+        }
+        self.secs += t0.elapsed().as_secs_f64();
+        Ok(())
     }
-    let dt = t0.elapsed().as_secs_f64();
-    lat.sort_by(f64::total_cmp);
-    let sps = (steps * m) as f64 / dt;
-    let (p50, p99) = (percentile(&lat, 0.5), percentile(&lat, 0.99));
-    Ok(serde_json::json!({
-        "transport": name, "envs": m, "steps_per_s": sps, "p50_us": p50, "p99_us": p99,
-    }))
+
+    fn result(mut self) -> serde_json::Value {
+        let m = self.batch.num_envs();
+        self.lat_us.sort_by(f64::total_cmp);
+        let sps = (self.lat_us.len() * m) as f64 / self.secs;
+        let (p50, p99) = (
+            percentile(&self.lat_us, 0.5),
+            percentile(&self.lat_us, 0.99),
+        );
+        serde_json::json!({
+            "transport": self.name, "envs": m, "steps_per_s": sps, "p50_us": p50, "p99_us": p99,
+        })
+    }
 }
 
 /// Runs the benchmark.
@@ -117,8 +152,9 @@ pub fn run(a: TransportBenchArgs) -> Result<()> {
     for m in sizes {
         let steps = a.steps.unwrap_or((3000 / m.max(1)).clamp(300, 3000));
         let req = CreateBatch::new(a.task, m);
+        let mut runs = Vec::new();
         for name in TRANSPORTS.iter().copied().filter(|t| wanted(t)) {
-            let mut batch: Box<dyn EnvBatch> = match name {
+            let batch: Box<dyn EnvBatch> = match name {
                 "in-process" => Box::new(LocalBatch::new(req.clone())?),
                 "http-json" => Box::new(http.create(&req, Format::Json)?),
                 "http-binary" => Box::new(http.create(&req, Format::Safetensors)?),
@@ -131,9 +167,22 @@ pub fn run(a: TransportBenchArgs) -> Result<()> {
             } else {
                 steps
             };
-            let r = measure(name, batch.as_mut(), n)?;
+            runs.push(Run::new(name, batch, n)?);
+        }
+        // Interleaved: every transport gets a slice of every round, so a
+        // slow spell of the machine falls on all of them alike.
+        let rounds = a.rounds as usize;
+        for round in 0..rounds {
+            for r in &mut runs {
+                let done = r.steps * round / rounds;
+                r.time(r.steps * (round + 1) / rounds - done)?;
+            }
+        }
+        for r in runs {
+            let r = r.result();
             println!(
-                "{name:<12} M={m:<4} {:>10.0} env-steps/s  p50 {:>8.0} us  p99 {:>8.0} us",
+                "{:<12} M={m:<4} {:>10.0} env-steps/s  p50 {:>8.0} us  p99 {:>8.0} us",
+                r["transport"].as_str().unwrap_or(""),
                 r["steps_per_s"].as_f64().unwrap_or(0.0),
                 r["p50_us"].as_f64().unwrap_or(0.0),
                 r["p99_us"].as_f64().unwrap_or(0.0),

@@ -71,20 +71,34 @@ impl HttpClient {
 
     /// Reads a response, turning error answers into [`ClientError::Api`].
     fn finish(resp: Response<ureq::Body>) -> ClientResult<Vec<u8>> {
+        let mut bytes = Vec::new();
+        Self::finish_into(resp, &mut bytes)?;
+        Ok(bytes)
+    }
+
+    /// Reads the body into `bytes` (replacing what it held), or the error
+    /// the server answered. With a `Content-Length`, a buffer kept from the
+    /// last step is overwritten in place: no reallocation and no zeroing of
+    /// a 3 MiB observation on every step.
+    fn finish_into(resp: Response<ureq::Body>, bytes: &mut Vec<u8>) -> ClientResult<()> {
         let status = resp.status().as_u16();
         let mut body = resp.into_body();
-        // Sized from Content-Length: a 3 MiB observation is then read with
-        // no reallocation.
-        let hint = body.content_length().unwrap_or(0).min(MAX_RESPONSE) as usize;
-        let mut bytes = Vec::with_capacity(hint);
-        std::io::Read::read_to_end(
-            &mut body.with_config().limit(MAX_RESPONSE).reader(),
-            &mut bytes,
-        )
-        .map_err(|e| ClientError::Transport(e.to_string()))?;
+        let length = body.content_length().filter(|l| *l <= MAX_RESPONSE);
+        let mut reader = body.with_config().limit(MAX_RESPONSE).reader();
+        let read = match length {
+            Some(len) => {
+                bytes.resize(len as usize, 0);
+                std::io::Read::read_exact(&mut reader, bytes)
+            }
+            None => {
+                bytes.clear();
+                std::io::Read::read_to_end(&mut reader, bytes).map(|_| ())
+            }
+        };
+        read.map_err(|e| ClientError::Transport(e.to_string()))?;
         if status >= 400 {
             return Err(
-                match serde_json::from_slice::<codimad_server::ApiError>(&bytes) {
+                match serde_json::from_slice::<codimad_server::ApiError>(bytes) {
                     Ok(e) => ClientError::Api {
                         status: Some(status),
                         code: e.code.as_str().to_string(),
@@ -93,20 +107,20 @@ impl HttpClient {
                     Err(_) => {
                         // A newer server may send a code this client does not know.
                         let v: serde_json::Value =
-                            serde_json::from_slice(&bytes).unwrap_or_default();
+                            serde_json::from_slice(bytes).unwrap_or_default();
                         ClientError::Api {
                             status: Some(status),
                             code: v["code"].as_str().unwrap_or("unknown").to_string(),
                             message: v["message"]
                                 .as_str()
                                 .map(str::to_string)
-                                .unwrap_or_else(|| String::from_utf8_lossy(&bytes).into_owned()),
+                                .unwrap_or_else(|| String::from_utf8_lossy(bytes).into_owned()),
                         }
                     }
                 },
             );
         }
-        Ok(bytes)
+        Ok(())
     }
 
     fn get_json<T: serde::de::DeserializeOwned>(&self, path: &str) -> ClientResult<T> {
@@ -118,13 +132,26 @@ impl HttpClient {
     }
 
     fn post(&self, path: &str, fmt: Format, body: &[u8]) -> ClientResult<Vec<u8>> {
+        let mut out = Vec::new();
+        self.post_into(path, fmt, body, &mut out)?;
+        Ok(out)
+    }
+
+    /// `post`, reading the answer into `out`.
+    fn post_into(
+        &self,
+        path: &str,
+        fmt: Format,
+        body: &[u8],
+        out: &mut Vec<u8>,
+    ) -> ClientResult<()> {
         let resp = self
             .auth(self.agent.post(self.url(path)))
             .header("Content-Type", fmt.media_type())
             .header("Accept", fmt.media_type())
             .send(body)
             .map_err(transport)?;
-        Self::finish(resp)
+        Self::finish_into(resp, out)
     }
 
     /// `GET /v1/info`.
@@ -160,6 +187,7 @@ impl HttpClient {
             client: self.clone(),
             info,
             format,
+            buf: Vec::new(),
             closed: false,
         })
     }
@@ -175,6 +203,8 @@ pub struct HttpBatch {
     format: Format,
     reset_path: String,
     step_path: String,
+    /// The last step's answer, kept so the next is read into the same memory.
+    buf: Vec<u8>,
     closed: bool,
 }
 
@@ -257,7 +287,14 @@ impl EnvBatch for HttpBatch {
             self.info.num_envs,
             self.info.n_robots,
         )?;
-        let bytes = self.client.post(&self.step_path, self.format, &body)?;
-        codec::decode_step_response(self.format, &bytes).map_err(|e| protocol(e.message))
+        let mut bytes = std::mem::take(&mut self.buf);
+        let r = self
+            .client
+            .post_into(&self.step_path, self.format, &body, &mut bytes)
+            .and_then(|()| {
+                codec::decode_step_response(self.format, &bytes).map_err(|e| protocol(e.message))
+            });
+        self.buf = bytes;
+        r
     }
 }

@@ -160,15 +160,17 @@ fn push_f32(out: &mut Vec<u8>, x: &[f32]) {
     }
 }
 
-/// Reads little-endian `f32`s (any alignment).
+/// Reads little-endian `f32`s (any alignment) with one pass over the data
+/// and no zeroing first (`pod_collect_to_vec` zeroes, then copies: 3 MiB
+/// twice per step). Bodies are read at an aligned address in practice (the
+/// header is padded to 8 bytes), which makes this one `memcpy`.
 fn pull_f32(bytes: &[u8]) -> Vec<f32> {
-    if cfg!(target_endian = "little") {
-        bytemuck::pod_collect_to_vec(bytes)
-    } else {
-        bytes
+    match bytemuck::try_cast_slice::<u8, f32>(bytes) {
+        Ok(x) if cfg!(target_endian = "little") => x.to_vec(),
+        _ => bytes
             .chunks_exact(4)
             .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
-            .collect()
+            .collect(),
     }
 }
 

@@ -7,6 +7,7 @@
 
 use std::borrow::Cow;
 use std::collections::{BTreeMap, HashSet};
+use std::ops::DerefMut;
 
 use codimad_sim::{AutoresetMode, EpisodeInfo, VecEnv, View};
 use safetensors::{Dtype, SafeTensors};
@@ -174,12 +175,26 @@ fn pull_f32(bytes: &[u8]) -> Vec<f32> {
     }
 }
 
+/// An encoded body: a `Vec`, or the caller's own buffer (the zenoh adapter
+/// passes shared memory, so a large answer is written once, in place).
+pub enum Body<T> {
+    /// Bytes on the heap.
+    Vec(Vec<u8>),
+    /// The buffer the caller's `alloc` gave, filled to its length.
+    Buf(T),
+}
+
 /// Writes a safetensors file: an 8-byte little-endian header length, the
 /// JSON header (padded with spaces to 8-byte alignment, as the reference
 /// writer does), then the tensors' bytes back to back in header order.
 /// Written here rather than with `safetensors::serialize` so that `f32`
-/// data is copied once, straight from the batch's buffers.
-fn serialize(tensors: Vec<(String, Owned<'_>)>) -> ApiResult<Vec<u8>> {
+/// data is copied once, straight from the batch's buffers, into a `Vec` or
+/// into the buffer `alloc` gives for the body's exact length (`None`: a
+/// `Vec`).
+fn serialize_in<T: DerefMut<Target = [u8]>>(
+    tensors: Vec<(String, Owned<'_>)>,
+    alloc: impl FnOnce(usize) -> Option<T>,
+) -> ApiResult<Body<T>> {
     let mut header = serde_json::Map::new();
     let mut offset = 0usize;
     for (name, t) in &tensors {
@@ -208,7 +223,25 @@ fn serialize(tensors: Vec<(String, Owned<'_>)>) -> ApiResult<Vec<u8>> {
     while head.len() % 8 != 0 {
         head.push(b' ');
     }
-    let mut out = Vec::with_capacity(8 + head.len() + offset);
+    let total = 8 + head.len() + offset;
+    if let Some(mut buf) = alloc(total).filter(|b| b.len() == total) {
+        let mut at = 0;
+        let mut put = |b: &[u8]| {
+            buf[at..at + b.len()].copy_from_slice(b);
+            at += b.len();
+        };
+        put(&(head.len() as u64).to_le_bytes());
+        put(&head);
+        for (_, t) in &tensors {
+            match &t.src {
+                Src::F32(x) if cfg!(target_endian = "little") => put(bytemuck::cast_slice(x)),
+                Src::F32(x) => x.iter().for_each(|v| put(&v.to_le_bytes())),
+                Src::Bytes(b) => put(b),
+            }
+        }
+        return Ok(Body::Buf(buf));
+    }
+    let mut out = Vec::with_capacity(total);
     out.extend_from_slice(&(head.len() as u64).to_le_bytes());
     out.extend_from_slice(&head);
     for (_, t) in &tensors {
@@ -217,7 +250,14 @@ fn serialize(tensors: Vec<(String, Owned<'_>)>) -> ApiResult<Vec<u8>> {
             Src::Bytes(b) => out.extend_from_slice(b),
         }
     }
-    Ok(out)
+    Ok(Body::Vec(out))
+}
+
+/// [`serialize_in`] into a `Vec`.
+fn serialize(tensors: Vec<(String, Owned<'_>)>) -> ApiResult<Vec<u8>> {
+    match serialize_in(tensors, |_| None::<Vec<u8>>)? {
+        Body::Vec(v) | Body::Buf(v) => Ok(v),
+    }
 }
 
 fn parse_safetensors(body: &[u8]) -> ApiResult<SafeTensors<'_>> {
@@ -590,6 +630,19 @@ pub fn encode_reset_response(env: &VecEnv, fmt: Format) -> ApiResult<Vec<u8>> {
     encode_obs_only(&env_obs(env), fmt)
 }
 
+/// [`encode_reset_response`], safetensors bodies written into the buffer
+/// `alloc` gives for the body's length when it gives one.
+pub fn encode_reset_response_in<T: DerefMut<Target = [u8]>>(
+    env: &VecEnv,
+    fmt: Format,
+    alloc: impl FnOnce(usize) -> Option<T>,
+) -> ApiResult<Body<T>> {
+    match fmt {
+        Format::Json => encode_obs_only(&env_obs(env), fmt).map(Body::Vec),
+        Format::Safetensors => serialize_in(obs_tensors(&env_obs(env)), alloc),
+    }
+}
+
 /// Encodes an owned observation (the reset response).
 pub fn encode_observation(o: &Observation, fmt: Format) -> ApiResult<Vec<u8>> {
     encode_obs_only(&obs_ref(o), fmt)
@@ -598,6 +651,19 @@ pub fn encode_observation(o: &Observation, fmt: Format) -> ApiResult<Vec<u8>> {
 /// Encodes the last step of a batch (the step response).
 pub fn encode_step_response(env: &VecEnv, fmt: Format) -> ApiResult<Vec<u8>> {
     encode_out(&env_out(env), fmt)
+}
+
+/// [`encode_step_response`], safetensors bodies written into the buffer
+/// `alloc` gives for the body's length when it gives one.
+pub fn encode_step_response_in<T: DerefMut<Target = [u8]>>(
+    env: &VecEnv,
+    fmt: Format,
+    alloc: impl FnOnce(usize) -> Option<T>,
+) -> ApiResult<Body<T>> {
+    match fmt {
+        Format::Json => encode_out(&env_out(env), fmt).map(Body::Vec),
+        Format::Safetensors => serialize_in(out_tensors(&env_out(env)), alloc),
+    }
 }
 
 /// Encodes an owned step output (the step response).
@@ -643,12 +709,14 @@ fn encode_obs_only(obs: &[ObsItem<'_>], fmt: Format) -> ApiResult<Vec<u8>> {
             }
             json_bytes(&R { obs: ObsJson(obs) })
         }
-        Format::Safetensors => serialize(
-            obs.iter()
-                .map(|(v, shape, d)| (v.name().to_string(), f32_tensor(shape.clone(), d)))
-                .collect(),
-        ),
+        Format::Safetensors => serialize(obs_tensors(obs)),
     }
+}
+
+fn obs_tensors<'a>(obs: &'a [ObsItem<'_>]) -> Vec<(String, Owned<'a>)> {
+    obs.iter()
+        .map(|(v, shape, d)| (v.name().to_string(), f32_tensor(shape.clone(), d)))
+        .collect()
 }
 
 fn encode_out(r: &OutRef<'_>, fmt: Format) -> ApiResult<Vec<u8>> {
@@ -674,47 +742,48 @@ fn encode_out(r: &OutRef<'_>, fmt: Format) -> ApiResult<Vec<u8>> {
                 final_obs: ObsJson(&r.final_obs),
             })
         }
-        Format::Safetensors => {
-            let m = r.reward.len();
-            let mut t: Vec<(String, Owned<'_>)> = Vec::with_capacity(16);
-            for (v, shape, d) in &r.obs {
-                t.push((v.name().to_string(), f32_tensor(shape.clone(), d)));
-            }
-            t.push(("reward".into(), f32_tensor(vec![m], r.reward)));
-            t.push(("terminated".into(), u8_tensor(r.terminated.iter().copied())));
-            t.push(("truncated".into(), u8_tensor(r.truncated.iter().copied())));
-            t.push(("collisions".into(), u32_tensor(r.collisions)));
-            let fi = r.final_info;
-            let get = |f: &dyn Fn(&EpisodeInfo) -> f32| -> Vec<f32> {
-                fi.iter().map(|i| i.as_ref().map_or(0.0, f)).collect()
-            };
-            let get_u = |f: &dyn Fn(&EpisodeInfo) -> u32| -> Vec<u32> {
-                fi.iter().map(|i| i.as_ref().map_or(0, f)).collect()
-            };
-            let get_b =
-                |f: fn(&EpisodeInfo) -> bool| fi.iter().map(move |i| i.as_ref().is_some_and(f));
-            t.push((
-                "final_mask".into(),
-                u8_tensor(fi.iter().map(Option::is_some)),
-            ));
-            t.push(("final_metric".into(), f32_vec(get(&|i| i.metric))));
-            t.push(("final_success".into(), u8_tensor(get_b(|i| i.success))));
-            t.push((
-                "final_collisions".into(),
-                u32_tensor(&get_u(&|i| i.collisions)),
-            ));
-            t.push(("final_length".into(), u32_tensor(&get_u(&|i| i.length))));
-            t.push(("final_return".into(), f32_vec(get(&|i| i.episode_return))));
-            t.push((
-                "final_terminated".into(),
-                u8_tensor(get_b(|i| i.terminated)),
-            ));
-            for (v, shape, d) in &r.final_obs {
-                t.push((format!("final_{}", v.name()), f32_tensor(shape.clone(), d)));
-            }
-            serialize(t)
-        }
+        Format::Safetensors => serialize(out_tensors(r)),
     }
+}
+
+fn out_tensors<'a>(r: &'a OutRef<'_>) -> Vec<(String, Owned<'a>)> {
+    let m = r.reward.len();
+    let mut t: Vec<(String, Owned<'_>)> = Vec::with_capacity(16);
+    for (v, shape, d) in &r.obs {
+        t.push((v.name().to_string(), f32_tensor(shape.clone(), d)));
+    }
+    t.push(("reward".into(), f32_tensor(vec![m], r.reward)));
+    t.push(("terminated".into(), u8_tensor(r.terminated.iter().copied())));
+    t.push(("truncated".into(), u8_tensor(r.truncated.iter().copied())));
+    t.push(("collisions".into(), u32_tensor(r.collisions)));
+    let fi = r.final_info;
+    let get = |f: &dyn Fn(&EpisodeInfo) -> f32| -> Vec<f32> {
+        fi.iter().map(|i| i.as_ref().map_or(0.0, f)).collect()
+    };
+    let get_u = |f: &dyn Fn(&EpisodeInfo) -> u32| -> Vec<u32> {
+        fi.iter().map(|i| i.as_ref().map_or(0, f)).collect()
+    };
+    let get_b = |f: fn(&EpisodeInfo) -> bool| fi.iter().map(move |i| i.as_ref().is_some_and(f));
+    t.push((
+        "final_mask".into(),
+        u8_tensor(fi.iter().map(Option::is_some)),
+    ));
+    t.push(("final_metric".into(), f32_vec(get(&|i| i.metric))));
+    t.push(("final_success".into(), u8_tensor(get_b(|i| i.success))));
+    t.push((
+        "final_collisions".into(),
+        u32_tensor(&get_u(&|i| i.collisions)),
+    ));
+    t.push(("final_length".into(), u32_tensor(&get_u(&|i| i.length))));
+    t.push(("final_return".into(), f32_vec(get(&|i| i.episode_return))));
+    t.push((
+        "final_terminated".into(),
+        u8_tensor(get_b(|i| i.terminated)),
+    ));
+    for (v, shape, d) in &r.final_obs {
+        t.push((format!("final_{}", v.name()), f32_tensor(shape.clone(), d)));
+    }
+    t
 }
 
 #[derive(Deserialize)]

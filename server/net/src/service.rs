@@ -46,6 +46,11 @@ impl Default for Limits {
     }
 }
 
+/// Default of the transports' inline threshold ([`Service::cheap_call`]):
+/// batches of at most this many robots in all step in a few tens of
+/// microseconds (M = 1: 31 µs for 3 robots here).
+pub const INLINE_AGENTS: usize = 16;
+
 /// How many closed session ids are remembered (so that using one says
 /// `session_closed` rather than `unknown_session`).
 const CLOSED_MEMORY: usize = 4096;
@@ -362,6 +367,19 @@ impl Service {
             .ok()
             .map(|g| (g.info.num_envs, g.info.n_robots));
         Ok(dims)
+    }
+
+    /// Whether a step or reset of session `id` is cheap enough to run on a
+    /// transport's own I/O thread rather than be handed to a worker (two
+    /// thread wake-ups, about 100 µs on two cores): a batch of at most
+    /// `max_agents` robots in all (envs × robots) that no other call holds
+    /// right now, or an id that fails (the answer is an error). Never waits.
+    pub fn cheap_call(&self, id: &str, max_agents: usize) -> bool {
+        match self.dims_now(id) {
+            Err(_) => true,
+            Ok(Some((m, n))) => m * n <= max_agents,
+            Ok(None) => false,
+        }
     }
 
     /// Closes a session; its id then answers `session_closed`.

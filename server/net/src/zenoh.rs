@@ -37,8 +37,9 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use ::zenoh::bytes::Encoding;
+use ::zenoh::bytes::{Encoding, ZBytes};
 use ::zenoh::query::Query;
+use ::zenoh::shm::{GarbageCollect, ZShmMut};
 use ::zenoh::{Session, Wait};
 
 use crate::codec::{self, Format};
@@ -271,8 +272,7 @@ pub fn check_server_id(id: &str) -> Result<(), String> {
     Ok(())
 }
 
-/// Default of [`ZenohState::inline_agents`].
-pub const INLINE_AGENTS: usize = 16;
+pub use crate::service::INLINE_AGENTS;
 
 /// What the queryable shares.
 #[derive(Clone)]
@@ -310,13 +310,7 @@ impl ZenohState {
             Err(_) | Ok(Route::Info | Route::Tasks) => true,
             Ok(Route::Create) => false,
             Ok(Route::Session(id, op)) => match op {
-                "step" | "reset" => match self.service.dims_now(id) {
-                    // An unknown session is an error answer: cheap.
-                    Err(_) => true,
-                    Ok(Some((m, n))) => m * n <= self.inline_agents,
-                    // Busy: waiting for it belongs on the pool.
-                    Ok(None) => false,
-                },
+                "step" | "reset" => self.service.cheap_call(id, self.inline_agents),
                 _ => true,
             },
         }
@@ -378,14 +372,50 @@ fn route<'a>(server_id: &str, key: &'a str) -> ApiResult<Route<'a>> {
     }
 }
 
-fn json_reply<T: serde::Serialize>(v: &T) -> ApiResult<(Format, Vec<u8>)> {
+fn json_reply<T: serde::Serialize>(v: &T) -> ApiResult<(Format, ZBytes)> {
     serde_json::to_vec(v)
-        .map(|b| (Format::Json, b))
+        .map(|b| (Format::Json, b.into()))
         .map_err(|e| ApiError::new(ErrorCode::Internal, e.to_string()))
 }
 
+/// Bodies at least this large are written into zenoh shared memory.
+pub const SHM_MIN_BYTES: usize = 64 * 1024;
+
+/// A shared-memory buffer of `len` bytes from the session's provider (the
+/// one zenoh itself uses for large messages, `transport/shared_memory` in
+/// its config), for a body large enough to be worth it. A peer on the same
+/// host then reads the body where the server wrote it, and zenoh sends only
+/// a descriptor; a remote peer gets the bytes over the network as usual.
+/// `None` (the body goes in a `Vec`) when the body is small, shared memory
+/// is off or not ready yet, or the pool is full.
+fn shm_buffer(session: &Session, len: usize) -> Option<ZShmMut> {
+    if len < SHM_MIN_BYTES {
+        return None;
+    }
+    let provider = session.get_shm_provider().into_option()?;
+    // The provider's default alignment: it refuses an 8-byte layout, and
+    // hands out 8-byte aligned chunks anyway (the reader copies the f32s
+    // with one memcpy when aligned, see `codec::pull_f32`).
+    provider
+        .alloc(len)
+        .with_policy::<GarbageCollect>()
+        .wait()
+        .ok()
+}
+
+fn into_zbytes(body: codec::Body<ZShmMut>) -> ZBytes {
+    match body {
+        codec::Body::Vec(v) => v.into(),
+        codec::Body::Buf(b) => b.into(),
+    }
+}
+
 /// Answers one query: the reply key (concrete) and body, or an error.
-fn answer(state: &ZenohState, query: &Query) -> ApiResult<(String, Format, Vec<u8>)> {
+fn answer(
+    state: &ZenohState,
+    session: &Session,
+    query: &Query,
+) -> ApiResult<(String, Format, ZBytes)> {
     let svc = &state.service;
     let key = query.key_expr().as_str().to_owned();
     let opts: QueryOptions = match query.attachment() {
@@ -459,17 +489,22 @@ fn answer(state: &ZenohState, query: &Query) -> ApiResult<(String, Format, Vec<u
                 }
                 "reset" => {
                     let req = codec::decode_reset_request(req_fmt, &body)?;
-                    let bytes =
-                        svc.reset(&id, &req, |env| codec::encode_reset_response(env, resp_fmt))?;
-                    (resp_fmt, bytes)
+                    let body = svc.reset(&id, &req, |env| {
+                        codec::encode_reset_response_in(env, resp_fmt, |len| {
+                            shm_buffer(session, len)
+                        })
+                    })?;
+                    (resp_fmt, into_zbytes(body))
                 }
                 "step" => {
                     let (m, n) = svc.dims(&id)?;
                     let actions = codec::decode_step_request(req_fmt, &body, m, n)?;
-                    let bytes = svc.step(&id, &actions, |env| {
-                        codec::encode_step_response(env, resp_fmt)
+                    let body = svc.step(&id, &actions, |env| {
+                        codec::encode_step_response_in(env, resp_fmt, |len| {
+                            shm_buffer(session, len)
+                        })
                     })?;
-                    (resp_fmt, bytes)
+                    (resp_fmt, into_zbytes(body))
                 }
                 _ => {
                     return Err(ApiError::new(
@@ -483,10 +518,10 @@ fn answer(state: &ZenohState, query: &Query) -> ApiResult<(String, Format, Vec<u
     }
 }
 
-fn handle(state: &ZenohState, query: Query) {
+fn handle(state: &ZenohState, session: &Session, query: Query) {
     let limit = state.service.limits().request_timeout;
     let t0 = Instant::now();
-    let mut result = answer(state, &query);
+    let mut result = answer(state, session, &query);
     if t0.elapsed() > limit {
         // As over HTTP: the work is done, but the client was promised an
         // answer within the limit.
@@ -558,10 +593,15 @@ fn worker_count() -> usize {
         * 2
 }
 
-fn worker(queries: &flume::Receiver<Query>, state: &ZenohState, stop: &AtomicBool) {
+fn worker(
+    queries: &flume::Receiver<Query>,
+    state: &ZenohState,
+    session: &Session,
+    stop: &AtomicBool,
+) {
     while !stop.load(Ordering::Relaxed) {
         match queries.recv_timeout(Duration::from_millis(50)) {
-            Ok(query) => handle(state, query),
+            Ok(query) => handle(state, session, query),
             Err(flume::RecvTimeoutError::Timeout) => {}
             Err(flume::RecvTimeoutError::Disconnected) => break, // the queryable is gone
         }
@@ -577,15 +617,15 @@ pub async fn serve(
 ) -> ::zenoh::Result<()> {
     let key = format!("{KEY_ROOT}/{}/**", state.service.server_id());
     let (to_pool, from_zenoh) = flume::unbounded::<Query>();
-    let st = state.clone();
+    let (st, zs) = (state.clone(), session.clone());
     let queryable = session
         .declare_queryable(&key)
         .callback(move |query| {
             if st.answers_inline(query.key_expr().as_str()) {
-                handle(&st, query);
+                handle(&st, &zs, query);
             } else if let Err(flume::SendError(query)) = to_pool.send(query) {
                 // Only while shutting down: answer here rather than drop it.
-                handle(&st, query);
+                handle(&st, &zs, query);
             }
         })
         .await?;
@@ -593,11 +633,16 @@ pub async fn serve(
     let stop = Arc::new(AtomicBool::new(false));
     let mut workers = Vec::new();
     for i in 0..worker_count() {
-        let (q, st, stop) = (from_zenoh.clone(), state.clone(), stop.clone());
+        let (q, st, zs, stop) = (
+            from_zenoh.clone(),
+            state.clone(),
+            session.clone(),
+            stop.clone(),
+        );
         workers.push(
             std::thread::Builder::new()
                 .name(format!("codimad-zenoh-{i}"))
-                .spawn(move || worker(&q, &st, &stop))?,
+                .spawn(move || worker(&q, &st, &zs, &stop))?,
         );
     }
     let evictor = tokio::spawn(crate::service::evict_idle_forever(state.service.clone()));

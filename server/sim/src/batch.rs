@@ -178,6 +178,15 @@ fn render(env: &Env, views: ViewSet, slot: &mut Slot<'_>) {
     }
 }
 
+/// What one env's step gets: its index, env, slots and pending-reset flag.
+type StepItem<'e, 's> = (
+    usize,
+    (
+        ((&'e mut Env, &'e mut Slot<'s>), &'e mut Slot<'s>),
+        &'e mut bool,
+    ),
+);
+
 impl VecEnv {
     /// Builds and resets a batch (env `i` with seed `seed + i`).
     pub fn new(cfg: BatchConfig) -> SimResult<Self> {
@@ -275,6 +284,12 @@ impl VecEnv {
         let views = self.cfg.views;
         let m = self.envs.len();
         let mut sl = slots(&mut self.out, m);
+        if m == 1 {
+            if mask.is_none_or(|k| k[0]) {
+                render(&self.envs[0], views, &mut sl[0]);
+            }
+            return;
+        }
         self.envs
             .par_iter()
             .zip(sl.par_iter_mut())
@@ -320,35 +335,48 @@ impl VecEnv {
         let mode = self.cfg.autoreset;
         let mut sl = slots(&mut self.out, m);
         let mut fsl = slots(&mut self.final_obs, m);
-        let results: Vec<(f32, bool, bool, u32, Option<EpisodeInfo>)> = self
-            .envs
-            .par_iter_mut()
-            .zip(sl.par_iter_mut())
-            .zip(fsl.par_iter_mut())
-            .zip(self.pending_reset.par_iter_mut())
-            .enumerate()
-            .map(|(i, (((env, slot), fslot), pending))| {
-                if *pending {
-                    *pending = false;
-                    env.reset(None);
-                    render(env, views, slot);
-                    return (0.0, false, false, 0, None);
-                }
-                let o = env.step(&actions[i * n * 2..(i + 1) * n * 2]);
-                let done = o.terminated || o.truncated;
-                let info = done.then(|| env.episode_info());
-                match mode {
-                    AutoresetMode::SameStep if done => {
-                        render(env, views, fslot);
-                        env.reset(None);
-                    }
-                    AutoresetMode::NextStep if done => *pending = true,
-                    _ => {}
-                }
+        let one = |(i, (((env, slot), fslot), pending)): StepItem<'_, '_>| {
+            if *pending {
+                *pending = false;
+                env.reset(None);
                 render(env, views, slot);
-                (o.reward, o.terminated, o.truncated, o.collisions, info)
-            })
-            .collect();
+                return (0.0, false, false, 0, None);
+            }
+            let o = env.step(&actions[i * n * 2..(i + 1) * n * 2]);
+            let done = o.terminated || o.truncated;
+            let info = done.then(|| env.episode_info());
+            match mode {
+                AutoresetMode::SameStep if done => {
+                    render(env, views, fslot);
+                    env.reset(None);
+                }
+                AutoresetMode::NextStep if done => *pending = true,
+                _ => {}
+            }
+            render(env, views, slot);
+            (o.reward, o.terminated, o.truncated, o.collisions, info)
+        };
+        // One env steps on the calling thread: handing it to the pool and
+        // back costs two thread wake-ups, as long as the step itself here.
+        let results: Vec<(f32, bool, bool, u32, Option<EpisodeInfo>)> = if m == 1 {
+            self.envs
+                .iter_mut()
+                .zip(sl.iter_mut())
+                .zip(fsl.iter_mut())
+                .zip(self.pending_reset.iter_mut())
+                .enumerate()
+                .map(one)
+                .collect()
+        } else {
+            self.envs
+                .par_iter_mut()
+                .zip(sl.par_iter_mut())
+                .zip(fsl.par_iter_mut())
+                .zip(self.pending_reset.par_iter_mut())
+                .enumerate()
+                .map(one)
+                .collect()
+        };
         for (i, (r, te, tr, c, info)) in results.into_iter().enumerate() {
             self.out.reward[i] = r;
             self.out.terminated[i] = te;

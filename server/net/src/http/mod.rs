@@ -3,8 +3,9 @@
 //! ([`viewer`]: the page at `/`, frames, event streams and replays).
 //!
 //! Thin on purpose: each handler picks the body encodings from the headers,
-//! runs one service call on the blocking pool (steps are CPU work), and
-//! encodes the answer. [`app`] builds the router without a socket so tests
+//! runs one service call on the blocking pool (steps are CPU work; the step
+//! or reset of a small batch, [`Service::cheap_call`], runs on the
+//! connection's task instead), and encodes the answer. [`app`] builds the router without a socket so tests
 //! can call it directly; [`serve`] runs it on a listener until `shutdown`.
 
 mod background;
@@ -150,6 +151,8 @@ fn header(h: &HeaderMap, name: axum::http::HeaderName) -> Option<&str> {
     h.get(name).and_then(|v| v.to_str().ok())
 }
 
+use crate::service::INLINE_AGENTS;
+
 /// Runs CPU work on tokio's blocking pool.
 async fn blocking<R: Send + 'static>(
     f: impl FnOnce() -> ApiResult<R> + Send + 'static,
@@ -231,11 +234,16 @@ async fn reset(
 ) -> ApiResult<Response> {
     let (req_fmt, resp_fmt) = formats(&headers)?;
     let svc = s.service.clone();
-    let bytes = blocking(move || {
+    let cheap = svc.cheap_call(&id, INLINE_AGENTS);
+    let work = move || {
         let req = codec::decode_reset_request(req_fmt, &body)?;
         svc.reset(&id, &req, |env| codec::encode_reset_response(env, resp_fmt))
-    })
-    .await?;
+    };
+    let bytes = if cheap {
+        work()?
+    } else {
+        blocking(work).await?
+    };
     Ok(encoded(resp_fmt, bytes))
 }
 
@@ -248,14 +256,21 @@ async fn step(
     let t0 = Instant::now();
     let (req_fmt, resp_fmt) = formats(&headers)?;
     let svc = s.service.clone();
-    let bytes = blocking(move || {
+    let cheap = svc.cheap_call(&id, INLINE_AGENTS);
+    let work = move || {
         let (m, n) = svc.dims(&id)?;
         let actions = codec::decode_step_request(req_fmt, &body, m, n)?;
         svc.step(&id, &actions, |env| {
             codec::encode_step_response(env, resp_fmt)
         })
-    })
-    .await?;
+    };
+    // A small batch steps right here (a few tens of µs); the blocking pool
+    // costs two thread wake-ups, about 100 µs of a 300 µs round trip at M = 1.
+    let bytes = if cheap {
+        work()?
+    } else {
+        blocking(work).await?
+    };
     s.metrics.step_latency(t0.elapsed());
     Ok(encoded(resp_fmt, bytes))
 }

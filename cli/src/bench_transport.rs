@@ -3,6 +3,8 @@
 //! server embedded in this process (loopback, its own runtime), so client
 //! and server share the machine's cores as on one host.
 
+use std::io::{Read, Write};
+use std::net::{TcpListener, TcpStream};
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result};
@@ -27,7 +29,8 @@ pub struct TransportBenchArgs {
     #[arg(long)]
     steps: Option<usize>,
     /// Only these transports (comma separated): in-process, http-json,
-    /// http-binary, zenoh, zenoh-json.
+    /// http-binary, zenoh, zenoh-json, tcp-floor (a bare loopback TCP round
+    /// trip of the step answer's size: the floor of any TCP transport).
     #[arg(long, value_delimiter = ',')]
     only: Vec<String>,
     /// The timed steps of each transport are split over this many rounds,
@@ -40,43 +43,104 @@ pub struct TransportBenchArgs {
     json: bool,
 }
 
-const TRANSPORTS: [&str; 5] = [
+const TRANSPORTS: [&str; 6] = [
     "in-process",
     "http-json",
     "http-binary",
     "zenoh",
     "zenoh-json",
+    "tcp-floor",
 ];
+
+/// The floor of any TCP transport: a 64-byte request out and an answer of
+/// the step's size back over a plain loopback socket (no HTTP, no codec, a
+/// buffer kept between steps), answered by a thread of this process.
+struct TcpFloor {
+    stream: TcpStream,
+    answer: Vec<u8>,
+}
+
+impl TcpFloor {
+    fn start(bytes: usize) -> Result<Self> {
+        let listener = TcpListener::bind("127.0.0.1:0").context("tcp-floor: bind")?;
+        let addr = listener.local_addr()?;
+        std::thread::Builder::new().name("tcp-floor".into()).spawn(
+            move || -> std::io::Result<()> {
+                let (mut s, _) = listener.accept()?;
+                s.set_nodelay(true)?;
+                let data = vec![7u8; bytes];
+                let mut request = [0u8; 64];
+                // Ends when the client's socket closes.
+                while s.read_exact(&mut request).is_ok() {
+                    s.write_all(&data)?;
+                }
+                Ok(())
+            },
+        )?;
+        let stream = TcpStream::connect(addr).context("tcp-floor: connect")?;
+        stream.set_nodelay(true)?;
+        Ok(Self {
+            stream,
+            answer: vec![0u8; bytes],
+        })
+    }
+
+    fn round_trip(&mut self) -> Result<()> {
+        self.stream.write_all(&[1u8; 64])?;
+        self.stream.read_exact(&mut self.answer)?;
+        Ok(())
+    }
+}
 
 fn percentile(sorted: &[f64], p: f64) -> f64 {
     let i = ((sorted.len() as f64 - 1.0) * p).round() as usize;
     sorted[i.min(sorted.len() - 1)]
 }
 
-/// One transport's batch and what its timed steps gave so far.
+/// What a run steps: a batch through one back end, or the TCP floor.
+enum Stepper {
+    Batch(Box<dyn EnvBatch>, Vec<f32>),
+    Floor(TcpFloor),
+}
+
+impl Stepper {
+    fn step(&mut self) -> Result<()> {
+        match self {
+            Stepper::Batch(b, actions) => b.step(actions).map(|_| ()).context("step"),
+            Stepper::Floor(f) => f.round_trip().context("tcp-floor round trip"),
+        }
+    }
+}
+
+/// One transport and what its timed steps gave so far.
 struct Run {
     name: &'static str,
-    batch: Box<dyn EnvBatch>,
-    actions: Vec<f32>,
+    m: usize,
+    stepper: Stepper,
     steps: usize,
     lat_us: Vec<f64>,
     secs: f64,
 }
 
 impl Run {
-    fn new(name: &'static str, mut batch: Box<dyn EnvBatch>, steps: usize) -> Result<Self> {
+    fn batch(name: &'static str, batch: Box<dyn EnvBatch>, steps: usize) -> Result<Self> {
         let len = batch.num_envs() * batch.n_robots() * 2;
         let max = batch.action_space().high;
         let actions: Vec<f32> = (0..len)
             .map(|i| ((i % 7) as f32 - 3.0) / 3.0 * max)
             .collect();
+        let m = batch.num_envs();
+        Self::new(name, m, Stepper::Batch(batch, actions), steps)
+    }
+
+    fn new(name: &'static str, m: usize, mut stepper: Stepper, steps: usize) -> Result<Self> {
         for _ in 0..steps / 10 + 5 {
-            batch.step(&actions).context("warm-up step")?;
+            stepper.step().context("warm-up")?;
         }
         Ok(Self {
             name,
-            batch,
-            actions,
+            m,
+            stepper,
             steps,
             lat_us: Vec::with_capacity(steps),
             secs: 0.0,
@@ -88,7 +152,7 @@ impl Run {
         let t0 = Instant::now();
         for _ in 0..n {
             let t = Instant::now();
-            self.batch.step(&self.actions).context("step")?;
+            self.stepper.step()?;
             self.lat_us.push(t.elapsed().as_secs_f64() * 1e6);
         }
         self.secs += t0.elapsed().as_secs_f64();
@@ -96,17 +160,24 @@ impl Run {
     }
 
     fn result(mut self) -> serde_json::Value {
-        let m = self.batch.num_envs();
         self.lat_us.sort_by(f64::total_cmp);
-        let sps = (self.lat_us.len() * m) as f64 / self.secs;
+        let sps = (self.lat_us.len() * self.m) as f64 / self.secs;
         let (p50, p99) = (
             percentile(&self.lat_us, 0.5),
             percentile(&self.lat_us, 0.99),
         );
         serde_json::json!({
-            "transport": self.name, "envs": m, "steps_per_s": sps, "p50_us": p50, "p99_us": p99,
+            "transport": self.name, "envs": self.m, "steps_per_s": sps, "p50_us": p50, "p99_us": p99,
         })
     }
+}
+
+/// Bytes of one safetensors step answer of `req` (what the floor carries).
+fn answer_bytes(req: &CreateBatch) -> Result<usize> {
+    let mut b = LocalBatch::new(req.clone())?;
+    let actions = vec![0.0; b.num_envs() * b.n_robots() * 2];
+    let out = b.step(&actions)?;
+    Ok(codimad_server::codec::encode_step_output(&out, Format::Safetensors)?.len())
 }
 
 /// Runs the benchmark.
@@ -154,20 +225,26 @@ pub fn run(a: TransportBenchArgs) -> Result<()> {
         let req = CreateBatch::new(a.task, m);
         let mut runs = Vec::new();
         for name in TRANSPORTS.iter().copied().filter(|t| wanted(t)) {
-            let batch: Box<dyn EnvBatch> = match name {
-                "in-process" => Box::new(LocalBatch::new(req.clone())?),
-                "http-json" => Box::new(http.create(&req, Format::Json)?),
-                "http-binary" => Box::new(http.create(&req, Format::Safetensors)?),
-                "zenoh" => Box::new(zenoh.create(&req, Format::Safetensors)?),
-                "zenoh-json" => Box::new(zenoh.create(&req, Format::Json)?),
-                _ => unreachable!("checked above"),
-            };
             let n = if name.ends_with("json") {
                 (steps / 4).max(20)
             } else {
                 steps
             };
-            runs.push(Run::new(name, batch, n)?);
+            let run = match name {
+                "in-process" => Run::batch(name, Box::new(LocalBatch::new(req.clone())?), n)?,
+                "http-json" => Run::batch(name, Box::new(http.create(&req, Format::Json)?), n)?,
+                "http-binary" => {
+                    Run::batch(name, Box::new(http.create(&req, Format::Safetensors)?), n)?
+                }
+                "zenoh" => Run::batch(name, Box::new(zenoh.create(&req, Format::Safetensors)?), n)?,
+                "zenoh-json" => Run::batch(name, Box::new(zenoh.create(&req, Format::Json)?), n)?,
+                "tcp-floor" => {
+                    let floor = TcpFloor::start(answer_bytes(&req)?)?;
+                    Run::new(name, m, Stepper::Floor(floor), n)?
+                }
+                _ => unreachable!("checked above"),
+            };
+            runs.push(run);
         }
         // Interleaved: every transport gets a slice of every round, so a
         // slow spell of the machine falls on all of them alike.
@@ -194,14 +271,29 @@ pub fn run(a: TransportBenchArgs) -> Result<()> {
             .find(|r| r["transport"] == "in-process" && r["envs"] == m)
             .and_then(|r| r["steps_per_s"].as_f64());
         if let Some(base) = base {
-            for r in results
-                .iter()
-                .filter(|r| r["envs"] == m && r["transport"] != "in-process")
-            {
+            for r in results.iter().filter(|r| {
+                r["envs"] == m && r["transport"] != "in-process" && r["transport"] != "tcp-floor"
+            }) {
                 println!(
                     "  {:<12} {:>5.1} % of in-process at M={m}",
                     r["transport"].as_str().unwrap_or(""),
                     100.0 * r["steps_per_s"].as_f64().unwrap_or(0.0) / base
+                );
+            }
+            let floor = results
+                .iter()
+                .find(|r| r["transport"] == "tcp-floor" && r["envs"] == m)
+                .and_then(|r| r["steps_per_s"].as_f64());
+            if let Some(floor) = floor {
+                // Per-step times add: the in-process step, then the answer's
+                // trip over TCP.
+                let (t_step, t_tcp) = (m as f64 / base, m as f64 / floor);
+                println!(
+                    "  a TCP transport can reach at most {:.1} % of in-process at M={m} \
+                     (step {:.0} us + bare TCP round trip {:.0} us)",
+                    100.0 * t_step / (t_step + t_tcp),
+                    t_step * 1e6,
+                    t_tcp * 1e6
                 );
             }
         }

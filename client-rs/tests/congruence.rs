@@ -56,11 +56,11 @@ fn run(batches: &mut [Box<dyn EnvBatch>], seed: u64) {
     );
 }
 
-fn check(task: TaskKind, autoreset: AutoresetMode, views: Vec<View>, seed: u64) {
+fn check(task: TaskKind, m: usize, autoreset: AutoresetMode, views: Vec<View>, seed: u64) {
     let server = start_dual_server();
     let client = HttpClient::new(&server.url());
     let zclient = zenoh_client(&server, None);
-    let mut req = CreateBatch::new(task, 2);
+    let mut req = CreateBatch::new(task, m);
     req.seed = seed;
     req.views = views;
     req.autoreset = autoreset;
@@ -80,6 +80,7 @@ fn check(task: TaskKind, autoreset: AutoresetMode, views: Vec<View>, seed: u64) 
 fn coverage_next_step_all_views_is_bitwise_equal() {
     check(
         TaskKind::Coverage,
+        2,
         AutoresetMode::NextStep,
         View::ALL.to_vec(),
         3,
@@ -90,9 +91,36 @@ fn coverage_next_step_all_views_is_bitwise_equal() {
 fn pursuit_same_step_with_final_obs_is_bitwise_equal() {
     check(
         TaskKind::Pursuit,
+        2,
         AutoresetMode::SameStep,
         vec![View::Student, View::State],
         11,
+    );
+}
+
+/// 6 envs x 3 robots: over the 16-robot threshold, so both servers step it
+/// on their worker pools (smaller batches step on the I/O thread), and its
+/// 288 KiB answers go through zenoh's shared memory.
+#[test]
+fn box_pushing_on_the_worker_pools_is_bitwise_equal() {
+    check(
+        TaskKind::BoxPushing,
+        6,
+        AutoresetMode::NextStep,
+        vec![View::Student],
+        5,
+    );
+}
+
+/// One env: the simulation steps it on the calling thread, not the pool.
+#[test]
+fn a_single_env_is_bitwise_equal() {
+    check(
+        TaskKind::Pursuit,
+        1,
+        AutoresetMode::NextStep,
+        vec![View::Student, View::OracleGlobal],
+        9,
     );
 }
 

@@ -84,8 +84,19 @@ fn protocol(e: impl std::fmt::Display) -> ClientError {
 
 /// Opens a zenoh session (loopback-only unless `net.allow_remote`).
 pub fn open_session(net: &NetConfig) -> ClientResult<Session> {
+    use codimad_server::zenoh::{
+        is_shared_memory_error, shared_memory_off_warning, without_shared_memory,
+    };
     let config = net.to_zenoh().map_err(ClientError::Transport)?;
-    zenoh::open(config).wait().map_err(transport)
+    match zenoh::open(config.clone()).wait() {
+        // Where zenoh cannot lock its shared memory, go without it.
+        Err(e) if is_shared_memory_error(&e.to_string()) => {
+            shared_memory_off_warning(&e.to_string());
+            let config = without_shared_memory(config).map_err(ClientError::Transport)?;
+            zenoh::open(config).wait().map_err(transport)
+        }
+        r => r.map_err(transport),
+    }
 }
 
 /// The body of a reply, or the server's error.

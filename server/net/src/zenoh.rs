@@ -220,10 +220,39 @@ pub async fn open(net: &NetConfig) -> Result<(Session, Option<String>), String> 
         .map(|e| pick_port(e))
         .collect::<Result<_, _>>()?;
     let config = net.to_zenoh()?;
-    let session = ::zenoh::open(config)
-        .await
-        .map_err(|e| format!("cannot open the zenoh session: {e}"))?;
+    let session = match ::zenoh::open(config.clone()).await {
+        Err(e) if is_shared_memory_error(&e.to_string()) => {
+            shared_memory_off_warning(&e.to_string());
+            ::zenoh::open(without_shared_memory(config)?).await
+        }
+        r => r,
+    }
+    .map_err(|e| format!("cannot open the zenoh session: {e}"))?;
     Ok((session, net.listen.first().cloned()))
+}
+
+/// Whether opening a session failed in zenoh's shared memory: it locks its
+/// segments in memory (`mlock`), which a small locked-memory limit (`ulimit
+/// -l`, 64 KiB in some containers) or a full `/dev/shm` refuses.
+pub fn is_shared_memory_error(message: &str) -> bool {
+    message.to_ascii_lowercase().contains("shm")
+}
+
+/// `config` with zenoh's shared memory off: bodies then cross the socket
+/// on one host too (correct, slower at large M).
+pub fn without_shared_memory(mut config: ::zenoh::Config) -> Result<::zenoh::Config, String> {
+    config
+        .insert_json5("transport/shared_memory/enabled", "false")
+        .map_err(|e| format!("cannot turn zenoh's shared memory off: {e}"))?;
+    Ok(config)
+}
+
+/// Says, once per session, that shared memory was turned off and why.
+pub fn shared_memory_off_warning(error: &str) {
+    tracing::warn!(
+        "zenoh shared memory is unavailable here ({error}); opening the session without it \
+         (raise `ulimit -l` or free /dev/shm to get it back, see docs/protocol.md)"
+    );
 }
 
 /// The per-query options carried in the attachment.

@@ -99,8 +99,9 @@ fn pursuit_same_step_with_final_obs_is_bitwise_equal() {
 }
 
 /// 6 envs x 3 robots: over the 16-robot threshold, so both servers step it
-/// on their worker pools (smaller batches step on the I/O thread), and its
-/// 288 KiB answers go through zenoh's shared memory.
+/// on their worker pools (smaller batches step on the I/O thread); its
+/// 288 KiB answers go through zenoh's shared memory where the machine allows
+/// it (docs/protocol.md), through the socket otherwise.
 #[test]
 fn box_pushing_on_the_worker_pools_is_bitwise_equal() {
     check(

@@ -374,6 +374,8 @@ impl Service {
     /// thread wake-ups, about 100 µs on two cores): a batch of at most
     /// `max_agents` robots in all (envs × robots) that no other call holds
     /// right now, or an id that fails (the answer is an error). Never waits.
+    /// The lock is let go before the call takes it again: should another
+    /// call take it in between, the wait is one call on the same small batch.
     pub fn cheap_call(&self, id: &str, max_agents: usize) -> bool {
         match self.dims_now(id) {
             Err(_) => true,

@@ -340,6 +340,10 @@ impl ZenohState {
             Ok(Route::Create) => false,
             Ok(Route::Session(id, op)) => match op {
                 "step" | "reset" => self.service.cheap_call(id, self.inline_agents),
+                // `info` reads under the session's lock: never wait for a
+                // step in progress here.
+                "info" => self.service.cheap_call(id, usize::MAX),
+                // `close` takes the session table's lock only.
                 _ => true,
             },
         }
@@ -422,9 +426,10 @@ fn shm_buffer(session: &Session, len: usize) -> Option<ZShmMut> {
         return None;
     }
     let provider = session.get_shm_provider().into_option()?;
-    // The provider's default alignment: it refuses an 8-byte layout, and
-    // hands out 8-byte aligned chunks anyway (the reader copies the f32s
-    // with one memcpy when aligned, see `codec::pull_f32`).
+    // The provider's default alignment (it refuses an 8-byte layout). Its
+    // allocator has handed out 8-byte aligned chunks here, so the reader
+    // copies the observations with one memcpy; at any other address
+    // `codec::pull_f32` reads them value by value, with the same result.
     provider
         .alloc(len)
         .with_policy::<GarbageCollect>()
@@ -548,9 +553,19 @@ fn answer(
 }
 
 fn handle(state: &ZenohState, session: &Session, query: Query) {
-    let limit = state.service.limits().request_timeout;
     let t0 = Instant::now();
-    let mut result = answer(state, session, &query);
+    let result = answer(state, session, &query);
+    reply(state, query, result, t0);
+}
+
+/// Sends the answer to `query` (counted in the metrics), begun at `t0`.
+fn reply(
+    state: &ZenohState,
+    query: Query,
+    mut result: ApiResult<(String, Format, ZBytes)>,
+    t0: Instant,
+) {
+    let limit = state.service.limits().request_timeout;
     if t0.elapsed() > limit {
         // As over HTTP: the work is done, but the client was promised an
         // answer within the limit.
@@ -622,43 +637,57 @@ fn worker_count() -> usize {
         * 2
 }
 
+/// Most queries waiting for a worker; past it a query is refused with
+/// `limit_exceeded` instead of queueing without bound.
+pub const POOL_QUEUE: usize = 1024;
+
 fn worker(
     queries: &flume::Receiver<Query>,
     state: &ZenohState,
     session: &Session,
     stop: &AtomicBool,
 ) {
-    while !stop.load(Ordering::Relaxed) {
+    loop {
         match queries.recv_timeout(Duration::from_millis(50)) {
             Ok(query) => handle(state, session, query),
+            // Stopped, and the queue is drained: every query got its answer.
+            Err(flume::RecvTimeoutError::Timeout) if stop.load(Ordering::Relaxed) => break,
             Err(flume::RecvTimeoutError::Timeout) => {}
             Err(flume::RecvTimeoutError::Disconnected) => break, // the queryable is gone
         }
     }
 }
 
+/// Routes a query: answered here on zenoh's thread when cheap, else queued
+/// for the workers (refused when the queue is full; answered here when no
+/// worker is left).
+fn dispatch(state: &ZenohState, session: &Session, to_pool: &flume::Sender<Query>, query: Query) {
+    if state.answers_inline(query.key_expr().as_str()) {
+        return handle(state, session, query);
+    }
+    match to_pool.try_send(query) {
+        Ok(()) => {}
+        Err(flume::TrySendError::Full(query)) => {
+            let e = ApiError::new(
+                ErrorCode::LimitExceeded,
+                format!("the server has {POOL_QUEUE} queries waiting for a worker; retry later"),
+            );
+            reply(state, query, Err(e), Instant::now());
+        }
+        Err(flume::TrySendError::Disconnected(query)) => handle(state, session, query),
+    }
+}
+
 /// Serves `state` on the open zenoh `session` until `shutdown` completes.
-/// Idle sessions are evicted in the background.
+/// Idle sessions are evicted in the background. On shutdown the queryable
+/// goes first, then the workers answer what is still queued and stop.
 pub async fn serve(
     session: &Session,
     state: ZenohState,
     shutdown: impl Future<Output = ()> + Send,
 ) -> ::zenoh::Result<()> {
     let key = format!("{KEY_ROOT}/{}/**", state.service.server_id());
-    let (to_pool, from_zenoh) = flume::unbounded::<Query>();
-    let (st, zs) = (state.clone(), session.clone());
-    let queryable = session
-        .declare_queryable(&key)
-        .callback(move |query| {
-            if st.answers_inline(query.key_expr().as_str()) {
-                handle(&st, &zs, query);
-            } else if let Err(flume::SendError(query)) = to_pool.send(query) {
-                // Only while shutting down: answer here rather than drop it.
-                handle(&st, &zs, query);
-            }
-        })
-        .await?;
-    tracing::info!(%key, zid = %session.zid(), "zenoh queryable declared");
+    let (to_pool, from_zenoh) = flume::bounded::<Query>(POOL_QUEUE);
     let stop = Arc::new(AtomicBool::new(false));
     let mut workers = Vec::new();
     for i in 0..worker_count() {
@@ -674,9 +703,18 @@ pub async fn serve(
                 .spawn(move || worker(&q, &st, &zs, &stop))?,
         );
     }
+    drop(from_zenoh);
+    let (st, zs) = (state.clone(), session.clone());
+    let queryable = session
+        .declare_queryable(&key)
+        .callback(move |query| dispatch(&st, &zs, &to_pool, query))
+        .await?;
+    tracing::info!(%key, zid = %session.zid(), "zenoh queryable declared");
     let evictor = tokio::spawn(crate::service::evict_idle_forever(state.service.clone()));
     shutdown.await;
     evictor.abort();
+    // No new queries after this; the workers drain the queue, then stop.
+    let undeclared = queryable.undeclare().await;
     stop.store(true, Ordering::Relaxed);
     let joined = tokio::task::spawn_blocking(move || {
         for w in workers {
@@ -689,8 +727,7 @@ pub async fn serve(
     if let Err(e) = joined {
         tracing::error!("joining the zenoh workers: {e}");
     }
-    queryable.undeclare().await?;
-    Ok(())
+    undeclared
 }
 
 #[cfg(test)]
@@ -724,9 +761,11 @@ mod tests {
         }
         // An unknown session's step is an error answer.
         assert!(st.answers_inline(&key("nope", "step")));
-        // While a call holds the session, its step waits on the pool.
+        // While a call holds the session, its step and info wait on the pool.
         svc.inspect(&small.session_id, |_| {
             assert!(!st.answers_inline(&key(&small.session_id, "step")));
+            assert!(!st.answers_inline(&key(&small.session_id, "info")));
+            assert!(st.answers_inline(&key(&small.session_id, "close")));
         })
         .unwrap();
         // The threshold is a setting; 0 sends every step to the pool.

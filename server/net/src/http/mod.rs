@@ -317,9 +317,13 @@ async fn auth(State(s): State<AppState>, req: Request, next: Next) -> Response {
 
 async fn timeout(State(s): State<AppState>, req: Request, next: Next) -> Response {
     let limit = s.service.limits().request_timeout;
+    let t0 = Instant::now();
     match tokio::time::timeout(limit, next.run(req)).await {
-        Ok(r) => r,
-        Err(_) => ApiError::new(
+        // A small step runs on this task (no await inside), so the timer
+        // cannot cut it short: its lateness is checked once it is done, as
+        // over zenoh.
+        Ok(r) if t0.elapsed() <= limit => r,
+        _ => ApiError::new(
             ErrorCode::Timeout,
             format!("the request took longer than {} ms", limit.as_millis()),
         )
@@ -537,18 +541,26 @@ mod tests {
     }
 
     /// A step slower than the request timeout answers `503 timeout`, and the
-    /// session still works once the timeout allows it.
+    /// session still works once the timeout allows it: a large batch (stepped
+    /// on the blocking pool, the timer fires) and a single env (stepped on
+    /// the connection's task, its lateness checked when it is done).
     #[tokio::test]
     async fn slow_requests_time_out() {
+        for m in [64, 1] {
+            slow_request_times_out(m).await;
+        }
+    }
+
+    async fn slow_request_times_out(m: usize) {
         let service = Service::new(crate::Limits {
             request_timeout: Duration::from_micros(1),
             ..crate::Limits::default()
         });
         let info = service
-            .create(crate::CreateBatch::new(codimad_sim::TaskKind::Coverage, 64))
+            .create(crate::CreateBatch::new(codimad_sim::TaskKind::Coverage, m))
             .unwrap();
         let app = app(AppState::new(service.clone()));
-        let body = codec::encode_step_request(Format::Json, &vec![0.0; 64 * 3 * 2], 64, 3).unwrap();
+        let body = codec::encode_step_request(Format::Json, &vec![0.0; m * 3 * 2], m, 3).unwrap();
         let req = Request::builder()
             .method("POST")
             .uri(format!("/v1/sessions/{}/step", info.session_id))
@@ -556,14 +568,15 @@ mod tests {
             .body(axum::body::Body::from(body))
             .unwrap();
         let resp = app.oneshot(req).await.unwrap();
-        assert_eq!(resp.status().as_u16(), 503);
+        assert_eq!(resp.status().as_u16(), 503, "M = {m}");
         assert_eq!(
             resp.extensions().get::<ErrorCode>(),
-            Some(&ErrorCode::Timeout)
+            Some(&ErrorCode::Timeout),
+            "M = {m}"
         );
         // The abandoned step finishes on its own; the session stays usable.
         service
-            .step(&info.session_id, &vec![0.0; 64 * 3 * 2], |_| Ok(()))
+            .step(&info.session_id, &vec![0.0; m * 3 * 2], |_| Ok(()))
             .unwrap();
     }
 

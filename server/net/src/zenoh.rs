@@ -27,7 +27,10 @@
 //! all, default [`INLINE_AGENTS`]: a few tens of microseconds). The rest
 //! (`create`, larger steps) go through a channel to a small pool of worker
 //! threads, so a long step never holds up zenoh's reception for other
-//! sessions. Replies are sent `express` (not held back for batching). On two
+//! sessions. (Replying from the callback is safe: zenoh queues the reply for
+//! its sending thread. What must never run there is a `get`, which would wait
+//! for a reply that only this thread can deliver.) Replies are sent
+//! `express` (not held back for batching). On two
 //! cores the hand-off to a worker cost about 130 µs of a 350 µs round trip at
 //! M = 1, see docs/benchmarks.md.
 

@@ -253,11 +253,22 @@ fn serialize_in<T: DerefMut<Target = [u8]>>(
     Ok(Body::Vec(out))
 }
 
+impl Body<Vec<u8>> {
+    fn into_vec(self) -> Vec<u8> {
+        match self {
+            Body::Vec(v) | Body::Buf(v) => v,
+        }
+    }
+}
+
+/// The `alloc` of a body that goes in a `Vec`.
+fn no_buffer(_: usize) -> Option<Vec<u8>> {
+    None
+}
+
 /// [`serialize_in`] into a `Vec`.
 fn serialize(tensors: Vec<(String, Owned<'_>)>) -> ApiResult<Vec<u8>> {
-    match serialize_in(tensors, |_| None::<Vec<u8>>)? {
-        Body::Vec(v) | Body::Buf(v) => Ok(v),
-    }
+    serialize_in(tensors, no_buffer).map(Body::into_vec)
 }
 
 fn parse_safetensors(body: &[u8]) -> ApiResult<SafeTensors<'_>> {
@@ -637,10 +648,7 @@ pub fn encode_reset_response_in<T: DerefMut<Target = [u8]>>(
     fmt: Format,
     alloc: impl FnOnce(usize) -> Option<T>,
 ) -> ApiResult<Body<T>> {
-    match fmt {
-        Format::Json => encode_obs_only(&env_obs(env), fmt).map(Body::Vec),
-        Format::Safetensors => serialize_in(obs_tensors(&env_obs(env)), alloc),
-    }
+    encode_obs_only_in(&env_obs(env), fmt, alloc)
 }
 
 /// Encodes an owned observation (the reset response).
@@ -660,10 +668,7 @@ pub fn encode_step_response_in<T: DerefMut<Target = [u8]>>(
     fmt: Format,
     alloc: impl FnOnce(usize) -> Option<T>,
 ) -> ApiResult<Body<T>> {
-    match fmt {
-        Format::Json => encode_out(&env_out(env), fmt).map(Body::Vec),
-        Format::Safetensors => serialize_in(out_tensors(&env_out(env)), alloc),
-    }
+    encode_out_in(&env_out(env), fmt, alloc)
 }
 
 /// Encodes an owned step output (the step response).
@@ -701,15 +706,23 @@ impl Serialize for ObsJson<'_, '_> {
 }
 
 fn encode_obs_only(obs: &[ObsItem<'_>], fmt: Format) -> ApiResult<Vec<u8>> {
+    encode_obs_only_in(obs, fmt, no_buffer).map(Body::into_vec)
+}
+
+fn encode_obs_only_in<T: DerefMut<Target = [u8]>>(
+    obs: &[ObsItem<'_>],
+    fmt: Format,
+    alloc: impl FnOnce(usize) -> Option<T>,
+) -> ApiResult<Body<T>> {
     match fmt {
         Format::Json => {
             #[derive(Serialize)]
             struct R<'a, 'b> {
                 obs: ObsJson<'a, 'b>,
             }
-            json_bytes(&R { obs: ObsJson(obs) })
+            json_bytes(&R { obs: ObsJson(obs) }).map(Body::Vec)
         }
-        Format::Safetensors => serialize(obs_tensors(obs)),
+        Format::Safetensors => serialize_in(obs_tensors(obs), alloc),
     }
 }
 
@@ -720,6 +733,14 @@ fn obs_tensors<'a>(obs: &'a [ObsItem<'_>]) -> Vec<(String, Owned<'a>)> {
 }
 
 fn encode_out(r: &OutRef<'_>, fmt: Format) -> ApiResult<Vec<u8>> {
+    encode_out_in(r, fmt, no_buffer).map(Body::into_vec)
+}
+
+fn encode_out_in<T: DerefMut<Target = [u8]>>(
+    r: &OutRef<'_>,
+    fmt: Format,
+    alloc: impl FnOnce(usize) -> Option<T>,
+) -> ApiResult<Body<T>> {
     match fmt {
         Format::Json => {
             #[derive(Serialize)]
@@ -741,8 +762,9 @@ fn encode_out(r: &OutRef<'_>, fmt: Format) -> ApiResult<Vec<u8>> {
                 final_info: r.final_info,
                 final_obs: ObsJson(&r.final_obs),
             })
+            .map(Body::Vec)
         }
-        Format::Safetensors => serialize(out_tensors(r)),
+        Format::Safetensors => serialize_in(out_tensors(r), alloc),
     }
 }
 

@@ -356,19 +356,6 @@ impl Service {
         self.with_session(id, |s| Ok((s.info.num_envs, s.info.n_robots)))
     }
 
-    /// `(M, N)` of a session without waiting: `Ok(None)` while another
-    /// call holds it (or an earlier failure broke it), an error for an
-    /// unknown or closed session. The zenoh adapter uses it to decide, on
-    /// zenoh's own thread, whether a query is cheap enough to answer there.
-    pub fn dims_now(&self, id: &str) -> ApiResult<Option<(usize, usize)>> {
-        let s = self.session(id)?;
-        let dims = s
-            .try_lock()
-            .ok()
-            .map(|g| (g.info.num_envs, g.info.n_robots));
-        Ok(dims)
-    }
-
     /// Whether a step or reset of session `id` is cheap enough to run on a
     /// transport's own I/O thread rather than be handed to a worker (two
     /// thread wake-ups, about 100 µs on two cores): a batch of at most
@@ -377,11 +364,12 @@ impl Service {
     /// The lock is let go before the call takes it again: should another
     /// call take it in between, the wait is one call on the same small batch.
     pub fn cheap_call(&self, id: &str, max_agents: usize) -> bool {
-        match self.dims_now(id) {
-            Err(_) => true,
-            Ok(Some((m, n))) => m * n <= max_agents,
-            Ok(None) => false,
-        }
+        let Ok(s) = self.session(id) else {
+            return true;
+        };
+        // Busy, or broken by an earlier failure: not here.
+        let agents = s.try_lock().map(|g| g.info.num_envs * g.info.n_robots);
+        agents.is_ok_and(|a| a <= max_agents)
     }
 
     /// Closes a session; its id then answers `session_closed`.

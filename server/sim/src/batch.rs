@@ -359,14 +359,14 @@ impl VecEnv {
         // One env steps on the calling thread: handing it to the pool and
         // back costs two thread wake-ups, as long as the step itself here.
         let results: Vec<(f32, bool, bool, u32, Option<EpisodeInfo>)> = if m == 1 {
-            self.envs
-                .iter_mut()
-                .zip(sl.iter_mut())
-                .zip(fsl.iter_mut())
-                .zip(self.pending_reset.iter_mut())
-                .enumerate()
-                .map(one)
-                .collect()
+            let item = (
+                0,
+                (
+                    ((&mut self.envs[0], &mut sl[0]), &mut fsl[0]),
+                    &mut self.pending_reset[0],
+                ),
+            );
+            vec![one(item)]
         } else {
             self.envs
                 .par_iter_mut()

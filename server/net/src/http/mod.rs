@@ -5,8 +5,9 @@
 //! Thin on purpose: each handler picks the body encodings from the headers,
 //! runs one service call on the blocking pool (steps are CPU work; the step
 //! or reset of a small batch, [`Service::cheap_call`], runs on the
-//! connection's task instead), and encodes the answer. [`app`] builds the router without a socket so tests
-//! can call it directly; [`serve`] runs it on a listener until `shutdown`.
+//! connection's task instead), and encodes the answer. [`app`] builds the
+//! router without a socket so tests can call it directly; [`serve`] runs it
+//! on a listener until `shutdown`.
 
 mod background;
 pub mod metrics;
@@ -153,6 +154,20 @@ fn header(h: &HeaderMap, name: axum::http::HeaderName) -> Option<&str> {
 
 use crate::service::INLINE_AGENTS;
 
+/// Runs `f` right here when `cheap` (a small batch: a few tens of µs), else
+/// on the blocking pool, which costs two thread wake-ups, about 100 µs of a
+/// 300 µs round trip at M = 1 on two cores.
+async fn here_or_blocking<R: Send + 'static>(
+    cheap: bool,
+    f: impl FnOnce() -> ApiResult<R> + Send + 'static,
+) -> ApiResult<R> {
+    if cheap {
+        f()
+    } else {
+        blocking(f).await
+    }
+}
+
 /// Runs CPU work on tokio's blocking pool.
 async fn blocking<R: Send + 'static>(
     f: impl FnOnce() -> ApiResult<R> + Send + 'static,
@@ -235,15 +250,11 @@ async fn reset(
     let (req_fmt, resp_fmt) = formats(&headers)?;
     let svc = s.service.clone();
     let cheap = svc.cheap_call(&id, INLINE_AGENTS);
-    let work = move || {
+    let bytes = here_or_blocking(cheap, move || {
         let req = codec::decode_reset_request(req_fmt, &body)?;
         svc.reset(&id, &req, |env| codec::encode_reset_response(env, resp_fmt))
-    };
-    let bytes = if cheap {
-        work()?
-    } else {
-        blocking(work).await?
-    };
+    })
+    .await?;
     Ok(encoded(resp_fmt, bytes))
 }
 
@@ -257,20 +268,14 @@ async fn step(
     let (req_fmt, resp_fmt) = formats(&headers)?;
     let svc = s.service.clone();
     let cheap = svc.cheap_call(&id, INLINE_AGENTS);
-    let work = move || {
+    let bytes = here_or_blocking(cheap, move || {
         let (m, n) = svc.dims(&id)?;
         let actions = codec::decode_step_request(req_fmt, &body, m, n)?;
         svc.step(&id, &actions, |env| {
             codec::encode_step_response(env, resp_fmt)
         })
-    };
-    // A small batch steps right here (a few tens of µs); the blocking pool
-    // costs two thread wake-ups, about 100 µs of a 300 µs round trip at M = 1.
-    let bytes = if cheap {
-        work()?
-    } else {
-        blocking(work).await?
-    };
+    })
+    .await?;
     s.metrics.step_latency(t0.elapsed());
     Ok(encoded(resp_fmt, bytes))
 }

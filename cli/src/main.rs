@@ -58,6 +58,9 @@ enum Command {
     Record(record::RecordArgs),
     /// Stage 3: train CoDiMAD, BC-RNN or CoDiMAD w/o RNN on a dataset.
     TrainStudent(train_student::TrainStudentArgs),
+    /// What the student view of a dataset carries: object and goal in view,
+    /// and how exactly the velocity channel gives the previous action away.
+    DatasetStats(record::StatsArgs),
     /// Evaluate a policy over seeds × episodes (task metric and collisions).
     Eval(eval::EvalArgs),
     /// The whole flow: oracle, MAPPO-Local, dataset, students, evaluation,
@@ -86,6 +89,7 @@ fn main() -> Result<()> {
         Command::PlotTraining(a) => plot::run(a),
         Command::Record(a) => record::run(a),
         Command::TrainStudent(a) => train_student::run(a),
+        Command::DatasetStats(a) => record::stats(a),
         Command::Eval(a) => eval::run(a),
         Command::Golden(a) => golden::run(a),
         Command::Pipeline(a) => pipeline::run(a),

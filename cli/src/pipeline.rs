@@ -21,7 +21,7 @@ use codimad_policies::eval::{
     evaluate_on, Controller, MappoController, MeanStd, StudentController,
 };
 use codimad_policies::mappo::{self, ActorKind, MappoConfig, ObsLayout};
-use codimad_policies::student::dataset::{record_on, record_views, Dataset};
+use codimad_policies::student::dataset::{record_on, record_views, student_env, Dataset};
 use codimad_policies::student::{train_student, StudentConfig, StudentKind, StudentPolicy};
 use codimad_sim::{EnvConfig, RolloutSummary, TaskKind};
 
@@ -76,6 +76,14 @@ pub struct Budget {
     pub min_kept: usize,
     /// Student epochs.
     pub student_epochs: usize,
+    /// The student's sensing radius (`common.sensing_radius`, the half-width
+    /// of its window) the dataset is recorded at; `None`: the oracle config's.
+    #[serde(default)]
+    pub sensing_radius: Option<f32>,
+    /// Student hyperparameters over `StudentConfig::default()` (a JSON
+    /// object of its fields, docs/student.md); `epochs` is `student_epochs`.
+    #[serde(default = "empty_object")]
+    pub student: serde_json::Value,
     /// Student training seeds (each evaluated with its own episodes).
     pub student_seeds: usize,
     /// Evaluation seeds of the MAPPO policies.
@@ -96,6 +104,8 @@ impl Budget {
                 record_max_episodes: 600,
                 min_kept: 8,
                 student_epochs: 20,
+                sensing_radius: None,
+                student: empty_object(),
                 student_seeds: 1,
                 eval_seeds: 1,
                 eval_episodes: 50,
@@ -108,6 +118,8 @@ impl Budget {
                 record_max_episodes: 2400,
                 min_kept: 100,
                 student_epochs: 15,
+                sensing_radius: None,
+                student: empty_object(),
                 student_seeds: 3,
                 eval_seeds: 3,
                 eval_episodes: 200,
@@ -120,6 +132,8 @@ impl Budget {
                 record_max_episodes: 4000,
                 min_kept: 300,
                 student_epochs: 50,
+                sensing_radius: None,
+                student: empty_object(),
                 student_seeds: 3,
                 eval_seeds: 3,
                 eval_episodes: 200,
@@ -127,6 +141,10 @@ impl Budget {
             o => bail!("unknown preset `{o}` (demo, cpu, paper)"),
         })
     }
+}
+
+fn empty_object() -> serde_json::Value {
+    serde_json::json!({})
 }
 
 /// One Table II cell: (metric mean, std, collisions mean, std).
@@ -459,7 +477,12 @@ fn run_task(
 
     // Stage 2: the dataset.
     let data_dir = tdir.join("dataset");
-    let inputs = serde_json::json!({"stage": "dataset", "oracle": oracle_hash, "episodes": budget.record_episodes, "max": budget.record_max_episodes, "min_kept": budget.min_kept});
+    let (_, oracle_meta) = codimad_policies::mappo::MappoModel::load(&oracle_dir)?;
+    let rec_cfg = student_env(&oracle_meta.env, budget.sensing_radius)?;
+    let mut inputs = serde_json::json!({"stage": "dataset", "oracle": oracle_hash, "episodes": budget.record_episodes, "max": budget.record_max_episodes, "min_kept": budget.min_kept});
+    if rec_cfg != oracle_meta.env || rec_cfg != env_cfg {
+        inputs["env"] = serde_json::to_value(&rec_cfg)?;
+    }
     let (data_hash, data) = stage(
         log,
         &label(3, "dataset (oracle rollouts)"),
@@ -472,9 +495,10 @@ fn run_task(
                 let b = bar(episodes as u64, "episodes")?;
                 let mut env =
                     ctx.backend
-                        .env(&env_cfg, episodes.min(32), 2_000_000, record_views(&model))?;
+                        .env(&rec_cfg, episodes.min(32), 2_000_000, record_views(&model))?;
                 let m = record_on(
                     env.as_mut(),
+                    &rec_cfg,
                     &oracle_dir,
                     episodes,
                     2_000_000,
@@ -517,19 +541,24 @@ fn run_task(
         for seed in 0..budget.student_seeds as u64 {
             let name = format!("{}-s{seed}", kind.name());
             let dir = tdir.join(&name);
-            let inputs = serde_json::json!({"stage": "student", "data": data_hash, "kind": kind.name(), "seed": seed, "epochs": budget.student_epochs});
+            let mut cfg = crate::patch_config(
+                StudentConfig::default(),
+                &budget.student.to_string(),
+                "budget.student",
+            )?;
+            cfg.epochs = budget.student_epochs;
+            let mut inputs = serde_json::json!({"stage": "student", "data": data_hash, "kind": kind.name(), "seed": seed, "epochs": budget.student_epochs});
+            if budget.student.as_object().is_some_and(|o| !o.is_empty()) {
+                inputs["student"] = serde_json::to_value(&cfg)?;
+            }
             let (h, _) = stage(
                 log,
                 &label(4, &format!("student {name}")),
                 &dir,
                 inputs,
-                |d, _| {
-                    let cfg = StudentConfig {
-                        epochs: budget.student_epochs,
-                        ..StudentConfig::default()
-                    };
+                |d, resume| {
                     let b = bar(cfg.epochs as u64, "epochs")?;
-                    train_student(&dataset, &data_dir, kind, &cfg, seed, d, &mut |s| {
+                    train_student(&dataset, &data_dir, kind, &cfg, seed, d, resume, &mut |s| {
                         b.set_position(s.epoch as u64);
                         b.set_message(format!("loss {:.4}", s.loss));
                     })?;

@@ -19,6 +19,11 @@ pub struct RecordArgs {
     /// Output dataset folder.
     #[arg(long)]
     out: PathBuf,
+    /// Record the student view at this sensing radius (the half-width of the
+    /// student's window) instead of the oracle config's; the oracle's own
+    /// inputs do not depend on it.
+    #[arg(long)]
+    sensing_radius: Option<f32>,
     /// First episode seed.
     #[arg(long, default_value_t = 2_000_000)]
     seed: u64,
@@ -46,6 +51,7 @@ pub fn run(a: RecordArgs) -> Result<()> {
     let m = match saver.as_mut() {
         None => dataset::record(
             &a.oracle,
+            a.sensing_radius,
             a.episodes,
             a.seed,
             a.envs,
@@ -59,10 +65,12 @@ pub fn run(a: RecordArgs) -> Result<()> {
                 .with_context(|| format!("loading {}", a.oracle.display()))?;
             let m = a.envs.min(a.episodes).max(1);
             let views = dataset::record_views(&model);
+            let env_cfg = dataset::student_env(&meta.env, a.sensing_radius)?;
             let mut env =
-                crate::replay::RecordingEnv::new(&meta.env, m, a.seed, views, a.episodes, sv)?;
+                crate::replay::RecordingEnv::new(&env_cfg, m, a.seed, views, a.episodes, sv)?;
             dataset::record_on(
                 &mut env,
+                &env_cfg,
                 &a.oracle,
                 a.episodes,
                 a.seed,
@@ -88,6 +96,52 @@ pub fn run(a: RecordArgs) -> Result<()> {
     );
     if let (Some(sv), Some(dir)) = (&saver, &a.save.save_episodes) {
         println!("saved {} episodes to {}", sv.saved().len(), dir.display());
+    }
+    Ok(())
+}
+
+/// Arguments of `codimad dataset-stats`.
+#[derive(Args)]
+pub struct StatsArgs {
+    /// Dataset folders written by `codimad record`.
+    #[arg(required = true)]
+    datasets: Vec<PathBuf>,
+    /// One JSON object per dataset instead of the table.
+    #[arg(long)]
+    json: bool,
+}
+
+/// `codimad dataset-stats`: what the student view of each dataset carries.
+pub fn stats(a: StatsArgs) -> Result<()> {
+    if !a.json {
+        println!("| dataset | sensing radius | episodes | rows | object in view | goal in view | object at t=0 | never sees object | |vel(o_t+1) - a_t| / v_max | |a_t| / v_max |");
+        println!("|---|---|---|---|---|---|---|---|---|---|");
+    }
+    for d in &a.datasets {
+        let data = dataset::Dataset::load(d).with_context(|| format!("loading {}", d.display()))?;
+        let s = dataset::view_stats(&data);
+        let r = data.manifest.env.common.sensing_radius;
+        if a.json {
+            let mut v = serde_json::to_value(&s)?;
+            v["dataset"] = d.display().to_string().into();
+            v["sensing_radius"] = r.into();
+            v["episodes"] = data.manifest.episodes_kept.into();
+            println!("{v}");
+        } else {
+            let pc = |x: f64| format!("{:.1} %", 100.0 * x);
+            println!(
+                "| {} | {r} | {} | {} | {} | {} | {} | {} | {:.4} | {:.3} |",
+                d.display(),
+                data.manifest.episodes_kept,
+                s.rows,
+                pc(s.object_in_view),
+                pc(s.goal_in_view),
+                pc(s.object_at_start),
+                pc(s.never_object),
+                s.vel_copy_error,
+                s.action_norm
+            );
+        }
     }
     Ok(())
 }

@@ -29,6 +29,10 @@ pub struct TrainStudentArgs {
     /// Student config overrides as JSON, e.g. '{"batch": 64}'.
     #[arg(long)]
     config: Option<String>,
+    /// Continue from `OUT/train-state/` when it holds a checkpoint of the
+    /// same dataset, model, seed and config (written after every epoch).
+    #[arg(long)]
+    resume: bool,
 }
 
 pub fn run(a: TrainStudentArgs) -> Result<()> {
@@ -50,13 +54,31 @@ pub fn run(a: TrainStudentArgs) -> Result<()> {
     bar.set_style(ProgressStyle::with_template(
         "{msg:36} [{bar:30}] {pos}/{len} epochs, eta {eta}",
     )?);
-    train_student(&data, &a.dataset, a.model, &cfg, a.seed, &a.out, &mut |s| {
-        bar.set_position(s.epoch as u64);
-        bar.set_message(format!(
-            "loss {:.4}, {:.0} samples/s",
-            s.loss, s.samples_per_s
-        ));
-    })?;
+    train_student(
+        &data,
+        &a.dataset,
+        a.model,
+        &cfg,
+        a.seed,
+        &a.out,
+        a.resume,
+        &mut |s| {
+            bar.set_position(s.epoch as u64);
+            let held = s
+                .heldout_loss
+                .map_or(String::new(), |h| format!(", held-out {h:.4}"));
+            bar.set_message(format!(
+                "loss {:.4}{held}, {:.0} samples/s",
+                s.loss, s.samples_per_s
+            ));
+            if !std::io::IsTerminal::is_terminal(&std::io::stderr()) {
+                eprintln!(
+                    "epoch {}: loss {:.4}{held}, {:.0} samples/s",
+                    s.epoch, s.loss, s.samples_per_s
+                );
+            }
+        },
+    )?;
     bar.finish();
     println!("student in {}", a.out.display());
     Ok(())

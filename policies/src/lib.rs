@@ -15,6 +15,7 @@ pub mod error;
 pub mod eval;
 pub mod mappo;
 pub mod nn;
+pub mod optim;
 pub mod student;
 
 pub use error::{PolicyError, PolicyResult};

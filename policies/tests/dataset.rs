@@ -3,7 +3,7 @@
 
 use codimad_policies::mappo::model::ModelMeta;
 use codimad_policies::mappo::{ActorKind, MappoConfig, MappoModel};
-use codimad_policies::student::dataset::{record, Dataset, FORMAT};
+use codimad_policies::student::dataset::{record, view_stats, Dataset, FORMAT};
 use codimad_sim::{EnvConfig, TaskKind, CELLS};
 
 fn oracle(dir: &std::path::Path, success_fraction: f64) {
@@ -39,7 +39,7 @@ fn record_filters_and_writes_a_loadable_dataset() {
     oracle(&ck, 0.01);
     let out = base.join("data");
     let mut calls = 0;
-    let m = record(&ck, 6, 100, 4, 2, &out, &mut |_, _| calls += 1).unwrap();
+    let m = record(&ck, None, 6, 100, 4, 2, &out, &mut |_, _| calls += 1).unwrap();
     assert_eq!(calls, 6);
     assert_eq!(
         (
@@ -64,7 +64,7 @@ fn record_filters_and_writes_a_loadable_dataset() {
 
     // Re-record with an impossible success bar: nothing kept, the old shards go.
     oracle(&ck, 1.0);
-    let m2 = record(&ck, 4, 100, 4, 2, &out, &mut |_, _| {}).unwrap();
+    let m2 = record(&ck, None, 4, 100, 4, 2, &out, &mut |_, _| {}).unwrap();
     assert_eq!((m2.episodes_kept, m2.discarded_failed), (0, 4));
     let files: Vec<String> = std::fs::read_dir(&out)
         .unwrap()
@@ -86,7 +86,7 @@ fn students_train_on_a_recorded_dataset_and_act() {
     let ck = base.join("oracle");
     oracle(&ck, 0.01);
     let data_dir = base.join("data");
-    record(&ck, 4, 7, 4, 10, &data_dir, &mut |_, _| {}).unwrap();
+    record(&ck, None, 4, 7, 4, 10, &data_dir, &mut |_, _| {}).unwrap();
     let data = Dataset::load(&data_dir).unwrap();
     for kind in [
         StudentKind::Codimad,
@@ -101,7 +101,7 @@ fn students_train_on_a_recorded_dataset_and_act() {
         };
         let out = base.join(format!("{kind:?}"));
         let mut losses = Vec::new();
-        train_student(&data, &data_dir, kind, &cfg, 1, &out, &mut |s| {
+        train_student(&data, &data_dir, kind, &cfg, 1, &out, false, &mut |s| {
             losses.push(s.loss)
         })
         .unwrap();
@@ -123,5 +123,161 @@ fn students_train_on_a_recorded_dataset_and_act() {
         assert!(a1.iter().all(|x| x.is_finite()));
         assert_eq!(a1, a2, "{kind:?}: same seed, same actions");
     }
+    std::fs::remove_dir_all(base).ok();
+}
+
+#[test]
+fn a_wider_student_view_records_the_same_episodes_and_stores_its_config() {
+    let base = std::env::temp_dir().join(format!("codimad-record-wide-{}", std::process::id()));
+    let ck = base.join("oracle");
+    oracle(&ck, 0.01);
+    let narrow = record(&ck, None, 4, 3, 4, 10, &base.join("a"), &mut |_, _| {}).unwrap();
+    let wide = record(
+        &ck,
+        Some(90.0),
+        4,
+        3,
+        4,
+        10,
+        &base.join("b"),
+        &mut |_, _| {},
+    )
+    .unwrap();
+    assert_eq!(wide.env.common.sensing_radius, 90.0);
+    assert_ne!(narrow.env.common.sensing_radius, 90.0);
+    // The oracle's inputs do not depend on the radius: same actions, same rows.
+    assert_eq!(
+        (narrow.rows, narrow.episodes_kept),
+        (wide.rows, wide.episodes_kept)
+    );
+    let (da, db) = (
+        Dataset::load(&base.join("a")).unwrap(),
+        Dataset::load(&base.join("b")).unwrap(),
+    );
+    assert_eq!(da.action, db.action);
+    assert_ne!(da.obs, db.obs, "the student view differs");
+    assert!(record(
+        &ck,
+        Some(-1.0),
+        4,
+        3,
+        4,
+        10,
+        &base.join("c"),
+        &mut |_, _| {}
+    )
+    .is_err());
+    let st = view_stats(&db);
+    assert_eq!(st.rows, db.rows());
+    assert!(st.vel_copy_error.is_finite() && st.object_in_view >= 0.0 && st.object_in_view <= 1.0);
+    std::fs::remove_dir_all(base).ok();
+}
+
+#[test]
+fn a_resumed_student_run_ends_bitwise_equal_to_an_uninterrupted_one() {
+    use codimad_policies::student::{train_student, StudentConfig, StudentKind};
+    let base = std::env::temp_dir().join(format!("codimad-resume-{}", std::process::id()));
+    let ck = base.join("oracle");
+    oracle(&ck, 0.01);
+    let data_dir = base.join("data");
+    record(&ck, None, 4, 7, 4, 10, &data_dir, &mut |_, _| {}).unwrap();
+    let data = Dataset::load(&data_dir).unwrap();
+    for kind in [StudentKind::Codimad, StudentKind::BcRnn] {
+        let cfg = StudentConfig {
+            epochs: 3,
+            batch: 8,
+            window: 4,
+            burn_in: 4,
+            vel_noise: 0.1,
+            vel_dropout: 0.2,
+            ..StudentConfig::default()
+        };
+        let (a, b) = (
+            base.join(format!("{kind:?}-a")),
+            base.join(format!("{kind:?}-b")),
+        );
+        let mut la = Vec::new();
+        train_student(&data, &data_dir, kind, &cfg, 2, &a, false, &mut |s| {
+            la.push(s.loss)
+        })
+        .unwrap();
+        // "Killed" after epoch 1, then resumed (more epochs continue a run).
+        let one = StudentConfig {
+            epochs: 1,
+            ..cfg.clone()
+        };
+        train_student(&data, &data_dir, kind, &one, 2, &b, false, &mut |_| {}).unwrap();
+        let mut lb = Vec::new();
+        train_student(&data, &data_dir, kind, &cfg, 2, &b, true, &mut |s| {
+            lb.push(s.loss)
+        })
+        .unwrap();
+        assert_eq!(lb.len(), 2, "{kind:?}: resumed at epoch 2");
+        assert_eq!(la[1..], lb[..], "{kind:?}: same losses after the resume");
+        let wa = std::fs::read(a.join("student.safetensors")).unwrap();
+        let wb = std::fs::read(b.join("student.safetensors")).unwrap();
+        assert_eq!(wa, wb, "{kind:?}: same weights");
+        let lines = std::fs::read_to_string(b.join("metrics.jsonl")).unwrap();
+        assert_eq!(lines.lines().count(), 3, "metrics of every epoch");
+        // Without --resume the run starts over.
+        let mut lc = Vec::new();
+        train_student(&data, &data_dir, kind, &cfg, 2, &b, false, &mut |s| {
+            lc.push(s.loss)
+        })
+        .unwrap();
+        assert_eq!(lc, la);
+    }
+    std::fs::remove_dir_all(base).ok();
+}
+
+#[test]
+fn enough_episodes_give_a_held_out_loss_and_its_blank_velocity_twin() {
+    use codimad_policies::student::{train_student, StudentConfig, StudentKind};
+    let base = std::env::temp_dir().join(format!("codimad-heldout-{}", std::process::id()));
+    let ck = base.join("oracle");
+    oracle(&ck, 0.01);
+    let data_dir = base.join("data");
+    record(&ck, None, 8, 7, 4, 10, &data_dir, &mut |_, _| {}).unwrap();
+    let data = Dataset::load(&data_dir).unwrap();
+    let cfg = StudentConfig {
+        epochs: 2,
+        batch: 16,
+        holdout: 0.25,
+        lr: 1e-3,
+        ..StudentConfig::default()
+    };
+    let mut stats = Vec::new();
+    train_student(
+        &data,
+        &data_dir,
+        StudentKind::BcRnn,
+        &cfg,
+        0,
+        &base.join("s"),
+        false,
+        &mut |s| stats.push(s.clone()),
+    )
+    .unwrap();
+    for s in &stats {
+        let (h, hb) = (s.heldout_loss.unwrap(), s.heldout_loss_blank_vel.unwrap());
+        assert!(h.is_finite() && hb.is_finite() && h != hb, "{s:?}");
+    }
+    let none = StudentConfig {
+        holdout: 0.0,
+        ..cfg
+    };
+    let mut stats = Vec::new();
+    train_student(
+        &data,
+        &data_dir,
+        StudentKind::BcRnn,
+        &none,
+        0,
+        &base.join("t"),
+        false,
+        &mut |s| stats.push(s.clone()),
+    )
+    .unwrap();
+    assert!(stats.iter().all(|s| s.heldout_loss.is_none()));
     std::fs::remove_dir_all(base).ok();
 }

@@ -142,11 +142,34 @@ fn write_shard(dir: &Path, name: &str, eps: &[Episode], first_seq: u32) -> Polic
     })
 }
 
+/// The config a dataset of `oracle_env`'s oracle is recorded on: the
+/// oracle's own, with the student's `sensing_radius` replaced when given.
+/// The oracle's inputs do not depend on `sensing_radius`
+/// (`server/sim/tests/views.rs`), so the oracle acts exactly as it was trained.
+pub fn student_env(oracle_env: &EnvConfig, sensing_radius: Option<f32>) -> PolicyResult<EnvConfig> {
+    let mut env = oracle_env.clone();
+    if let Some(r) = sensing_radius {
+        env.common.sensing_radius = r;
+        env.validate()?;
+    }
+    Ok(env)
+}
+
+/// Whether `env` differs from `oracle_env` in nothing but the student's sensing radius.
+fn same_but_sensing(env: &EnvConfig, oracle_env: &EnvConfig) -> bool {
+    let mut e = env.clone();
+    e.common.sensing_radius = oracle_env.common.sensing_radius;
+    &e == oracle_env
+}
+
 /// Records `episodes` deterministic oracle episodes (seeds `seed + i`, in
 /// rounds of `num_envs`) into `out`, keeping the successful collision-free
-/// ones. `progress(done, kept)` is called after every finished episode.
+/// ones, with the student view at `sensing_radius` (default: the oracle
+/// config's). `progress(done, kept)` is called after every finished episode.
+#[allow(clippy::too_many_arguments)]
 pub fn record(
     oracle_dir: &Path,
+    sensing_radius: Option<f32>,
     episodes: usize,
     seed: u64,
     num_envs: usize,
@@ -156,9 +179,11 @@ pub fn record(
 ) -> PolicyResult<Manifest> {
     let (model, meta) = MappoModel::load(oracle_dir)?;
     let m = num_envs.min(episodes).max(1);
-    let mut env = LocalEnv::new(meta.env.clone(), m, seed, record_views(&model))?;
+    let env_cfg = student_env(&meta.env, sensing_radius)?;
+    let mut env = LocalEnv::new(env_cfg.clone(), m, seed, record_views(&model))?;
     record_on(
         &mut env,
+        &env_cfg,
         oracle_dir,
         episodes,
         seed,
@@ -174,9 +199,13 @@ pub fn record_views(model: &MappoModel) -> ViewSet {
 }
 
 /// [`record`] on a given batch (in-process or remote, SameStep autoreset,
-/// rendering [`record_views`] of the oracle, of the oracle's task config).
+/// rendering [`record_views`] of the oracle) that runs `env_cfg`: the
+/// oracle's config, or [`student_env`] of it. The manifest stores `env_cfg`,
+/// and the students are evaluated on it.
+#[allow(clippy::too_many_arguments)]
 pub fn record_on(
     env: &mut dyn TrainEnv,
+    env_cfg: &EnvConfig,
     oracle_dir: &Path,
     episodes: usize,
     seed: u64,
@@ -185,6 +214,12 @@ pub fn record_on(
     progress: &mut dyn FnMut(usize, usize),
 ) -> PolicyResult<Manifest> {
     let (model, meta) = MappoModel::load(oracle_dir)?;
+    if !same_but_sensing(env_cfg, &meta.env) {
+        return Err(PolicyError::Config(
+            "the recording config differs from the oracle's in more than common.sensing_radius"
+                .into(),
+        ));
+    }
     let m = env.num_envs();
     let n = env.n_robots();
     std::fs::create_dir_all(out).map_err(io_err(out))?;
@@ -305,7 +340,7 @@ pub fn record_on(
     let manifest = Manifest {
         format: FORMAT.into(),
         task: meta.env.kind().name().into(),
-        env: meta.env.clone(),
+        env: env_cfg.clone(),
         oracle: oracle_dir.display().to_string(),
         oracle_hash: file_hash(&oracle_dir.join("actor.safetensors"))?,
         episodes_run: run,
@@ -408,4 +443,75 @@ impl Dataset {
     pub fn rows(&self) -> usize {
         self.done.len()
     }
+}
+
+/// What the student view of a dataset carries (`codimad dataset-stats`):
+/// how often the task's object is in view, and how exactly the ego-velocity
+/// channel gives away the previous action.
+#[derive(Debug, Clone, Default, Serialize, Deserialize)]
+pub struct ViewStats {
+    /// Rows (robot-steps).
+    pub rows: usize,
+    /// Sequences (one robot of one episode).
+    pub sequences: usize,
+    /// Share of rows whose task channel shows the task's object (value 1:
+    /// the evader on pursuit, the box on box pushing, uncovered cells on
+    /// coverage).
+    pub object_in_view: f64,
+    /// Share of rows that show the goal zone (value 0.5; box pushing only).
+    pub goal_in_view: f64,
+    /// Share of sequences whose first row shows the object.
+    pub object_at_start: f64,
+    /// Share of sequences that never show the object.
+    pub never_object: f64,
+    /// Mean `|vel(o_{t+1}) - a_t|` in units of `max_speed`: how well the
+    /// next row's ego-velocity channel reproduces the recorded action.
+    pub vel_copy_error: f64,
+    /// Mean `|a_t|` in units of `max_speed`, the scale of that error.
+    pub action_norm: f64,
+}
+
+/// Computes [`ViewStats`] of `data`.
+pub fn view_stats(data: &Dataset) -> ViewStats {
+    let rows = data.rows();
+    let vmax = data.manifest.env.common.max_speed;
+    let mut s = ViewStats {
+        rows,
+        ..ViewStats::default()
+    };
+    let (mut obj, mut goal, mut copy_n) = (0usize, 0usize, 0usize);
+    let (mut start_obj, mut seq_seen, mut seq_never) = (0usize, false, 0usize);
+    for r in 0..rows {
+        let task = &data.obs[r * 4 * CELLS + 3 * CELLS..(r + 1) * 4 * CELLS];
+        let has_obj = task.iter().any(|&v| v == 1.0);
+        obj += has_obj as usize;
+        goal += task.iter().any(|&v| v == 0.5) as usize;
+        let first = r == 0 || data.seq[r] != data.seq[r - 1];
+        if first {
+            s.sequences += 1;
+            start_obj += has_obj as usize;
+            seq_seen = false;
+        }
+        seq_seen |= has_obj;
+        let last = r + 1 == rows || data.seq[r + 1] != data.seq[r];
+        if last {
+            seq_never += (!seq_seen) as usize;
+        } else {
+            let next = &data.obs[(r + 1) * 4 * CELLS + CELLS..(r + 1) * 4 * CELLS + 2 * CELLS];
+            let v = codimad_sim::read_velocity(next, vmax);
+            let a = &data.action[2 * r..2 * r + 2];
+            s.vel_copy_error +=
+                (((v[0] - a[0]).powi(2) + (v[1] - a[1]).powi(2)).sqrt() / vmax) as f64;
+            s.action_norm += ((a[0].powi(2) + a[1].powi(2)).sqrt() / vmax) as f64;
+            copy_n += 1;
+        }
+    }
+    let share = |k: usize, n: usize| k as f64 / n.max(1) as f64;
+    s.object_in_view = share(obj, rows);
+    s.goal_in_view = share(goal, rows);
+    s.object_at_start = share(start_obj, s.sequences);
+    s.never_object = share(seq_never, s.sequences);
+    s.vel_copy_error /= copy_n.max(1) as f64;
+    s.action_norm /= copy_n.max(1) as f64;
+    s
 }

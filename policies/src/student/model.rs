@@ -88,6 +88,19 @@ pub struct StudentConfig {
     pub batch: usize,
     /// Steps per training window (BPTT length).
     pub window: usize,
+    /// Steps of the sequence before each window run through the GRU without
+    /// loss to warm its hidden state (0: every window starts from a zero
+    /// state, as deployment does only at an episode's start).
+    pub burn_in: usize,
+    /// Share of the dataset's episodes (the last ones) held out for the
+    /// per-epoch held-out loss; they are not trained on.
+    pub holdout: f64,
+    /// Std of a velocity offset, in units of `max_speed`, added to the
+    /// ego-velocity channel of every training row (the field stays linear):
+    /// against copying the previous action out of that channel.
+    pub vel_noise: f32,
+    /// Probability of blanking the ego-velocity channel of a training row.
+    pub vel_dropout: f32,
 }
 
 impl Default for StudentConfig {
@@ -105,6 +118,10 @@ impl Default for StudentConfig {
             epochs: 50,
             batch: 128,
             window: 10,
+            burn_in: 0,
+            holdout: 0.05,
+            vel_noise: 0.0,
+            vel_dropout: 0.0,
         }
     }
 }

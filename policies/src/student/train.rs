@@ -3,15 +3,16 @@
 
 use std::path::Path;
 
-use candle_core::{DType, Device, Tensor, Var};
-use candle_nn::{AdamW, Optimizer, ParamsAdamW, VarBuilder, VarMap};
+use candle_core::{DType, Device, Tensor};
+use candle_nn::{VarBuilder, VarMap};
 use codimad_sim::rng::SimRng;
-use codimad_sim::CELLS;
+use codimad_sim::{CELLS, GRID};
 use serde::{Deserialize, Serialize};
 
 use crate::error::{io_err, PolicyError, PolicyResult};
 use crate::mappo::model::write_json_atomic;
 use crate::nn::init_seeded;
+use crate::optim::{AdamParams, AdamW};
 use crate::student::dataset::{ActionStats, Dataset};
 use crate::student::model::{
     diffusion_loss_rows, sample_actions, BcHead, NoisePredictor, StudentConfig, StudentEncoder,
@@ -70,13 +71,19 @@ pub struct StudentMeta {
     pub oracle_hash: String,
 }
 
-/// One epoch's summary.
+/// One epoch's summary (one line of `metrics.jsonl`).
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct EpochStats {
     /// Epoch (1-based).
     pub epoch: usize,
     /// Mean training loss.
     pub loss: f64,
+    /// Mean loss on the held-out episodes (the EMA weights, no augmentation);
+    /// `None` when nothing is held out.
+    pub heldout_loss: Option<f64>,
+    /// The same with the ego-velocity channel blanked: how much the student
+    /// leans on that channel (the copycat shortcut).
+    pub heldout_loss_blank_vel: Option<f64>,
     /// Optimiser steps so far.
     pub steps: usize,
     /// Wall seconds of the epoch.
@@ -85,8 +92,345 @@ pub struct EpochStats {
     pub samples_per_s: f64,
 }
 
+/// Seed salts of the training streams.
+const SHUFFLE_SALT: u64 = 0x5717_DE47;
+/// The held-out loss draws its diffusion noise from this fixed stream, so
+/// epochs are compared on the same noise.
+const HELDOUT_SEED: u64 = 0x4E1D_0D75;
+
+/// A training window: `len` consecutive rows from `start`, after `pre`
+/// burn-in rows of the same sequence.
+#[derive(Debug, Clone, Copy, Serialize, Deserialize)]
+struct Window {
+    start: usize,
+    len: usize,
+    pre: usize,
+}
+
+/// The dataset cut into windows, split into training and held-out episodes.
+struct Prepared {
+    /// Z-scored actions `[R, 2]`.
+    norm: Vec<f32>,
+    train: Vec<Window>,
+    held: Vec<Window>,
+    /// Steps per window (1 without a GRU).
+    w: usize,
+    /// The velocity channel's basis `(u, w)` per cell.
+    basis: Vec<(f32, f32)>,
+}
+
+impl Prepared {
+    fn new(data: &Dataset, kind: StudentKind, cfg: &StudentConfig) -> Self {
+        let st = &data.manifest.action_stats;
+        let norm = data
+            .action
+            .chunks(2)
+            .flat_map(|a| {
+                [
+                    (a[0] - st.mean[0]) / st.std[0],
+                    (a[1] - st.mean[1]) / st.std[1],
+                ]
+            })
+            .collect();
+        let mut seqs: Vec<(usize, usize)> = Vec::new();
+        let mut start = 0;
+        for i in 1..=data.rows() {
+            if i == data.rows() || data.seq[i] != data.seq[start] {
+                seqs.push((start, i - start));
+                start = i;
+            }
+        }
+        let w = if kind.recurrent() {
+            cfg.window.max(1)
+        } else {
+            1
+        };
+        let burn = if kind.recurrent() { cfg.burn_in } else { 0 };
+        // Episodes are the sequences' ids divided by N; the last ones are held out.
+        let n = data.manifest.n_robots.max(1) as u32;
+        let episodes = data.manifest.episodes_kept;
+        let held_eps = (episodes as f64 * cfg.holdout.clamp(0.0, 0.5)).floor() as u32;
+        let first_held = data
+            .seq
+            .iter()
+            .max()
+            .map_or(0, |&m| m / n + 1)
+            .saturating_sub(held_eps);
+        let (mut train, mut held) = (Vec::new(), Vec::new());
+        for &(s, len) in &seqs {
+            let dst = if data.seq[s] / n >= first_held && held_eps > 0 {
+                &mut held
+            } else {
+                &mut train
+            };
+            for j in 0..len.div_ceil(w) {
+                let off = j * w;
+                dst.push(Window {
+                    start: s + off,
+                    len: (len - off).min(w),
+                    pre: burn.min(off),
+                });
+            }
+        }
+        let half = GRID as f32 / 2.0;
+        let basis = (0..CELLS)
+            .map(|k| {
+                let (row, col) = (k / GRID, k % GRID);
+                (
+                    (col as f32 + 0.5 - half) / half,
+                    (half - row as f32 - 0.5) / half,
+                )
+            })
+            .collect();
+        Self {
+            norm,
+            train,
+            held,
+            w,
+            basis,
+        }
+    }
+}
+
+/// How the velocity channel of a batch's rows is altered.
+enum VelInput<'a> {
+    /// As recorded.
+    Asis,
+    /// Training augmentation drawn from the generator.
+    Augment(&'a StudentConfig),
+    /// Blanked (zeros).
+    Blank,
+}
+
+/// Copies row `r`'s observation into `obs`, altering the velocity channel.
+fn push_row(
+    obs: &mut Vec<f32>,
+    data: &Dataset,
+    p: &Prepared,
+    r: usize,
+    vel: &VelInput,
+    rng: &mut SimRng,
+) {
+    let at = obs.len();
+    obs.extend_from_slice(&data.obs[r * 4 * CELLS..(r + 1) * 4 * CELLS]);
+    let ch = &mut obs[at + CELLS..at + 2 * CELLS];
+    match vel {
+        VelInput::Asis => {}
+        VelInput::Blank => ch.fill(0.0),
+        VelInput::Augment(cfg) => {
+            if cfg.vel_dropout > 0.0 && rng.unit_f32() < cfg.vel_dropout {
+                ch.fill(0.0);
+            } else if cfg.vel_noise > 0.0 {
+                let (dx, dy) = (
+                    rng.normal_f32() * cfg.vel_noise,
+                    rng.normal_f32() * cfg.vel_noise,
+                );
+                for (f, &(u, w)) in ch.iter_mut().zip(&p.basis) {
+                    *f += dx * u + dy * w;
+                }
+            }
+        }
+    }
+}
+
+/// The mean loss of the windows `mb` (burn-in first, then `w` steps).
+fn batch_loss(
+    net: &StudentNet,
+    sched: &Schedule,
+    cfg: &StudentConfig,
+    data: &Dataset,
+    p: &Prepared,
+    mb: &[Window],
+    vel: &VelInput,
+    rng: &mut SimRng,
+) -> PolicyResult<(Tensor, usize)> {
+    let dev = Device::Cpu;
+    let b = mb.len();
+    let mut h = Tensor::zeros((b, net.encoder.hidden()), DType::F32, &dev)?;
+    let bmax = mb.iter().map(|w| w.pre).max().unwrap_or(0);
+    for k in 0..bmax {
+        let mut obs = Vec::with_capacity(b * 4 * CELLS);
+        let mut mask = Vec::with_capacity(b);
+        for win in mb {
+            let lead = bmax - win.pre;
+            let (row, m) = if k < lead {
+                (win.start, 0.0)
+            } else {
+                (win.start - (bmax - k), (k > lead) as u8 as f32)
+            };
+            push_row(&mut obs, data, p, row, vel, rng);
+            mask.push(m);
+        }
+        let (_, h2) = net.encoder.step(
+            &StudentObs::from_student_view(obs, b)?,
+            &h,
+            &Tensor::from_vec(mask, (b, 1), &dev)?,
+        )?;
+        h = h2.detach();
+    }
+    let mut losses = Vec::with_capacity(p.w);
+    let mut samples = 0;
+    for step in 0..p.w {
+        // Windows shorter than w repeat their last row with zero loss weight.
+        let mut obs = Vec::with_capacity(b * 4 * CELLS);
+        let (mut a0, mut valid, mut mask) = (
+            Vec::with_capacity(2 * b),
+            Vec::with_capacity(b),
+            Vec::with_capacity(b),
+        );
+        for win in mb {
+            let r = win.start + step.min(win.len - 1);
+            push_row(&mut obs, data, p, r, vel, rng);
+            a0.extend_from_slice(&p.norm[2 * r..2 * r + 2]);
+            valid.push((step < win.len) as u8 as f32);
+            mask.push(if step == 0 && win.pre == 0 {
+                0.0f32
+            } else {
+                1.0
+            });
+        }
+        samples += valid.iter().filter(|&&v| v > 0.0).count();
+        let mask = Tensor::from_vec(mask, (b, 1), &dev)?;
+        let (c, h2) = net
+            .encoder
+            .step(&StudentObs::from_student_view(obs, b)?, &h, &mask)?;
+        h = h2;
+        let valid = Tensor::from_vec(valid, b, &dev)?;
+        let l = match (&net.eps, &net.bc) {
+            (Some(eps), _) => diffusion_loss_rows(eps, sched, &a0, &c, rng, cfg.alpha_weighting)?,
+            (None, Some(bc)) => (bc.forward(&c)? - Tensor::from_vec(a0, (b, 2), &dev)?)?
+                .sqr()?
+                .sum(1)?,
+            _ => return Err(PolicyError::Config("a student has exactly one head".into())),
+        };
+        let n = valid.sum_all()?.to_scalar::<f32>()?.max(1.0) as f64;
+        losses.push(((l * &valid)?.sum_all()? / n)?);
+    }
+    Ok((Tensor::stack(&losses, 0)?.mean_all()?, samples))
+}
+
+/// Windows per minibatch.
+fn per_batch(cfg: &StudentConfig, p: &Prepared) -> usize {
+    (cfg.batch / p.w).max(1)
+}
+
+/// Mean loss of `net` over the held-out windows (fixed noise stream).
+fn heldout_loss(
+    net: &StudentNet,
+    sched: &Schedule,
+    cfg: &StudentConfig,
+    data: &Dataset,
+    p: &Prepared,
+    vel: VelInput,
+) -> PolicyResult<Option<f64>> {
+    if p.held.is_empty() {
+        return Ok(None);
+    }
+    let mut rng = SimRng::new(HELDOUT_SEED);
+    let (mut sum, mut nb) = (0.0f64, 0usize);
+    for mb in p.held.chunks(per_batch(cfg, p)) {
+        let (l, _) = batch_loss(net, sched, cfg, data, p, mb, &vel, &mut rng)?;
+        sum += l.to_scalar::<f32>()? as f64;
+        nb += 1;
+    }
+    Ok(Some(sum / nb.max(1) as f64))
+}
+
+/// What a killed run resumes from (`train-state/state.json`).
+#[derive(Debug, Clone, Serialize, Deserialize)]
+struct TrainState {
+    kind: StudentKind,
+    config: StudentConfig,
+    seed: u64,
+    rows: usize,
+    oracle_hash: String,
+    epoch: usize,
+    steps: usize,
+    rng: [u64; 4],
+    order: Vec<usize>,
+    history: Vec<EpochStats>,
+}
+
+/// The networks, their EMA copy and the optimiser of one run.
+struct Run {
+    vm: VarMap,
+    ema: VarMap,
+    net: StudentNet,
+    ema_net: StudentNet,
+    opt: AdamW,
+}
+
+impl Run {
+    fn new(kind: StudentKind, cfg: &StudentConfig, seed: u64) -> PolicyResult<Self> {
+        let dev = Device::Cpu;
+        let vm = VarMap::new();
+        let net = StudentNet::new(kind, cfg, VarBuilder::from_varmap(&vm, DType::F32, &dev))?;
+        init_seeded(&vm, seed, &[])?;
+        let ema = VarMap::new();
+        let ema_net = StudentNet::new(kind, cfg, VarBuilder::from_varmap(&ema, DType::F32, &dev))?;
+        copy_vars(&vm, &ema, 0.0)?;
+        let opt = AdamW::new(&vm, AdamParams::new(cfg.lr, cfg.weight_decay))?;
+        Ok(Self {
+            vm,
+            ema,
+            net,
+            ema_net,
+            opt,
+        })
+    }
+
+    fn save(&self, dir: &Path, state: &TrainState) -> PolicyResult<()> {
+        std::fs::create_dir_all(dir).map_err(io_err(dir))?;
+        for (name, vm) in [("weights", &self.vm), ("ema", &self.ema)] {
+            let tmp = dir.join(format!(".{name}.tmp"));
+            vm.save(&tmp)?;
+            let path = dir.join(format!("{name}.safetensors"));
+            std::fs::rename(&tmp, &path).map_err(io_err(&path))?;
+        }
+        let tmp = dir.join(".adam.tmp");
+        self.opt.save(&tmp)?;
+        let path = dir.join("adam.safetensors");
+        std::fs::rename(&tmp, &path).map_err(io_err(&path))?;
+        // The state is written last: it names a complete checkpoint.
+        write_json_atomic(&dir.join("state.json"), state)
+    }
+
+    fn load(&mut self, dir: &Path) -> PolicyResult<()> {
+        for (name, vm) in [("weights", &mut self.vm), ("ema", &mut self.ema)] {
+            let path = dir.join(format!("{name}.safetensors"));
+            vm.load(&path).map_err(|e| PolicyError::BadFile {
+                path: path.clone(),
+                reason: e.to_string(),
+            })?;
+        }
+        self.opt.load(&dir.join("adam.safetensors"))
+    }
+}
+
+/// Reads a resumable state of the same run from `dir`, if there is one.
+fn read_state(dir: &Path, fresh: &TrainState) -> Option<TrainState> {
+    let text = std::fs::read_to_string(dir.join("state.json")).ok()?;
+    let s: TrainState = serde_json::from_str(&text).ok()?;
+    // More epochs continue a run: the epoch count is not an input of the
+    // epochs already done.
+    let cfg = StudentConfig {
+        epochs: fresh.config.epochs,
+        ..s.config.clone()
+    };
+    let same = s.kind == fresh.kind
+        && cfg == fresh.config
+        && s.seed == fresh.seed
+        && s.rows == fresh.rows
+        && s.oracle_hash == fresh.oracle_hash;
+    same.then_some(s)
+}
+
 /// Trains a student on `data`; writes `student.safetensors` (EMA weights),
-/// `student.json` and `metrics.jsonl` into `out`.
+/// `student.json` and `metrics.jsonl` (train and held-out loss per epoch)
+/// into `out`. Every epoch ends with a checkpoint in `out/train-state/`;
+/// with `resume`, a run of the same inputs continues from it exactly (the
+/// optimiser's moments and the generators included).
+#[allow(clippy::too_many_arguments)]
 pub fn train_student(
     data: &Dataset,
     dataset_dir: &Path,
@@ -94,6 +438,7 @@ pub fn train_student(
     cfg: &StudentConfig,
     seed: u64,
     out: &Path,
+    resume: bool,
     on_epoch: &mut dyn FnMut(&EpochStats),
 ) -> PolicyResult<()> {
     if data.rows() == 0 {
@@ -102,147 +447,108 @@ pub fn train_student(
         ));
     }
     std::fs::create_dir_all(out).map_err(io_err(out))?;
-    let dev = Device::Cpu;
-    let vm = VarMap::new();
-    let net = StudentNet::new(kind, cfg, VarBuilder::from_varmap(&vm, DType::F32, &dev))?;
-    init_seeded(&vm, seed, &[])?;
-    let ema = VarMap::new();
-    let _ema_net = StudentNet::new(kind, cfg, VarBuilder::from_varmap(&ema, DType::F32, &dev))?;
-    copy_vars(&vm, &ema, 0.0)?;
-    let vars: Vec<Var> = vm.all_vars();
-    let mut opt = AdamW::new(
-        vars,
-        ParamsAdamW {
-            lr: cfg.lr,
-            weight_decay: cfg.weight_decay,
-            ..ParamsAdamW::default()
-        },
-    )?;
+    let p = Prepared::new(data, kind, cfg);
+    let mut run = Run::new(kind, cfg, seed)?;
     let sched = Schedule::new(&cfg.schedule);
-    let st = &data.manifest.action_stats;
-    let norm: Vec<f32> = data
-        .action
-        .chunks(2)
-        .flat_map(|a| {
-            [
-                (a[0] - st.mean[0]) / st.std[0],
-                (a[1] - st.mean[1]) / st.std[1],
-            ]
-        })
-        .collect();
-    // Sequences: maximal runs of one `seq` id.
-    let mut seqs: Vec<(usize, usize)> = Vec::new();
-    let mut start = 0;
-    for i in 1..=data.rows() {
-        if i == data.rows() || data.seq[i] != data.seq[start] {
-            seqs.push((start, i - start));
-            start = i;
-        }
-    }
-    let w = if kind.recurrent() {
-        cfg.window.max(1)
-    } else {
-        1
+    let state_dir = out.join("train-state");
+    let fresh = TrainState {
+        kind,
+        config: cfg.clone(),
+        seed,
+        rows: data.rows(),
+        oracle_hash: data.manifest.oracle_hash.clone(),
+        epoch: 0,
+        steps: 0,
+        rng: SimRng::new(seed ^ SHUFFLE_SALT).state(),
+        order: (0..p.train.len()).collect(),
+        history: Vec::new(),
     };
-    let windows: Vec<(usize, usize)> = seqs
-        .iter()
-        .flat_map(|&(s, len)| (0..len.div_ceil(w)).map(move |j| (s + j * w, (len - j * w).min(w))))
-        .collect();
-    let mut rng = SimRng::new(seed ^ 0x5717_DE47);
-    let mut order: Vec<usize> = (0..windows.len()).collect();
+    let mut state = match read_state(&state_dir, &fresh).filter(|_| resume) {
+        Some(s) => {
+            run.load(&state_dir)?;
+            s
+        }
+        None => fresh,
+    };
+    let mut rng = SimRng::from_state(state.rng);
     let metrics_path = out.join("metrics.jsonl");
-    let mut metrics = std::fs::File::create(&metrics_path).map_err(io_err(&metrics_path))?;
-    let hdim = net.encoder.hidden();
-    let mut steps = 0usize;
-    for epoch in 1..=cfg.epochs {
+    for epoch in state.epoch + 1..=cfg.epochs {
         let t0 = std::time::Instant::now();
+        let order = &mut state.order;
         for i in (1..order.len()).rev() {
             let j = (rng.next_u64() % (i as u64 + 1)) as usize;
             order.swap(i, j);
         }
         let (mut loss_sum, mut nb, mut samples) = (0.0f64, 0usize, 0usize);
-        for mb in order.chunks((cfg.batch / w).max(1)) {
-            let b = mb.len();
-            let mut h = Tensor::zeros((b, hdim), DType::F32, &dev)?;
-            let ones = Tensor::ones((b, 1), DType::F32, &dev)?;
-            let mut losses = Vec::with_capacity(w);
-            for step in 0..w {
-                // Rows of this step; windows shorter than w repeat their last
-                // row with zero loss weight.
-                let rows: Vec<(usize, bool)> = mb
-                    .iter()
-                    .map(|&k| {
-                        let (s, len) = windows[k];
-                        (s + step.min(len - 1), step < len)
-                    })
-                    .collect();
-                let mut obs = Vec::with_capacity(b * 4 * CELLS);
-                let mut a0 = Vec::with_capacity(2 * b);
-                let mut valid = Vec::with_capacity(b);
-                for &(r, v) in &rows {
-                    obs.extend_from_slice(&data.obs[r * 4 * CELLS..(r + 1) * 4 * CELLS]);
-                    a0.extend_from_slice(&norm[2 * r..2 * r + 2]);
-                    valid.push(v as u8 as f32);
-                }
-                samples += valid.iter().filter(|&&v| v > 0.0).count();
-                let (c, h2) =
-                    net.encoder
-                        .step(&StudentObs::from_student_view(obs, b)?, &h, &ones)?;
-                h = h2;
-                let valid = Tensor::from_vec(valid, b, &dev)?;
-                let l = match (&net.eps, &net.bc) {
-                    (Some(eps), _) => {
-                        diffusion_loss_rows(eps, &sched, &a0, &c, &mut rng, cfg.alpha_weighting)?
-                    }
-                    (None, Some(bc)) => {
-                        let a = Tensor::from_vec(a0, (b, 2), &dev)?;
-                        (bc.forward(&c)? - a)?.sqr()?.sum(1)?
-                    }
-                    _ => unreachable!("a student has one head"),
-                };
-                losses.push(
-                    ((l * &valid)?.sum_all()?
-                        / valid.sum_all()?.to_scalar::<f32>()?.max(1.0) as f64)?,
-                );
-            }
-            let loss = (Tensor::stack(&losses, 0)?.mean_all())?;
-            opt.backward_step(&loss)?;
-            copy_vars(&vm, &ema, cfg.ema_decay)?;
+        let batch: Vec<Window> = order.iter().map(|&k| p.train[k]).collect();
+        for mb in batch.chunks(per_batch(cfg, &p)) {
+            let (loss, n) = batch_loss(
+                &run.net,
+                &sched,
+                cfg,
+                data,
+                &p,
+                mb,
+                &VelInput::Augment(cfg),
+                &mut rng,
+            )?;
+            run.opt.backward_step(&loss)?;
+            copy_vars(&run.vm, &run.ema, cfg.ema_decay)?;
             loss_sum += loss.to_scalar::<f32>()? as f64;
             nb += 1;
-            steps += 1;
+            samples += n;
+            state.steps += 1;
         }
         let secs = t0.elapsed().as_secs_f64();
         let s = EpochStats {
             epoch,
             loss: loss_sum / nb.max(1) as f64,
-            steps,
+            heldout_loss: heldout_loss(&run.ema_net, &sched, cfg, data, &p, VelInput::Asis)?,
+            heldout_loss_blank_vel: heldout_loss(
+                &run.ema_net,
+                &sched,
+                cfg,
+                data,
+                &p,
+                VelInput::Blank,
+            )?,
+            steps: state.steps,
             seconds: secs,
             samples_per_s: samples as f64 / secs,
         };
-        use std::io::Write;
-        writeln!(
-            metrics,
-            "{}",
-            serde_json::to_string(&s).map_err(|e| PolicyError::Config(e.to_string()))?
-        )
-        .map_err(io_err(&metrics_path))?;
+        state.epoch = epoch;
+        state.rng = rng.state();
+        state.history.push(s.clone());
+        write_metrics(&metrics_path, &state.history)?;
+        run.save(&state_dir, &state)?;
         on_epoch(&s);
     }
     let meta = StudentMeta {
         kind,
         config: cfg.clone(),
-        action_stats: st.clone(),
+        action_stats: data.manifest.action_stats.clone(),
         env: data.manifest.env.clone(),
         seed,
         dataset: dataset_dir.display().to_string(),
         oracle_hash: data.manifest.oracle_hash.clone(),
     };
     let tmp = out.join(".student.safetensors.tmp");
-    ema.save(&tmp)?;
+    run.ema.save(&tmp)?;
     let path = out.join("student.safetensors");
     std::fs::rename(&tmp, &path).map_err(io_err(&path))?;
     write_json_atomic(&out.join("student.json"), &meta)
+}
+
+/// Rewrites `metrics.jsonl` with one line per epoch so far.
+fn write_metrics(path: &Path, history: &[EpochStats]) -> PolicyResult<()> {
+    let mut text = String::new();
+    for s in history {
+        text.push_str(&serde_json::to_string(s).map_err(|e| PolicyError::Config(e.to_string()))?);
+        text.push('\n');
+    }
+    let tmp = path.with_extension("jsonl.tmp");
+    std::fs::write(&tmp, text).map_err(io_err(&tmp))?;
+    std::fs::rename(&tmp, path).map_err(io_err(path))
 }
 
 /// `dst = decay * dst + (1 - decay) * src` for every variable (by name).

@@ -99,14 +99,26 @@ pub struct CommonConfig {
     pub obstacle_half_max: f32,
     /// Free gap kept between obstacles, walls and spawned entities.
     pub spawn_clearance: f32,
-    /// LiDAR range r_l; also the half-width of the egocentric window.
+    /// LiDAR range r_l; also the half-width of the oracle's egocentric window.
     pub lidar_range: f32,
-    /// Sensing radius for teammates and task state in the student view.
+    /// Sensing radius for teammates and task state in the student view. The
+    /// student's window spans `±max(lidar_range, sensing_radius)`
+    /// ([`CommonConfig::student_half_width`]); the oracle's inputs do not
+    /// depend on it.
     pub sensing_radius: f32,
     /// Penalty per collision start (robot-robot or robot-obstacle/wall).
     pub collision_penalty: f32,
     /// Distance under which two bodies count as touching.
     pub contact_tolerance: f32,
+}
+
+impl CommonConfig {
+    /// Half-width of the student's egocentric window:
+    /// `max(lidar_range, sensing_radius)`. The LiDAR channel inside it still
+    /// ends at `lidar_range`; teammates and task state at `sensing_radius`.
+    pub fn student_half_width(&self) -> f32 {
+        self.lidar_range.max(self.sensing_radius)
+    }
 }
 
 impl Default for CommonConfig {
@@ -326,6 +338,14 @@ impl EnvConfig {
             // collided 5-9 times per episode and almost no episode passed
             // the recorder's collision-free filter (docs/tasks.md).
             common.collision_penalty = 3.0;
+        }
+        if kind != TaskKind::Coverage {
+            // The student sees teammates, the evader, the box and the goal
+            // within 96 units, on a ±96 window (6 units per cell): at 48 the
+            // evader was in view in 16 % of the recorded rows, at 96 in 75 %
+            // (docs/tasks.md, "The student's view"). Coverage keeps 48: its
+            // 5-unit cells would alias on a 6-unit grid.
+            common.sensing_radius = 96.0;
         }
         Self { common, task }
     }

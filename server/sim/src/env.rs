@@ -351,14 +351,19 @@ impl Env {
         let c = &self.cfg.common;
         let p = self.robot_pos[i];
         if views.contains(View::Student) {
-            self.render_local(i, &mut student[..2 * CELLS]);
+            let half = c.student_half_width();
+            self.render_local(i, half, &mut student[..2 * CELLS]);
             if views.contains(View::OracleLocal) {
-                oracle_local.copy_from_slice(&student[..2 * CELLS]);
+                if half == c.lidar_range {
+                    oracle_local.copy_from_slice(&student[..2 * CELLS]);
+                } else {
+                    self.render_local(i, c.lidar_range, oracle_local);
+                }
             }
             let (team, task) = student[2 * CELLS..].split_at_mut(CELLS);
             team.fill(0.0);
             task.fill(0.0);
-            let map = GridMap::local(p, c.lidar_range);
+            let map = GridMap::local(p, half);
             let rs = c.sensing_radius;
             for (j, &q) in self.robot_pos.iter().enumerate() {
                 if j != i && (q - p).length() <= rs {
@@ -367,7 +372,7 @@ impl Env {
             }
             self.render_task(&map, false, Some((p, rs)), task);
         } else if views.contains(View::OracleLocal) {
-            self.render_local(i, oracle_local);
+            self.render_local(i, c.lidar_range, oracle_local);
         }
         if views.contains(View::OracleGlobal) {
             oracle_global.fill(0.0);
@@ -384,13 +389,14 @@ impl Env {
         }
     }
 
-    /// LiDAR occupancy and ego-velocity field of robot `i` into `out` (2 channels).
-    fn render_local(&self, i: usize, out: &mut [f32]) {
+    /// LiDAR occupancy (within `lidar_range`) and ego-velocity field of robot
+    /// `i` on the egocentric grid of half-width `half` into `out` (2 channels).
+    fn render_local(&self, i: usize, half: f32, out: &mut [f32]) {
         let c = &self.cfg.common;
         let p = self.robot_pos[i];
         let (lidar, vel) = out.split_at_mut(CELLS);
         let rl = c.lidar_range;
-        let map = GridMap::local(p, rl);
+        let map = GridMap::local(p, half);
         let rl2 = rl * rl;
         for (k, slot) in lidar.iter_mut().enumerate() {
             let q = map.center(k / crate::obs::GRID, k % crate::obs::GRID);

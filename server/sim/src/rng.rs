@@ -34,6 +34,16 @@ impl SimRng {
         Self { s }
     }
 
+    /// The generator's whole state, for checkpoints ([`SimRng::from_state`]).
+    pub fn state(&self) -> [u64; 4] {
+        self.s
+    }
+
+    /// A generator resumed from [`SimRng::state`]; it continues the same stream.
+    pub fn from_state(s: [u64; 4]) -> Self {
+        Self { s }
+    }
+
     /// The next 64 random bits.
     #[inline]
     pub fn next_u64(&mut self) -> u64 {

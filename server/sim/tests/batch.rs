@@ -345,7 +345,15 @@ fn student_local_channels_equal_oracle_local_and_velocity_reads_back() {
             for i in 0..3 {
                 let st = &b.view(View::Student)[(e * 3 + i) * 4 * CELLS..][..4 * CELLS];
                 let ol = &b.view(View::OracleLocal)[(e * 3 + i) * 2 * CELLS..][..2 * CELLS];
-                assert_eq!(&st[..2 * CELLS], ol);
+                // The velocity field never depends on the window; the LiDAR
+                // channel is shared where the student's window is the
+                // LiDAR's (coverage; pursuit and box see wider, tests/views.rs).
+                let half = v.envs()[0].config().common.student_half_width();
+                if half == v.envs()[0].config().common.lidar_range {
+                    assert_eq!(&st[..2 * CELLS], ol);
+                } else {
+                    assert_eq!(&st[CELLS..2 * CELLS], &ol[CELLS..]);
+                }
                 let vel = read_velocity(&ol[CELLS..], vmax);
                 let truth = v.envs()[e].robot_velocities()[i];
                 assert!(

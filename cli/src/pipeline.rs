@@ -77,7 +77,7 @@ pub struct Budget {
     /// Student epochs.
     pub student_epochs: usize,
     /// The student's sensing radius (`common.sensing_radius`, the half-width
-    /// of its window) the dataset is recorded at; `None`: the oracle config's.
+    /// of its window) the dataset is recorded at; `None`: the task's default.
     #[serde(default)]
     pub sensing_radius: Option<f32>,
     /// Student hyperparameters over `StudentConfig::default()` (a JSON
@@ -105,7 +105,7 @@ impl Budget {
                 min_kept: 8,
                 student_epochs: 20,
                 sensing_radius: None,
-                student: empty_object(),
+                student: serde_json::json!({"lr": STUDENT_LR}),
                 student_seeds: 1,
                 eval_seeds: 1,
                 eval_episodes: 50,
@@ -119,7 +119,7 @@ impl Budget {
                 min_kept: 100,
                 student_epochs: 15,
                 sensing_radius: None,
-                student: empty_object(),
+                student: serde_json::json!({"lr": STUDENT_LR}),
                 student_seeds: 3,
                 eval_seeds: 3,
                 eval_episodes: 200,
@@ -133,7 +133,7 @@ impl Budget {
                 min_kept: 300,
                 student_epochs: 50,
                 sensing_radius: None,
-                student: empty_object(),
+                student: serde_json::json!({"lr": STUDENT_LR}),
                 student_seeds: 3,
                 eval_seeds: 3,
                 eval_episodes: 200,
@@ -142,6 +142,10 @@ impl Budget {
         })
     }
 }
+
+/// The students' learning rate in the presets, chosen from held-out loss
+/// (docs/student.md, "Learning rate"); the paper's 1e-4 underfits.
+const STUDENT_LR: f64 = 1e-3;
 
 fn empty_object() -> serde_json::Value {
     serde_json::json!({})
@@ -480,7 +484,7 @@ fn run_task(
     let (_, oracle_meta) = codimad_policies::mappo::MappoModel::load(&oracle_dir)?;
     let rec_cfg = student_env(&oracle_meta.env, budget.sensing_radius)?;
     let mut inputs = serde_json::json!({"stage": "dataset", "oracle": oracle_hash, "episodes": budget.record_episodes, "max": budget.record_max_episodes, "min_kept": budget.min_kept});
-    if rec_cfg != oracle_meta.env || rec_cfg != env_cfg {
+    if rec_cfg != oracle_meta.env {
         inputs["env"] = serde_json::to_value(&rec_cfg)?;
     }
     let (data_hash, data) = stage(

@@ -19,9 +19,9 @@ pub struct RecordArgs {
     /// Output dataset folder.
     #[arg(long)]
     out: PathBuf,
-    /// Record the student view at this sensing radius (the half-width of the
-    /// student's window) instead of the oracle config's; the oracle's own
-    /// inputs do not depend on it.
+    /// The student view's sensing radius (the half-width of its window);
+    /// default: the task's (96 on pursuit and box, 48 on coverage), whatever
+    /// the oracle was trained at. The oracle's own inputs do not depend on it.
     #[arg(long)]
     sensing_radius: Option<f32>,
     /// First episode seed.

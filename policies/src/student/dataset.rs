@@ -143,15 +143,16 @@ fn write_shard(dir: &Path, name: &str, eps: &[Episode], first_seq: u32) -> Polic
 }
 
 /// The config a dataset of `oracle_env`'s oracle is recorded on: the
-/// oracle's own, with the student's `sensing_radius` replaced when given.
-/// The oracle's inputs do not depend on `sensing_radius`
-/// (`server/sim/tests/views.rs`), so the oracle acts exactly as it was trained.
+/// oracle's own, with the student's `sensing_radius` set to `sensing_radius`
+/// or, when `None`, to the task's default (`EnvConfig::new`: 96 on pursuit
+/// and box, 48 on coverage). The oracle's inputs do not depend on
+/// `sensing_radius` (`server/sim/tests/views.rs`), so the oracle acts exactly
+/// as it was trained, whatever radius it was trained at.
 pub fn student_env(oracle_env: &EnvConfig, sensing_radius: Option<f32>) -> PolicyResult<EnvConfig> {
     let mut env = oracle_env.clone();
-    if let Some(r) = sensing_radius {
-        env.common.sensing_radius = r;
-        env.validate()?;
-    }
+    env.common.sensing_radius =
+        sensing_radius.unwrap_or(EnvConfig::new(oracle_env.kind()).common.sensing_radius);
+    env.validate()?;
     Ok(env)
 }
 
@@ -164,8 +165,8 @@ fn same_but_sensing(env: &EnvConfig, oracle_env: &EnvConfig) -> bool {
 
 /// Records `episodes` deterministic oracle episodes (seeds `seed + i`, in
 /// rounds of `num_envs`) into `out`, keeping the successful collision-free
-/// ones, with the student view at `sensing_radius` (default: the oracle
-/// config's). `progress(done, kept)` is called after every finished episode.
+/// ones, with the student view at `sensing_radius` (default: the task's,
+/// [`student_env`]). `progress(done, kept)` is called after every finished episode.
 #[allow(clippy::too_many_arguments)]
 pub fn record(
     oracle_dir: &Path,

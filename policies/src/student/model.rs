@@ -101,6 +101,10 @@ pub struct StudentConfig {
     pub vel_noise: f32,
     /// Probability of blanking the ego-velocity channel of a training row.
     pub vel_dropout: f32,
+    /// Save the EMA weights of the epoch with the lowest held-out loss
+    /// instead of the last epoch's (early stopping; no effect without a
+    /// held-out set).
+    pub keep_best: bool,
 }
 
 impl Default for StudentConfig {
@@ -122,6 +126,7 @@ impl Default for StudentConfig {
             holdout: 0.05,
             vel_noise: 0.0,
             vel_dropout: 0.0,
+            keep_best: true,
         }
     }
 }

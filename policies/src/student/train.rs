@@ -69,6 +69,10 @@ pub struct StudentMeta {
     pub dataset: String,
     /// Oracle hash of the dataset.
     pub oracle_hash: String,
+    /// The epoch whose EMA weights were saved (the best held-out one with
+    /// `keep_best`, else the last); absent in students trained before it was kept.
+    #[serde(default)]
+    pub epoch: Option<usize>,
 }
 
 /// One epoch's summary (one line of `metrics.jsonl`).
@@ -349,6 +353,9 @@ struct TrainState {
     rng: [u64; 4],
     order: Vec<usize>,
     history: Vec<EpochStats>,
+    /// Epoch and held-out loss of `train-state/best.safetensors`.
+    #[serde(default)]
+    best: Option<(usize, f64)>,
 }
 
 /// The networks, their EMA copy and the optimiser of one run.
@@ -382,10 +389,7 @@ impl Run {
     fn save(&self, dir: &Path, state: &TrainState) -> PolicyResult<()> {
         std::fs::create_dir_all(dir).map_err(io_err(dir))?;
         for (name, vm) in [("weights", &self.vm), ("ema", &self.ema)] {
-            let tmp = dir.join(format!(".{name}.tmp"));
-            vm.save(&tmp)?;
-            let path = dir.join(format!("{name}.safetensors"));
-            std::fs::rename(&tmp, &path).map_err(io_err(&path))?;
+            save_vars(vm, &dir.join(format!("{name}.safetensors")))?;
         }
         let tmp = dir.join(".adam.tmp");
         self.opt.save(&tmp)?;
@@ -462,6 +466,7 @@ pub fn train_student(
         rng: SimRng::new(seed ^ SHUFFLE_SALT).state(),
         order: (0..p.train.len()).collect(),
         history: Vec::new(),
+        best: None,
     };
     let mut state = match read_state(&state_dir, &fresh).filter(|_| resume) {
         Some(s) => {
@@ -519,6 +524,10 @@ pub fn train_student(
         state.epoch = epoch;
         state.rng = rng.state();
         state.history.push(s.clone());
+        if let Some(h) = s.heldout_loss.filter(|&h| state.best.is_none_or(|(_, b)| h < b)) {
+            save_vars(&run.ema, &state_dir.join("best.safetensors"))?;
+            state.best = Some((epoch, h));
+        }
         write_metrics(&metrics_path, &state.history)?;
         run.save(&state_dir, &state)?;
         on_epoch(&s);
@@ -531,12 +540,29 @@ pub fn train_student(
         seed,
         dataset: dataset_dir.display().to_string(),
         oracle_hash: data.manifest.oracle_hash.clone(),
+        epoch: Some(
+            state
+                .best
+                .filter(|_| cfg.keep_best)
+                .map_or(state.epoch, |(e, _)| e),
+        ),
     };
-    let tmp = out.join(".student.safetensors.tmp");
-    run.ema.save(&tmp)?;
     let path = out.join("student.safetensors");
-    std::fs::rename(&tmp, &path).map_err(io_err(&path))?;
+    match state.best.filter(|_| cfg.keep_best) {
+        Some(_) => {
+            let best = state_dir.join("best.safetensors");
+            std::fs::copy(&best, &path).map_err(io_err(&best))?;
+        }
+        None => save_vars(&run.ema, &path)?,
+    }
     write_json_atomic(&out.join("student.json"), &meta)
+}
+
+/// Saves `vm` to `path` through a temporary file.
+fn save_vars(vm: &VarMap, path: &Path) -> PolicyResult<()> {
+    let tmp = path.with_extension("tmp");
+    vm.save(&tmp)?;
+    std::fs::rename(&tmp, path).map_err(io_err(path))
 }
 
 /// Rewrites `metrics.jsonl` with one line per epoch so far.

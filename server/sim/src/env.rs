@@ -222,7 +222,12 @@ impl Env {
         for (i, cmd) in commands.iter_mut().enumerate().take(self.robot_pos.len()) {
             let mut v = Vec2::new(actions[2 * i], actions[2 * i + 1]);
             let s = v.length();
-            if s > vmax {
+            if !s.is_finite() {
+                // vx² + vy² overflowed (components of about 1.8e19 or more):
+                // the direction from the components scaled by the larger one.
+                let u = v / v.x.abs().max(v.y.abs());
+                v = u * (vmax / u.length());
+            } else if s > vmax {
                 v *= vmax / s;
             }
             *cmd = v;

@@ -147,3 +147,31 @@ fn defaults_give_the_student_a_wider_window_on_pursuit_and_box() {
         96.0
     );
 }
+
+#[test]
+fn huge_finite_actions_are_norm_clipped_not_zeroed() {
+    let cfg = EnvConfig::new(TaskKind::Coverage);
+    let vmax = cfg.common.max_speed;
+    for a in [1.8e19f32, 1e30, f32::MAX, -f32::MAX] {
+        let mut e = VecEnv::new(BatchConfig {
+            env: cfg.clone(),
+            num_envs: 1,
+            seed: 9,
+            views: ViewSet::student(),
+            autoreset: AutoresetMode::SameStep,
+        })
+        .unwrap();
+        let n = e.n_robots();
+        let mut act = vec![0.0f32; 2 * n];
+        act[0] = a; // robot 0: (a, a / 2), direction (2, 1)
+        act[1] = a / 2.0;
+        e.step(&act).unwrap();
+        let v = e.envs()[0].robot_velocities()[0];
+        let speed = v.length();
+        // The commanded velocity, unless the robot touched something on its first step.
+        assert!((speed - vmax).abs() < 1e-2 * vmax, "{a}: speed {speed}");
+        let dir = (2.0f32 * a.signum(), a.signum());
+        let cos = (v.x * dir.0 + v.y * dir.1) / (speed * 5f32.sqrt());
+        assert!(cos > 0.999, "{a}: direction {v:?}");
+    }
+}

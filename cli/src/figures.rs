@@ -331,3 +331,33 @@ pub fn fig5(codimad: &Path, bc: &Path, out: &Path) -> Result<()> {
     }
     all.save(out)
 }
+
+/// Arguments of `codimad figures`.
+#[derive(clap::Args)]
+pub struct FiguresArgs {
+    /// The dataset the students were trained on.
+    #[arg(long)]
+    dataset: std::path::PathBuf,
+    /// A CoDiMAD student folder.
+    #[arg(long)]
+    codimad: std::path::PathBuf,
+    /// A BC-RNN student folder.
+    #[arg(long)]
+    bc_rnn: std::path::PathBuf,
+    /// Output folder: fig4_modes.png/json and fig5_rollouts.png.
+    #[arg(long)]
+    out: std::path::PathBuf,
+}
+
+/// `codimad figures`: Fig. 4 and Fig. 5 of two trained students, outside
+/// the pipeline.
+pub fn run(a: FiguresArgs) -> Result<()> {
+    std::fs::create_dir_all(&a.out)?;
+    let data =
+        Dataset::load(&a.dataset).with_context(|| format!("loading {}", a.dataset.display()))?;
+    let note = fig4(&data, &a.codimad, &a.bc_rnn, &a.out.join("fig4_modes.png"))?;
+    println!("fig 4: {note}");
+    fig5(&a.codimad, &a.bc_rnn, &a.out.join("fig5_rollouts.png"))?;
+    println!("fig 5: {}", a.out.join("fig5_rollouts.png").display());
+    Ok(())
+}

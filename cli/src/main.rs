@@ -61,6 +61,9 @@ enum Command {
     /// What the student view of a dataset carries: object and goal in view,
     /// and how exactly the velocity channel gives the previous action away.
     DatasetStats(record::StatsArgs),
+    /// Fig. 4 (multimodal oracle actions, what each student makes of them)
+    /// and Fig. 5 (five rollouts) of two trained students.
+    Figures(figures::FiguresArgs),
     /// Evaluate a policy over seeds × episodes (task metric and collisions).
     Eval(eval::EvalArgs),
     /// The whole flow: oracle, MAPPO-Local, dataset, students, evaluation,
@@ -90,6 +93,7 @@ fn main() -> Result<()> {
         Command::Record(a) => record::run(a),
         Command::TrainStudent(a) => train_student::run(a),
         Command::DatasetStats(a) => record::stats(a),
+        Command::Figures(a) => figures::run(a),
         Command::Eval(a) => eval::run(a),
         Command::Golden(a) => golden::run(a),
         Command::Pipeline(a) => pipeline::run(a),

@@ -21,7 +21,7 @@ use codimad_policies::eval::{
     evaluate_on, Controller, MappoController, MeanStd, StudentController,
 };
 use codimad_policies::mappo::{self, ActorKind, MappoConfig, ObsLayout};
-use codimad_policies::student::dataset::{record_on, record_views, student_env, Dataset};
+use codimad_policies::student::dataset::{record_on, record_views, student_env, Dataset, Keep};
 use codimad_policies::student::{train_student, StudentConfig, StudentKind, StudentPolicy};
 use codimad_sim::{EnvConfig, RolloutSummary, TaskKind};
 
@@ -503,6 +503,7 @@ fn run_task(
                 let m = record_on(
                     env.as_mut(),
                     &rec_cfg,
+                    Keep::Clean,
                     &oracle_dir,
                     episodes,
                     2_000_000,

@@ -24,6 +24,11 @@ pub struct RecordArgs {
     /// the oracle was trained at. The oracle's own inputs do not depend on it.
     #[arg(long)]
     sensing_radius: Option<f32>,
+    /// Which episodes to keep: `clean` (the paper's: successful and
+    /// collision-free) or `cut-at-collision` (also successful episodes with
+    /// collisions, cut before the action that led to the first).
+    #[arg(long, default_value = "clean")]
+    keep: dataset::Keep,
     /// First episode seed.
     #[arg(long, default_value_t = 2_000_000)]
     seed: u64,
@@ -52,6 +57,7 @@ pub fn run(a: RecordArgs) -> Result<()> {
         None => dataset::record(
             &a.oracle,
             a.sensing_radius,
+            a.keep,
             a.episodes,
             a.seed,
             a.envs,
@@ -71,6 +77,7 @@ pub fn run(a: RecordArgs) -> Result<()> {
             dataset::record_on(
                 &mut env,
                 &env_cfg,
+                a.keep,
                 &a.oracle,
                 a.episodes,
                 a.seed,
@@ -82,10 +89,11 @@ pub fn run(a: RecordArgs) -> Result<()> {
     };
     bar.finish_and_clear();
     println!(
-        "{}: {} episodes, kept {} ({} failed, {} successful with collisions), {} rows in {} shards; action mean {:?} std {:?} -> {}",
+        "{}: {} episodes, kept {} ({} of them cut before a collision; {} failed, {} successful with collisions), {} rows in {} shards; action mean {:?} std {:?} -> {}",
         m.task,
         m.episodes_run,
         m.episodes_kept,
+        m.kept_cut,
         m.discarded_failed,
         m.discarded_collision,
         m.rows,

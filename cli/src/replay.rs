@@ -175,6 +175,7 @@ pub struct RecordingEnv<'a> {
     reward: Vec<f32>,
     terminated: Vec<bool>,
     truncated: Vec<bool>,
+    collisions: Vec<u32>,
     final_info: Vec<Option<EpisodeInfo>>,
     /// The final observations, `[M, N, C, 32, 32]` per view in `View::ALL` order.
     final_views: [Vec<f32>; 4],
@@ -210,6 +211,7 @@ impl<'a> RecordingEnv<'a> {
             reward: vec![0.0; m],
             terminated: vec![false; m],
             truncated: vec![false; m],
+            collisions: vec![0; m],
             final_info: vec![None; m],
             final_views,
             tapes: (0..m).map(|_| None).collect(),
@@ -236,6 +238,7 @@ impl TrainEnv for RecordingEnv<'_> {
         self.reward.fill(0.0);
         self.terminated.fill(false);
         self.truncated.fill(false);
+        self.collisions.fill(0);
         self.final_info.fill(None);
         // Record the counted envs of this round, lowest seeds first.
         let counted = m.min(self.episodes.saturating_sub(self.rounds * m));
@@ -253,6 +256,7 @@ impl TrainEnv for RecordingEnv<'_> {
         self.reward.copy_from_slice(&b.reward);
         self.terminated.copy_from_slice(&b.terminated);
         self.truncated.copy_from_slice(&b.truncated);
+        self.collisions.copy_from_slice(&b.collisions);
         self.final_info.copy_from_slice(self.batch.final_info());
         let m = self.batch.num_envs();
         let ended: Vec<bool> = (0..m).map(|e| self.final_info[e].is_some()).collect();
@@ -298,6 +302,9 @@ impl TrainEnv for RecordingEnv<'_> {
     }
     fn truncated(&self) -> &[bool] {
         &self.truncated
+    }
+    fn collisions(&self) -> &[u32] {
+        &self.collisions
     }
     fn final_info(&self) -> &[Option<EpisodeInfo>] {
         &self.final_info

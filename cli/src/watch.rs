@@ -134,6 +134,7 @@ struct ServiceEnv {
     reward: Vec<f32>,
     terminated: Vec<bool>,
     truncated: Vec<bool>,
+    collisions: Vec<u32>,
     final_info: Vec<Option<EpisodeInfo>>,
 }
 
@@ -151,6 +152,7 @@ impl ServiceEnv {
             reward: vec![0.0; info.num_envs],
             terminated: vec![false; info.num_envs],
             truncated: vec![false; info.num_envs],
+            collisions: vec![0; info.num_envs],
             final_info: vec![None; info.num_envs],
         };
         me.svc.inspect(&me.id, |b| {
@@ -188,6 +190,7 @@ impl TrainEnv for ServiceEnv {
         self.reward.fill(0.0);
         self.terminated.fill(false);
         self.truncated.fill(false);
+        self.collisions.fill(0);
         self.final_info.fill(None);
         Ok(())
     }
@@ -202,6 +205,7 @@ impl TrainEnv for ServiceEnv {
                     o.reward.clone(),
                     o.terminated.clone(),
                     o.truncated.clone(),
+                    o.collisions.clone(),
                     b.final_info().to_vec(),
                 ))
             })
@@ -212,6 +216,7 @@ impl TrainEnv for ServiceEnv {
             self.reward,
             self.terminated,
             self.truncated,
+            self.collisions,
             self.final_info,
         ) = out;
         Ok(())
@@ -230,6 +235,9 @@ impl TrainEnv for ServiceEnv {
     }
     fn truncated(&self) -> &[bool] {
         &self.truncated
+    }
+    fn collisions(&self) -> &[u32] {
+        &self.collisions
     }
     fn final_info(&self) -> &[Option<EpisodeInfo>] {
         &self.final_info

@@ -30,6 +30,8 @@ pub trait TrainEnv {
     fn terminated(&self) -> &[bool];
     /// `[M]` truncation flags of the last step.
     fn truncated(&self) -> &[bool];
+    /// `[M]` collision starts in the last step.
+    fn collisions(&self) -> &[u32];
     /// Infos of the episodes that ended in the last step.
     fn final_info(&self) -> &[Option<EpisodeInfo>];
 }
@@ -89,6 +91,9 @@ impl TrainEnv for LocalEnv {
     }
     fn truncated(&self) -> &[bool] {
         &self.inner.buffers().truncated
+    }
+    fn collisions(&self) -> &[u32] {
+        &self.inner.buffers().collisions
     }
     fn final_info(&self) -> &[Option<EpisodeInfo>] {
         self.inner.final_info()
@@ -172,6 +177,9 @@ impl<B: codimad_client::EnvBatch> TrainEnv for ClientEnv<B> {
     }
     fn truncated(&self) -> &[bool] {
         &self.last.truncated
+    }
+    fn collisions(&self) -> &[u32] {
+        &self.last.collisions
     }
     fn final_info(&self) -> &[Option<EpisodeInfo>] {
         &self.last.final_info

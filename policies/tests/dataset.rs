@@ -3,7 +3,7 @@
 
 use codimad_policies::mappo::model::ModelMeta;
 use codimad_policies::mappo::{ActorKind, MappoConfig, MappoModel};
-use codimad_policies::student::dataset::{record, view_stats, Dataset, FORMAT};
+use codimad_policies::student::dataset::{record, view_stats, Dataset, Keep, FORMAT};
 use codimad_sim::{EnvConfig, TaskKind, CELLS};
 
 fn oracle(dir: &std::path::Path, success_fraction: f64) {
@@ -39,7 +39,10 @@ fn record_filters_and_writes_a_loadable_dataset() {
     oracle(&ck, 0.01);
     let out = base.join("data");
     let mut calls = 0;
-    let m = record(&ck, None, 6, 100, 4, 2, &out, &mut |_, _| calls += 1).unwrap();
+    let m = record(&ck, None, Keep::Clean, 6, 100, 4, 2, &out, &mut |_, _| {
+        calls += 1
+    })
+    .unwrap();
     assert_eq!(calls, 6);
     assert_eq!(
         (
@@ -64,7 +67,7 @@ fn record_filters_and_writes_a_loadable_dataset() {
 
     // Re-record with an impossible success bar: nothing kept, the old shards go.
     oracle(&ck, 1.0);
-    let m2 = record(&ck, None, 4, 100, 4, 2, &out, &mut |_, _| {}).unwrap();
+    let m2 = record(&ck, None, Keep::Clean, 4, 100, 4, 2, &out, &mut |_, _| {}).unwrap();
     assert_eq!((m2.episodes_kept, m2.discarded_failed), (0, 4));
     let files: Vec<String> = std::fs::read_dir(&out)
         .unwrap()
@@ -86,7 +89,18 @@ fn students_train_on_a_recorded_dataset_and_act() {
     let ck = base.join("oracle");
     oracle(&ck, 0.01);
     let data_dir = base.join("data");
-    record(&ck, None, 4, 7, 4, 10, &data_dir, &mut |_, _| {}).unwrap();
+    record(
+        &ck,
+        None,
+        Keep::Clean,
+        4,
+        7,
+        4,
+        10,
+        &data_dir,
+        &mut |_, _| {},
+    )
+    .unwrap();
     let data = Dataset::load(&data_dir).unwrap();
     for kind in [
         StudentKind::Codimad,
@@ -131,7 +145,18 @@ fn a_wider_student_view_records_the_same_episodes_and_stores_its_config() {
     let base = std::env::temp_dir().join(format!("codimad-record-wide-{}", std::process::id()));
     let ck = base.join("oracle");
     oracle(&ck, 0.01);
-    let narrow = record(&ck, None, 4, 3, 4, 10, &base.join("a"), &mut |_, _| {}).unwrap();
+    let narrow = record(
+        &ck,
+        None,
+        Keep::Clean,
+        4,
+        3,
+        4,
+        10,
+        &base.join("a"),
+        &mut |_, _| {},
+    )
+    .unwrap();
     let wide = record(
         &ck,
         Some(90.0),
@@ -180,7 +205,18 @@ fn a_resumed_student_run_ends_bitwise_equal_to_an_uninterrupted_one() {
     let ck = base.join("oracle");
     oracle(&ck, 0.01);
     let data_dir = base.join("data");
-    record(&ck, None, 4, 7, 4, 10, &data_dir, &mut |_, _| {}).unwrap();
+    record(
+        &ck,
+        None,
+        Keep::Clean,
+        4,
+        7,
+        4,
+        10,
+        &data_dir,
+        &mut |_, _| {},
+    )
+    .unwrap();
     let data = Dataset::load(&data_dir).unwrap();
     for kind in [StudentKind::Codimad, StudentKind::BcRnn] {
         let cfg = StudentConfig {
@@ -237,7 +273,18 @@ fn enough_episodes_give_a_held_out_loss_and_its_blank_velocity_twin() {
     let ck = base.join("oracle");
     oracle(&ck, 0.01);
     let data_dir = base.join("data");
-    record(&ck, None, 8, 7, 4, 10, &data_dir, &mut |_, _| {}).unwrap();
+    record(
+        &ck,
+        None,
+        Keep::Clean,
+        8,
+        7,
+        4,
+        10,
+        &data_dir,
+        &mut |_, _| {},
+    )
+    .unwrap();
     let data = Dataset::load(&data_dir).unwrap();
     let cfg = StudentConfig {
         epochs: 2,

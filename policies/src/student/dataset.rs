@@ -62,8 +62,16 @@ pub struct Manifest {
     pub episodes_kept: usize,
     /// Episodes dropped because they failed.
     pub discarded_failed: usize,
-    /// Successful episodes dropped because they had a collision.
+    /// Successful episodes dropped because they had a collision (with
+    /// [`Keep::CutAtCollision`]: because their collision came too early).
     pub discarded_collision: usize,
+    /// The filter.
+    #[serde(default)]
+    pub keep: Keep,
+    /// Successful episodes kept cut before their first collision (counted in
+    /// `episodes_kept`).
+    #[serde(default)]
+    pub kept_cut: usize,
     /// Team size N.
     pub n_robots: usize,
     /// Total rows.
@@ -75,6 +83,32 @@ pub struct Manifest {
     /// First episode seed.
     pub seed: u64,
 }
+
+/// Which oracle episodes the recorder keeps.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Keep {
+    /// The paper's filter: successful episodes without any collision.
+    #[default]
+    Clean,
+    /// Also successful episodes with collisions, cut before the step whose
+    /// action led to the first one (at least [`MIN_CUT_ROWS`] steps kept).
+    CutAtCollision,
+}
+
+impl std::str::FromStr for Keep {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "clean" => Ok(Self::Clean),
+            "cut-at-collision" => Ok(Self::CutAtCollision),
+            o => Err(format!("unknown filter `{o}` (clean, cut-at-collision)")),
+        }
+    }
+}
+
+/// The shortest prefix [`Keep::CutAtCollision`] keeps of an episode.
+pub const MIN_CUT_ROWS: usize = 10;
 
 /// FNV-1a 64 of a file (an identity check, not a cryptographic hash).
 pub fn file_hash(path: &Path) -> PolicyResult<String> {
@@ -171,6 +205,7 @@ fn same_but_sensing(env: &EnvConfig, oracle_env: &EnvConfig) -> bool {
 pub fn record(
     oracle_dir: &Path,
     sensing_radius: Option<f32>,
+    keep: Keep,
     episodes: usize,
     seed: u64,
     num_envs: usize,
@@ -185,6 +220,7 @@ pub fn record(
     record_on(
         &mut env,
         &env_cfg,
+        keep,
         oracle_dir,
         episodes,
         seed,
@@ -207,6 +243,7 @@ pub fn record_views(model: &MappoModel) -> ViewSet {
 pub fn record_on(
     env: &mut dyn TrainEnv,
     env_cfg: &EnvConfig,
+    keep: Keep,
     oracle_dir: &Path,
     episodes: usize,
     seed: u64,
@@ -234,6 +271,7 @@ pub fn record_on(
     let mut shards = Vec::new();
     let mut pending: Vec<Episode> = Vec::new();
     let (mut kept, mut failed, mut collided, mut run) = (0usize, 0usize, 0usize, 0usize);
+    let mut kept_cut = 0usize;
     let mut seq = 0u32;
     let (mut sum, mut sq, mut count) = ([0f64; 2], [0f64; 2], 0f64);
     let vmax = meta.env.common.max_speed;
@@ -250,6 +288,8 @@ pub fn record_on(
             })
             .collect();
         let mut finished: Vec<Option<EpisodeInfo>> = vec![None; m];
+        // Rows before the first collision of each env's episode.
+        let mut clean_rows: Vec<Option<usize>> = vec![None; m];
         let hdim = model.actor.hidden();
         let mut h = Tensor::zeros((m * n, hdim), DType::F32, &dev)?;
         let mut mask = vec![0.0f32; m * n];
@@ -289,6 +329,10 @@ pub fn record_on(
                     mask[e * n + r] = if ended { 0.0 } else { 1.0 };
                 }
                 if e < this && finished[e].is_none() {
+                    if clean_rows[e].is_none() && env.collisions().get(e).is_some_and(|&c| c > 0) {
+                        // The row just pushed holds the action that collided.
+                        clean_rows[e] = Some(cur[e].act[0].len() - 1);
+                    }
                     finished[e] = env.final_info()[e];
                 }
             }
@@ -296,19 +340,28 @@ pub fn record_on(
         for (e, info) in finished.into_iter().take(this).enumerate() {
             let info = info.ok_or_else(|| PolicyError::Env("episode without final info".into()))?;
             run += 1;
+            let cut = match (keep, clean_rows[e]) {
+                (Keep::CutAtCollision, Some(k)) if k >= MIN_CUT_ROWS => Some(k),
+                _ => None,
+            };
             if !info.success {
                 failed += 1;
-            } else if info.collisions > 0 {
+            } else if info.collisions > 0 && cut.is_none() {
                 collided += 1;
             } else {
                 kept += 1;
-                let ep = std::mem::replace(
+                let mut ep = std::mem::replace(
                     &mut cur[e],
                     Episode {
                         obs: Vec::new(),
                         act: Vec::new(),
                     },
                 );
+                if let Some(k) = cut.filter(|_| info.collisions > 0) {
+                    kept_cut += 1;
+                    ep.obs.iter_mut().for_each(|o| o.truncate(k));
+                    ep.act.iter_mut().for_each(|a| a.truncate(k));
+                }
                 for a in ep.act.iter().flatten() {
                     for d in 0..2 {
                         sum[d] += a[d] as f64;
@@ -348,6 +401,8 @@ pub fn record_on(
         episodes_kept: kept,
         discarded_failed: failed,
         discarded_collision: collided,
+        keep,
+        kept_cut,
         n_robots: n,
         rows: shards.iter().map(|s| s.rows).sum(),
         shards,

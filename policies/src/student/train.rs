@@ -455,6 +455,7 @@ pub fn train_student(
     let mut run = Run::new(kind, cfg, seed)?;
     let sched = Schedule::new(&cfg.schedule);
     let state_dir = out.join("train-state");
+    std::fs::create_dir_all(&state_dir).map_err(io_err(&state_dir))?;
     let fresh = TrainState {
         kind,
         config: cfg.clone(),
@@ -524,7 +525,10 @@ pub fn train_student(
         state.epoch = epoch;
         state.rng = rng.state();
         state.history.push(s.clone());
-        if let Some(h) = s.heldout_loss.filter(|&h| state.best.is_none_or(|(_, b)| h < b)) {
+        if let Some(h) = s
+            .heldout_loss
+            .filter(|&h| state.best.is_none_or(|(_, b)| h < b))
+        {
             save_vars(&run.ema, &state_dir.join("best.safetensors"))?;
             state.best = Some((epoch, h));
         }

@@ -368,6 +368,13 @@ fn read_flags(st: &SafeTensors<'_>, name: &str) -> ApiResult<Option<Vec<bool>>> 
         ));
     }
     one_d(name, t.shape())?;
+    // A flag is 0 or 1: a U8 is the dtype of a bool here, not a count.
+    if let Some((i, b)) = t.data().iter().enumerate().find(|(_, &b)| b > 1) {
+        return Err(ApiError::new(
+            ErrorCode::WrongDtype,
+            format!("`{name}` holds flags (0 or 1), got {b} at index {i}"),
+        ));
+    }
     Ok(Some(t.data().iter().map(|b| *b != 0).collect()))
 }
 
@@ -1012,6 +1019,26 @@ mod tests {
             Format::for_response(Some("*/*"), Format::Json),
             Format::Json
         );
+    }
+
+    #[test]
+    fn a_reset_mask_holds_flags_only() {
+        let body = |vals: Vec<u8>| {
+            serialize(vec![(
+                "mask".to_string(),
+                Owned {
+                    dtype: Dtype::U8,
+                    shape: vec![vals.len()],
+                    src: Src::Bytes(vals),
+                },
+            )])
+            .unwrap()
+        };
+        let ok = decode_reset_request(Format::Safetensors, &body(vec![0, 1, 1])).unwrap();
+        assert_eq!(ok.mask, Some(vec![false, true, true]));
+        let e = decode_reset_request(Format::Safetensors, &body(vec![0, 2, 1])).unwrap_err();
+        assert_eq!(e.code, ErrorCode::WrongDtype);
+        assert!(e.message.contains("got 2 at index 1"), "{e}");
     }
 
     #[test]

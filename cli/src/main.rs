@@ -78,7 +78,7 @@ enum Command {
 
 fn main() -> Result<()> {
     // candle re-reads /proc/cpuinfo on every op when this is unset
-    // (shared/PITFALLS.md); both cores by default.
+    // (docs/benchmarks.md, "MAPPO training throughput"); both cores by default.
     if std::env::var_os("RAYON_NUM_THREADS").is_none() {
         std::env::set_var("RAYON_NUM_THREADS", "2");
     }

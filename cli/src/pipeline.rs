@@ -84,6 +84,10 @@ pub struct Budget {
     /// object of its fields, docs/student.md); `epochs` is `student_epochs`.
     #[serde(default = "empty_object")]
     pub student: serde_json::Value,
+    /// Which oracle episodes the dataset keeps (`clean`, the paper's, or
+    /// `cut-at-collision`).
+    #[serde(default)]
+    pub keep: Keep,
     /// Student training seeds (each evaluated with its own episodes).
     pub student_seeds: usize,
     /// Evaluation seeds of the MAPPO policies.
@@ -100,12 +104,13 @@ impl Budget {
                 mappo_preset: "demo".into(),
                 oracle_steps: 150_000,
                 local_steps: 30_000,
-                record_episodes: 150,
-                record_max_episodes: 600,
+                record_episodes: 600,
+                record_max_episodes: 1200,
                 min_kept: 8,
-                student_epochs: 20,
+                student_epochs: 10,
                 sensing_radius: None,
                 student: serde_json::json!({"lr": STUDENT_LR}),
+                keep: Keep::Clean,
                 student_seeds: 1,
                 eval_seeds: 1,
                 eval_episodes: 50,
@@ -120,6 +125,7 @@ impl Budget {
                 student_epochs: 15,
                 sensing_radius: None,
                 student: serde_json::json!({"lr": STUDENT_LR}),
+                keep: Keep::Clean,
                 student_seeds: 3,
                 eval_seeds: 3,
                 eval_episodes: 200,
@@ -134,6 +140,7 @@ impl Budget {
                 student_epochs: 50,
                 sensing_radius: None,
                 student: serde_json::json!({"lr": STUDENT_LR}),
+                keep: Keep::Clean,
                 student_seeds: 3,
                 eval_seeds: 3,
                 eval_episodes: 200,
@@ -487,6 +494,9 @@ fn run_task(
     if rec_cfg != oracle_meta.env {
         inputs["env"] = serde_json::to_value(&rec_cfg)?;
     }
+    if budget.keep != Keep::Clean {
+        inputs["keep"] = serde_json::to_value(budget.keep)?;
+    }
     let (data_hash, data) = stage(
         log,
         &label(3, "dataset (oracle rollouts)"),
@@ -503,7 +513,7 @@ fn run_task(
                 let m = record_on(
                     env.as_mut(),
                     &rec_cfg,
-                    Keep::Clean,
+                    budget.keep,
                     &oracle_dir,
                     episodes,
                     2_000_000,

@@ -27,7 +27,7 @@ def test_parallel_api(url: str, task: str, view: str, n: int) -> None:
 
 @pytest.mark.parametrize(("view", "channels"), [("student", 4), ("oracle", 5)])
 def test_observations_lie_in_their_spaces(url: str, view: str, channels: int) -> None:
-    # parallel_api_test does not check this (shared/PITFALLS.md).
+    # parallel_api_test never checks that observations lie in their spaces.
     env = codimad.parallel_env("box", url=url, view=view, n_agents=2, seed=1, horizon=30)
     obs, infos = env.reset()
     assert env.agents == ["robot_0", "robot_1"] and set(infos) == set(env.agents)

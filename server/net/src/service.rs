@@ -47,8 +47,8 @@ impl Default for Limits {
 }
 
 /// Default of the transports' inline threshold ([`Service::cheap_call`]):
-/// batches of at most this many robots in all step in a few tens of
-/// microseconds (M = 1: 31 µs for 3 robots here).
+/// batches of at most this many robots in all step much faster than a
+/// thread hand-off costs (figures in docs/benchmarks.md, "Transports").
 pub const INLINE_AGENTS: usize = 16;
 
 /// How many closed session ids are remembered (so that using one says

@@ -30,9 +30,8 @@
 //! sessions. (Replying from the callback is safe: zenoh queues the reply for
 //! its sending thread. What must never run there is a `get`, which would wait
 //! for a reply that only this thread can deliver.) Replies are sent
-//! `express` (not held back for batching). On two
-//! cores the hand-off to a worker cost about 130 µs of a 350 µs round trip at
-//! M = 1, see docs/benchmarks.md.
+//! `express` (not held back for batching). The hand-off to a worker is a
+//! large share of a small step's round trip (docs/benchmarks.md).
 
 use std::future::Future;
 use std::net::IpAddr;

@@ -154,9 +154,9 @@ fn header(h: &HeaderMap, name: axum::http::HeaderName) -> Option<&str> {
 
 use crate::service::INLINE_AGENTS;
 
-/// Runs `f` right here when `cheap` (a small batch: a few tens of µs), else
-/// on the blocking pool, which costs two thread wake-ups, about 100 µs of a
-/// 300 µs round trip at M = 1 on two cores.
+/// Runs `f` right here when `cheap` (a small batch), else on the blocking
+/// pool, which costs two thread wake-ups (a large share of a small step's
+/// round trip: docs/benchmarks.md, "Transports").
 async fn here_or_blocking<R: Send + 'static>(
     cheap: bool,
     f: impl FnOnce() -> ApiResult<R> + Send + 'static,

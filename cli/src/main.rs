@@ -64,6 +64,11 @@ enum Command {
     /// Fig. 4 (multimodal oracle actions, what each student makes of them)
     /// and Fig. 5 (five rollouts) of two trained students.
     Figures(figures::FiguresArgs),
+    /// Student learning curves (training, held-out, velocity blanked) as PNG.
+    PlotStudents(plot::StudentPlotArgs),
+    /// Student metric and collisions against the sensing radius, from
+    /// `codimad eval --json` outputs, as PNG.
+    PlotSensitivity(plot::SensitivityArgs),
     /// Evaluate a policy over seeds × episodes (task metric and collisions).
     Eval(eval::EvalArgs),
     /// The whole flow: oracle, MAPPO-Local, dataset, students, evaluation,
@@ -94,6 +99,8 @@ fn main() -> Result<()> {
         Command::TrainStudent(a) => train_student::run(a),
         Command::DatasetStats(a) => record::stats(a),
         Command::Figures(a) => figures::run(a),
+        Command::PlotStudents(a) => plot::students(a),
+        Command::PlotSensitivity(a) => plot::sensitivity(a),
         Command::Eval(a) => eval::run(a),
         Command::Golden(a) => golden::run(a),
         Command::Pipeline(a) => pipeline::run(a),

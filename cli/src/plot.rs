@@ -264,3 +264,151 @@ pub fn training_figure(dirs: &[PathBuf], out: &Path) -> Result<()> {
     ];
     draw_panels(&panels, 4, "env steps").save(out)
 }
+
+/// Reads a JSON-lines file (one object per line).
+fn read_jsonl(p: &Path) -> Result<Vec<serde_json::Value>> {
+    let text = std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
+    text.lines()
+        .filter(|l| !l.trim().is_empty())
+        .enumerate()
+        .map(|(i, l)| {
+            serde_json::from_str(l).with_context(|| format!("{} line {}", p.display(), i + 1))
+        })
+        .collect()
+}
+
+/// Arguments of `codimad plot-students`.
+#[derive(Args)]
+pub struct StudentPlotArgs {
+    /// train-student output folders (their metrics.jsonl); several share each panel.
+    #[arg(required = true)]
+    runs: Vec<PathBuf>,
+    /// Output PNG.
+    #[arg(long)]
+    out: PathBuf,
+}
+
+/// `codimad plot-students`: training loss, held-out loss and held-out loss
+/// with the velocity channel blanked, per epoch.
+pub fn students(a: StudentPlotArgs) -> Result<()> {
+    let mut runs = Vec::new();
+    for dir in &a.runs {
+        let rows = read_jsonl(&dir.join("metrics.jsonl"))?;
+        anyhow::ensure!(!rows.is_empty(), "{} has no epochs", dir.display());
+        let name = dir
+            .file_name()
+            .map(|s| s.to_string_lossy().into_owned())
+            .unwrap_or_default();
+        runs.push((name, rows));
+    }
+    let panel = |title: &'static str, key: &'static str| Panel {
+        title,
+        series: runs
+            .iter()
+            .map(|(n, rows)| {
+                let pts = rows
+                    .iter()
+                    .filter_map(|r| Some((r["epoch"].as_f64()?, r.get(key)?.as_f64()?)))
+                    .collect();
+                (n.clone(), pts)
+            })
+            .collect(),
+    };
+    let panels = [
+        panel("training loss", "loss"),
+        panel("held-out loss", "heldout_loss"),
+        panel("held-out loss, velocity blanked", "heldout_loss_blank_vel"),
+    ];
+    draw_panels(&panels, 3, "epoch").save(&a.out)?;
+    println!("wrote {}", a.out.display());
+    Ok(())
+}
+
+/// Arguments of `codimad plot-sensitivity`.
+#[derive(Args)]
+pub struct SensitivityArgs {
+    /// Files whose last line is the `codimad eval --json` object of a
+    /// student; its `student.json` gives the task, the kind and the radius.
+    #[arg(required = true)]
+    evals: Vec<PathBuf>,
+    /// Output PNG.
+    #[arg(long)]
+    out: PathBuf,
+}
+
+/// One point of the sensitivity figure: (task, kind, radius, metric, collisions).
+fn sensitivity_point(p: &Path) -> Result<(String, String, f64, f64, f64)> {
+    let text = std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
+    let last = text
+        .lines()
+        .rev()
+        .find(|l| l.starts_with('{'))
+        .with_context(|| format!("{}: no JSON line", p.display()))?;
+    let v: serde_json::Value = serde_json::from_str(last)?;
+    let policy = v["policy"].as_str().context("no `policy`")?;
+    let (kind, dir) = policy.split_once(':').context("policy is not KIND:PATH")?;
+    let meta = codimad_policies::student::StudentMeta::load(Path::new(dir))?;
+    Ok((
+        meta.env.kind().name().to_string(),
+        kind.to_string(),
+        meta.env.common.sensing_radius as f64,
+        v["metric_mean"].as_f64().context("no metric_mean")?,
+        v["collisions_mean"]
+            .as_f64()
+            .context("no collisions_mean")?,
+    ))
+}
+
+/// `codimad plot-sensitivity`: each student's task metric and collisions
+/// against its sensing radius, one panel pair per task.
+pub fn sensitivity(a: SensitivityArgs) -> Result<()> {
+    let mut pts = a
+        .evals
+        .iter()
+        .map(|p| sensitivity_point(p))
+        .collect::<Result<Vec<_>>>()?;
+    pts.sort_by(|x, y| x.2.total_cmp(&y.2));
+    let mut tasks: Vec<String> = pts.iter().map(|p| p.0.clone()).collect();
+    tasks.dedup();
+    tasks.sort();
+    tasks.dedup();
+    let mut kinds: Vec<String> = pts.iter().map(|p| p.1.clone()).collect();
+    kinds.sort();
+    kinds.dedup();
+    let titles: Vec<(String, String)> = tasks
+        .iter()
+        .map(|t| {
+            (
+                format!("{t}: task metric % vs radius"),
+                format!("{t}: collisions vs radius"),
+            )
+        })
+        .collect();
+    let mut panels = Vec::new();
+    for (t, (mt, ct)) in tasks.iter().zip(&titles) {
+        let series = |col: usize| -> Vec<(String, Vec<(f64, f64)>)> {
+            kinds
+                .iter()
+                .map(|k| {
+                    let s = pts
+                        .iter()
+                        .filter(|p| &p.0 == t && &p.1 == k)
+                        .map(|p| (p.2, if col == 0 { p.3 } else { p.4 }))
+                        .collect();
+                    (k.clone(), s)
+                })
+                .collect()
+        };
+        panels.push(Panel {
+            title: mt,
+            series: series(0),
+        });
+        panels.push(Panel {
+            title: ct,
+            series: series(1),
+        });
+    }
+    draw_panels(&panels, 2, "sensing radius").save(&a.out)?;
+    println!("wrote {}", a.out.display());
+    Ok(())
+}

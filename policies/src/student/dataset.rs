@@ -539,9 +539,9 @@ pub fn view_stats(data: &Dataset) -> ViewStats {
     let (mut start_obj, mut seq_seen, mut seq_never) = (0usize, false, 0usize);
     for r in 0..rows {
         let task = &data.obs[r * 4 * CELLS + 3 * CELLS..(r + 1) * 4 * CELLS];
-        let has_obj = task.iter().any(|&v| v == 1.0);
+        let has_obj = task.contains(&1.0);
         obj += has_obj as usize;
-        goal += task.iter().any(|&v| v == 0.5) as usize;
+        goal += task.contains(&0.5) as usize;
         let first = r == 0 || data.seq[r] != data.seq[r - 1];
         if first {
             s.sequences += 1;

@@ -112,7 +112,8 @@ struct Window {
 }
 
 /// The dataset cut into windows, split into training and held-out episodes.
-struct Prepared {
+struct Prepared<'a> {
+    data: &'a Dataset,
     /// Z-scored actions `[R, 2]`.
     norm: Vec<f32>,
     train: Vec<Window>,
@@ -123,8 +124,8 @@ struct Prepared {
     basis: Vec<(f32, f32)>,
 }
 
-impl Prepared {
-    fn new(data: &Dataset, kind: StudentKind, cfg: &StudentConfig) -> Self {
+impl<'a> Prepared<'a> {
+    fn new(data: &'a Dataset, kind: StudentKind, cfg: &StudentConfig) -> Self {
         let st = &data.manifest.action_stats;
         let norm = data
             .action
@@ -187,6 +188,7 @@ impl Prepared {
             })
             .collect();
         Self {
+            data,
             norm,
             train,
             held,
@@ -242,7 +244,6 @@ fn batch_loss(
     net: &StudentNet,
     sched: &Schedule,
     cfg: &StudentConfig,
-    data: &Dataset,
     p: &Prepared,
     mb: &[Window],
     vel: &VelInput,
@@ -262,7 +263,7 @@ fn batch_loss(
             } else {
                 (win.start - (bmax - k), (k > lead) as u8 as f32)
             };
-            push_row(&mut obs, data, p, row, vel, rng);
+            push_row(&mut obs, p, row, vel, rng);
             mask.push(m);
         }
         let (_, h2) = net.encoder.step(
@@ -284,7 +285,7 @@ fn batch_loss(
         );
         for win in mb {
             let r = win.start + step.min(win.len - 1);
-            push_row(&mut obs, data, p, r, vel, rng);
+            push_row(&mut obs, p, r, vel, rng);
             a0.extend_from_slice(&p.norm[2 * r..2 * r + 2]);
             valid.push((step < win.len) as u8 as f32);
             mask.push(if step == 0 && win.pre == 0 {
@@ -323,7 +324,6 @@ fn heldout_loss(
     net: &StudentNet,
     sched: &Schedule,
     cfg: &StudentConfig,
-    data: &Dataset,
     p: &Prepared,
     vel: VelInput,
 ) -> PolicyResult<Option<f64>> {
@@ -333,7 +333,7 @@ fn heldout_loss(
     let mut rng = SimRng::new(HELDOUT_SEED);
     let (mut sum, mut nb) = (0.0f64, 0usize);
     for mb in p.held.chunks(per_batch(cfg, p)) {
-        let (l, _) = batch_loss(net, sched, cfg, data, p, mb, &vel, &mut rng)?;
+        let (l, _) = batch_loss(net, sched, cfg, p, mb, &vel, &mut rng)?;
         sum += l.to_scalar::<f32>()? as f64;
         nb += 1;
     }
@@ -509,7 +509,7 @@ pub fn train_student(
         let s = EpochStats {
             epoch,
             loss: loss_sum / nb.max(1) as f64,
-            heldout_loss: heldout_loss(&run.ema_net, &sched, cfg, data, &p, VelInput::Asis)?,
+            heldout_loss: heldout_loss(&run.ema_net, &sched, cfg, &p, VelInput::Asis)?,
             heldout_loss_blank_vel: heldout_loss(
                 &run.ema_net,
                 &sched,

@@ -160,6 +160,7 @@ fn a_wider_student_view_records_the_same_episodes_and_stores_its_config() {
     let wide = record(
         &ck,
         Some(90.0),
+        Keep::Clean,
         4,
         3,
         4,
@@ -184,6 +185,7 @@ fn a_wider_student_view_records_the_same_episodes_and_stores_its_config() {
     assert!(record(
         &ck,
         Some(-1.0),
+        Keep::Clean,
         4,
         3,
         4,

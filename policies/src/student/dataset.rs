@@ -96,6 +96,25 @@ pub enum Keep {
     CutAtCollision,
 }
 
+impl Keep {
+    /// What the filter keeps of an episode: `None` nothing, `Some(None)`
+    /// all of it, `Some(Some(k))` its first `k` rows. `first_collision` is
+    /// the row whose action led to the episode's first collision.
+    pub fn rows(
+        self,
+        success: bool,
+        collisions: u32,
+        first_collision: Option<usize>,
+    ) -> Option<Option<usize>> {
+        match (success, collisions, self, first_collision) {
+            (false, _, _, _) => None,
+            (true, 0, _, _) => Some(None),
+            (true, _, Keep::CutAtCollision, Some(k)) if k >= MIN_CUT_ROWS => Some(Some(k)),
+            _ => None,
+        }
+    }
+}
+
 impl std::str::FromStr for Keep {
     type Err = String;
     fn from_str(s: &str) -> Result<Self, String> {
@@ -340,13 +359,11 @@ pub fn record_on(
         for (e, info) in finished.into_iter().take(this).enumerate() {
             let info = info.ok_or_else(|| PolicyError::Env("episode without final info".into()))?;
             run += 1;
-            let cut = match (keep, clean_rows[e]) {
-                (Keep::CutAtCollision, Some(k)) if k >= MIN_CUT_ROWS => Some(k),
-                _ => None,
-            };
+            let rows = keep.rows(info.success, info.collisions, clean_rows[e]);
+            let cut = rows.flatten();
             if !info.success {
                 failed += 1;
-            } else if info.collisions > 0 && cut.is_none() {
+            } else if rows.is_none() {
                 collided += 1;
             } else {
                 kept += 1;
@@ -357,7 +374,7 @@ pub fn record_on(
                         act: Vec::new(),
                     },
                 );
-                if let Some(k) = cut.filter(|_| info.collisions > 0) {
+                if let Some(k) = cut {
                     kept_cut += 1;
                     ep.obs.iter_mut().for_each(|o| o.truncate(k));
                     ep.act.iter_mut().for_each(|a| a.truncate(k));
@@ -570,4 +587,27 @@ pub fn view_stats(data: &Dataset) -> ViewStats {
     s.vel_copy_error /= copy_n.max(1) as f64;
     s.action_norm /= copy_n.max(1) as f64;
     s
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_filters_keep_what_they_say() {
+        for keep in [Keep::Clean, Keep::CutAtCollision] {
+            assert_eq!(keep.rows(false, 0, None), None, "failed episodes never");
+            assert_eq!(keep.rows(true, 0, None), Some(None), "clean ones whole");
+        }
+        assert_eq!(Keep::Clean.rows(true, 2, Some(40)), None);
+        assert_eq!(Keep::CutAtCollision.rows(true, 2, Some(40)), Some(Some(40)));
+        assert_eq!(
+            Keep::CutAtCollision.rows(true, 1, Some(MIN_CUT_ROWS - 1)),
+            None,
+            "too short"
+        );
+        assert_eq!(Keep::CutAtCollision.rows(false, 1, Some(40)), None);
+        assert_eq!("cut-at-collision".parse::<Keep>(), Ok(Keep::CutAtCollision));
+        assert!("cut".parse::<Keep>().is_err());
+    }
 }

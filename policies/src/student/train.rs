@@ -209,16 +209,9 @@ enum VelInput<'a> {
 }
 
 /// Copies row `r`'s observation into `obs`, altering the velocity channel.
-fn push_row(
-    obs: &mut Vec<f32>,
-    data: &Dataset,
-    p: &Prepared,
-    r: usize,
-    vel: &VelInput,
-    rng: &mut SimRng,
-) {
+fn push_row(obs: &mut Vec<f32>, p: &Prepared, r: usize, vel: &VelInput, rng: &mut SimRng) {
     let at = obs.len();
-    obs.extend_from_slice(&data.obs[r * 4 * CELLS..(r + 1) * 4 * CELLS]);
+    obs.extend_from_slice(&p.data.obs[r * 4 * CELLS..(r + 1) * 4 * CELLS]);
     let ch = &mut obs[at + CELLS..at + 2 * CELLS];
     match vel {
         VelInput::Asis => {}
@@ -492,7 +485,6 @@ pub fn train_student(
                 &run.net,
                 &sched,
                 cfg,
-                data,
                 &p,
                 mb,
                 &VelInput::Augment(cfg),
@@ -510,14 +502,7 @@ pub fn train_student(
             epoch,
             loss: loss_sum / nb.max(1) as f64,
             heldout_loss: heldout_loss(&run.ema_net, &sched, cfg, &p, VelInput::Asis)?,
-            heldout_loss_blank_vel: heldout_loss(
-                &run.ema_net,
-                &sched,
-                cfg,
-                data,
-                &p,
-                VelInput::Blank,
-            )?,
+            heldout_loss_blank_vel: heldout_loss(&run.ema_net, &sched, cfg, &p, VelInput::Blank)?,
             steps: state.steps,
             seconds: secs,
             samples_per_s: samples as f64 / secs,

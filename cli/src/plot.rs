@@ -187,8 +187,8 @@ pub fn run(a: PlotArgs) -> Result<()> {
     Ok(())
 }
 
-/// The learning curves of the runs in `dirs` (their metrics.jsonl) as one PNG.
-pub fn training_figure(dirs: &[PathBuf], out: &Path) -> Result<()> {
+/// Each run folder's name and the rows of its `metrics.jsonl` (at least one).
+fn load_runs(dirs: &[PathBuf]) -> Result<Vec<(String, Vec<serde_json::Value>)>> {
     let mut runs = Vec::new();
     for dir in dirs {
         let p = dir.join("metrics.jsonl");
@@ -209,6 +209,12 @@ pub fn training_figure(dirs: &[PathBuf], out: &Path) -> Result<()> {
             .unwrap_or_default();
         runs.push((name, rows));
     }
+    Ok(runs)
+}
+
+/// The learning curves of the runs in `dirs` (their metrics.jsonl) as one PNG.
+pub fn training_figure(dirs: &[PathBuf], out: &Path) -> Result<()> {
+    let runs = load_runs(dirs)?;
     let get = |rows: &[serde_json::Value], key: &str, eval: bool| -> Vec<(f64, f64)> {
         rows.iter()
             .filter_map(|r| {
@@ -265,18 +271,6 @@ pub fn training_figure(dirs: &[PathBuf], out: &Path) -> Result<()> {
     draw_panels(&panels, 4, "env steps").save(out)
 }
 
-/// Reads a JSON-lines file (one object per line).
-fn read_jsonl(p: &Path) -> Result<Vec<serde_json::Value>> {
-    let text = std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
-    text.lines()
-        .filter(|l| !l.trim().is_empty())
-        .enumerate()
-        .map(|(i, l)| {
-            serde_json::from_str(l).with_context(|| format!("{} line {}", p.display(), i + 1))
-        })
-        .collect()
-}
-
 /// Arguments of `codimad plot-students`.
 #[derive(Args)]
 pub struct StudentPlotArgs {
@@ -291,16 +285,7 @@ pub struct StudentPlotArgs {
 /// `codimad plot-students`: training loss, held-out loss and held-out loss
 /// with the velocity channel blanked, per epoch.
 pub fn students(a: StudentPlotArgs) -> Result<()> {
-    let mut runs = Vec::new();
-    for dir in &a.runs {
-        let rows = read_jsonl(&dir.join("metrics.jsonl"))?;
-        anyhow::ensure!(!rows.is_empty(), "{} has no epochs", dir.display());
-        let name = dir
-            .file_name()
-            .map(|s| s.to_string_lossy().into_owned())
-            .unwrap_or_default();
-        runs.push((name, rows));
-    }
+    let runs = load_runs(&a.runs)?;
     let panel = |title: &'static str, key: &'static str| Panel {
         title,
         series: runs
@@ -369,7 +354,6 @@ pub fn sensitivity(a: SensitivityArgs) -> Result<()> {
         .collect::<Result<Vec<_>>>()?;
     pts.sort_by(|x, y| x.2.total_cmp(&y.2));
     let mut tasks: Vec<String> = pts.iter().map(|p| p.0.clone()).collect();
-    tasks.dedup();
     tasks.sort();
     tasks.dedup();
     let mut kinds: Vec<String> = pts.iter().map(|p| p.1.clone()).collect();

@@ -32,6 +32,28 @@ fn oracle(dir: &std::path::Path, success_fraction: f64) {
         .unwrap();
 }
 
+/// An oracle under `base` and the dataset of `episodes` episodes (seeds
+/// from 7) it recorded into `base/data`.
+fn recorded(base: &std::path::Path, episodes: usize) -> (std::path::PathBuf, Dataset) {
+    let ck = base.join("oracle");
+    oracle(&ck, 0.01);
+    let data_dir = base.join("data");
+    record(
+        &ck,
+        None,
+        Keep::Clean,
+        episodes,
+        7,
+        4,
+        10,
+        &data_dir,
+        &mut |_, _| {},
+    )
+    .unwrap();
+    let data = Dataset::load(&data_dir).unwrap();
+    (data_dir, data)
+}
+
 #[test]
 fn record_filters_and_writes_a_loadable_dataset() {
     let base = std::env::temp_dir().join(format!("codimad-record-{}", std::process::id()));
@@ -86,22 +108,7 @@ fn record_filters_and_writes_a_loadable_dataset() {
 fn students_train_on_a_recorded_dataset_and_act() {
     use codimad_policies::student::{train_student, StudentConfig, StudentKind, StudentPolicy};
     let base = std::env::temp_dir().join(format!("codimad-students-{}", std::process::id()));
-    let ck = base.join("oracle");
-    oracle(&ck, 0.01);
-    let data_dir = base.join("data");
-    record(
-        &ck,
-        None,
-        Keep::Clean,
-        4,
-        7,
-        4,
-        10,
-        &data_dir,
-        &mut |_, _| {},
-    )
-    .unwrap();
-    let data = Dataset::load(&data_dir).unwrap();
+    let (data_dir, data) = recorded(&base, 4);
     for kind in [
         StudentKind::Codimad,
         StudentKind::BcRnn,
@@ -204,22 +211,7 @@ fn a_wider_student_view_records_the_same_episodes_and_stores_its_config() {
 fn a_resumed_student_run_ends_bitwise_equal_to_an_uninterrupted_one() {
     use codimad_policies::student::{train_student, StudentConfig, StudentKind};
     let base = std::env::temp_dir().join(format!("codimad-resume-{}", std::process::id()));
-    let ck = base.join("oracle");
-    oracle(&ck, 0.01);
-    let data_dir = base.join("data");
-    record(
-        &ck,
-        None,
-        Keep::Clean,
-        4,
-        7,
-        4,
-        10,
-        &data_dir,
-        &mut |_, _| {},
-    )
-    .unwrap();
-    let data = Dataset::load(&data_dir).unwrap();
+    let (data_dir, data) = recorded(&base, 4);
     for kind in [StudentKind::Codimad, StudentKind::BcRnn] {
         let cfg = StudentConfig {
             epochs: 3,
@@ -272,22 +264,7 @@ fn a_resumed_student_run_ends_bitwise_equal_to_an_uninterrupted_one() {
 fn enough_episodes_give_a_held_out_loss_and_its_blank_velocity_twin() {
     use codimad_policies::student::{train_student, StudentConfig, StudentKind};
     let base = std::env::temp_dir().join(format!("codimad-heldout-{}", std::process::id()));
-    let ck = base.join("oracle");
-    oracle(&ck, 0.01);
-    let data_dir = base.join("data");
-    record(
-        &ck,
-        None,
-        Keep::Clean,
-        8,
-        7,
-        4,
-        10,
-        &data_dir,
-        &mut |_, _| {},
-    )
-    .unwrap();
-    let data = Dataset::load(&data_dir).unwrap();
+    let (data_dir, data) = recorded(&base, 8);
     let cfg = StudentConfig {
         epochs: 2,
         batch: 16,

@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # The project's test command (README): everything CI checks, runnable by hand.
-# fmt, clippy with -D warnings, then every test of the workspace in release
-# mode (rapier and candle are far too slow unoptimised).
+# fmt, clippy and rustdoc with warnings as errors, then every test of the
+# workspace in release mode (rapier and candle are far too slow unoptimised).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -14,6 +14,9 @@ cargo fmt --all -- --check
 
 step "clippy"
 cargo clippy --release --workspace --all-targets -- -D warnings
+
+step "rustdoc (warnings are errors: broken links, missing docs)"
+RUSTDOCFLAGS="-D warnings" cargo doc --release --no-deps --workspace
 
 step "chromium (for the viewer's browser test)"
 # cli/tests/viewer.rs drives headless Chromium and fails without it: install

@@ -5,11 +5,13 @@ use std::path::PathBuf;
 use anyhow::{bail, Context, Result};
 use clap::Args;
 use codimad_policies::eval::{
-    evaluate_controller, evaluate_on, Controller, MappoController, MeanStd, StudentController,
+    evaluate_on, Controller, MappoController, MeanStd, StudentController,
 };
 use codimad_policies::student::StudentPolicy;
 use codimad_sim::{rollout_team, EnvConfig, EpisodeInfo, RolloutSummary, TaskKind, TeamKind};
 use indicatif::{ProgressBar, ProgressStyle};
+
+use crate::backend::{Backend, ServerSpec};
 
 /// Arguments of `codimad eval`.
 #[derive(Args)]
@@ -34,6 +36,13 @@ pub struct EvalArgs {
     /// Print one JSON object as the last line.
     #[arg(long)]
     json: bool,
+    /// Where the envs run: in-process (default), embedded, http://HOST:PORT
+    /// or zenoh:tcp/HOST:PORT[?server=ID]. Same seeds, same figures on each.
+    #[arg(long, default_value = "in-process")]
+    server: ServerSpec,
+    /// Bearer token of the server named by --server.
+    #[arg(long)]
+    server_token: Option<String>,
     #[command(flatten)]
     save: crate::replay::SaveArgs,
 }
@@ -53,10 +62,19 @@ pub fn run(a: EvalArgs) -> Result<()> {
     )?);
     bar.set_message(format!("{} {}", a.task, kind));
     let mut saver = a.save.saver("codimad eval", &a.policy)?;
+    anyhow::ensure!(
+        saver.is_none() || a.server.is_in_process(),
+        "--save-episodes reads the simulation itself: use it with --server in-process"
+    );
+    let backend = Backend::new(&a.server, a.server_token.clone())?;
     let mut per_seed: Vec<RolloutSummary> = Vec::new();
     for s in 0..a.seeds {
         let infos: Vec<EpisodeInfo> = match (kind.as_str(), &path) {
             ("scripted" | "random", None) => {
+                anyhow::ensure!(
+                    a.server.is_in_process(),
+                    "the {kind} team reads the simulation's state: use it with --server in-process"
+                );
                 let team: TeamKind = kind.parse().map_err(anyhow::Error::msg)?;
                 let cfg = EnvConfig::new(a.task);
                 match saver.as_mut() {
@@ -67,7 +85,7 @@ pub fn run(a: EvalArgs) -> Result<()> {
             ("oracle" | "mappo-local", Some(p)) => {
                 let (mut c, env) = MappoController::load(p).with_context(|| format!("loading {}", p.display()))?;
                 check_task(&env, a.task)?;
-                run_ctrl(&mut c, &env, &a, s, &bar, saver.as_mut())?
+                run_ctrl(&mut c, &env, &a, &backend, s, &bar, saver.as_mut())?
             }
             ("codimad" | "bc-rnn" | "codimad-no-rnn", Some(p)) => {
                 let pol = StudentPolicy::load(p, s as u64).with_context(|| format!("loading {}", p.display()))?;
@@ -75,7 +93,7 @@ pub fn run(a: EvalArgs) -> Result<()> {
                 anyhow::ensure!(pol.meta().kind == want, "{} holds a {:?} student, not {kind}", p.display(), pol.meta().kind);
                 let env = pol.meta().env.clone();
                 check_task(&env, a.task)?;
-                run_ctrl(&mut StudentController(pol), &env, &a, s, &bar, saver.as_mut())?
+                run_ctrl(&mut StudentController(pol), &env, &a, &backend, s, &bar, saver.as_mut())?
             }
             (k, None) if k != "scripted" && k != "random" => bail!("--policy {k} needs a path: {k}:PATH"),
             (k, _) => bail!("unknown policy kind `{k}` (oracle, mappo-local, codimad, bc-rnn, codimad-no-rnn, scripted, random)"),
@@ -148,16 +166,20 @@ fn run_ctrl(
     c: &mut dyn Controller,
     env: &EnvConfig,
     a: &EvalArgs,
+    backend: &Backend,
     s: usize,
     bar: &ProgressBar,
     saver: Option<&mut crate::replay::EpisodeSaver>,
 ) -> Result<Vec<EpisodeInfo>> {
     let progress = &mut |k: usize| bar.inc(k as u64);
+    // The batch evaluate_controller would build.
+    let m = a.envs.min(a.episodes).max(1);
     Ok(match saver {
-        None => evaluate_controller(c, env, a.episodes, a.envs, seed_base(s), progress)?,
+        None => {
+            let mut benv = backend.env(env, m, seed_base(s), c.views())?;
+            evaluate_on(c, benv.as_mut(), a.episodes, seed_base(s), progress)?
+        }
         Some(sv) => {
-            // The batch evaluate_controller would build, saving episodes.
-            let m = a.envs.min(a.episodes).max(1);
             let views = c.views();
             let mut renv =
                 crate::replay::RecordingEnv::new(env, m, seed_base(s), views, a.episodes, sv)?;

@@ -46,7 +46,10 @@ pub struct PipelineArgs {
     /// process), `in-process`, a server URL such as http://127.0.0.1:8765,
     /// or a zenoh endpoint `zenoh:tcp/127.0.0.1:7447[?server=ID]`.
     #[arg(long, default_value = "embedded")]
-    server: String,
+    server: crate::backend::ServerSpec,
+    /// Bearer token of the server named by --server.
+    #[arg(long)]
+    server_token: Option<String>,
     /// Use this oracle checkpoint (a train-mappo `checkpoint/` folder)
     /// instead of training Stage 1's oracle (one task only).
     #[arg(long)]
@@ -783,7 +786,7 @@ pub fn run(a: PipelineArgs) -> Result<()> {
         budget.student_seeds >= 1 && budget.eval_seeds >= 1 && budget.eval_episodes >= 1,
         "--budget: student_seeds, eval_seeds and eval_episodes must be at least 1"
     );
-    let backend = Backend::new(&a.server)?;
+    let backend = Backend::new(&a.server, a.server_token.clone())?;
     println!(
         "pipeline: preset {} ({}), tasks {}, environments on the {}, output {}",
         a.preset,

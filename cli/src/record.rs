@@ -38,6 +38,13 @@ pub struct RecordArgs {
     /// Kept episodes per shard file.
     #[arg(long, default_value_t = 50)]
     episodes_per_shard: usize,
+    /// Where the envs run: in-process (default), embedded, http://HOST:PORT
+    /// or zenoh:tcp/HOST:PORT[?server=ID]. Same seeds, same dataset on each.
+    #[arg(long, default_value = "in-process")]
+    server: crate::backend::ServerSpec,
+    /// Bearer token of the server named by --server.
+    #[arg(long)]
+    server_token: Option<String>,
     #[command(flatten)]
     save: crate::replay::SaveArgs,
 }
@@ -53,40 +60,36 @@ pub fn run(a: RecordArgs) -> Result<()> {
     };
     let policy = format!("oracle:{}", a.oracle.display());
     let mut saver = a.save.saver("codimad record", &policy)?;
-    let m = match saver.as_mut() {
-        None => dataset::record(
-            &a.oracle,
-            a.sensing_radius,
-            a.keep,
-            a.episodes,
-            a.seed,
-            a.envs,
-            a.episodes_per_shard.max(1),
-            &a.out,
-            &mut progress,
-        )?,
-        Some(sv) => {
-            // The batch dataset::record would build, saving episodes.
-            let (model, meta) = codimad_policies::mappo::MappoModel::load(&a.oracle)
-                .with_context(|| format!("loading {}", a.oracle.display()))?;
-            let m = a.envs.min(a.episodes).max(1);
-            let views = dataset::record_views(&model);
-            let env_cfg = dataset::student_env(&meta.env, a.sensing_radius)?;
-            let mut env =
-                crate::replay::RecordingEnv::new(&env_cfg, m, a.seed, views, a.episodes, sv)?;
-            dataset::record_on(
-                &mut env,
-                &env_cfg,
-                a.keep,
-                &a.oracle,
-                a.episodes,
-                a.seed,
-                a.episodes_per_shard.max(1),
-                &a.out,
-                &mut progress,
-            )?
-        }
+    anyhow::ensure!(
+        saver.is_none() || a.server.is_in_process(),
+        "--save-episodes reads the simulation itself: use it with --server in-process"
+    );
+    // The batch dataset::record builds, on the chosen backend.
+    let (model, meta) = codimad_policies::mappo::MappoModel::load(&a.oracle)
+        .with_context(|| format!("loading {}", a.oracle.display()))?;
+    let m = a.envs.min(a.episodes).max(1);
+    let views = dataset::record_views(&model);
+    let env_cfg = dataset::student_env(&meta.env, a.sensing_radius)?;
+    let backend = crate::backend::Backend::new(&a.server, a.server_token.clone())?;
+    let mut env: Box<dyn codimad_policies::envs::TrainEnv + '_> = match saver.as_mut() {
+        None => backend.env(&env_cfg, m, a.seed, views)?,
+        Some(sv) => Box::new(crate::replay::RecordingEnv::new(
+            &env_cfg, m, a.seed, views, a.episodes, sv,
+        )?),
     };
+    let m = dataset::record_on(
+        env.as_mut(),
+        &env_cfg,
+        a.keep,
+        &a.oracle,
+        a.episodes,
+        a.seed,
+        a.episodes_per_shard.max(1),
+        &a.out,
+        &mut progress,
+    )?;
+    // (the recording env borrows the saver)
+    drop(env);
     bar.finish_and_clear();
     println!(
         "{}: {} episodes, kept {} ({} of them cut before a collision; {} failed, {} successful with collisions), {} rows in {} shards; action mean {:?} std {:?} -> {}",

@@ -44,7 +44,7 @@ pub struct ServeArgs {
     zenoh_connect: Vec<String>,
     /// Zenoh mode of this server: peer, router or client.
     #[arg(long, default_value = "peer")]
-    zenoh_mode: String,
+    zenoh_mode: codimad_server::zenoh::ZenohMode,
     /// This server's id, the `<server-id>` of its zenoh keys
     /// `codimad/<server-id>/...` (random when not given).
     #[arg(long)]
@@ -116,10 +116,11 @@ pub fn run(a: ServeArgs) -> Result<()> {
             Service::with_server_id(limits, id.clone())
         }
         None => Service::new(limits),
-    };
+    }
+    .with_token(a.token.clone());
     let server_id = service.server_id().to_string();
     let zenoh_net = (!a.zenoh.is_empty() || !a.zenoh_connect.is_empty()).then(|| NetConfig {
-        mode: a.zenoh_mode.clone(),
+        mode: a.zenoh_mode,
         listen: a.zenoh.clone(),
         connect: a.zenoh_connect.clone(),
         multicast_scouting: false,
@@ -138,9 +139,7 @@ pub fn run(a: ServeArgs) -> Result<()> {
     if let Some(dir) = &a.replays {
         anyhow::ensure!(dir.is_dir(), "--replays {} is not a folder", dir.display());
     }
-    let state = AppState::new(service.clone())
-        .with_token(a.token.clone())
-        .with_replays(a.replays.clone());
+    let state = AppState::new(service.clone()).with_replays(a.replays.clone());
     let rt = tokio::runtime::Builder::new_multi_thread()
         .enable_all()
         .build()
@@ -175,13 +174,10 @@ pub fn run(a: ServeArgs) -> Result<()> {
             shutdown_signal().await;
             let _ = stop_tx.send(true);
         });
-        let metrics = state.metrics_handle();
         let http = serve(listener, state, stopped(stop_rx.clone()));
         let z = async {
             if let Some((session, _)) = &zenoh {
-                let zstate = ZenohState::new(service.clone())
-                    .with_token(a.token.clone())
-                    .with_metrics(metrics.clone());
+                let zstate = ZenohState::new(service.clone());
                 codimad_server::zenoh::serve(session, zstate, stopped(stop_rx.clone()))
                     .await
                     .map_err(|e| anyhow::anyhow!("zenoh server failed: {e}"))?;

@@ -41,7 +41,10 @@ pub struct TrainArgs {
     /// Where the envs run: in-process (default), embedded, http://HOST:PORT
     /// or zenoh:tcp/HOST:PORT[?server=ID]. Same seed, same run on each.
     #[arg(long, default_value = "in-process")]
-    server: String,
+    server: crate::backend::ServerSpec,
+    /// Bearer token of the server named by --server.
+    #[arg(long)]
+    server_token: Option<String>,
 }
 
 pub fn run(a: TrainArgs) -> Result<()> {
@@ -55,7 +58,7 @@ pub fn run(a: TrainArgs) -> Result<()> {
     }
     cfg.validate().map_err(anyhow::Error::msg)?;
     let layout = ObsLayout::new(a.actor);
-    let backend = crate::backend::Backend::new(&a.server)?;
+    let backend = crate::backend::Backend::new(&a.server, a.server_token.clone())?;
     let mut env = backend.env(
         &env_cfg,
         cfg.num_envs,

@@ -46,9 +46,17 @@ pub struct WatchArgs {
     /// Also list the replay files of DIR on the page.
     #[arg(long, value_name = "DIR")]
     replays: Option<PathBuf>,
-    /// Require this bearer token (the printed address carries it).
+    /// Require this bearer token (the printed address carries it); with a
+    /// remote --server, the token sent to it.
     #[arg(long)]
     token: Option<String>,
+    /// Where the episodes run: `embedded` (default: a loopback server in
+    /// this process, with its viewer), or a running server,
+    /// http://HOST:PORT or zenoh:tcp/HOST:PORT[?server=ID], whose own HTTP
+    /// viewer then shows the session (learned policies only: the scripted
+    /// and random teams read the simulation itself).
+    #[arg(long, default_value = "embedded")]
+    server: crate::backend::ServerSpec,
     /// Stop after this many episodes (0: run until Ctrl-C).
     #[arg(long, default_value_t = 0)]
     episodes: usize,
@@ -306,6 +314,12 @@ pub fn run(a: WatchArgs) -> Result<()> {
     let (mut driver, env_cfg) = load_driver(&a)?;
     let fps = a.fps.unwrap_or(1.0 / env_cfg.common.dt);
     anyhow::ensure!(fps.is_finite() && fps > 0.0, "--fps must be positive");
+    if a.server != crate::backend::ServerSpec::Embedded {
+        let Driver::Policy(c) = &mut driver else {
+            bail!("the scripted and random teams read the simulation itself: watch them with --server embedded");
+        };
+        return run_remote(&a, c.as_mut(), &env_cfg, fps);
+    }
     let server = BackgroundServer::spawn_with_viewer(
         BackgroundOptions {
             limits: Limits::default(),
@@ -394,33 +408,95 @@ pub fn run(a: WatchArgs) -> Result<()> {
                 .for_each(|r| *r = ended_now);
             if let Some(i) = info {
                 done += 1;
-                println!(
-                    "episode {done} (env {e}, seed {}): {} {:.1}, {}, {} collisions, {} steps, return {:.2}",
-                    seeds[e],
-                    a.task.metric_name(),
-                    i.metric,
-                    if i.success { "success" } else { "failure" },
-                    i.collisions,
-                    i.length,
-                    i.episode_return
-                );
+                print_episode(done, e, Some(seeds[e]), a.task, i);
             }
         }
         seeds = now_seeds;
         if a.episodes > 0 && done >= a.episodes {
             break;
         }
-        next += period;
-        let now = Instant::now();
-        if next > now {
-            std::thread::sleep(next - now);
-        } else {
-            // Behind (a slow policy): do not try to catch up.
-            next = now;
-        }
+        pace(&mut next, period);
     }
     println!("stopped after {done} episodes");
     drop(server);
+    Ok(())
+}
+
+/// Sleeps until `next`, then sets the step after it; a slow policy that
+/// is behind does not try to catch up.
+fn pace(next: &mut Instant, period: Duration) {
+    *next += period;
+    let now = Instant::now();
+    if *next > now {
+        std::thread::sleep(*next - now);
+    } else {
+        *next = now;
+    }
+}
+
+fn print_episode(done: usize, e: usize, seed: Option<u64>, task: TaskKind, i: &EpisodeInfo) {
+    let seed = seed.map(|s| format!(", seed {s}")).unwrap_or_default();
+    println!(
+        "episode {done} (env {e}{seed}): {} {:.1}, {}, {} collisions, {} steps, return {:.2}",
+        task.metric_name(),
+        i.metric,
+        if i.success { "success" } else { "failure" },
+        i.collisions,
+        i.length,
+        i.episode_return
+    );
+}
+
+/// A learned policy on a session of a running server (`--server URL` or
+/// zenoh), watched in that server's own viewer.
+fn run_remote(a: &WatchArgs, c: &mut dyn Controller, env_cfg: &EnvConfig, fps: f32) -> Result<()> {
+    let backend = crate::backend::Backend::new(&a.server, a.token.clone())?;
+    let views = c.views().union(crate::replay::grid_views());
+    let opened = backend.open(env_cfg, a.envs, a.seed, views)?;
+    let mut env = opened.env;
+    let id = opened.session_id.unwrap_or_default();
+    match &a.server {
+        crate::backend::ServerSpec::Http(url) => {
+            let query = a
+                .token
+                .as_ref()
+                .map(|t| format!("?token={}", percent_encode(t)))
+                .unwrap_or_default();
+            let url = format!("{}/{query}#/live/{id}/0", url.trim_end_matches('/'));
+            println!("viewer: {url}");
+            if !a.no_open {
+                try_open(&url);
+            }
+        }
+        _ => println!(
+            "session {id}: open the server's HTTP viewer, whose home page lists its live sessions"
+        ),
+    }
+    println!(
+        "{} on {} env(s) of {} on {}, {fps:.1} steps/s; Ctrl-C to stop",
+        a.policy,
+        a.envs,
+        a.task,
+        backend.describe()
+    );
+    let stop = stop_on_signals();
+    let n = env.n_robots();
+    let mut reset = vec![true; a.envs * n];
+    let period = Duration::from_secs_f64(1.0 / fps as f64);
+    let (mut next, mut done) = (Instant::now(), 0usize);
+    while !stop.load(Ordering::SeqCst) && (a.episodes == 0 || done < a.episodes) {
+        let actions = c.act(env.as_ref(), &reset)?;
+        env.step(&actions)?;
+        for (e, info) in env.final_info().iter().enumerate() {
+            reset[e * n..(e + 1) * n].fill(info.is_some());
+            if let Some(i) = info {
+                done += 1;
+                print_episode(done, e, None, a.task, i);
+            }
+        }
+        pace(&mut next, period);
+    }
+    println!("stopped after {done} episodes");
     Ok(())
 }
 

@@ -7,7 +7,7 @@
 
 use std::time::Duration;
 
-use codimad_server::{
+use codimad_proto::{
     codec, BatchInfo, CreateBatch, Format, Observation, ResetRequest, ServerInfo, StepOutput,
     TaskInfo,
 };
@@ -97,28 +97,7 @@ impl HttpClient {
         };
         read.map_err(|e| ClientError::Transport(e.to_string()))?;
         if status >= 400 {
-            return Err(
-                match serde_json::from_slice::<codimad_server::ApiError>(bytes) {
-                    Ok(e) => ClientError::Api {
-                        status: Some(status),
-                        code: e.code.as_str().to_string(),
-                        message: e.message,
-                    },
-                    Err(_) => {
-                        // A newer server may send a code this client does not know.
-                        let v: serde_json::Value =
-                            serde_json::from_slice(bytes).unwrap_or_default();
-                        ClientError::Api {
-                            status: Some(status),
-                            code: v["code"].as_str().unwrap_or("unknown").to_string(),
-                            message: v["message"]
-                                .as_str()
-                                .map(str::to_string)
-                                .unwrap_or_else(|| String::from_utf8_lossy(bytes).into_owned()),
-                        }
-                    }
-                },
-            );
+            return Err(ClientError::from_error_body(Some(status), bytes));
         }
         Ok(())
     }

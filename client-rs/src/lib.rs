@@ -2,8 +2,7 @@
 //! environments, whether it runs in this process or on a server.
 //!
 //! ```
-//! use codimad_client::{EnvBatch, LocalBatch};
-//! use codimad_server::CreateBatch;
+//! use codimad_client::{CreateBatch, EnvBatch, LocalBatch};
 //! use codimad_sim::TaskKind;
 //!
 //! let mut batch = LocalBatch::new(CreateBatch::new(TaskKind::Coverage, 2)).unwrap();
@@ -21,17 +20,27 @@
 //! - [`EnvBatch`]: the trait.
 //! - [`local`]: [`LocalBatch`], the simulation in this process.
 //! - [`http`]: [`HttpClient`] and [`HttpBatch`], the blocking HTTP back end.
-//! - [`zenoh`]: [`ZenohClient`] and [`ZenohBatch`], the zenoh back end, and
-//!   [`discover`] for the servers of a zenoh network.
+//! - [`zenoh`] (feature `zenoh`, on by default): [`ZenohClient`] and
+//!   [`ZenohBatch`], the zenoh back end, and [`discover`] for the servers of
+//!   a zenoh network.
 //! - [`ClientError`]: every failure, with the server's code and message.
+//!
+//! The protocol (wire types, codec, error codes) is the `codimad-proto`
+//! crate, which the server shares; this crate does not depend on the server.
 
 pub mod http;
 pub mod local;
+#[cfg(feature = "zenoh")]
 pub mod zenoh;
 
+#[cfg(feature = "zenoh")]
 pub use self::zenoh::{discover, open_session, ZenohBatch, ZenohClient};
-pub use codimad_server::{
-    BatchInfo, BoxSpace, CreateBatch, ErrorCode, Format, Observation, StepOutput, Tensor, ViewSpec,
+pub use codimad_proto as proto;
+#[cfg(feature = "zenoh")]
+pub use codimad_proto::net::{NetConfig, ZenohMode};
+pub use codimad_proto::{
+    ApiCode, BatchInfo, BoxSpace, CreateBatch, ErrorCode, Format, Observation, StepOutput, Tensor,
+    ViewSpec,
 };
 pub use http::{HttpBatch, HttpClient};
 pub use local::LocalBatch;
@@ -45,8 +54,9 @@ pub enum ClientError {
     Api {
         /// HTTP status, when it came over HTTP (`None` over zenoh).
         status: Option<u16>,
-        /// The server's stable error code, e.g. `shape_mismatch`.
-        code: String,
+        /// The server's stable error code, e.g. `shape_mismatch` (or one
+        /// this build does not know).
+        code: ApiCode,
         /// The server's message.
         message: String,
     },
@@ -60,7 +70,7 @@ pub enum ClientError {
 
 impl ClientError {
     /// The server's error code, if the server answered with one.
-    pub fn code(&self) -> Option<&str> {
+    pub fn code(&self) -> Option<&ApiCode> {
         match self {
             ClientError::Api { code, .. } => Some(code),
             _ => None,
@@ -69,15 +79,26 @@ impl ClientError {
 
     /// Whether this is the server error `code`.
     pub fn is(&self, code: ErrorCode) -> bool {
-        self.code() == Some(code.as_str())
+        self.code().and_then(ApiCode::known) == Some(code)
+    }
+
+    /// The error of an error answer's body (HTTP `status`, `None` over
+    /// zenoh): the one place both back ends read error bodies.
+    pub fn from_error_body(status: Option<u16>, body: &[u8]) -> Self {
+        let (code, message) = codimad_proto::error::parse_error_body(body);
+        ClientError::Api {
+            status,
+            code,
+            message,
+        }
     }
 }
 
-impl From<codimad_server::ApiError> for ClientError {
-    fn from(e: codimad_server::ApiError) -> Self {
+impl From<codimad_proto::ApiError> for ClientError {
+    fn from(e: codimad_proto::ApiError) -> Self {
         ClientError::Api {
             status: None,
-            code: e.code.as_str().to_string(),
+            code: ApiCode::Known(e.code),
             message: e.message,
         }
     }
@@ -85,7 +106,7 @@ impl From<codimad_server::ApiError> for ClientError {
 
 impl From<codimad_sim::SimError> for ClientError {
     fn from(e: codimad_sim::SimError) -> Self {
-        codimad_server::ApiError::from(e).into()
+        codimad_proto::ApiError::from(e).into()
     }
 }
 

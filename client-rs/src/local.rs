@@ -1,6 +1,6 @@
 //! The in-process back end: a `VecEnv` in this process, no serialisation.
 
-use codimad_server::{codec, BatchInfo, CreateBatch, Observation, StepOutput};
+use codimad_proto::{codec, BatchInfo, CreateBatch, Observation, StepOutput};
 use codimad_sim::VecEnv;
 
 use crate::{ClientResult, EnvBatch};

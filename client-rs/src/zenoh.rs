@@ -9,8 +9,9 @@
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::{Duration, Instant};
 
-use codimad_server::zenoh::{encoding_of, NetConfig, QueryOptions, DISCOVERY_KEY, KEY_ROOT};
-use codimad_server::{
+use codimad_proto::net::{encoding_of, NetConfig};
+use codimad_proto::op::{check_server_id, Op, QueryOptions, SessionOp, DISCOVERY_KEY};
+use codimad_proto::{
     codec, BatchInfo, CreateBatch, Format, Observation, ResetRequest, ServerInfo, StepOutput,
     TaskInfo,
 };
@@ -84,15 +85,15 @@ fn protocol(e: impl std::fmt::Display) -> ClientError {
 
 /// Opens a zenoh session (loopback-only unless `net.allow_remote`).
 pub fn open_session(net: &NetConfig) -> ClientResult<Session> {
-    use codimad_server::zenoh::{
+    use codimad_proto::net::{
         is_shared_memory_error, shared_memory_off_warning, without_shared_memory,
     };
-    let config = net.to_zenoh().map_err(ClientError::Transport)?;
+    let config = net.to_zenoh().map_err(transport)?;
     match zenoh::open(config.clone()).wait() {
         // Where zenoh cannot lock its shared memory, go without it.
         Err(e) if is_shared_memory_error(&e.to_string()) => {
             shared_memory_off_warning(&e.to_string());
-            let config = without_shared_memory(config).map_err(ClientError::Transport)?;
+            let config = without_shared_memory(config).map_err(transport)?;
             zenoh::open(config).wait().map_err(transport)
         }
         r => r.map_err(transport),
@@ -100,22 +101,12 @@ pub fn open_session(net: &NetConfig) -> ClientResult<Session> {
 }
 
 /// The body of a reply, or the server's error.
-fn reply_body(key: &str, reply: Reply) -> ClientResult<ZBytes> {
+fn reply_body(reply: Reply) -> ClientResult<ZBytes> {
     match reply.into_result() {
         Ok(sample) => Ok(sample.payload().clone()),
         Err(err) => {
             let bytes = err.payload().to_bytes();
-            let v: serde_json::Value = serde_json::from_slice(&bytes).map_err(|_| {
-                ClientError::Protocol(format!(
-                    "`{key}`: error reply that is not JSON: {}",
-                    String::from_utf8_lossy(&bytes)
-                ))
-            })?;
-            Err(ClientError::Api {
-                status: None,
-                code: v["code"].as_str().unwrap_or("unknown").to_string(),
-                message: v["message"].as_str().unwrap_or_default().to_string(),
-            })
+            Err(ClientError::from_error_body(None, &bytes))
         }
     }
 }
@@ -143,7 +134,7 @@ pub fn discover(
     let rx = get.wait().map_err(transport)?;
     let mut out = Vec::new();
     while let Ok(reply) = rx.recv() {
-        let body = reply_body(DISCOVERY_KEY, reply)?;
+        let body = reply_body(reply)?;
         out.push(serde_json::from_slice(&body.to_bytes()).map_err(protocol)?);
     }
     out.sort_by(|a: &ServerInfo, b| a.server_id.cmp(&b.server_id));
@@ -152,11 +143,11 @@ pub fn discover(
 
 fn attachment(token: Option<&str>) -> Option<Vec<u8>> {
     token.map(|t| {
-        serde_json::to_vec(&QueryOptions {
+        QueryOptions {
             token: Some(t.to_string()),
             accept: None,
-        })
-        .expect("options serialize")
+        }
+        .to_bytes()
     })
 }
 
@@ -179,7 +170,7 @@ impl ZenohClient {
         token: Option<String>,
         wait: Duration,
     ) -> ClientResult<Self> {
-        codimad_server::zenoh::check_server_id(server_id).map_err(ClientError::Transport)?;
+        check_server_id(server_id).map_err(transport)?;
         let c = Self {
             session,
             server_id: server_id.to_string(),
@@ -212,12 +203,8 @@ impl ZenohClient {
         self
     }
 
-    fn key(&self, route: &str) -> String {
-        format!("{KEY_ROOT}/{}/{route}", self.server_id)
-    }
-
-    fn query(&self, route: &str, body: Option<(Format, Vec<u8>)>) -> ClientResult<ZBytes> {
-        let key = self.key(route);
+    fn query(&self, op: &Op, body: Option<(Format, Vec<u8>)>) -> ClientResult<ZBytes> {
+        let key = op.key(&self.server_id);
         let mut get = self
             .session
             .get(&key)
@@ -231,21 +218,21 @@ impl ZenohClient {
         }
         let rx = get.wait().map_err(transport)?;
         let reply = rx.recv().map_err(|_| no_reply(&key))?;
-        reply_body(&key, reply)
+        reply_body(reply)
     }
 
     fn query_json<T: serde::de::DeserializeOwned>(
         &self,
-        route: &str,
+        op: &Op,
         body: Option<Vec<u8>>,
     ) -> ClientResult<T> {
-        let bytes = self.query(route, body.map(|b| (Format::Json, b)))?;
+        let bytes = self.query(op, body.map(|b| (Format::Json, b)))?;
         serde_json::from_slice(&bytes.to_bytes()).map_err(protocol)
     }
 
     /// `info`.
     pub fn info(&self) -> ClientResult<ServerInfo> {
-        self.query_json("info", None)
+        self.query_json(&Op::Info, None)
     }
 
     /// `tasks`.
@@ -254,16 +241,16 @@ impl ZenohClient {
         struct Tasks {
             tasks: Vec<TaskInfo>,
         }
-        Ok(self.query_json::<Tasks>("tasks", None)?.tasks)
+        Ok(self.query_json::<Tasks>(&Op::Tasks, None)?.tasks)
     }
 
     /// Creates a session; reset and step bodies then use `format`.
     pub fn create(&self, req: &CreateBatch, format: Format) -> ClientResult<ZenohBatch> {
         let body = serde_json::to_vec(req).map_err(protocol)?;
-        let info: BatchInfo = self.query_json("create", Some(body))?;
-        let querier = |op: &str| -> ClientResult<Querier<'static>> {
+        let info: BatchInfo = self.query_json(&Op::Create, Some(body))?;
+        let querier = |op: SessionOp| -> ClientResult<Querier<'static>> {
             self.session
-                .declare_querier(self.key(&format!("sessions/{}/{op}", info.session_id)))
+                .declare_querier(Op::session(&info.session_id, op).key(&self.server_id))
                 .consolidation(ConsolidationMode::None)
                 .timeout(QUERY_TIMEOUT)
                 .express(true)
@@ -271,8 +258,8 @@ impl ZenohClient {
                 .map_err(transport)
         };
         Ok(ZenohBatch {
-            reset: querier("reset")?,
-            step: querier("step")?,
+            reset: querier(SessionOp::Reset)?,
+            step: querier(SessionOp::Step)?,
             spin: Spin::new(self.spin),
             client: self.clone(),
             info,
@@ -316,7 +303,7 @@ impl ZenohBatch {
     pub fn close(&mut self) -> ClientResult<()> {
         self.closed = true;
         self.client
-            .query(&format!("sessions/{}/close", self.info.session_id), None)
+            .query(&Op::session(&self.info.session_id, SessionOp::Close), None)
             .map(|_| ())
     }
 
@@ -329,7 +316,7 @@ impl ZenohBatch {
         let rx = get.wait().map_err(transport)?;
         let key = q.key_expr().as_str();
         let reply = self.spin.recv(&rx, t0).ok_or_else(|| no_reply(key))?;
-        reply_body(key, reply)
+        reply_body(reply)
     }
 }
 

@@ -105,8 +105,8 @@ impl TrainEnv for LocalEnv {
 /// batch must be in `same_step` autoreset mode.
 pub struct ClientEnv<B: codimad_client::EnvBatch> {
     batch: B,
-    obs: codimad_server::Observation,
-    last: codimad_server::StepOutput,
+    obs: codimad_client::Observation,
+    last: codimad_client::StepOutput,
 }
 
 impl<B: codimad_client::EnvBatch> ClientEnv<B> {
@@ -135,7 +135,7 @@ fn client_err(e: codimad_client::ClientError) -> crate::PolicyError {
     crate::PolicyError::Env(e.to_string())
 }
 
-fn view_of(o: &codimad_server::Observation, v: View) -> &[f32] {
+fn view_of(o: &codimad_client::Observation, v: View) -> &[f32] {
     o.get(v).map(|t| t.data.as_slice()).unwrap_or(&[])
 }
 

@@ -29,17 +29,23 @@ Layout:
 
 from __future__ import annotations
 
+from importlib import metadata as _metadata
 from typing import TYPE_CHECKING, Any
 
+from codimad._connect import connect
+from codimad._types import Tensors
 from codimad.batch import DEFAULT_URL, EpisodeInfo, RemoteBatch, StepResult, default_url
 from codimad.errors import CodimadError, ErrorCode, ServerError, TransportError
 from codimad.http import HttpTransport
-from codimad.transport import Tensors, Transport, connect
+from codimad.transport import Transport
 
 if TYPE_CHECKING:
     from codimad.pettingzoo_env import CodimadParallelEnv
 
-__version__ = "0.1.0"
+try:
+    __version__ = _metadata.version("codimad")
+except _metadata.PackageNotFoundError:  # pragma: no cover - run from a source tree
+    __version__ = "0+unknown"
 
 __all__ = [
     "DEFAULT_URL",

@@ -16,8 +16,8 @@ import numpy.typing as npt
 from safetensors.numpy import load as st_load
 from safetensors.numpy import save as st_save
 
+from codimad._types import Tensors
 from codimad.errors import ServerError, TransportError
-from codimad.transport import Tensors
 
 #: Media types of the two body formats.
 SAFETENSORS = "application/octet-stream"

@@ -14,7 +14,9 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from codimad.transport import Tensors, Transport, connect
+from codimad._connect import connect
+from codimad._types import Tensors
+from codimad.transport import Transport
 
 #: The server address used when none is given: ``$CODIMAD_URL`` or the server's default.
 DEFAULT_URL = "http://127.0.0.1:8765"
@@ -131,7 +133,7 @@ class RemoteBatch:
     Args:
         task: ``coverage``, ``pursuit`` or ``box`` (aliases accepted).
         num_envs: M.
-        url: The server's address, HTTP or zenoh (:func:`~codimad.transport.connect`;
+        url: The server's address, HTTP or zenoh (:func:`~codimad.connect`;
             default: :func:`default_url`). Ignored
             when ``transport`` is given.
         transport: An open transport to share between batches.

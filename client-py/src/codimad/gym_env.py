@@ -11,6 +11,7 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
 from codimad._config import build_config
+from codimad._connect import connect
 from codimad.batch import (
     POLICY_VIEWS,
     RemoteBatch,
@@ -21,7 +22,7 @@ from codimad.batch import (
     task_name,
 )
 from codimad.spaces import state_space, team_action_space, team_observation_space
-from codimad.transport import Transport, connect
+from codimad.transport import Transport
 
 _MODES = {
     "next_step": AutoresetMode.NEXT_STEP,

@@ -16,8 +16,9 @@ import requests
 import urllib3
 
 from codimad import _wire
+from codimad._types import Tensors
 from codimad.errors import ServerError, TransportError
-from codimad.transport import Tensors, Transport
+from codimad.transport import Transport
 
 _JSON = _wire.JSON
 

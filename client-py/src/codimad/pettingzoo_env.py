@@ -10,9 +10,10 @@ from gymnasium import spaces
 from pettingzoo import ParallelEnv
 
 from codimad._config import build_config
+from codimad._connect import connect
 from codimad.batch import POLICY_VIEWS, RemoteBatch, compose, default_url, random_seed, task_name
 from codimad.spaces import robot_action_space, robot_observation_space, state_space
-from codimad.transport import Transport, connect
+from codimad.transport import Transport
 
 AgentID = str
 

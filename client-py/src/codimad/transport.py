@@ -3,24 +3,28 @@
 Everything above this module (batches, Gymnasium and PettingZoo envs) talks
 to a :class:`Transport` and never to a network library, so the HTTP
 (:mod:`codimad.http`) and zenoh (:mod:`codimad.zenoh`) back ends are
-interchangeable: :func:`connect` picks one from the address. Every transport returns reset and step
-results in one neutral form, a :data:`Tensors` dict named and typed exactly
-like the safetensors body of docs/protocol.md (``reward`` ``float32[M]``,
-``terminated`` ``uint8[M]``, ``final_student`` ...), so the code that
-interprets them exists once.
+interchangeable: :func:`codimad.connect` (module :mod:`codimad._connect`)
+picks one from the address. Every transport returns reset and step results
+in one neutral form, a :data:`~codimad._types.Tensors` dict named and typed
+exactly like the safetensors body of docs/protocol.md (``reward``
+``float32[M]``, ``terminated`` ``uint8[M]``, ``final_student`` ...), so the
+code that interprets them exists once.
+
+This module imports no transport: the back ends import it, and
+:mod:`codimad._connect` imports them.
 """
 
 from __future__ import annotations
 
 import abc
-import re
 from typing import Any
 
 import numpy as np
 import numpy.typing as npt
 
-#: Reset/step results: tensor name -> array, as in the safetensors body.
-Tensors = dict[str, npt.NDArray[Any]]
+from codimad._types import Tensors
+
+__all__ = ["Tensors", "Transport"]
 
 
 class Transport(abc.ABC):
@@ -80,40 +84,3 @@ class Transport(abc.ABC):
 
     def __exit__(self, *exc: object) -> None:
         self.close()
-
-
-def connect(url: str, *, token: str | None = None, **kwargs: Any) -> Transport:
-    """Opens the transport that ``url`` names.
-
-    Args:
-        url: ``http://host:port`` (the server's HTTP address), or a zenoh
-            endpoint the server listens on: ``zenoh:tcp/127.0.0.1:7447``,
-            ``tcp/127.0.0.1:7447`` or ``zenoh://127.0.0.1:7447``, optionally
-            followed by ``?server=ID`` when several servers are reachable
-            there (needs the ``zenoh`` extra).
-        token: The server's ``--token``, if it was started with one.
-        **kwargs: Passed to the transport's constructor (e.g. ``timeout``,
-            ``encoding``; ``server_id`` for zenoh).
-
-    Returns:
-        A transport connected to ``url``.
-
-    Raises:
-        ValueError: ``url`` is neither an HTTP nor a zenoh address.
-    """
-    if url.startswith(("http://", "https://")):
-        from codimad.http import HttpTransport
-
-        return HttpTransport(url, token=token, **kwargs)
-    if url.startswith("zenoh:") or _ZENOH_ENDPOINT.match(url):
-        from codimad.zenoh import ZenohTransport
-
-        return ZenohTransport(url, token=token, **kwargs)
-    raise ValueError(
-        f"unsupported server address {url!r}: expected http://HOST:PORT or zenoh:tcp/HOST:PORT"
-    )
-
-
-# A zenoh endpoint without the `zenoh:` prefix: `tcp/...` (the ZenohTransport
-# refuses protocols other than TCP with a message that says so).
-_ZENOH_ENDPOINT = re.compile(r"[a-z][a-z0-9-]*/")

@@ -48,8 +48,9 @@ except ImportError as e:  # an optional dependency
     ) from e
 
 from codimad import _wire
+from codimad._types import Tensors
 from codimad.errors import ServerError, TransportError
-from codimad.transport import Tensors, Transport
+from codimad.transport import Transport
 
 #: First chunk of every key.
 KEY_ROOT = "codimad"

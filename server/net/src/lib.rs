@@ -15,26 +15,35 @@
 //! service.close(&batch.session_id).unwrap();
 //! ```
 //!
+//! The protocol itself (wire types, codec, error codes, operations, the
+//! zenoh key layout) is the `codimad-proto` crate, shared with the clients;
+//! its modules are re-exported here under their old names.
+//!
 //! # Layout
 //! - [`service`]: sessions and their batches, limits, idle eviction; no I/O.
-//! - [`codec`]: the safetensors and JSON bodies of reset and step.
-//! - [`wire`]: the JSON control messages and the owned step results.
-//! - [`error`]: [`ApiError`] and its stable codes.
-//! - [`http`] (feature `http`): the axum adapter, metrics and OpenAPI document.
-//! - [`zenoh`] (feature `zenoh`): the zenoh adapter (queryables under
-//!   `codimad/<server-id>/...`) and the loopback-safe session config.
+//! - [`handler`]: [`Service::handle`], the one request path of every
+//!   transport (token, formats, lateness, error scrubbing).
+//! - [`metrics`]: the request counters every transport feeds.
+//! - [`http`] (feature `http`): the axum adapter, the OpenAPI document and
+//!   the viewer.
+//! - [`zenoh`] (feature `zenoh`): the zenoh adapter (one queryable under
+//!   `codimad/<server-id>/...`).
 
-pub mod codec;
-pub mod error;
+pub use codimad_proto as proto;
+pub use codimad_proto::{codec, error, op, wire};
+
+pub mod handler;
 #[cfg(feature = "http")]
 pub mod http;
+pub mod metrics;
 pub mod service;
-pub mod wire;
 #[cfg(feature = "zenoh")]
 pub mod zenoh;
 
 pub use codec::Format;
 pub use error::{ApiError, ApiResult, ErrorCode};
+pub use handler::{Answer, Call, Status};
+pub use op::{Op, SessionOp};
 pub use service::{Limits, Service};
 pub use wire::{
     BatchInfo, BoxSpace, CreateBatch, LimitsInfo, Observation, ResetRequest, ServerInfo,

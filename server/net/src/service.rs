@@ -2,7 +2,8 @@
 //! `VecEnv`, behind the operations every transport exposes.
 //!
 //! Nothing here knows about HTTP or async: a transport decodes a request,
-//! calls one method, and encodes the answer (or the [`ApiError`]).
+//! calls [`Service::handle`] (in [`crate::handler`]), and encodes the answer (or
+//! the [`ApiError`]).
 
 use std::collections::{HashMap, VecDeque};
 use std::hash::{BuildHasher, Hasher};
@@ -13,6 +14,7 @@ use std::time::{Duration, Instant};
 use codimad_sim::{EnvConfig, TaskKind, VecEnv, View};
 
 use crate::error::{ApiError, ApiResult, ErrorCode};
+use crate::metrics::Metrics;
 use crate::wire::{
     BatchInfo, BoxSpace, CreateBatch, LimitsInfo, ResetRequest, ServerInfo, TaskInfo, ViewSpec,
     PROTOCOL_VERSION,
@@ -68,6 +70,7 @@ struct Closed {
 
 struct Inner {
     limits: Limits,
+    metrics: Metrics,
     server_id: String,
     started: Instant,
     counter: AtomicU64,
@@ -81,6 +84,8 @@ struct Inner {
 #[derive(Clone)]
 pub struct Service {
     inner: Arc<Inner>,
+    /// The bearer token every request must carry ([`Service::authorize`]).
+    token: Option<Arc<str>>,
 }
 
 /// A random 64-bit value from the standard library's randomly keyed hasher
@@ -113,8 +118,10 @@ impl Service {
     /// zenoh keys, `codimad/<server-id>/...`).
     pub fn with_server_id(limits: Limits, server_id: String) -> Self {
         Self {
+            token: None,
             inner: Arc::new(Inner {
                 limits,
+                metrics: Metrics::default(),
                 server_id,
                 started: Instant::now(),
                 counter: AtomicU64::new(0),
@@ -125,6 +132,23 @@ impl Service {
                 }),
             }),
         }
+    }
+
+    /// Requires `token` with every request, on every transport (`None` or
+    /// empty: no token).
+    pub fn with_token(mut self, token: Option<String>) -> Self {
+        self.token = token.filter(|t| !t.is_empty()).map(Arc::from);
+        self
+    }
+
+    /// The token requests must carry, if one is set.
+    pub fn token(&self) -> Option<&str> {
+        self.token.as_deref()
+    }
+
+    /// The request counters of every transport (`/metrics`).
+    pub fn metrics(&self) -> &Metrics {
+        &self.inner.metrics
     }
 
     /// The limits in force.
@@ -429,12 +453,6 @@ impl Service {
         }
         n
     }
-}
-
-/// Compares a given secret with the expected one in time independent of
-/// where the first difference is (both transports check tokens with it).
-pub(crate) fn same_secret(a: &[u8], b: &[u8]) -> bool {
-    a.len() == b.len() && a.iter().zip(b).fold(0u8, |acc, (x, y)| acc | (x ^ y)) == 0
 }
 
 /// Closes idle sessions of `svc` every quarter of the idle TTL (between

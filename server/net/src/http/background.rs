@@ -77,10 +77,9 @@ impl BackgroundServer {
         let service = match &opts.server_id {
             Some(id) => Service::with_server_id(opts.limits.clone(), id.clone()),
             None => Service::new(opts.limits.clone()),
-        };
-        let state = AppState::new(service.clone())
-            .with_token(opts.token.clone())
-            .with_replays(viewer.replays.clone());
+        }
+        .with_token(opts.token.clone());
+        let state = AppState::new(service.clone()).with_replays(viewer.replays.clone());
         let port = viewer.port;
         let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
         let (addr_tx, addr_rx) = std::sync::mpsc::channel::<Bound>();
@@ -166,9 +165,7 @@ async fn run(
     #[cfg(feature = "zenoh")]
     let z = async {
         if let Some((session, _)) = &zenoh {
-            let zstate = crate::zenoh::ZenohState::new(state.service().clone())
-                .with_token(opts.token.clone())
-                .with_metrics(state.metrics_handle());
+            let zstate = crate::zenoh::ZenohState::new(state.service().clone());
             if let Err(e) = crate::zenoh::serve(session, zstate, stopped(stop_rx.clone())).await {
                 tracing::error!("background zenoh server stopped: {e}");
             }

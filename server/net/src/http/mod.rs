@@ -2,15 +2,15 @@
 //! `/healthz`, `/metrics`, the OpenAPI document and the live viewer
 //! ([`viewer`]: the page at `/`, frames, event streams and replays).
 //!
-//! Thin on purpose: each handler picks the body encodings from the headers,
-//! runs one service call on the blocking pool (steps are CPU work; the step
-//! or reset of a small batch, [`Service::cheap_call`], runs on the
-//! connection's task instead), and encodes the answer. [`app`] builds the
+//! Thin on purpose: each protocol route turns its method, path and headers
+//! into a [`Call`] for [`Service::handle`], the handler zenoh calls too, runs
+//! it on the blocking pool (steps are CPU work; cheap calls,
+//! [`Service::runs_inline`], run on the connection's task instead), and
+//! encodes the [`Answer`]. [`app`] builds the
 //! router without a socket so tests can call it directly; [`serve`] runs it
 //! on a listener until `shutdown`.
 
 mod background;
-pub mod metrics;
 pub mod viewer;
 
 pub use background::{BackgroundOptions, BackgroundServer, ViewerOptions};
@@ -31,11 +31,11 @@ use axum::response::{IntoResponse, Response};
 use axum::routing::{delete, get, post, MethodRouter};
 use axum::{Json, Router};
 
-use crate::codec::{self, Format};
+use crate::codec;
 use crate::error::{ApiError, ApiResult, ErrorCode};
-use crate::service::Service;
-use crate::wire::CreateBatch;
-use metrics::Metrics;
+use crate::handler::{no_buffer, public, Answer, Call, Status};
+use crate::op::{Op, SessionOp};
+use crate::service::{Service, INLINE_AGENTS};
 
 /// The OpenAPI 3 document served at `/v1/openapi.json`.
 pub const OPENAPI: &str = include_str!("openapi.json");
@@ -44,18 +44,14 @@ pub const OPENAPI: &str = include_str!("openapi.json");
 #[derive(Clone)]
 pub struct AppState {
     service: Service,
-    token: Option<Arc<str>>,
-    metrics: Arc<Metrics>,
     viewer: Arc<viewer::ViewerState>,
 }
 
 impl AppState {
-    /// State over a service, with no token.
+    /// State over a service (its token, limits and metrics apply).
     pub fn new(service: Service) -> Self {
         Self {
             service,
-            token: None,
-            metrics: Arc::new(Metrics::default()),
             viewer: Arc::new(viewer::ViewerState::default()),
         }
     }
@@ -67,42 +63,31 @@ impl AppState {
         self
     }
 
-    /// Requires `Authorization: Bearer <token>` on every route but `/healthz`.
-    pub fn with_token(mut self, token: Option<String>) -> Self {
-        self.token = token.filter(|t| !t.is_empty()).map(Arc::from);
-        self
-    }
-
     /// The service.
     pub fn service(&self) -> &Service {
         &self.service
     }
+}
 
-    /// The shared metrics (the zenoh adapter counts its queries there too).
-    pub fn metrics_handle(&self) -> Arc<Metrics> {
-        self.metrics.clone()
-    }
+/// An [`ApiError`] as an HTTP answer: its status and the JSON body
+/// `{code, message}` (internal details scrubbed).
+#[derive(Debug)]
+pub struct HttpError(pub ApiError);
 
-    /// The metrics.
-    pub fn metrics(&self) -> &Metrics {
-        &self.metrics
+impl From<ApiError> for HttpError {
+    fn from(e: ApiError) -> Self {
+        HttpError(e)
     }
 }
 
-impl IntoResponse for ApiError {
+/// The result of an HTTP handler.
+pub type HttpResult<T> = Result<T, HttpError>;
+
+impl IntoResponse for HttpError {
     fn into_response(self) -> Response {
-        let status = StatusCode::from_u16(self.code.http_status())
+        let body = public(self.0);
+        let status = StatusCode::from_u16(body.code.http_status())
             .unwrap_or(StatusCode::INTERNAL_SERVER_ERROR);
-        let body = if self.code == ErrorCode::Internal {
-            // Internals go to the log, not to the client.
-            tracing::error!(message = %self.message, "internal error");
-            ApiError::new(
-                ErrorCode::Internal,
-                "internal server error (see the server log)",
-            )
-        } else {
-            self
-        };
         let mut r = (
             status,
             [(CONTENT_TYPE, codec::JSON_MEDIA_TYPE)],
@@ -118,18 +103,18 @@ impl IntoResponse for ApiError {
 struct RawBody(Bytes);
 
 impl<S: Send + Sync> FromRequest<S> for RawBody {
-    type Rejection = ApiError;
+    type Rejection = HttpError;
 
-    async fn from_request(req: Request, state: &S) -> Result<Self, ApiError> {
+    async fn from_request(req: Request, state: &S) -> Result<Self, HttpError> {
         Bytes::from_request(req, state)
             .await
             .map(RawBody)
             .map_err(|e| {
-                if e.status() == StatusCode::PAYLOAD_TOO_LARGE {
+                HttpError(if e.status() == StatusCode::PAYLOAD_TOO_LARGE {
                     ApiError::new(ErrorCode::PayloadTooLarge, e.body_text())
                 } else {
                     ApiError::bad_request(e.body_text())
-                }
+                })
             })
     }
 }
@@ -138,13 +123,13 @@ impl<S: Send + Sync> FromRequest<S> for RawBody {
 struct SessionId(String);
 
 impl<S: Send + Sync> FromRequestParts<S> for SessionId {
-    type Rejection = ApiError;
+    type Rejection = HttpError;
 
-    async fn from_request_parts(parts: &mut Parts, state: &S) -> Result<Self, ApiError> {
+    async fn from_request_parts(parts: &mut Parts, state: &S) -> Result<Self, HttpError> {
         Path::<String>::from_request_parts(parts, state)
             .await
             .map(|Path(id)| SessionId(id))
-            .map_err(|e| ApiError::bad_request(e.body_text()))
+            .map_err(|e| HttpError(ApiError::bad_request(e.body_text())))
     }
 }
 
@@ -152,7 +137,10 @@ fn header(h: &HeaderMap, name: axum::http::HeaderName) -> Option<&str> {
     h.get(name).and_then(|v| v.to_str().ok())
 }
 
-use crate::service::INLINE_AGENTS;
+/// The token of an `Authorization: Bearer <token>` header.
+fn bearer(h: &HeaderMap) -> Option<&str> {
+    header(h, AUTHORIZATION).and_then(|v| v.strip_prefix("Bearer "))
+}
 
 /// Runs `f` right here when `cheap` (a small batch), else on the blocking
 /// pool, which costs two thread wake-ups (a large share of a small step's
@@ -184,7 +172,7 @@ async fn healthz() -> Json<serde_json::Value> {
 async fn metrics_text(State(s): State<AppState>) -> Response {
     (
         [(CONTENT_TYPE, "text/plain; version=0.0.4")],
-        s.metrics.render(s.service.session_count()),
+        s.service.metrics().render(s.service.session_count()),
     )
         .into_response()
 }
@@ -193,91 +181,106 @@ async fn openapi() -> Response {
     ([(CONTENT_TYPE, codec::JSON_MEDIA_TYPE)], OPENAPI).into_response()
 }
 
-async fn info(State(s): State<AppState>) -> Json<crate::wire::ServerInfo> {
-    Json(s.service.info())
+/// Answers a protocol route through the one handler: on this task when
+/// cheap, else on the blocking pool.
+async fn call(s: AppState, op: Op, headers: HeaderMap, body: Bytes) -> HttpResult<Response> {
+    let t0 = Instant::now();
+    let svc = s.service.clone();
+    let inline = svc.runs_inline(&op, INLINE_AGENTS);
+    let is_step = matches!(
+        op,
+        Op::Session {
+            op: SessionOp::Step,
+            ..
+        }
+    );
+    let content_type = header(&headers, CONTENT_TYPE).map(str::to_owned);
+    let accept = header(&headers, ACCEPT).map(str::to_owned);
+    let token = bearer(&headers).map(str::to_owned);
+    let answer = here_or_blocking(inline, move || {
+        let call = Call {
+            op: &op,
+            content_type: content_type.as_deref(),
+            accept: accept.as_deref(),
+            body: &body,
+            token: token.as_deref(),
+        };
+        svc.handle(call, no_buffer)
+    })
+    .await?;
+    if is_step {
+        s.service.metrics().step_latency(t0.elapsed());
+    }
+    Ok(response(answer))
 }
 
-async fn tasks(State(s): State<AppState>) -> Json<serde_json::Value> {
-    Json(serde_json::json!({ "tasks": s.service.tasks() }))
+fn response(a: Answer<Vec<u8>>) -> Response {
+    let content_type = [(CONTENT_TYPE, a.format.media_type())];
+    match a.status {
+        Status::Ok => (content_type, a.body.into_vec()).into_response(),
+        Status::Created => (StatusCode::CREATED, content_type, a.body.into_vec()).into_response(),
+        Status::Closed => StatusCode::NO_CONTENT.into_response(),
+    }
+}
+
+async fn info(State(s): State<AppState>, h: HeaderMap) -> HttpResult<Response> {
+    call(s, Op::Info, h, Bytes::new()).await
+}
+
+async fn tasks(State(s): State<AppState>, h: HeaderMap) -> HttpResult<Response> {
+    call(s, Op::Tasks, h, Bytes::new()).await
 }
 
 async fn create(
     State(s): State<AppState>,
-    headers: HeaderMap,
-    RawBody(body): RawBody,
-) -> ApiResult<Response> {
-    if Format::from_content_type(header(&headers, CONTENT_TYPE))? == Format::Safetensors
-        && header(&headers, CONTENT_TYPE).is_some()
-    {
-        return Err(ApiError::new(
-            ErrorCode::UnsupportedMediaType,
-            "POST /v1/sessions takes a JSON body (application/json)",
-        ));
-    }
-    let req: CreateBatch = serde_json::from_slice(&body)
-        .map_err(|e| ApiError::bad_request(format!("malformed create request: {e}")))?;
-    let svc = s.service.clone();
-    let info = blocking(move || svc.create(req)).await?;
-    tracing::info!(session = %info.session_id, task = %info.task, envs = info.num_envs, "session created");
-    Ok((StatusCode::CREATED, Json(info)).into_response())
+    h: HeaderMap,
+    RawBody(b): RawBody,
+) -> HttpResult<Response> {
+    call(s, Op::Create, h, b).await
 }
 
-async fn get_session(State(s): State<AppState>, SessionId(id): SessionId) -> ApiResult<Response> {
-    Ok(Json(s.service.batch_info(&id)?).into_response())
+async fn session_op(
+    s: AppState,
+    id: String,
+    op: SessionOp,
+    h: HeaderMap,
+    b: Bytes,
+) -> HttpResult<Response> {
+    call(s, Op::session(id, op), h, b).await
 }
 
-async fn close(State(s): State<AppState>, SessionId(id): SessionId) -> ApiResult<StatusCode> {
-    s.service.close(&id)?;
-    tracing::info!(session = %id, "session closed");
-    Ok(StatusCode::NO_CONTENT)
+async fn get_session(
+    State(s): State<AppState>,
+    SessionId(id): SessionId,
+    h: HeaderMap,
+) -> HttpResult<Response> {
+    session_op(s, id, SessionOp::Info, h, Bytes::new()).await
 }
 
-fn formats(headers: &HeaderMap) -> ApiResult<(Format, Format)> {
-    let req = Format::from_content_type(header(headers, CONTENT_TYPE))?;
-    Ok((req, Format::for_response(header(headers, ACCEPT), req)))
-}
-
-fn encoded(fmt: Format, bytes: Vec<u8>) -> Response {
-    ([(CONTENT_TYPE, fmt.media_type())], bytes).into_response()
+async fn close(
+    State(s): State<AppState>,
+    SessionId(id): SessionId,
+    h: HeaderMap,
+) -> HttpResult<Response> {
+    session_op(s, id, SessionOp::Close, h, Bytes::new()).await
 }
 
 async fn reset(
     State(s): State<AppState>,
     SessionId(id): SessionId,
-    headers: HeaderMap,
-    RawBody(body): RawBody,
-) -> ApiResult<Response> {
-    let (req_fmt, resp_fmt) = formats(&headers)?;
-    let svc = s.service.clone();
-    let cheap = svc.cheap_call(&id, INLINE_AGENTS);
-    let bytes = here_or_blocking(cheap, move || {
-        let req = codec::decode_reset_request(req_fmt, &body)?;
-        svc.reset(&id, &req, |env| codec::encode_reset_response(env, resp_fmt))
-    })
-    .await?;
-    Ok(encoded(resp_fmt, bytes))
+    h: HeaderMap,
+    RawBody(b): RawBody,
+) -> HttpResult<Response> {
+    session_op(s, id, SessionOp::Reset, h, b).await
 }
 
 async fn step(
     State(s): State<AppState>,
     SessionId(id): SessionId,
-    headers: HeaderMap,
-    RawBody(body): RawBody,
-) -> ApiResult<Response> {
-    let t0 = Instant::now();
-    let (req_fmt, resp_fmt) = formats(&headers)?;
-    let svc = s.service.clone();
-    let cheap = svc.cheap_call(&id, INLINE_AGENTS);
-    let bytes = here_or_blocking(cheap, move || {
-        let (m, n) = svc.dims(&id)?;
-        let actions = codec::decode_step_request(req_fmt, &body, m, n)?;
-        svc.step(&id, &actions, |env| {
-            codec::encode_step_response(env, resp_fmt)
-        })
-    })
-    .await?;
-    s.metrics.step_latency(t0.elapsed());
-    Ok(encoded(resp_fmt, bytes))
+    h: HeaderMap,
+    RawBody(b): RawBody,
+) -> HttpResult<Response> {
+    session_op(s, id, SessionOp::Step, h, b).await
 }
 
 /// Marks the answers of the fallbacks, so a test can tell a route that
@@ -286,38 +289,30 @@ async fn step(
 struct Fallback;
 
 async fn not_found() -> Response {
-    let mut r =
-        ApiError::new(ErrorCode::NotFound, "no such route (see /v1/openapi.json)").into_response();
-    r.extensions_mut().insert(Fallback);
-    r
-}
-
-async fn method_not_allowed() -> Response {
-    let mut r = ApiError::new(
-        ErrorCode::MethodNotAllowed,
-        "this route does not take that method (see /v1/openapi.json)",
-    )
+    let mut r = HttpError(ApiError::new(
+        ErrorCode::NotFound,
+        "no such route (see /v1/openapi.json)",
+    ))
     .into_response();
     r.extensions_mut().insert(Fallback);
     r
 }
 
-use crate::service::same_secret;
+async fn method_not_allowed() -> Response {
+    let mut r = HttpError(ApiError::new(
+        ErrorCode::MethodNotAllowed,
+        "this route does not take that method (see /v1/openapi.json)",
+    ))
+    .into_response();
+    r.extensions_mut().insert(Fallback);
+    r
+}
 
 async fn auth(State(s): State<AppState>, req: Request, next: Next) -> Response {
-    if let Some(token) = &s.token {
-        let given = header(req.headers(), AUTHORIZATION)
-            .and_then(|h| h.strip_prefix("Bearer "))
-            .unwrap_or("");
-        if !same_secret(given.as_bytes(), token.as_bytes()) {
-            return ApiError::new(
-                ErrorCode::Unauthorized,
-                "missing or wrong bearer token (send `Authorization: Bearer <token>`)",
-            )
-            .into_response();
-        }
+    match s.service.authorize(bearer(req.headers())) {
+        Ok(()) => next.run(req).await,
+        Err(e) => HttpError(e).into_response(),
     }
-    next.run(req).await
 }
 
 async fn timeout(State(s): State<AppState>, req: Request, next: Next) -> Response {
@@ -327,10 +322,14 @@ async fn timeout(State(s): State<AppState>, req: Request, next: Next) -> Respons
         // A small step runs on this task (no await inside), so the timer
         // cannot cut it short: its lateness is checked once it is done, as
         // over zenoh.
-        Ok(r) if t0.elapsed() <= limit => r,
-        _ => ApiError::new(
-            ErrorCode::Timeout,
-            format!("the request took longer than {} ms", limit.as_millis()),
+        Ok(r) => match s.service.late(t0) {
+            None => r,
+            Some(late) => HttpError(late).into_response(),
+        },
+        Err(_) => HttpError(
+            s.service
+                .late(t0)
+                .unwrap_or_else(|| ApiError::new(ErrorCode::Timeout, "the request timed out")),
         )
         .into_response(),
     }
@@ -344,10 +343,10 @@ async fn track(State(s): State<AppState>, req: Request, next: Next) -> Response 
         .unwrap_or_else(|| "unmatched".into());
     let method = req.method().clone();
     let resp = next.run(req).await;
-    s.metrics
-        .request(&route, method.as_str(), resp.status().as_u16());
+    let metrics = s.service.metrics();
+    metrics.request(&route, method.as_str(), resp.status().as_u16());
     if let Some(code) = resp.extensions().get::<ErrorCode>() {
-        s.metrics.error(code.as_str());
+        metrics.error(code.as_str());
         tracing::debug!(%route, %method, code = code.as_str(), "error answer");
     }
     resp
@@ -376,9 +375,12 @@ impl Table {
 }
 
 fn build(state: AppState) -> (Router, Vec<(Method, &'static str)>) {
+    // The token of the protocol routes is checked by the handler; these
+    // others check it with the same function, in a layer.
     let protected = Table::new()
         .add(Method::GET, "/metrics", get(metrics_text))
-        .add(Method::GET, "/v1/openapi.json", get(openapi))
+        .add(Method::GET, "/v1/openapi.json", get(openapi));
+    let protocol = Table::new()
         .add(Method::GET, "/v1/info", get(info))
         .add(Method::GET, "/v1/tasks", get(tasks))
         .add(Method::POST, "/v1/sessions", post(create))
@@ -408,11 +410,13 @@ fn build(state: AppState) -> (Router, Vec<(Method, &'static str)>) {
         .add(Method::GET, "/viewer/app.js", get(viewer::app_js))
         .add(Method::GET, "/viewer/style.css", get(viewer::style_css));
     let mut routes = protected.routes;
+    routes.extend(protocol.routes);
     routes.extend(viewing.routes);
     routes.extend(public.routes);
     let router = protected
         .router
         .route_layer(middleware::from_fn_with_state(state.clone(), auth))
+        .merge(protocol.router)
         .merge(
             viewing
                 .router
@@ -472,6 +476,7 @@ pub async fn serve(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::codec::Format;
     use std::collections::BTreeSet;
     use std::time::Duration;
     use tower::ServiceExt;
@@ -488,6 +493,38 @@ mod tests {
             }
         }
         out
+    }
+
+    /// The error codes are one list in three places: the Rust `ErrorCode`,
+    /// the OpenAPI `Error.code` enum and the Python client's `ErrorCode`.
+    #[test]
+    fn error_codes_agree_in_rust_openapi_and_python() {
+        let rust: BTreeSet<String> = ErrorCode::ALL
+            .iter()
+            .map(|c| c.as_str().to_string())
+            .collect();
+        let doc: serde_json::Value = serde_json::from_str(OPENAPI).unwrap();
+        let openapi: BTreeSet<String> = doc["components"]["schemas"]["Error"]["properties"]["code"]
+            ["enum"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|v| v.as_str().unwrap().to_string())
+            .collect();
+        assert_eq!(openapi, rust, "openapi.json Error.code");
+        let py_path = concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/../../client-py/src/codimad/errors.py"
+        );
+        let py = std::fs::read_to_string(py_path).unwrap();
+        let class = py.split("class ErrorCode").nth(1).unwrap();
+        let body = class.split("\nclass ").next().unwrap();
+        let python: BTreeSet<String> = body
+            .lines()
+            .filter_map(|l| l.trim().split_once(" = \""))
+            .map(|(_, v)| v.trim_end_matches('"').to_string())
+            .collect();
+        assert_eq!(python, rust, "client-py errors.py ErrorCode");
     }
 
     #[test]
@@ -583,12 +620,5 @@ mod tests {
         service
             .step(&info.session_id, &vec![0.0; m * 3 * 2], |_| Ok(()))
             .unwrap();
-    }
-
-    #[test]
-    fn secrets_compare() {
-        assert!(same_secret(b"abc", b"abc"));
-        assert!(!same_secret(b"abc", b"abd"));
-        assert!(!same_secret(b"abc", b"ab"));
     }
 }

@@ -21,9 +21,7 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use axum::extract::{FromRequestParts, Path, Query, Request, State};
-use axum::http::header::{
-    ACCEPT_ENCODING, AUTHORIZATION, CACHE_CONTROL, CONTENT_ENCODING, CONTENT_TYPE, VARY,
-};
+use axum::http::header::{ACCEPT_ENCODING, CACHE_CONTROL, CONTENT_ENCODING, CONTENT_TYPE, VARY};
 use axum::http::request::Parts;
 use axum::http::HeaderMap;
 use axum::middleware::Next;
@@ -32,7 +30,7 @@ use axum::response::{IntoResponse, Response};
 use axum::Json;
 use serde::Deserialize;
 
-use super::{blocking, header, same_secret, AppState};
+use super::{bearer, blocking, header, AppState, HttpError, HttpResult};
 use crate::error::{ApiError, ApiResult, ErrorCode};
 use crate::service::Service;
 use frame::{fingerprint, Fingerprint, Frame};
@@ -127,26 +125,17 @@ fn query_token(req: &Request) -> Option<String> {
 
 /// Like the `/v1` bearer check, but the token may also come as `?token=`.
 pub(super) async fn auth(State(s): State<AppState>, req: Request, next: Next) -> Response {
-    if let Some(token) = &s.token {
-        let from_header = header(req.headers(), AUTHORIZATION)
-            .and_then(|h| h.strip_prefix("Bearer "))
-            .map(str::to_string);
-        let given = from_header
-            .or_else(|| query_token(&req))
-            .unwrap_or_default();
-        if !same_secret(given.as_bytes(), token.as_bytes()) {
-            return ApiError::new(
-                ErrorCode::Unauthorized,
-                "missing or wrong bearer token (send `Authorization: Bearer <token>`, or `?token=<token>` on viewer routes)",
-            )
-            .into_response();
-        }
+    let given = bearer(req.headers())
+        .map(str::to_string)
+        .or_else(|| query_token(&req));
+    match s.service.authorize(given.as_deref()) {
+        Ok(()) => next.run(req).await,
+        Err(e) => HttpError(e).into_response(),
     }
-    next.run(req).await
 }
 
 /// `GET /v1/sessions`: every live session.
-pub(super) async fn sessions(State(s): State<AppState>) -> ApiResult<Json<serde_json::Value>> {
+pub(super) async fn sessions(State(s): State<AppState>) -> HttpResult<Json<serde_json::Value>> {
     let svc = s.service.clone();
     let list = blocking(move || Ok(svc.sessions())).await?;
     Ok(Json(serde_json::json!({ "sessions": list })))
@@ -156,9 +145,9 @@ pub(super) async fn sessions(State(s): State<AppState>) -> ApiResult<Json<serde_
 pub(super) struct EnvPath(String, usize);
 
 impl<S: Send + Sync> FromRequestParts<S> for EnvPath {
-    type Rejection = ApiError;
+    type Rejection = HttpError;
 
-    async fn from_request_parts(parts: &mut Parts, state: &S) -> Result<Self, ApiError> {
+    async fn from_request_parts(parts: &mut Parts, state: &S) -> Result<Self, HttpError> {
         let Path((id, i)) = Path::<(String, String)>::from_request_parts(parts, state)
             .await
             .map_err(|e| ApiError::bad_request(e.body_text()))?;
@@ -190,13 +179,13 @@ pub(super) struct FrameQuery {
 pub(super) struct ViewerQuery(FrameQuery);
 
 impl<S: Send + Sync> FromRequestParts<S> for ViewerQuery {
-    type Rejection = ApiError;
+    type Rejection = HttpError;
 
-    async fn from_request_parts(parts: &mut Parts, state: &S) -> Result<Self, ApiError> {
+    async fn from_request_parts(parts: &mut Parts, state: &S) -> Result<Self, HttpError> {
         Query::<FrameQuery>::from_request_parts(parts, state)
             .await
             .map(|Query(q)| ViewerQuery(q))
-            .map_err(|e| ApiError::bad_request(e.body_text()))
+            .map_err(|e| HttpError(ApiError::bad_request(e.body_text())))
     }
 }
 
@@ -241,7 +230,7 @@ pub(super) async fn frame(
     State(s): State<AppState>,
     EnvPath(id, i): EnvPath,
     ViewerQuery(q): ViewerQuery,
-) -> ApiResult<Json<Frame>> {
+) -> HttpResult<Json<Frame>> {
     let svc = s.service.clone();
     let robot = q.robot();
     let got = blocking(move || read_frame(&svc, &id, i, robot, None)).await?;
@@ -287,12 +276,12 @@ pub(super) async fn stream(
     State(s): State<AppState>,
     EnvPath(id, i): EnvPath,
     ViewerQuery(q): ViewerQuery,
-) -> ApiResult<Response> {
+) -> HttpResult<Response> {
     let fps = q.fps.unwrap_or(DEFAULT_FPS);
     if !(fps.is_finite() && fps > 0.0) {
-        return Err(ApiError::bad_request(format!(
-            "fps must be a positive number, got {fps}"
-        )));
+        return Err(
+            ApiError::bad_request(format!("fps must be a positive number, got {fps}")).into(),
+        );
     }
     let fps = fps.min(MAX_FPS);
     let robot = q.robot();
@@ -348,7 +337,7 @@ pub(super) async fn stream(
 }
 
 /// `GET /v1/replays`: the replay files of the `--replays` folder.
-pub(super) async fn replays(State(s): State<AppState>) -> ApiResult<Json<serde_json::Value>> {
+pub(super) async fn replays(State(s): State<AppState>) -> HttpResult<Json<serde_json::Value>> {
     let Some(dir) = s.viewer.replays.clone() else {
         return Ok(Json(serde_json::json!({ "enabled": false, "replays": [] })));
     };
@@ -383,17 +372,19 @@ pub(super) async fn replay_file(
     State(s): State<AppState>,
     Path(name): Path<String>,
     headers: HeaderMap,
-) -> ApiResult<Response> {
+) -> HttpResult<Response> {
     if !replay::valid_name(&name) {
         return Err(ApiError::bad_request(format!(
             "`{name}` is not a replay file name ([A-Za-z0-9._-], ending in .jsonl or .jsonl.gz)"
-        )));
+        ))
+        .into());
     }
     let Some(dir) = s.viewer.replays.clone() else {
         return Err(ApiError::new(
             ErrorCode::NotFound,
             "this server lists no replays (start it with --replays DIR)",
-        ));
+        )
+        .into());
     };
     let gzip_ok = accepts_gzip(&headers);
     let path = dir.join(&name);

@@ -264,7 +264,7 @@ async fn the_token_is_enforced_and_accepted_in_the_query_on_viewer_routes_only()
         .create(batch(TaskKind::Pursuit, 1, &GRIDS))
         .unwrap()
         .session_id;
-    let state = AppState::new(svc).with_token(Some("s3cr/t".into()));
+    let state = AppState::new(svc.with_token(Some("s3cr/t".into())));
     let frame = format!("/v1/sessions/{id}/envs/0/frame");
     for uri in [frame.as_str(), "/v1/sessions", "/v1/replays"] {
         let (st, _, body) = get(&state, uri, &[]).await;

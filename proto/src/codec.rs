@@ -184,6 +184,26 @@ pub enum Body<T> {
     Buf(T),
 }
 
+impl<T: std::ops::Deref<Target = [u8]>> std::ops::Deref for Body<T> {
+    type Target = [u8];
+
+    fn deref(&self) -> &[u8] {
+        match self {
+            Body::Vec(v) => v,
+            Body::Buf(b) => b,
+        }
+    }
+}
+
+impl Body<Vec<u8>> {
+    /// The bytes, as a `Vec`.
+    pub fn into_vec(self) -> Vec<u8> {
+        match self {
+            Body::Vec(v) | Body::Buf(v) => v,
+        }
+    }
+}
+
 /// Writes a safetensors file: an 8-byte little-endian header length, the
 /// JSON header (padded with spaces to 8-byte alignment, as the reference
 /// writer does), then the tensors' bytes back to back in header order.
@@ -253,16 +273,9 @@ fn serialize_in<T: DerefMut<Target = [u8]>>(
     Ok(Body::Vec(out))
 }
 
-impl Body<Vec<u8>> {
-    fn into_vec(self) -> Vec<u8> {
-        match self {
-            Body::Vec(v) | Body::Buf(v) => v,
-        }
-    }
-}
-
-/// The `alloc` of a body that goes in a `Vec`.
-fn no_buffer(_: usize) -> Option<Vec<u8>> {
+/// The `alloc` of a body that goes in a `Vec` (a transport with no buffers
+/// of its own).
+pub fn no_buffer(_: usize) -> Option<Vec<u8>> {
     None
 }
 

@@ -63,7 +63,7 @@ fn expect_client(e: ClientError, code: ErrorCode) {
         ClientError::Api {
             status, code: c, ..
         } => {
-            assert_eq!(c, code.as_str(), "{e}");
+            assert_eq!(c.known(), Some(code), "{e}");
             assert_eq!(*status, Some(code.http_status()), "{e}");
         }
         other => panic!("expected {code}, got {other}"),

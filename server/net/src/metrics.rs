@@ -15,7 +15,7 @@ pub const STEP_BUCKETS: [f64; 14] = [
     5.0,
 ];
 
-/// The counters of one HTTP server.
+/// The counters of one server, over every transport.
 #[derive(Default)]
 pub struct Metrics {
     /// (route, method, status) -> count.

@@ -1,4 +1,4 @@
-//! The one error type of the server: a stable machine code, an HTTP status
+//! The one error type of the protocol: a stable machine code, an HTTP status
 //! and a human message. Every transport sends it as `{"code", "message"}`.
 
 use codimad_sim::SimError;
@@ -126,6 +126,79 @@ impl std::fmt::Display for ErrorCode {
     }
 }
 
+impl ErrorCode {
+    /// The code of a wire string; `None` for one this build does not know.
+    pub fn parse(s: &str) -> Option<Self> {
+        Self::ALL.into_iter().find(|c| c.as_str() == s)
+    }
+}
+
+/// An error code as a client reads it: one this build knows, or the string
+/// of a code a newer server sends.
+#[derive(Debug, Clone, PartialEq, Eq, Hash)]
+pub enum ApiCode {
+    /// A code of [`ErrorCode`].
+    Known(ErrorCode),
+    /// A code this build does not know (or none: `"unknown"`).
+    Unknown(String),
+}
+
+impl ApiCode {
+    /// The code of a wire string.
+    pub fn parse(s: &str) -> Self {
+        ErrorCode::parse(s).map_or_else(|| ApiCode::Unknown(s.to_string()), ApiCode::Known)
+    }
+
+    /// The wire string.
+    pub fn as_str(&self) -> &str {
+        match self {
+            ApiCode::Known(c) => c.as_str(),
+            ApiCode::Unknown(s) => s,
+        }
+    }
+
+    /// The known code, if it is one.
+    pub fn known(&self) -> Option<ErrorCode> {
+        match self {
+            ApiCode::Known(c) => Some(*c),
+            ApiCode::Unknown(_) => None,
+        }
+    }
+}
+
+impl std::fmt::Display for ApiCode {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
+impl From<ErrorCode> for ApiCode {
+    fn from(c: ErrorCode) -> Self {
+        ApiCode::Known(c)
+    }
+}
+
+/// Reads an error answer's body `{"code", "message"}`, the same on every
+/// transport: a body that is not such an object gives code `unknown` and
+/// the body's text as the message.
+pub fn parse_error_body(bytes: &[u8]) -> (ApiCode, String) {
+    #[derive(Deserialize)]
+    struct Body {
+        code: Option<String>,
+        message: Option<String>,
+    }
+    match serde_json::from_slice::<Body>(bytes) {
+        Ok(b) => (
+            ApiCode::parse(b.code.as_deref().unwrap_or("unknown")),
+            b.message.unwrap_or_default(),
+        ),
+        Err(_) => (
+            ApiCode::Unknown("unknown".into()),
+            String::from_utf8_lossy(bytes).into_owned(),
+        ),
+    }
+}
+
 /// A failed request: what the client is told.
 ///
 /// The message is for people and may change; the code is the contract.
@@ -159,7 +232,7 @@ impl ApiError {
     }
 }
 
-/// Result alias of the server crate.
+/// Result alias of the protocol (and the server).
 pub type ApiResult<T> = Result<T, ApiError>;
 
 impl From<SimError> for ApiError {
@@ -199,5 +272,27 @@ mod tests {
         let v: serde_json::Value = serde_json::from_slice(&e.to_json()).unwrap();
         assert_eq!(v["code"], "shape_mismatch");
         assert_eq!(v["message"], "expected 6");
+    }
+
+    #[test]
+    fn error_bodies_parse_known_and_unknown_codes() {
+        let e = ApiError::new(ErrorCode::NeedsReset, "reset first");
+        assert_eq!(
+            parse_error_body(&e.to_json()),
+            (ApiCode::Known(ErrorCode::NeedsReset), "reset first".into())
+        );
+        let (c, m) = parse_error_body(br#"{"code": "from_the_future", "message": "m"}"#);
+        assert_eq!(
+            (c.as_str(), c.known(), m.as_str()),
+            ("from_the_future", None, "m")
+        );
+        let (c, m) = parse_error_body(b"<html>proxy error</html>");
+        assert_eq!(
+            (c.as_str(), m.as_str()),
+            ("unknown", "<html>proxy error</html>")
+        );
+        for c in ErrorCode::ALL {
+            assert_eq!(ErrorCode::parse(c.as_str()), Some(c));
+        }
     }
 }

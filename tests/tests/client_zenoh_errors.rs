@@ -48,7 +48,7 @@ fn expect_client(e: ClientError, code: ErrorCode) {
         ClientError::Api {
             status, code: c, ..
         } => {
-            assert_eq!(c, code.as_str(), "{e}");
+            assert_eq!(c.known(), Some(code), "{e}");
             assert_eq!(*status, None, "no HTTP status over zenoh");
         }
         other => panic!("expected {code}, got {other}"),

@@ -4,7 +4,9 @@ use std::time::Instant;
 
 use anyhow::Result;
 use clap::{Args, Subcommand};
-use codimad_sim::{AutoresetMode, BatchConfig, RandomTeam, TaskKind, Team, VecEnv, ViewSet};
+use codimad_sim::{
+    AutoresetMode, BatchConfig, EnvConfig, RandomTeam, TaskKind, Team, VecEnv, ViewSet,
+};
 
 /// Benchmarks.
 #[derive(Subcommand)]
@@ -111,17 +113,17 @@ fn mappo_bench(a: MappoBenchArgs) -> Result<()> {
     let mut eval_env = LocalEnv::new(env_cfg.clone(), 1, 0, views)?;
     let dir = std::env::temp_dir().join(format!("codimad-bench-mappo-{}", std::process::id()));
     let mut stats = Vec::new();
-    mappo::train(
-        &mut env,
-        &mut eval_env,
-        &env_cfg,
-        a.actor,
-        &cfg,
-        0,
-        &dir,
-        false,
-        &mut |s| stats.push(s.clone()),
-    )?;
+    let spec = mappo::RunSpec {
+        env_cfg: &env_cfg,
+        kind: a.actor,
+        cfg: &cfg,
+        seed: 0,
+        out_dir: &dir,
+        resume: false,
+    };
+    mappo::train(&mut env, &mut eval_env, &spec, &mut |s| {
+        stats.push(s.clone())
+    })?;
     std::fs::remove_dir_all(&dir).ok();
     let timed = &stats[1..];
     let collect: f64 = timed.iter().map(|s| s.collect_s).sum();
@@ -279,21 +281,10 @@ where
     Ok(([timing(tc), timing(tf)], max_diff))
 }
 
-fn student_bench(a: StudentBenchArgs) -> Result<()> {
-    use codimad_policies::student::{FusedStudent, StudentPolicy};
-    anyhow::ensure!(
-        a.robots >= 1 && a.batch_robots >= 1 && a.steps >= 1,
-        "--robots, --batch-robots and --steps must be positive"
-    );
-    let seed = 0;
-    let mut candle = StudentPolicy::load(&a.checkpoint, seed)?;
-    let mut fused = FusedStudent::load(&a.checkpoint, seed)?;
-    let kind = candle.meta().kind;
-    // Real student views: a batch of the checkpoint's task driven by a
-    // random team, recorded before any timing.
-    let env = candle.meta().env.clone();
+/// Eight steps of real student views of at least `robots` robots: a batch
+/// of `env` driven by a random team, recorded before any timing.
+fn student_frames(env: EnvConfig, robots: usize) -> Result<Vec<Vec<f32>>> {
     let n = env.common.n_robots;
-    let robots = a.robots.max(a.batch_robots);
     let mut vec = VecEnv::new(BatchConfig {
         env,
         num_envs: robots.div_ceil(n),
@@ -311,6 +302,22 @@ fn student_bench(a: StudentBenchArgs) -> Result<()> {
         vec.step(&actions)?;
         frames.push(vec.buffers().view(codimad_sim::View::Student).to_vec());
     }
+    Ok(frames)
+}
+
+fn student_bench(a: StudentBenchArgs) -> Result<()> {
+    use codimad_policies::student::{FusedStudent, StudentPolicy};
+    anyhow::ensure!(
+        a.robots >= 1 && a.batch_robots >= 1 && a.steps >= 1,
+        "--robots, --batch-robots and --steps must be positive"
+    );
+    let seed = 0;
+    let mut candle = StudentPolicy::load(&a.checkpoint, seed)?;
+    let mut fused = FusedStudent::load(&a.checkpoint, seed)?;
+    let kind = candle.meta().kind;
+    // Real student views: a batch of the checkpoint's task driven by a
+    // random team, recorded before any timing.
+    let frames = student_frames(candle.meta().env.clone(), a.robots.max(a.batch_robots))?;
     let big_steps = (a.steps / 10).max(5);
     let ([c_small, f_small], max_diff) = time_both(
         |o, r| candle.act(o, r),

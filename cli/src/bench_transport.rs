@@ -266,40 +266,46 @@ pub fn run(a: TransportBenchArgs) -> Result<()> {
             );
             results.push(r);
         }
-        let base = results
-            .iter()
-            .find(|r| r["transport"] == "in-process" && r["envs"] == m)
-            .and_then(|r| r["steps_per_s"].as_f64());
-        if let Some(base) = base {
-            for r in results.iter().filter(|r| {
-                r["envs"] == m && r["transport"] != "in-process" && r["transport"] != "tcp-floor"
-            }) {
-                println!(
-                    "  {:<12} {:>5.1} % of in-process at M={m}",
-                    r["transport"].as_str().unwrap_or(""),
-                    100.0 * r["steps_per_s"].as_f64().unwrap_or(0.0) / base
-                );
-            }
-            let floor = results
-                .iter()
-                .find(|r| r["transport"] == "tcp-floor" && r["envs"] == m)
-                .and_then(|r| r["steps_per_s"].as_f64());
-            if let Some(floor) = floor {
-                // Per-step times add: the in-process step, then the answer's
-                // trip over TCP.
-                let (t_step, t_tcp) = (m as f64 / base, m as f64 / floor);
-                println!(
-                    "  a TCP transport can reach at most {:.1} % of in-process at M={m} \
-                     (step {:.0} us + bare TCP round trip {:.0} us)",
-                    100.0 * t_step / (t_step + t_tcp),
-                    t_step * 1e6,
-                    t_tcp * 1e6
-                );
-            }
-        }
+        print_ratios(&results, m);
     }
     if a.json {
         println!("{}", serde_json::json!({ "results": results }));
     }
     Ok(())
+}
+
+/// How each transport compares with in-process at M = `m`, and the most a
+/// TCP transport could reach (the bare TCP floor).
+fn print_ratios(results: &[serde_json::Value], m: usize) {
+    let base = results
+        .iter()
+        .find(|r| r["transport"] == "in-process" && r["envs"] == m)
+        .and_then(|r| r["steps_per_s"].as_f64());
+    if let Some(base) = base {
+        for r in results.iter().filter(|r| {
+            r["envs"] == m && r["transport"] != "in-process" && r["transport"] != "tcp-floor"
+        }) {
+            println!(
+                "  {:<12} {:>5.1} % of in-process at M={m}",
+                r["transport"].as_str().unwrap_or(""),
+                100.0 * r["steps_per_s"].as_f64().unwrap_or(0.0) / base
+            );
+        }
+        let floor = results
+            .iter()
+            .find(|r| r["transport"] == "tcp-floor" && r["envs"] == m)
+            .and_then(|r| r["steps_per_s"].as_f64());
+        if let Some(floor) = floor {
+            // Per-step times add: the in-process step, then the answer's
+            // trip over TCP.
+            let (t_step, t_tcp) = (m as f64 / base, m as f64 / floor);
+            println!(
+                "  a TCP transport can reach at most {:.1} % of in-process at M={m} \
+                 (step {:.0} us + bare TCP round trip {:.0} us)",
+                100.0 * t_step / (t_step + t_tcp),
+                t_step * 1e6,
+                t_tcp * 1e6
+            );
+        }
+    }
 }

@@ -1,17 +1,13 @@
 //! `codimad eval`: a policy over seeds × episodes, per seed and mean ± std.
 
-use std::path::PathBuf;
-
-use anyhow::{bail, Context, Result};
+use anyhow::{bail, Result};
 use clap::Args;
-use codimad_policies::eval::{
-    evaluate_on, Controller, MappoController, MeanStd, StudentController,
-};
-use codimad_policies::student::StudentPolicy;
-use codimad_sim::{rollout_team, EnvConfig, EpisodeInfo, RolloutSummary, TaskKind, TeamKind};
+use codimad_policies::eval::{evaluate_on, Controller, MeanStd};
+use codimad_sim::{rollout_team, EnvConfig, EpisodeInfo, RolloutSummary, TaskKind};
 use indicatif::{ProgressBar, ProgressStyle};
 
 use crate::backend::{Backend, ServerSpec};
+use crate::policy::PolicySpec;
 
 /// Arguments of `codimad eval`.
 #[derive(Args)]
@@ -52,15 +48,12 @@ fn seed_base(s: usize) -> u64 {
 }
 
 pub fn run(a: EvalArgs) -> Result<()> {
-    let (kind, path) = match a.policy.split_once(':') {
-        Some((k, p)) => (k.to_string(), Some(PathBuf::from(p))),
-        None => (a.policy.clone(), None),
-    };
+    let spec: PolicySpec = a.policy.parse()?;
     let bar = ProgressBar::new((a.seeds * a.episodes) as u64);
     bar.set_style(ProgressStyle::with_template(
         "{msg} [{bar:30}] {pos}/{len} episodes, eta {eta}",
     )?);
-    bar.set_message(format!("{} {}", a.task, kind));
+    bar.set_message(format!("{} {}", a.task, a.policy));
     let mut saver = a.save.saver("codimad eval", &a.policy)?;
     anyhow::ensure!(
         saver.is_none() || a.server.is_in_process(),
@@ -69,34 +62,32 @@ pub fn run(a: EvalArgs) -> Result<()> {
     let backend = Backend::new(&a.server, a.server_token.clone())?;
     let mut per_seed: Vec<RolloutSummary> = Vec::new();
     for s in 0..a.seeds {
-        let infos: Vec<EpisodeInfo> = match (kind.as_str(), &path) {
-            ("scripted" | "random", None) => {
+        let infos = match (&spec, spec.load(a.task, s as u64)?) {
+            (PolicySpec::Team(team), _) => {
                 anyhow::ensure!(
                     a.server.is_in_process(),
-                    "the {kind} team reads the simulation's state: use it with --server in-process"
+                    "the {team:?} team reads the simulation's state: use it with --server in-process"
                 );
-                let team: TeamKind = kind.parse().map_err(anyhow::Error::msg)?;
                 let cfg = EnvConfig::new(a.task);
+                let progress = |k: usize| bar.inc(k as u64);
+                let (m, seed) = (a.episodes, seed_base(s));
                 match saver.as_mut() {
-                    Some(sv) => crate::replay::rollout_team_saving(&cfg, team, a.episodes, seed_base(s), a.envs, sv, |k| bar.inc(k as u64))?,
-                    None => rollout_team(&cfg, team, a.episodes, seed_base(s), a.envs, |k| bar.inc(k as u64))?,
+                    Some(sv) => crate::replay::rollout_team_saving(
+                        &cfg, *team, m, seed, a.envs, sv, progress,
+                    )?,
+                    None => rollout_team(&cfg, *team, m, seed, a.envs, progress)?,
                 }
             }
-            ("oracle" | "mappo-local", Some(p)) => {
-                let (mut c, env) = MappoController::load(p).with_context(|| format!("loading {}", p.display()))?;
-                check_task(&env, a.task)?;
-                run_ctrl(&mut c, &env, &a, &backend, s, &bar, saver.as_mut())?
-            }
-            ("codimad" | "bc-rnn" | "codimad-no-rnn", Some(p)) => {
-                let pol = StudentPolicy::load(p, s as u64).with_context(|| format!("loading {}", p.display()))?;
-                let want: codimad_policies::student::StudentKind = kind.parse().map_err(anyhow::Error::msg)?;
-                anyhow::ensure!(pol.meta().kind == want, "{} holds a {:?} student, not {kind}", p.display(), pol.meta().kind);
-                let env = pol.meta().env.clone();
-                check_task(&env, a.task)?;
-                run_ctrl(&mut StudentController(pol), &env, &a, &backend, s, &bar, saver.as_mut())?
-            }
-            (k, None) if k != "scripted" && k != "random" => bail!("--policy {k} needs a path: {k}:PATH"),
-            (k, _) => bail!("unknown policy kind `{k}` (oracle, mappo-local, codimad, bc-rnn, codimad-no-rnn, scripted, random)"),
+            (_, Some(mut l)) => run_ctrl(
+                l.controller.as_mut(),
+                &l.env,
+                &a,
+                &backend,
+                s,
+                &bar,
+                saver.as_mut(),
+            )?,
+            (_, None) => bail!("{} loaded no policy", a.policy),
         };
         per_seed.push(RolloutSummary::from_infos(&infos));
     }
@@ -104,6 +95,12 @@ pub fn run(a: EvalArgs) -> Result<()> {
     if let (Some(sv), Some(dir)) = (&saver, &a.save.save_episodes) {
         println!("saved {} episodes to {}", sv.saved().len(), dir.display());
     }
+    report(&a, &per_seed)
+}
+
+/// Prints each seed's figures, the mean ± std line and, with `--json`, the
+/// JSON object.
+fn report(a: &EvalArgs, per_seed: &[RolloutSummary]) -> Result<()> {
     for (s, r) in per_seed.iter().enumerate() {
         println!(
             "seed {s}: {} {:.1} %, success {:.1} %, collisions/episode {:.2} ({} episodes)",
@@ -150,15 +147,6 @@ pub fn run(a: EvalArgs) -> Result<()> {
             })
         );
     }
-    Ok(())
-}
-
-fn check_task(env: &EnvConfig, task: TaskKind) -> Result<()> {
-    anyhow::ensure!(
-        env.kind() == task,
-        "the policy was trained on `{}`, not `{task}`",
-        env.kind()
-    );
     Ok(())
 }
 

@@ -173,42 +173,7 @@ pub fn fig4(data: &Dataset, codimad: &Path, bc: &Path, out: &Path) -> Result<Str
         "the dataset has {rows} rows: too few for Fig. 4"
     );
     let k = 200.min(rows / 4);
-    let feats: Vec<Vec<f32>> = (0..rows)
-        .map(|r| pooled(&data.obs[r * 4 * CELLS..(r + 1) * 4 * CELLS]))
-        .collect();
-    let n_cand = 150.min(rows);
-    let mut best: Option<(f32, usize, Vec<usize>)> = None;
-    for ci in 0..n_cand {
-        let r = ci * rows / n_cand;
-        let mut d: Vec<(f32, usize)> = (0..rows)
-            .filter(|&j| data.seq[j] != data.seq[r])
-            .map(|j| {
-                (
-                    feats[j]
-                        .iter()
-                        .zip(&feats[r])
-                        .map(|(a, b)| (a - b) * (a - b))
-                        .sum(),
-                    j,
-                )
-            })
-            .collect();
-        if d.len() < k {
-            continue;
-        }
-        d.select_nth_unstable_by(k - 1, |a, b| a.0.total_cmp(&b.0));
-        let nn: Vec<usize> = d[..k].iter().map(|x| x.1).collect();
-        let acts: Vec<[f32; 2]> = nn
-            .iter()
-            .map(|&j| [data.action[2 * j], data.action[2 * j + 1]])
-            .collect();
-        let (score, share, _, _) = bimodality(&acts);
-        if share >= 0.2 && best.as_ref().is_none_or(|b| score > b.0) {
-            best = Some((score, r, nn));
-        }
-    }
-    let (score, row, nn) =
-        best.context("no observation has neighbours with two balanced action clusters")?;
+    let (score, row, nn) = most_bimodal_neighbourhood(data, k)?;
     let oracle: Vec<[f32; 2]> = nn
         .iter()
         .map(|&j| [data.action[2 * j], data.action[2 * j + 1]])
@@ -271,6 +236,48 @@ pub fn fig4(data: &Dataset, codimad: &Path, bc: &Path, out: &Path) -> Result<Str
         "row {row}: oracle clusters {}/{} (Ashman's D {score:.2}), CoDiMAD samples {}/{} in them, BC-RNN at ({:.1}, {:.1})",
         note["oracle_in_cluster"][0], note["oracle_in_cluster"][1], samples.len() - in1, in1, bc_out[0], bc_out[1]
     ))
+}
+
+/// Among 150 candidate rows, the one whose `k` nearest rows of other
+/// sequences (by pooled view) hold the most bimodal oracle actions (a
+/// minor cluster of at least 20 %): (Ashman's D, the row, its neighbours).
+fn most_bimodal_neighbourhood(data: &Dataset, k: usize) -> Result<(f32, usize, Vec<usize>)> {
+    let rows = data.rows();
+    let feats: Vec<Vec<f32>> = (0..rows)
+        .map(|r| pooled(&data.obs[r * 4 * CELLS..(r + 1) * 4 * CELLS]))
+        .collect();
+    let n_cand = 150.min(rows);
+    let mut best: Option<(f32, usize, Vec<usize>)> = None;
+    for ci in 0..n_cand {
+        let r = ci * rows / n_cand;
+        let mut d: Vec<(f32, usize)> = (0..rows)
+            .filter(|&j| data.seq[j] != data.seq[r])
+            .map(|j| {
+                (
+                    feats[j]
+                        .iter()
+                        .zip(&feats[r])
+                        .map(|(a, b)| (a - b) * (a - b))
+                        .sum(),
+                    j,
+                )
+            })
+            .collect();
+        if d.len() < k {
+            continue;
+        }
+        d.select_nth_unstable_by(k - 1, |a, b| a.0.total_cmp(&b.0));
+        let nn: Vec<usize> = d[..k].iter().map(|x| x.1).collect();
+        let acts: Vec<[f32; 2]> = nn
+            .iter()
+            .map(|&j| [data.action[2 * j], data.action[2 * j + 1]])
+            .collect();
+        let (score, share, _, _) = bimodality(&acts);
+        if share >= 0.2 && best.as_ref().is_none_or(|b| score > b.0) {
+            best = Some((score, r, nn));
+        }
+    }
+    best.context("no observation has neighbours with two balanced action clusters")
 }
 
 /// Fig. 5: five rollouts of each student (sampling seeds 0..5) from one

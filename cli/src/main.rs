@@ -13,6 +13,7 @@ mod golden;
 mod images;
 mod pipeline;
 mod plot;
+mod policy;
 mod record;
 mod replay;
 mod rollout;

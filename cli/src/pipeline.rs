@@ -225,12 +225,7 @@ const STUDENTS: [StudentKind; 3] = [
 
 /// FNV-1a of a JSON value's text: stable across runs and platforms.
 fn hash(v: &serde_json::Value) -> String {
-    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
-    for b in v.to_string().bytes() {
-        h ^= u64::from(b);
-        h = h.wrapping_mul(0x0100_0000_01b3);
-    }
-    format!("{h:016x}")
+    fnv1a(v.to_string().as_bytes())
 }
 
 /// A stage's record, written last.
@@ -347,15 +342,18 @@ fn train_mappo_stage(
     let iters = steps.div_ceil((cfg.num_envs * cfg.rollout_len) as u64);
     let b = bar(iters, "iters")?;
     let metric = env_cfg.kind().metric_name();
+    let spec = mappo::RunSpec {
+        env_cfg,
+        kind,
+        cfg: &cfg,
+        seed: 0,
+        out_dir: dir,
+        resume,
+    };
     mappo::train(
         env.as_mut(),
         eval_env.as_mut(),
-        env_cfg,
-        kind,
-        &cfg,
-        0,
-        dir,
-        resume,
+        &spec,
         &mut |s: &mappo::IterStats| {
             b.set_position(s.iteration as u64);
             b.set_message(format!(
@@ -415,252 +413,344 @@ fn run_task(
     out: &Path,
     oracle: Option<&Path>,
 ) -> Result<serde_json::Value> {
-    let budget = ctx.budget.clone();
-    let env_cfg = EnvConfig::new(task);
-    let tdir = out.join(task.name());
-    let n_stages = 6;
-    let label = |k: usize, what: &str| format!("[{} {k}/{n_stages}] {what}", task.name());
-    let cfg_json = serde_json::to_value(&env_cfg)?;
-
-    // Stage 1: the oracle (or the one given) and MAPPO-Local.
-    let (oracle_hash, oracle_dir) = match oracle {
-        Some(p) => {
-            let actor = std::fs::read(p.join("actor.safetensors"))
-                .with_context(|| format!("--oracle {}: no actor.safetensors", p.display()))?;
-            let (_, meta) = codimad_policies::mappo::MappoModel::load(p)?;
-            anyhow::ensure!(
-                meta.env.kind() == task,
-                "--oracle {} is a {} oracle",
-                p.display(),
-                meta.env.kind()
-            );
-            println!("{}: using {}", label(1, "oracle"), p.display());
-            log.push(format!("{}: given ({})", label(1, "oracle"), p.display()));
-            let mut h = 0xcbf2_9ce4_8422_2325u64;
-            for b in actor {
-                h ^= u64::from(b);
-                h = h.wrapping_mul(0x0100_0000_01b3);
-            }
-            (format!("{h:016x}"), p.to_path_buf())
-        }
-        None => {
-            let dir = tdir.join("oracle");
-            let mut inputs = serde_json::json!({"stage": "oracle", "env": cfg_json, "mappo": budget.mappo_preset, "steps": budget.oracle_steps});
-            // The box oracle reads the state (`MappoConfig::preset_for`): a
-            // map-only box oracle of an older version is not reused.
-            if MappoConfig::preset_for(&budget.mappo_preset, task).is_ok_and(|c| c.state_input) {
-                inputs["state_input"] = true.into();
-            }
-            let (h, _) = stage(
-                log,
-                &label(1, "oracle (MAPPO, privileged)"),
-                &dir,
-                inputs,
-                |d, resume| {
-                    train_mappo_stage(
-                        ctx,
-                        &env_cfg,
-                        ActorKind::Oracle,
-                        budget.oracle_steps,
-                        d,
-                        resume,
-                    )
-                },
-            )?;
-            (h, dir.join("checkpoint"))
-        }
+    let t = TaskRun::new(ctx, task, out)?;
+    let oracle = match oracle {
+        Some(p) => t.given_oracle(log, p)?,
+        None => t.oracle_stage(log)?,
     };
-    let local_dir = tdir.join("mappo-local");
-    let inputs = serde_json::json!({"stage": "mappo-local", "env": cfg_json, "mappo": budget.mappo_preset, "steps": budget.local_steps});
-    let (local_hash, _) = stage(
-        log,
-        &label(2, "MAPPO-Local"),
-        &local_dir,
-        inputs,
-        |d, resume| {
-            train_mappo_stage(
-                ctx,
-                &env_cfg,
-                ActorKind::Local,
-                budget.local_steps,
-                d,
-                resume,
-            )
-        },
-    )?;
+    let local = t.local_stage(log)?;
+    let data = t.dataset_stage(log, &oracle)?;
+    let dataset = Dataset::load(&data.dir)?;
+    let students = t.student_stages(log, &data, &dataset)?;
+    let eval = t.eval_stage(log, &oracle, &local, &students)?;
+    t.figures(log, oracle.trained_here, &local, &dataset)?;
+    Ok(eval)
+}
 
-    // Stage 2: the dataset.
-    let data_dir = tdir.join("dataset");
-    let (_, oracle_meta) = codimad_policies::mappo::MappoModel::load(&oracle_dir)?;
-    let rec_cfg = student_env(&oracle_meta.env, budget.sensing_radius)?;
-    let mut inputs = serde_json::json!({"stage": "dataset", "oracle": oracle_hash, "episodes": budget.record_episodes, "max": budget.record_max_episodes, "min_kept": budget.min_kept});
-    if rec_cfg != oracle_meta.env {
-        inputs["env"] = serde_json::to_value(&rec_cfg)?;
+/// What a stage leaves for the next ones: the hash of its inputs (which
+/// the stages after it take as theirs) and its folder.
+struct Done {
+    hash: String,
+    dir: PathBuf,
+}
+
+/// The oracle a task's students distil.
+struct Oracle {
+    /// The hash of its actor (given) or of its stage's inputs (trained).
+    hash: String,
+    /// Its `checkpoint/` folder.
+    dir: PathBuf,
+    /// Trained by this pipeline (its training curve goes in the figures).
+    trained_here: bool,
+}
+
+/// The stages of one task.
+struct TaskRun<'a> {
+    ctx: Ctx<'a>,
+    budget: &'a Budget,
+    task: TaskKind,
+    env_cfg: EnvConfig,
+    cfg_json: serde_json::Value,
+    tdir: PathBuf,
+}
+
+/// Stages of a task, for the `[task k/N]` labels.
+const N_STAGES: usize = 6;
+
+impl<'a> TaskRun<'a> {
+    fn new(ctx: Ctx<'a>, task: TaskKind, out: &Path) -> Result<Self> {
+        let env_cfg = EnvConfig::new(task);
+        Ok(Self {
+            ctx,
+            budget: ctx.budget,
+            task,
+            cfg_json: serde_json::to_value(&env_cfg)?,
+            env_cfg,
+            tdir: out.join(task.name()),
+        })
     }
-    if budget.keep != Keep::Clean {
-        inputs["keep"] = serde_json::to_value(budget.keep)?;
+
+    fn label(&self, k: usize, what: &str) -> String {
+        format!("[{} {k}/{N_STAGES}] {what}", self.task.name())
     }
-    let (data_hash, data) = stage(
-        log,
-        &label(3, "dataset (oracle rollouts)"),
-        &data_dir,
-        inputs,
-        |d, _| {
-            let (model, _) = codimad_policies::mappo::MappoModel::load(&oracle_dir)?;
-            let mut episodes = budget.record_episodes;
+
+    /// Stage 1 skipped: the oracle checkpoint given with `--oracle`.
+    fn given_oracle(&self, log: &mut Vec<String>, p: &Path) -> Result<Oracle> {
+        let actor = std::fs::read(p.join("actor.safetensors"))
+            .with_context(|| format!("--oracle {}: no actor.safetensors", p.display()))?;
+        let (_, meta) = codimad_policies::mappo::MappoModel::load(p)?;
+        anyhow::ensure!(
+            meta.env.kind() == self.task,
+            "--oracle {} is a {} oracle",
+            p.display(),
+            meta.env.kind()
+        );
+        println!("{}: using {}", self.label(1, "oracle"), p.display());
+        log.push(format!(
+            "{}: given ({})",
+            self.label(1, "oracle"),
+            p.display()
+        ));
+        Ok(Oracle {
+            hash: fnv1a(&actor),
+            dir: p.to_path_buf(),
+            trained_here: false,
+        })
+    }
+
+    /// Stage 1: the privileged oracle.
+    fn oracle_stage(&self, log: &mut Vec<String>) -> Result<Oracle> {
+        let b = self.budget;
+        let dir = self.tdir.join("oracle");
+        let mut inputs = serde_json::json!({"stage": "oracle", "env": self.cfg_json, "mappo": b.mappo_preset, "steps": b.oracle_steps});
+        // The box oracle reads the state (`MappoConfig::preset_for`): a
+        // map-only box oracle of an older version is not reused.
+        if MappoConfig::preset_for(&b.mappo_preset, self.task).is_ok_and(|c| c.state_input) {
+            inputs["state_input"] = true.into();
+        }
+        let label = self.label(1, "oracle (MAPPO, privileged)");
+        let (hash, _) = stage(log, &label, &dir, inputs, |d, resume| {
+            let steps = b.oracle_steps;
+            train_mappo_stage(self.ctx, &self.env_cfg, ActorKind::Oracle, steps, d, resume)
+        })?;
+        Ok(Oracle {
+            hash,
+            dir: dir.join("checkpoint"),
+            trained_here: true,
+        })
+    }
+
+    /// Stage 2: MAPPO-Local, the baseline without distillation.
+    fn local_stage(&self, log: &mut Vec<String>) -> Result<Done> {
+        let b = self.budget;
+        let dir = self.tdir.join("mappo-local");
+        let inputs = serde_json::json!({"stage": "mappo-local", "env": self.cfg_json, "mappo": b.mappo_preset, "steps": b.local_steps});
+        let (hash, _) = stage(
+            log,
+            &self.label(2, "MAPPO-Local"),
+            &dir,
+            inputs,
+            |d, resume| {
+                let steps = b.local_steps;
+                train_mappo_stage(self.ctx, &self.env_cfg, ActorKind::Local, steps, d, resume)
+            },
+        )?;
+        Ok(Done { hash, dir })
+    }
+
+    /// Stage 3: the oracle's dataset, recorded on the student's config;
+    /// more episodes (doubling, up to the budget's most) while too few are
+    /// kept.
+    fn dataset_stage(&self, log: &mut Vec<String>, oracle: &Oracle) -> Result<Done> {
+        let b = self.budget;
+        let dir = self.tdir.join("dataset");
+        let (_, oracle_meta) = codimad_policies::mappo::MappoModel::load(&oracle.dir)?;
+        let rec_cfg = student_env(&oracle_meta.env, b.sensing_radius)?;
+        let mut inputs = serde_json::json!({"stage": "dataset", "oracle": oracle.hash, "episodes": b.record_episodes, "max": b.record_max_episodes, "min_kept": b.min_kept});
+        if rec_cfg != oracle_meta.env {
+            inputs["env"] = serde_json::to_value(&rec_cfg)?;
+        }
+        if b.keep != Keep::Clean {
+            inputs["keep"] = serde_json::to_value(b.keep)?;
+        }
+        let label = self.label(3, "dataset (oracle rollouts)");
+        let (hash, _) = stage(log, &label, &dir, inputs, |d, _| {
+            let mut episodes = b.record_episodes;
             loop {
-                let b = bar(episodes as u64, "episodes")?;
-                let mut env =
-                    ctx.backend
-                        .env(&rec_cfg, episodes.min(32), 2_000_000, record_views(&model))?;
-                let m = record_on(
-                    env.as_mut(),
-                    &rec_cfg,
-                    budget.keep,
-                    &oracle_dir,
-                    episodes,
-                    2_000_000,
-                    50,
-                    d,
-                    &mut |done, kept| {
-                        b.set_position(done as u64);
-                        b.set_message(format!("kept {kept}"));
-                    },
-                )?;
-                b.finish_and_clear();
-                println!(
-                    "  {} episodes, kept {} ({} failed, {} with collisions), {} rows",
-                    m.episodes_run,
-                    m.episodes_kept,
-                    m.discarded_failed,
-                    m.discarded_collision,
-                    m.rows
-                );
-                if m.episodes_kept >= budget.min_kept {
+                let m = self.record(&oracle.dir, &rec_cfg, episodes, d)?;
+                if m.episodes_kept >= b.min_kept {
                     return Ok(serde_json::to_value(&m)?);
                 }
-                if episodes >= budget.record_max_episodes {
+                if episodes >= b.record_max_episodes {
                     bail!(
-                    "the oracle kept only {} of {} episodes (successful and collision-free), fewer than the {} the students need: train the oracle longer (budget oracle_steps) or pass --oracle",
-                    m.episodes_kept, m.episodes_run, budget.min_kept
-                );
+                        "the oracle kept only {} of {} episodes (successful and collision-free), fewer than the {} the students need: train the oracle longer (budget oracle_steps) or pass --oracle",
+                        m.episodes_kept, m.episodes_run, b.min_kept
+                    );
                 }
-                episodes = (episodes * 2).min(budget.record_max_episodes);
+                episodes = (episodes * 2).min(b.record_max_episodes);
                 println!("  too few kept: recording {episodes} episodes");
             }
-        },
-    )?;
-    let _ = data;
-
-    // Stage 3: the students.
-    let dataset = Dataset::load(&data_dir)?;
-    let mut student_hashes = Vec::new();
-    for kind in STUDENTS {
-        for seed in 0..budget.student_seeds as u64 {
-            let name = format!("{}-s{seed}", kind.name());
-            let dir = tdir.join(&name);
-            let mut cfg = crate::patch_config(
-                StudentConfig::default(),
-                &budget.student.to_string(),
-                "budget.student",
-            )?;
-            cfg.epochs = budget.student_epochs;
-            let mut inputs = serde_json::json!({"stage": "student", "data": data_hash, "kind": kind.name(), "seed": seed, "epochs": budget.student_epochs});
-            if budget.student.as_object().is_some_and(|o| !o.is_empty()) {
-                inputs["student"] = serde_json::to_value(&cfg)?;
-            }
-            let (h, _) = stage(
-                log,
-                &label(4, &format!("student {name}")),
-                &dir,
-                inputs,
-                |d, resume| {
-                    let b = bar(cfg.epochs as u64, "epochs")?;
-                    train_student(&dataset, &data_dir, kind, &cfg, seed, d, resume, &mut |s| {
-                        b.set_position(s.epoch as u64);
-                        b.set_message(format!("loss {:.4}", s.loss));
-                    })?;
-                    b.finish_and_clear();
-                    Ok(serde_json::json!({}))
-                },
-            )?;
-            student_hashes.push(h);
-        }
+        })?;
+        Ok(Done { hash, dir })
     }
 
-    // Evaluation.
-    let eval_dir = tdir.join("eval");
-    let inputs = serde_json::json!({"stage": "eval", "oracle": oracle_hash, "local": local_hash, "students": student_hashes, "seeds": budget.eval_seeds, "episodes": budget.eval_episodes});
-    let (_, eval) = stage(log, &label(5, "evaluation"), &eval_dir, inputs, |_, _| {
-        let mut out = serde_json::Map::new();
-        let total = (2 * budget.eval_seeds + 3 * budget.student_seeds) * budget.eval_episodes;
-        let b = bar(total as u64, "episodes")?;
-        for (name, dir) in [
-            ("oracle", oracle_dir.clone()),
-            ("mappo-local", local_dir.join("checkpoint")),
-        ] {
-            b.set_message(name.to_string());
-            let (mut c, cfg) = MappoController::load(&dir)?;
-            let per: Vec<RolloutSummary> = (0..budget.eval_seeds)
-                .map(|s| eval_one(ctx, &mut c, &cfg, s, &b))
-                .collect::<Result<_>>()?;
-            out.insert(name.into(), summary(&per));
-        }
-        for kind in STUDENTS {
-            b.set_message(kind.name().to_string());
-            let per: Vec<RolloutSummary> = (0..budget.student_seeds)
-                .map(|s| {
-                    let dir = tdir.join(format!("{}-s{s}", kind.name()));
-                    let pol = StudentPolicy::load(&dir, s as u64)?;
-                    let cfg = pol.meta().env.clone();
-                    eval_one(ctx, &mut StudentController(pol), &cfg, s, &b)
-                })
-                .collect::<Result<_>>()?;
-            out.insert(kind.name().into(), summary(&per));
-        }
+    /// One recording of `episodes` oracle episodes into `out`.
+    fn record(
+        &self,
+        oracle_dir: &Path,
+        rec_cfg: &EnvConfig,
+        episodes: usize,
+        out: &Path,
+    ) -> Result<codimad_policies::student::dataset::Manifest> {
+        let (model, _) = codimad_policies::mappo::MappoModel::load(oracle_dir)?;
+        let b = bar(episodes as u64, "episodes")?;
+        let views = record_views(&model);
+        let mut env = self
+            .ctx
+            .backend
+            .env(rec_cfg, episodes.min(32), 2_000_000, views)?;
+        let m = record_on(
+            env.as_mut(),
+            rec_cfg,
+            self.budget.keep,
+            oracle_dir,
+            episodes,
+            2_000_000,
+            50,
+            out,
+            &mut |done, kept| {
+                b.set_position(done as u64);
+                b.set_message(format!("kept {kept}"));
+            },
+        )?;
         b.finish_and_clear();
-        Ok(serde_json::Value::Object(out))
-    })?;
+        println!(
+            "  {} episodes, kept {} ({} failed, {} with collisions), {} rows",
+            m.episodes_run, m.episodes_kept, m.discarded_failed, m.discarded_collision, m.rows
+        );
+        Ok(m)
+    }
 
-    // Figures.
-    let fig_dir = tdir.join("figures");
-    std::fs::create_dir_all(&fig_dir)?;
-    let t0 = Instant::now();
-    let mut runs = Vec::new();
-    if oracle.is_none() {
-        runs.push(tdir.join("oracle"));
+    /// Stage 4: every student kind × seed; returns their stage hashes.
+    fn student_stages(
+        &self,
+        log: &mut Vec<String>,
+        data: &Done,
+        dataset: &Dataset,
+    ) -> Result<Vec<String>> {
+        let b = self.budget;
+        let mut hashes = Vec::new();
+        for kind in STUDENTS {
+            for seed in 0..b.student_seeds as u64 {
+                let name = format!("{}-s{seed}", kind.name());
+                let dir = self.tdir.join(&name);
+                let mut cfg = crate::patch_config(
+                    StudentConfig::default(),
+                    &b.student.to_string(),
+                    "budget.student",
+                )?;
+                cfg.epochs = b.student_epochs;
+                let mut inputs = serde_json::json!({"stage": "student", "data": data.hash, "kind": kind.name(), "seed": seed, "epochs": b.student_epochs});
+                if b.student.as_object().is_some_and(|o| !o.is_empty()) {
+                    inputs["student"] = serde_json::to_value(&cfg)?;
+                }
+                let label = self.label(4, &format!("student {name}"));
+                let (h, _) = stage(log, &label, &dir, inputs, |d, resume| {
+                    let bar = bar(cfg.epochs as u64, "epochs")?;
+                    train_student(dataset, &data.dir, kind, &cfg, seed, d, resume, &mut |s| {
+                        bar.set_position(s.epoch as u64);
+                        bar.set_message(format!("loss {:.4}", s.loss));
+                    })?;
+                    bar.finish_and_clear();
+                    Ok(serde_json::json!({}))
+                })?;
+                hashes.push(h);
+            }
+        }
+        Ok(hashes)
     }
-    runs.push(local_dir.clone());
-    crate::plot::training_figure(&runs, &fig_dir.join("training.png"))?;
-    let mut figs = vec!["training.png".to_string()];
-    let s0 = |k: StudentKind| tdir.join(format!("{}-s0", k.name()));
-    if task == TaskKind::Pursuit {
-        let note = crate::figures::fig4(
-            &dataset,
-            &s0(StudentKind::Codimad),
-            &s0(StudentKind::BcRnn),
-            &fig_dir.join("fig4_modes.png"),
-        )?;
-        println!("  fig 4: {note}");
-        figs.push("fig4_modes.png".into());
+
+    /// Stage 5: every policy over the budget's seeds × episodes.
+    fn eval_stage(
+        &self,
+        log: &mut Vec<String>,
+        oracle: &Oracle,
+        local: &Done,
+        students: &[String],
+    ) -> Result<serde_json::Value> {
+        let b = self.budget;
+        let dir = self.tdir.join("eval");
+        let inputs = serde_json::json!({"stage": "eval", "oracle": oracle.hash, "local": local.hash, "students": students, "seeds": b.eval_seeds, "episodes": b.eval_episodes});
+        let (_, eval) = stage(log, &self.label(5, "evaluation"), &dir, inputs, |_, _| {
+            let mut out = serde_json::Map::new();
+            let total = (2 * b.eval_seeds + 3 * b.student_seeds) * b.eval_episodes;
+            let bar = bar(total as u64, "episodes")?;
+            for (name, dir) in [
+                ("oracle", oracle.dir.clone()),
+                ("mappo-local", local.dir.join("checkpoint")),
+            ] {
+                bar.set_message(name.to_string());
+                let (mut c, cfg) = MappoController::load(&dir)?;
+                let per: Vec<RolloutSummary> = (0..b.eval_seeds)
+                    .map(|s| eval_one(self.ctx, &mut c, &cfg, s, &bar))
+                    .collect::<Result<_>>()?;
+                out.insert(name.into(), summary(&per));
+            }
+            for kind in STUDENTS {
+                bar.set_message(kind.name().to_string());
+                let per: Vec<RolloutSummary> = (0..b.student_seeds)
+                    .map(|s| {
+                        let dir = self.tdir.join(format!("{}-s{s}", kind.name()));
+                        let pol = StudentPolicy::load(&dir, s as u64)?;
+                        let cfg = pol.meta().env.clone();
+                        eval_one(self.ctx, &mut StudentController(pol), &cfg, s, &bar)
+                    })
+                    .collect::<Result<_>>()?;
+                out.insert(kind.name().into(), summary(&per));
+            }
+            bar.finish_and_clear();
+            Ok(serde_json::Value::Object(out))
+        })?;
+        Ok(eval)
     }
-    if task != TaskKind::BoxPushing {
-        crate::figures::fig5(
-            &s0(StudentKind::Codimad),
-            &s0(StudentKind::BcRnn),
-            &fig_dir.join("fig5_rollouts.png"),
-        )?;
-        figs.push("fig5_rollouts.png".into());
+
+    /// Stage 6: training curves, Fig. 4 (pursuit) and Fig. 5 (not box).
+    fn figures(
+        &self,
+        log: &mut Vec<String>,
+        oracle_trained: bool,
+        local: &Done,
+        dataset: &Dataset,
+    ) -> Result<()> {
+        let fig_dir = self.tdir.join("figures");
+        std::fs::create_dir_all(&fig_dir)?;
+        let t0 = Instant::now();
+        let mut runs = Vec::new();
+        if oracle_trained {
+            runs.push(self.tdir.join("oracle"));
+        }
+        runs.push(local.dir.clone());
+        crate::plot::training_figure(&runs, &fig_dir.join("training.png"))?;
+        let mut figs = vec!["training.png".to_string()];
+        let s0 = |k: StudentKind| self.tdir.join(format!("{}-s0", k.name()));
+        if self.task == TaskKind::Pursuit {
+            let note = crate::figures::fig4(
+                dataset,
+                &s0(StudentKind::Codimad),
+                &s0(StudentKind::BcRnn),
+                &fig_dir.join("fig4_modes.png"),
+            )?;
+            println!("  fig 4: {note}");
+            figs.push("fig4_modes.png".into());
+        }
+        if self.task != TaskKind::BoxPushing {
+            crate::figures::fig5(
+                &s0(StudentKind::Codimad),
+                &s0(StudentKind::BcRnn),
+                &fig_dir.join("fig5_rollouts.png"),
+            )?;
+            figs.push("fig5_rollouts.png".into());
+        }
+        let secs = t0.elapsed().as_secs_f64();
+        let line = format!(
+            "{}: {} in {secs:.0} s",
+            self.label(6, "figures"),
+            figs.join(", ")
+        );
+        println!("{line}");
+        log.push(line);
+        Ok(())
     }
-    let line = format!(
-        "{}: {} in {:.0} s",
-        label(6, "figures"),
-        figs.join(", "),
-        t0.elapsed().as_secs_f64()
-    );
-    println!("{line}");
-    log.push(line);
-    Ok(eval)
+}
+
+/// FNV-1a of bytes, as 16 hex digits (the stages' input hashes).
+fn fnv1a(bytes: &[u8]) -> String {
+    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    for &b in bytes {
+        h ^= u64::from(b);
+        h = h.wrapping_mul(0x0100_0000_01b3);
+    }
+    format!("{h:016x}")
 }
 
 fn fmt_cell(v: &serde_json::Value) -> (String, String) {

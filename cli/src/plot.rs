@@ -41,117 +41,157 @@ pub fn draw_panels(panels: &[Panel<'_>], cols: usize, xlabel: &str) -> Image {
     let mut img = Image::new(cols * pw, rows * ph, [255, 255, 255]);
     for (k, p) in panels.iter().enumerate() {
         let (ox, oy) = ((k % cols) * pw, (k / cols) * ph);
-        let (l, r, t, b) = (ox + 62, ox + pw - 16, oy + 30, oy + ph - 40);
-        draw_text(
-            &mut img,
-            ox + (pw - text_width(p.title, 2)) / 2,
-            oy + 8,
-            p.title,
-            2,
-            [0, 0, 0],
-        );
-        let pts: Vec<(f64, f64)> = p
-            .series
-            .iter()
-            .flat_map(|s| s.1.iter().copied())
-            .filter(|(_, y)| y.is_finite())
-            .collect();
-        if pts.is_empty() {
-            draw_text(&mut img, l + 20, (t + b) / 2, "no data", 2, [120, 120, 120]);
-            continue;
-        }
-        let (mut x0, mut x1) = (f64::INFINITY, f64::NEG_INFINITY);
-        let (mut y0, mut y1) = (f64::INFINITY, f64::NEG_INFINITY);
-        for &(x, y) in &pts {
-            x0 = x0.min(x);
-            x1 = x1.max(x);
-            y0 = y0.min(y);
-            y1 = y1.max(y);
-        }
-        if x1 <= x0 {
-            x1 = x0 + 1.0;
-        }
-        if y1 <= y0 {
-            y1 = y0 + 1.0;
-        }
-        let pad = 0.05 * (y1 - y0);
-        let (y0, y1) = (y0 - pad, y1 + pad);
-        let sx = |x: f64| l as f64 + (x - x0) / (x1 - x0) * (r - l) as f64;
-        let sy = |y: f64| b as f64 - (y - y0) / (y1 - y0) * (b - t) as f64;
-        // Axes and ticks.
-        img.fill_rect(l as f32, t as f32, (l + 1) as f32, b as f32, [0, 0, 0]);
-        img.fill_rect(l as f32, b as f32, r as f32, (b + 1) as f32, [0, 0, 0]);
-        for i in 0..=4 {
-            let fy = y0 + (y1 - y0) * i as f64 / 4.0;
-            let py = sy(fy) as usize;
-            img.fill_rect(
-                (l + 1) as f32,
-                py as f32,
-                r as f32,
-                (py + 1) as f32,
-                [230, 230, 230],
-            );
-            let label = fmt_tick(fy, (y1 - y0) / 4.0);
-            draw_text(
-                &mut img,
-                l.saturating_sub(text_width(&label, 1) + 4),
-                py.saturating_sub(3),
-                &label,
-                1,
-                [60, 60, 60],
-            );
-            let fx = x0 + (x1 - x0) * i as f64 / 4.0;
-            let px = sx(fx) as usize;
-            img.fill_rect(
-                px as f32,
-                b as f32,
-                (px + 1) as f32,
-                (b + 4) as f32,
-                [0, 0, 0],
-            );
-            let label = fmt_tick(fx, (x1 - x0) / 4.0);
-            draw_text(
-                &mut img,
-                px.saturating_sub(text_width(&label, 1) / 2),
-                b + 7,
-                &label,
-                1,
-                [60, 60, 60],
-            );
-        }
-        draw_text(
-            &mut img,
-            (l + r - text_width(xlabel, 1)) / 2,
-            b + 22,
-            xlabel,
-            1,
-            [0, 0, 0],
-        );
-        for (si, (name, s)) in p.series.iter().enumerate() {
-            let c = COLORS[si % COLORS.len()];
-            let mut prev: Option<(f64, f64)> = None;
-            for &(x, y) in s.iter().filter(|(_, y)| y.is_finite()) {
-                let q = (sx(x), sy(y));
-                if let Some(pp) = prev {
-                    line(&mut img, pp, q, c);
-                }
-                img.disc(q.0 as f32, q.1 as f32, 1.5, c, false);
-                prev = Some(q);
-            }
-            if p.series.len() > 1 {
-                let ly = t + 4 + si * 12;
-                img.fill_rect(
-                    (r - 110) as f32,
-                    (ly + 2) as f32,
-                    (r - 98) as f32,
-                    (ly + 5) as f32,
-                    c,
-                );
-                draw_text(&mut img, r - 94, ly, name, 1, [0, 0, 0]);
-            }
-        }
+        draw_panel(&mut img, p, (ox, oy), (pw, ph), xlabel);
     }
     img
+}
+
+/// The plot area of a panel in pixels (left, right, top, bottom) and its
+/// data ranges (x0, x1, y0, y1).
+struct Frame {
+    px: (usize, usize, usize, usize),
+    data: (f64, f64, f64, f64),
+}
+
+impl Frame {
+    fn sx(&self, x: f64) -> f64 {
+        let (l, r, _, _) = self.px;
+        let (x0, x1, _, _) = self.data;
+        l as f64 + (x - x0) / (x1 - x0) * (r - l) as f64
+    }
+
+    fn sy(&self, y: f64) -> f64 {
+        let (_, _, t, b) = self.px;
+        let (_, _, y0, y1) = self.data;
+        b as f64 - (y - y0) / (y1 - y0) * (b - t) as f64
+    }
+}
+
+/// One panel at `(ox, oy)` of size `(pw, ph)`: title, axes, series, legend.
+fn draw_panel(
+    img: &mut Image,
+    p: &Panel<'_>,
+    (ox, oy): (usize, usize),
+    (pw, ph): (usize, usize),
+    xlabel: &str,
+) {
+    let (l, r, t, b) = (ox + 62, ox + pw - 16, oy + 30, oy + ph - 40);
+    draw_text(
+        img,
+        ox + (pw - text_width(p.title, 2)) / 2,
+        oy + 8,
+        p.title,
+        2,
+        [0, 0, 0],
+    );
+    let pts: Vec<(f64, f64)> = p
+        .series
+        .iter()
+        .flat_map(|s| s.1.iter().copied())
+        .filter(|(_, y)| y.is_finite())
+        .collect();
+    if pts.is_empty() {
+        draw_text(img, l + 20, (t + b) / 2, "no data", 2, [120, 120, 120]);
+        return;
+    }
+    let (mut x0, mut x1) = (f64::INFINITY, f64::NEG_INFINITY);
+    let (mut y0, mut y1) = (f64::INFINITY, f64::NEG_INFINITY);
+    for &(x, y) in &pts {
+        x0 = x0.min(x);
+        x1 = x1.max(x);
+        y0 = y0.min(y);
+        y1 = y1.max(y);
+    }
+    if x1 <= x0 {
+        x1 = x0 + 1.0;
+    }
+    if y1 <= y0 {
+        y1 = y0 + 1.0;
+    }
+    let pad = 0.05 * (y1 - y0);
+    let (y0, y1) = (y0 - pad, y1 + pad);
+    let f = Frame {
+        px: (l, r, t, b),
+        data: (x0, x1, y0, y1),
+    };
+    draw_axes(img, &f, xlabel);
+    for (si, (name, s)) in p.series.iter().enumerate() {
+        let c = COLORS[si % COLORS.len()];
+        let mut prev: Option<(f64, f64)> = None;
+        for &(x, y) in s.iter().filter(|(_, y)| y.is_finite()) {
+            let q = (f.sx(x), f.sy(y));
+            if let Some(pp) = prev {
+                line(img, pp, q, c);
+            }
+            img.disc(q.0 as f32, q.1 as f32, 1.5, c, false);
+            prev = Some(q);
+        }
+        if p.series.len() > 1 {
+            let ly = t + 4 + si * 12;
+            img.fill_rect(
+                (r - 110) as f32,
+                (ly + 2) as f32,
+                (r - 98) as f32,
+                (ly + 5) as f32,
+                c,
+            );
+            draw_text(img, r - 94, ly, name, 1, [0, 0, 0]);
+        }
+    }
+}
+
+/// The axes, grid lines, ticks with their labels, and the x label.
+fn draw_axes(img: &mut Image, f: &Frame, xlabel: &str) {
+    let (l, r, t, b) = f.px;
+    let (x0, x1, y0, y1) = f.data;
+    img.fill_rect(l as f32, t as f32, (l + 1) as f32, b as f32, [0, 0, 0]);
+    img.fill_rect(l as f32, b as f32, r as f32, (b + 1) as f32, [0, 0, 0]);
+    for i in 0..=4 {
+        let fy = y0 + (y1 - y0) * i as f64 / 4.0;
+        let py = f.sy(fy) as usize;
+        img.fill_rect(
+            (l + 1) as f32,
+            py as f32,
+            r as f32,
+            (py + 1) as f32,
+            [230, 230, 230],
+        );
+        let label = fmt_tick(fy, (y1 - y0) / 4.0);
+        draw_text(
+            img,
+            l.saturating_sub(text_width(&label, 1) + 4),
+            py.saturating_sub(3),
+            &label,
+            1,
+            [60, 60, 60],
+        );
+        let fx = x0 + (x1 - x0) * i as f64 / 4.0;
+        let px = f.sx(fx) as usize;
+        img.fill_rect(
+            px as f32,
+            b as f32,
+            (px + 1) as f32,
+            (b + 4) as f32,
+            [0, 0, 0],
+        );
+        let label = fmt_tick(fx, (x1 - x0) / 4.0);
+        draw_text(
+            img,
+            px.saturating_sub(text_width(&label, 1) / 2),
+            b + 7,
+            &label,
+            1,
+            [60, 60, 60],
+        );
+    }
+    draw_text(
+        img,
+        (l + r - text_width(xlabel, 1)) / 2,
+        b + 22,
+        xlabel,
+        1,
+        [0, 0, 0],
+    );
 }
 
 fn line(img: &mut Image, a: (f64, f64), b: (f64, f64), c: [u8; 3]) {

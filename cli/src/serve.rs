@@ -88,6 +88,25 @@ async fn shutdown_signal() {
 }
 
 /// Runs the server.
+/// The service `a` describes: its limits, id and token.
+fn service(a: &ServeArgs) -> Result<Service> {
+    let limits = Limits {
+        max_envs_per_batch: a.max_envs,
+        max_sessions: a.max_sessions,
+        max_body_bytes: a.max_body_bytes,
+        idle_ttl: Duration::from_secs(a.idle_ttl_s),
+        request_timeout: Duration::from_secs(a.request_timeout_s),
+    };
+    let service = match &a.server_id {
+        Some(id) => {
+            codimad_server::zenoh::check_server_id(id)?;
+            Service::with_server_id(limits, id.clone())
+        }
+        None => Service::new(limits),
+    };
+    Ok(service.with_token(a.token.clone()))
+}
+
 pub fn run(a: ServeArgs) -> Result<()> {
     tracing_subscriber::fmt()
         .with_env_filter(
@@ -103,21 +122,7 @@ pub fn run(a: ServeArgs) -> Result<()> {
             if a.token.is_none() { " and has no --token" } else { "" }
         );
     }
-    let limits = Limits {
-        max_envs_per_batch: a.max_envs,
-        max_sessions: a.max_sessions,
-        max_body_bytes: a.max_body_bytes,
-        idle_ttl: Duration::from_secs(a.idle_ttl_s),
-        request_timeout: Duration::from_secs(a.request_timeout_s),
-    };
-    let service = match &a.server_id {
-        Some(id) => {
-            codimad_server::zenoh::check_server_id(id).map_err(anyhow::Error::msg)?;
-            Service::with_server_id(limits, id.clone())
-        }
-        None => Service::new(limits),
-    }
-    .with_token(a.token.clone());
+    let service = service(&a)?;
     let server_id = service.server_id().to_string();
     let zenoh_net = (!a.zenoh.is_empty() || !a.zenoh_connect.is_empty()).then(|| NetConfig {
         mode: a.zenoh_mode,

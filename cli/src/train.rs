@@ -88,17 +88,15 @@ pub fn run(a: TrainArgs) -> Result<()> {
         }
     };
     println!("training on {}", backend.describe());
-    mappo::train(
-        env.as_mut(),
-        eval_env.as_mut(),
-        &env_cfg,
-        a.actor,
-        &cfg,
-        a.seed,
-        &a.out,
-        a.resume,
-        &mut on_iter,
-    )?;
+    let spec = mappo::RunSpec {
+        env_cfg: &env_cfg,
+        kind: a.actor,
+        cfg: &cfg,
+        seed: a.seed,
+        out_dir: &a.out,
+        resume: a.resume,
+    };
+    mappo::train(env.as_mut(), eval_env.as_mut(), &spec, &mut on_iter)?;
     bar.finish();
     println!("checkpoint in {}", a.out.join("checkpoint").display());
     Ok(())

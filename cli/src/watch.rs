@@ -12,13 +12,12 @@ use std::time::{Duration, Instant};
 use anyhow::{bail, Context, Result};
 use clap::Args;
 use codimad_policies::envs::TrainEnv;
-use codimad_policies::eval::{Controller, MappoController, StudentController};
-use codimad_policies::student::{StudentKind, StudentPolicy};
+use codimad_policies::eval::Controller;
 use codimad_policies::PolicyResult;
 use codimad_server::http::{BackgroundOptions, BackgroundServer, ViewerOptions};
 use codimad_server::{ApiError, CreateBatch, Limits, Service};
 use codimad_sim::{
-    AutoresetMode, EnvConfig, EpisodeInfo, RandomTeam, ScriptedTeam, TaskKind, Team, View,
+    AutoresetMode, EnvConfig, EpisodeInfo, RandomTeam, ScriptedTeam, TaskKind, Team, TeamKind, View,
 };
 
 /// Arguments of `codimad watch`.
@@ -74,55 +73,22 @@ enum Driver {
 }
 
 fn load_driver(a: &WatchArgs) -> Result<(Driver, EnvConfig)> {
-    let (kind, path) = match a.policy.split_once(':') {
-        Some((k, p)) => (k.to_string(), Some(PathBuf::from(p))),
-        None => (a.policy.clone(), None),
-    };
-    let (driver, env): (Driver, EnvConfig) = match (kind.as_str(), &path) {
-        ("scripted" | "random", None) => {
+    let spec: crate::policy::PolicySpec = a.policy.parse()?;
+    Ok(match (&spec, spec.load(a.task, a.seed)?) {
+        (crate::policy::PolicySpec::Team(kind), _) => {
             let teams = (0..a.envs as u64)
                 .map(|i| -> Box<dyn Team> {
-                    if kind == "scripted" {
-                        Box::new(ScriptedTeam)
-                    } else {
-                        Box::new(RandomTeam::new(a.seed.wrapping_add(i)))
+                    match kind {
+                        TeamKind::Scripted => Box::new(ScriptedTeam),
+                        TeamKind::Random => Box::new(RandomTeam::new(a.seed.wrapping_add(i))),
                     }
                 })
                 .collect();
             (Driver::Teams(teams), EnvConfig::new(a.task))
         }
-        ("oracle" | "mappo-local", Some(p)) => {
-            let (c, env) =
-                MappoController::load(p).with_context(|| format!("loading {}", p.display()))?;
-            (Driver::Policy(Box::new(c)), env)
-        }
-        ("codimad" | "bc-rnn" | "codimad-no-rnn", Some(p)) => {
-            let pol = StudentPolicy::load(p, a.seed)
-                .with_context(|| format!("loading {}", p.display()))?;
-            let want: StudentKind = kind.parse().map_err(anyhow::Error::msg)?;
-            anyhow::ensure!(
-                pol.meta().kind == want,
-                "{} holds a {:?} student, not {kind}",
-                p.display(),
-                pol.meta().kind
-            );
-            let env = pol.meta().env.clone();
-            (Driver::Policy(Box::new(StudentController(pol))), env)
-        }
-        (k, None) if k != "scripted" && k != "random" => {
-            bail!("--policy {k} needs a path: {k}:PATH")
-        }
-        (k, _) => bail!(
-            "unknown policy kind `{k}` (oracle, mappo-local, codimad, bc-rnn, codimad-no-rnn, scripted, random)"
-        ),
-    };
-    anyhow::ensure!(
-        env.kind() == a.task,
-        "the policy was trained on `{}`, not `{}`",
-        env.kind(),
-        a.task
-    );
-    Ok((driver, env))
+        (_, Some(l)) => (Driver::Policy(l.controller), l.env),
+        (_, None) => bail!("{} loaded no policy", a.policy),
+    })
 }
 
 fn api_err(e: ApiError) -> codimad_policies::PolicyError {
@@ -320,6 +286,26 @@ pub fn run(a: WatchArgs) -> Result<()> {
         };
         return run_remote(&a, c.as_mut(), &env_cfg, fps);
     }
+    run_embedded(&a, driver, &env_cfg, fps)
+}
+
+/// Prints (and opens, unless `--no-open`) the viewer's address of session
+/// `id` on the server at `base`.
+fn announce_viewer(a: &WatchArgs, base: &str, id: &str) {
+    let query = a
+        .token
+        .as_ref()
+        .map(|t| format!("?token={}", percent_encode(t)))
+        .unwrap_or_default();
+    let url = format!("{}/{query}#/live/{id}/0", base.trim_end_matches('/'));
+    println!("viewer: {url}");
+    if !a.no_open {
+        try_open(&url);
+    }
+}
+
+/// Any policy on a session of the embedded server, with its viewer.
+fn run_embedded(a: &WatchArgs, mut driver: Driver, env_cfg: &EnvConfig, fps: f32) -> Result<()> {
     let server = BackgroundServer::spawn_with_viewer(
         BackgroundOptions {
             limits: Limits::default(),
@@ -339,7 +325,7 @@ pub fn run(a: WatchArgs) -> Result<()> {
     };
     let info = svc.create(CreateBatch {
         task: a.task.name().to_string(),
-        config: serde_json::to_value(&env_cfg)?,
+        config: serde_json::to_value(env_cfg)?,
         num_envs: a.envs,
         n_robots: None,
         seed: a.seed,
@@ -347,20 +333,11 @@ pub fn run(a: WatchArgs) -> Result<()> {
         autoreset: AutoresetMode::SameStep,
     })?;
     let id = info.session_id.clone();
-    let query = a
-        .token
-        .as_ref()
-        .map(|t| format!("?token={}", percent_encode(t)))
-        .unwrap_or_default();
-    let url = format!("{}/{query}#/live/{id}/0", server.url());
-    println!("viewer: {url}");
+    announce_viewer(a, &server.url(), &id);
     println!(
         "{} on {} env(s) of {}, {fps:.1} steps/s; Ctrl-C to stop",
         a.policy, a.envs, a.task
     );
-    if !a.no_open {
-        try_open(&url);
-    }
     let stop = stop_on_signals();
     let (m, n) = (info.num_envs, info.n_robots);
     let mut senv = match &driver {
@@ -456,18 +433,7 @@ fn run_remote(a: &WatchArgs, c: &mut dyn Controller, env_cfg: &EnvConfig, fps: f
     let mut env = opened.env;
     let id = opened.session_id.unwrap_or_default();
     match &a.server {
-        crate::backend::ServerSpec::Http(url) => {
-            let query = a
-                .token
-                .as_ref()
-                .map(|t| format!("?token={}", percent_encode(t)))
-                .unwrap_or_default();
-            let url = format!("{}/{query}#/live/{id}/0", url.trim_end_matches('/'));
-            println!("viewer: {url}");
-            if !a.no_open {
-                try_open(&url);
-            }
-        }
+        crate::backend::ServerSpec::Http(url) => announce_viewer(a, url, &id),
         _ => println!(
             "session {id}: open the server's HTTP viewer, whose home page lists its live sessions"
         ),

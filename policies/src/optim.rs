@@ -9,6 +9,8 @@
 //! theta = theta (1 - lr wd) - lr (m / (1 - b1^t)) / (sqrt(v / (1 - b2^t)) + eps)
 //! ```
 //!
+//! The MAPPO trainer (both networks) and the student trainer use it.
+//!
 //! # Layout
 //! - [`AdamW`]: the optimiser over named variables of a `VarMap`;
 //!   [`AdamW::save`] / [`AdamW::load`] write and read its moments and step
@@ -17,6 +19,7 @@
 use std::collections::HashMap;
 use std::path::Path;
 
+use candle_core::backprop::GradStore;
 use candle_core::{DType, Device, Tensor, Var};
 use candle_nn::VarMap;
 
@@ -60,7 +63,7 @@ struct Slot {
 /// AdamW over every variable of a `VarMap`, in name order.
 pub struct AdamW {
     slots: Vec<Slot>,
-    step: u64,
+    t: u64,
     params: AdamParams,
 }
 
@@ -86,22 +89,29 @@ impl AdamW {
         }
         Ok(Self {
             slots,
-            step: 0,
+            t: 0,
             params,
         })
     }
 
     /// Optimiser steps taken.
     pub fn steps(&self) -> u64 {
-        self.step
+        self.t
     }
 
     /// One step down the gradient of `loss`.
     pub fn backward_step(&mut self, loss: &Tensor) -> PolicyResult<()> {
         let grads = loss.backward()?;
-        self.step += 1;
+        self.step(&grads)
+    }
+
+    /// One step with the gradients `grads` (clipped beforehand, say). The
+    /// arithmetic is candle-nn's `AdamW` step, operation for operation, so
+    /// a run that switched from it gives the same bits.
+    pub fn step(&mut self, grads: &GradStore) -> PolicyResult<()> {
+        self.t += 1;
         let p = self.params;
-        let t = self.step as i32;
+        let t = self.t as i32;
         let (c1, c2) = (1.0 - p.beta1.powi(t), 1.0 - p.beta2.powi(t));
         for s in &self.slots {
             let Some(g) = grads.get(&s.var) else {
@@ -127,7 +137,7 @@ impl AdamW {
         }
         map.insert(
             "step".to_string(),
-            Tensor::new(&[self.step as f64], &Device::Cpu)?,
+            Tensor::new(&[self.t as f64], &Device::Cpu)?,
         );
         candle_core::safetensors::save(&map, path)?;
         Ok(())
@@ -162,7 +172,7 @@ impl AdamW {
             }
         }
         let step = get("step")?.to_vec1::<f64>()?;
-        self.step = step.first().copied().unwrap_or(0.0) as u64;
+        self.t = step.first().copied().unwrap_or(0.0) as u64;
         Ok(())
     }
 }

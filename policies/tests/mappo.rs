@@ -179,17 +179,17 @@ fn a_short_run_on_an_easy_config_improves_the_return() {
     };
     let dir = std::env::temp_dir().join(format!("codimad-mappo-train-{}", std::process::id()));
     let mut returns = Vec::new();
-    let model = mappo::train(
-        &mut env,
-        &mut eval_env,
-        &env_cfg,
-        ActorKind::Local,
-        &cfg,
-        3,
-        &dir,
-        false,
-        &mut |s| returns.push(s.mean_return),
-    )
+    let spec = mappo::RunSpec {
+        env_cfg: &env_cfg,
+        kind: ActorKind::Local,
+        cfg: &cfg,
+        seed: 3,
+        out_dir: &dir,
+        resume: false,
+    };
+    let model = mappo::train(&mut env, &mut eval_env, &spec, &mut |s| {
+        returns.push(s.mean_return)
+    })
     .unwrap();
     let infos = mappo::evaluate(&model, &mut eval_env, 16, 99).unwrap();
     let after = infos.iter().map(|i| i.episode_return as f64).sum::<f64>() / 16.0;
@@ -199,4 +199,89 @@ fn a_short_run_on_an_easy_config_improves_the_return() {
         dir.join("metrics.jsonl").exists() && dir.join("checkpoint/actor.safetensors").exists()
     );
     std::fs::remove_dir_all(dir).ok();
+}
+
+/// The weights of a checkpoint, tensor by tensor, as raw bytes.
+fn checkpoint_bytes(dir: &std::path::Path) -> Vec<Vec<u8>> {
+    [
+        "actor.safetensors",
+        "critic.safetensors",
+        "adam_actor.safetensors",
+        "adam_critic.safetensors",
+    ]
+    .iter()
+    .map(|f| std::fs::read(dir.join("checkpoint").join(f)).unwrap())
+    .collect()
+}
+
+/// The metrics lines without their timings and evaluations (a stopped
+/// run evaluates at its last iteration).
+fn metric_lines(dir: &std::path::Path) -> Vec<serde_json::Value> {
+    let text = std::fs::read_to_string(dir.join("metrics.jsonl")).unwrap();
+    text.lines()
+        .map(|l| {
+            let mut v: serde_json::Value = serde_json::from_str(l).unwrap();
+            for k in ["steps_per_s", "collect_s", "update_s", "wall_s", "eval"] {
+                v.as_object_mut().unwrap().remove(k);
+            }
+            v
+        })
+        .collect()
+}
+
+/// A run stopped at a checkpoint and resumed ends bitwise where the
+/// uninterrupted run ends: weights, Adam moments, value normaliser and
+/// every metrics line (the training losses included).
+#[test]
+fn a_resumed_run_ends_bitwise_equal_to_an_uninterrupted_one() {
+    let env_cfg = EnvConfig::new(TaskKind::Pursuit);
+    let cfg = |iters: u64| MappoConfig {
+        num_envs: 2,
+        rollout_len: 20,
+        total_env_steps: 2 * 20 * iters,
+        eval_every: 0,
+        eval_episodes: 2,
+        checkpoint_every: 2,
+        ..MappoConfig::default()
+    };
+    let views = ObsLayout::new(ActorKind::Local).views();
+    let base = std::env::temp_dir().join(format!("codimad-mappo-resume-{}", std::process::id()));
+    let run = |dir: &std::path::Path, iters: u64, resume: bool| {
+        let mut env = LocalEnv::new(env_cfg.clone(), 2, 0, views).unwrap();
+        let mut eval_env = LocalEnv::new(env_cfg.clone(), 2, 0, views).unwrap();
+        let c = cfg(iters);
+        let spec = mappo::RunSpec {
+            env_cfg: &env_cfg,
+            kind: ActorKind::Local,
+            cfg: &c,
+            seed: 11,
+            out_dir: dir,
+            resume,
+        };
+        mappo::train(&mut env, &mut eval_env, &spec, &mut |_| {}).unwrap();
+    };
+    let (whole, parts) = (base.join("whole"), base.join("parts"));
+    run(&whole, 5, false);
+    run(&parts, 2, false); // killed after its checkpoint at iteration 2 ...
+    run(&parts, 4, true); // ... resumed to the next one ...
+    run(&parts, 5, true); // ... and again, to the end.
+    assert!(
+        checkpoint_bytes(&whole) == checkpoint_bytes(&parts),
+        "checkpoints differ"
+    );
+    let state = |d: &std::path::Path| {
+        let t = std::fs::read_to_string(d.join("checkpoint/train_state.json")).unwrap();
+        let mut v: serde_json::Value = serde_json::from_str(&t).unwrap();
+        v.as_object_mut().unwrap().remove("wall_s");
+        v
+    };
+    assert_eq!(state(&whole), state(&parts));
+    let (a, b) = (metric_lines(&whole), metric_lines(&parts));
+    assert_eq!(a.len(), 5);
+    assert_eq!(a, b);
+    // (and training did something: the losses are not all equal)
+    assert!(a
+        .windows(2)
+        .any(|w| w[0]["policy_loss"] != w[1]["policy_loss"]));
+    std::fs::remove_dir_all(&base).ok();
 }

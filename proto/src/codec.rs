@@ -837,7 +837,9 @@ struct TensorJson {
 fn obs_from_json(map: BTreeMap<String, TensorJson>) -> ApiResult<Observation> {
     let mut views = Vec::new();
     for (name, t) in map {
-        let v: View = name.parse().map_err(ApiError::bad_request)?;
+        let v: View = name
+            .parse()
+            .map_err(|e: codimad_sim::SimError| ApiError::bad_request(e.to_string()))?;
         if t.shape.iter().product::<usize>() != t.data.len() {
             return Err(ApiError::new(
                 ErrorCode::ShapeMismatch,

@@ -75,18 +75,15 @@ fn short_run(
         ..MappoConfig::default()
     };
     let mut stats = Vec::new();
-    let model = mappo::train(
-        env,
-        eval_env,
-        &env_cfg,
-        ActorKind::Local,
-        &cfg,
-        3,
-        dir,
-        false,
-        &mut |s| stats.push(s.mean_return),
-    )
-    .unwrap();
+    let spec = mappo::RunSpec {
+        env_cfg: &env_cfg,
+        kind: ActorKind::Local,
+        cfg: &cfg,
+        seed: 3,
+        out_dir: dir,
+        resume: false,
+    };
+    let model = mappo::train(env, eval_env, &spec, &mut |s| stats.push(s.mean_return)).unwrap();
     (model, stats)
 }
 

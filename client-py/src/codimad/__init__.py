@@ -81,6 +81,7 @@ def parallel_env(
     view: str = "student",
     n_agents: int = 3,
     seed: int | None = None,
+    unit_actions: bool = False,
     **task_config: Any,
 ) -> CodimadParallelEnv:
     """A PettingZoo ``ParallelEnv`` of one CoDiMAD env on a server.
@@ -95,16 +96,28 @@ def parallel_env(
         n_agents: N, the number of robots (1 to 8).
         seed: Creation seed: the first ``reset()`` without a seed starts from
             it, later ones continue its sequence. Random when None.
+        unit_actions: Actions in ``[-1, 1]`` (scaled by the task's
+            ``max_speed`` before sending) instead of arena units in
+            ``[-max_speed, max_speed]``.
         **task_config: Config overrides by name (``horizon=300``,
             ``capture_radius=8``, see docs/tasks.md), or ``config={...}``,
             plus ``transport=`` / ``token=``.
 
     Returns:
-        The env; ``env.state()`` is the privileged global state.
+        The env; ``env.state()`` is the privileged global state. It pickles
+        and copies: each copy opens its own server session.
     """
     from codimad.pettingzoo_env import CodimadParallelEnv
 
-    return CodimadParallelEnv(task, url=url, view=view, n_agents=n_agents, seed=seed, **task_config)
+    return CodimadParallelEnv(
+        task,
+        url=url,
+        view=view,
+        n_agents=n_agents,
+        seed=seed,
+        unit_actions=unit_actions,
+        **task_config,
+    )
 
 
 def _register_gymnasium() -> None:

@@ -15,6 +15,7 @@ import numpy as np
 import numpy.typing as npt
 
 from codimad._connect import connect
+from codimad._copies import reduce_to
 from codimad._types import Tensors
 from codimad.transport import Transport
 
@@ -146,6 +147,9 @@ class RemoteBatch:
             (``{"common": {...}, "task": {...}}``, see docs/tasks.md).
         token: Bearer token of the server.
 
+    A batch pickles and copies as its address and arguments: the copy
+    connects anew and creates its own session (see :mod:`codimad._copies`).
+
     Example:
         >>> with RemoteBatch("coverage", 4, seed=0) as b:  # doctest: +SKIP
         ...     obs = b.reset()
@@ -181,6 +185,15 @@ class RemoteBatch:
             request["n_robots"] = int(n_robots)
         if config:
             request["config"] = config
+        self._copy_kwargs: dict[str, Any] = {
+            "task": request["task"],
+            "num_envs": request["num_envs"],
+            "n_robots": n_robots,
+            "seed": request["seed"],
+            "views": tuple(views),
+            "autoreset": autoreset,
+            "config": config,
+        }
         try:
             self.spec: dict[str, Any] = self.transport.create(request)
         except BaseException:
@@ -196,6 +209,9 @@ class RemoteBatch:
         self.views: tuple[str, ...] = tuple(v["name"] for v in self.spec["views"])
         self.autoreset: str = str(self.spec["autoreset"])
         self._closed = False
+
+    def __reduce__(self) -> tuple[Any, ...]:
+        return reduce_to(type(self), self.transport, self._copy_kwargs)
 
     def reset(
         self,

@@ -8,10 +8,10 @@ import gymnasium as gym
 import numpy as np
 import numpy.typing as npt
 from gymnasium.vector import AutoresetMode, VectorEnv
-from gymnasium.vector.utils import batch_space
 
 from codimad._config import build_config
 from codimad._connect import connect
+from codimad._copies import reduce_to
 from codimad.batch import (
     POLICY_VIEWS,
     RemoteBatch,
@@ -21,7 +21,7 @@ from codimad.batch import (
     random_seed,
     task_name,
 )
-from codimad.spaces import state_space, team_action_space, team_observation_space
+from codimad.spaces import batched, state_space, team_action_space, team_observation_space
 from codimad.transport import Transport
 
 _MODES = {
@@ -87,6 +87,10 @@ class CodimadTeamEnv(gym.Env[npt.NDArray[np.float32], npt.NDArray[np.float32]]):
         import gymnasium as gym, codimad
         env = gym.make("codimad/Coverage-v0", url="http://127.0.0.1:8765")
 
+    The env pickles and copies: a copy connects to the same server with the
+    same transport options and opens its own session (see
+    :class:`~codimad.pettingzoo_env.CodimadParallelEnv`).
+
     Args:
         task: ``coverage``, ``pursuit`` or ``box``.
         url: Server address, HTTP or zenoh (see :func:`codimad.connect`); default
@@ -96,6 +100,9 @@ class CodimadTeamEnv(gym.Env[npt.NDArray[np.float32], npt.NDArray[np.float32]]):
         transport: An open transport to use instead of ``url``.
         token: Bearer token of the server.
         render_mode: Must be None (no rendering over the wire).
+        unit_actions: Actions in ``[-1, 1]``, scaled by the task's
+            ``max_speed`` before sending (default: arena units,
+            ``[-max_speed, max_speed]``).
         **task_config: Config overrides by name (``horizon=300``, ``capture_radius=8``).
     """
 
@@ -111,13 +118,22 @@ class CodimadTeamEnv(gym.Env[npt.NDArray[np.float32], npt.NDArray[np.float32]]):
         transport: Transport | None = None,
         token: str | None = None,
         render_mode: str | None = None,
+        unit_actions: bool = False,
         **task_config: Any,
     ) -> None:
         if render_mode is not None:
             raise ValueError("CodimadTeamEnv does not render")
         self.render_mode = render_mode
         self.view = view
-        self._batch, self._transport, self._owns = _open(
+        self.unit_actions = bool(unit_actions)
+        self._copy_kwargs: dict[str, Any] = {
+            "task": task,
+            "view": view,
+            "n_robots": n_robots,
+            "unit_actions": self.unit_actions,
+            **task_config,
+        }
+        self._batch, self._transport, self._owns_transport = _open(
             task,
             1,
             url=url,
@@ -133,9 +149,22 @@ class CodimadTeamEnv(gym.Env[npt.NDArray[np.float32], npt.NDArray[np.float32]]):
         # Box is a Space of float32 arrays; gymnasium's stubs type Box's
         # dtype loosely, hence the casts.
         self.observation_space = cast(SpaceF32, team_observation_space(view, n))
-        self.action_space = cast(SpaceF32, team_action_space(self._batch.max_speed, n))
-        self.state_space = state_space(self._batch.state_dim)
+        self.action_space = cast(
+            SpaceF32, team_action_space(self._batch.max_speed, n, self.unit_actions)
+        )
+        self.state_space = state_space(task_name(task), n, self._batch.state_dim)
         self._state: npt.NDArray[np.float32] = np.zeros(self._batch.state_dim, dtype=np.float32)
+
+    @property
+    def session_id(self) -> str:
+        """The id of this env's server session (each copy has its own)."""
+        return self._batch.session_id
+
+    def __reduce__(self) -> tuple[Any, ...]:
+        # A copy reconnects and opens its own session (codimad._copies);
+        # gym.make's spec goes along.
+        state = {"spec": self.__dict__["spec"]} if "spec" in self.__dict__ else None
+        return reduce_to(type(self), self._transport, self._copy_kwargs, state)
 
     def _obs(self, tensors: dict[str, npt.NDArray[Any]]) -> npt.NDArray[np.float32]:
         self._state = np.array(tensors["state"][0], dtype=np.float32)
@@ -158,7 +187,10 @@ class CodimadTeamEnv(gym.Env[npt.NDArray[np.float32], npt.NDArray[np.float32]]):
         self, action: npt.ArrayLike
     ) -> tuple[npt.NDArray[np.float32], float, bool, bool, dict[str, Any]]:
         """Applies the joint ``[N, 2]`` velocity command for one step (0.1 s)."""
-        out = self._batch.step(np.asarray(action, dtype=np.float32)[None])
+        a = np.asarray(action, dtype=np.float32)[None]
+        if self.unit_actions:
+            a = a * self._batch.max_speed
+        out = self._batch.step(a)
         info: dict[str, Any] = {"collisions": int(out.collisions[0])}
         if out.episodes[0] is not None:
             info["task_episode"] = out.episodes[0].as_dict()
@@ -174,7 +206,7 @@ class CodimadTeamEnv(gym.Env[npt.NDArray[np.float32], npt.NDArray[np.float32]]):
         """Closes the server session."""
         if hasattr(self, "_batch"):
             self._batch.close()
-            if self._owns:
+            if self._owns_transport:
                 self._transport.close()
 
 
@@ -200,6 +232,9 @@ class CodimadVectorEnv(VectorEnv[npt.NDArray[np.float32], npt.NDArray[np.float32
     collisions, length, episode_return and terminated, masked by
     ``_task_episode``. :meth:`state` gives the ``[M, S]`` global state.
 
+    It pickles and copies like :class:`CodimadTeamEnv`: a copy opens its own
+    session of M envs; one created with ``seed=None`` draws a seed of its own.
+
     Args:
         task: ``coverage``, ``pursuit`` or ``box``.
         num_envs: M.
@@ -210,6 +245,8 @@ class CodimadVectorEnv(VectorEnv[npt.NDArray[np.float32], npt.NDArray[np.float32
         seed: Creation seed (env ``i`` starts from ``seed + i``); random when None.
         transport: An open transport to use instead of ``url``.
         token: Bearer token of the server.
+        unit_actions: Actions in ``[-1, 1]``, scaled by the task's ``max_speed``
+            before sending (default: arena units).
         **task_config: Config overrides by name.
     """
 
@@ -225,13 +262,25 @@ class CodimadVectorEnv(VectorEnv[npt.NDArray[np.float32], npt.NDArray[np.float32
         seed: int | None = None,
         transport: Transport | None = None,
         token: str | None = None,
+        unit_actions: bool = False,
         **task_config: Any,
     ) -> None:
         mode = _MODES[autoreset_mode] if isinstance(autoreset_mode, str) else autoreset_mode
         self.metadata = {"autoreset_mode": mode, "render_modes": []}
         self.render_mode = None
         self.view = view
-        self._batch, self._transport, self._owns = _open(
+        self.unit_actions = bool(unit_actions)
+        self._copy_kwargs: dict[str, Any] = {
+            "task": task,
+            "num_envs": num_envs,
+            "view": view,
+            "n_robots": n_robots,
+            "autoreset_mode": _WIRE_MODE[mode],
+            "seed": seed,
+            "unit_actions": self.unit_actions,
+            **task_config,
+        }
+        self._batch, self._transport, self._owns_transport = _open(
             task,
             num_envs,
             url=url,
@@ -246,10 +295,10 @@ class CodimadVectorEnv(VectorEnv[npt.NDArray[np.float32], npt.NDArray[np.float32
         self.num_envs = self._batch.num_envs
         n = self._batch.n_robots
         self.single_observation_space = team_observation_space(view, n)
-        self.single_action_space = team_action_space(self._batch.max_speed, n)
-        self.observation_space = batch_space(self.single_observation_space, self.num_envs)
-        self.action_space = batch_space(self.single_action_space, self.num_envs)
-        self.single_state_space = state_space(self._batch.state_dim)
+        self.single_action_space = team_action_space(self._batch.max_speed, n, self.unit_actions)
+        self.observation_space = batched(self.single_observation_space, self.num_envs)
+        self.action_space = batched(self.single_action_space, self.num_envs)
+        self.single_state_space = state_space(task_name(task), n, self._batch.state_dim)
         shape = (self.num_envs, self._batch.state_dim)
         self._state: npt.NDArray[np.float32] = np.zeros(shape, dtype=np.float32)
 
@@ -257,6 +306,15 @@ class CodimadVectorEnv(VectorEnv[npt.NDArray[np.float32], npt.NDArray[np.float32
     def batch(self) -> RemoteBatch:
         """The underlying server session."""
         return self._batch
+
+    @property
+    def session_id(self) -> str:
+        """The id of this env's server session (each copy has its own)."""
+        return self._batch.session_id
+
+    def __reduce__(self) -> tuple[Any, ...]:
+        # A copy reconnects and opens its own session (codimad._copies).
+        return reduce_to(type(self), self._transport, self._copy_kwargs)
 
     def state(self) -> npt.NDArray[np.float32]:
         """The ``[M, S]`` privileged global state of the current step."""
@@ -311,6 +369,8 @@ class CodimadVectorEnv(VectorEnv[npt.NDArray[np.float32], npt.NDArray[np.float32
         dict[str, Any],
     ]:
         """Steps all M envs with ``[M, N, 2]`` actions in one request."""
+        if self.unit_actions:
+            actions = np.asarray(actions, dtype=np.float32) * self._batch.max_speed
         out = self._batch.step(actions)
         obs = self._obs(out.tensors)
         infos: dict[str, Any] = {
@@ -356,5 +416,5 @@ class CodimadVectorEnv(VectorEnv[npt.NDArray[np.float32], npt.NDArray[np.float32
         """Closes the server session."""
         if hasattr(self, "_batch"):
             self._batch.close()
-            if self._owns:
+            if self._owns_transport:
                 self._transport.close()

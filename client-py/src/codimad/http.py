@@ -50,6 +50,7 @@ class HttpTransport(Transport):
         self.url = url.rstrip("/")
         self.encoding = encoding
         self.timeout = timeout
+        self._token = token
         self._http = requests.Session()
         # requests re-reads the proxy variables of the whole environment on
         # every request (a fifth of a small step's client time, measured):
@@ -178,6 +179,9 @@ class HttpTransport(Transport):
         except ServerError as e:
             if e.code not in ("unknown_session", "session_closed"):
                 raise
+
+    def connect_args(self) -> tuple[str, dict[str, Any]]:  # noqa: D102 - see Transport
+        return self.url, {"token": self._token, "timeout": self.timeout, "encoding": self.encoding}
 
     def close(self) -> None:
         """Closes the keep-alive connections."""

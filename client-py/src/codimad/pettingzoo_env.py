@@ -11,6 +11,7 @@ from pettingzoo import ParallelEnv
 
 from codimad._config import build_config
 from codimad._connect import connect
+from codimad._copies import reduce_to
 from codimad.batch import POLICY_VIEWS, RemoteBatch, compose, default_url, random_seed, task_name
 from codimad.spaces import robot_action_space, robot_observation_space, state_space
 from codimad.transport import Transport
@@ -26,6 +27,17 @@ class CodimadParallelEnv(ParallelEnv[AgentID, npt.NDArray[np.float32], npt.NDArr
     task is done, truncation at the horizon or at ``max_cycles``), after which
     ``agents`` is empty until :meth:`reset`. :meth:`state` is the privileged
     global state vector (for centralised critics).
+
+    Actions are ``(vx, vy)`` in arena units, in ``[-max_speed, max_speed]``,
+    or in ``[-1, 1]`` with ``unit_actions=True`` (scaled by ``max_speed``
+    before sending). Either way the server clips each command's norm to
+    ``max_speed``.
+
+    The env pickles and copies (``pickle``, ``copy.deepcopy``, SuperSuit's
+    vector constructors): a copy connects to the same server with the same
+    transport options and opens its own session with the same arguments, as
+    a fresh env would; it starts before its first ``reset()``. A copy of an
+    env created with ``seed=None`` draws a seed of its own.
 
     Build it with :func:`codimad.parallel_env`.
     """
@@ -46,12 +58,23 @@ class CodimadParallelEnv(ParallelEnv[AgentID, npt.NDArray[np.float32], npt.NDArr
         seed: int | None = None,
         transport: Transport | None = None,
         token: str | None = None,
+        unit_actions: bool = False,
         **task_config: Any,
     ) -> None:
         if view not in POLICY_VIEWS:
             raise ValueError(f"view must be 'student' or 'oracle', got {view!r}")
         self.task = task_name(task)
         self.view = view
+        self.unit_actions = bool(unit_actions)
+        # What a copy is built from (the transport comes from connect_args).
+        self._copy_kwargs: dict[str, Any] = {
+            "task": self.task,
+            "view": view,
+            "n_agents": n_agents,
+            "seed": seed,
+            "unit_actions": self.unit_actions,
+            **task_config,
+        }
         self._transport = (
             transport if transport is not None else connect(url or default_url(), token=token)
         )
@@ -72,10 +95,10 @@ class CodimadParallelEnv(ParallelEnv[AgentID, npt.NDArray[np.float32], npt.NDArr
         self.agents: list[AgentID] = []
         self.render_mode = None
         self.max_cycles: int = self._batch.horizon
-        self.state_space = state_space(self._batch.state_dim)
+        self.state_space = state_space(self.task, n, self._batch.state_dim)
         self.observation_spaces = dict.fromkeys(self.possible_agents, robot_observation_space(view))
         self.action_spaces = dict.fromkeys(
-            self.possible_agents, robot_action_space(self._batch.max_speed)
+            self.possible_agents, robot_action_space(self._batch.max_speed, self.unit_actions)
         )
         self._state: npt.NDArray[np.float32] = np.zeros(self._batch.state_dim, dtype=np.float32)
         self._steps = 0
@@ -95,6 +118,17 @@ class CodimadParallelEnv(ParallelEnv[AgentID, npt.NDArray[np.float32], npt.NDArr
     def spec(self) -> dict[str, Any]:
         """The server's BatchInfo of the underlying session."""
         return self._batch.spec
+
+    @property
+    def session_id(self) -> str:
+        """The id of this env's server session (each copy has its own)."""
+        return self._batch.session_id
+
+    def __reduce__(self) -> tuple[Any, ...]:
+        # A copy reconnects and opens its own session (codimad._copies).
+        return reduce_to(
+            type(self), self._transport, self._copy_kwargs, {"max_cycles": self.max_cycles}
+        )
 
     def state(self) -> npt.NDArray[np.float32]:
         """The privileged global state ``[S]`` (docs/observations.md, "Global state")."""
@@ -148,6 +182,8 @@ class CodimadParallelEnv(ParallelEnv[AgentID, npt.NDArray[np.float32], npt.NDArr
         for i, agent in enumerate(self.possible_agents):
             if agent in actions:
                 a[0, i] = np.asarray(actions[agent], dtype=np.float32).reshape(2)
+        if self.unit_actions:
+            a *= self._batch.max_speed
         out = self._batch.step(a)
         self._steps += 1
         obs = self._split(out.tensors)

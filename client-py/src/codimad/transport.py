@@ -12,11 +12,17 @@ code that interprets them exists once.
 
 This module imports no transport: the back ends import it, and
 :mod:`codimad._connect` imports them.
+
+A transport holds sockets, locks or a zenoh session, none of which can be
+copied: it describes itself instead (:meth:`Transport.connect_args`), and
+pickles as that description, so a copy is a new connection to the same server
+with the same options.
 """
 
 from __future__ import annotations
 
 import abc
+import functools
 from typing import Any
 
 import numpy as np
@@ -78,6 +84,25 @@ class Transport(abc.ABC):
 
     def close(self) -> None:  # noqa: B027 - optional hook, nothing to free by default
         """Releases the connection."""
+
+    def connect_args(self) -> tuple[str, dict[str, Any]]:
+        """The address and keywords of :func:`codimad.connect` that open a twin of this transport.
+
+        ``connect(url, **kwargs)`` opens a new, independent connection to the
+        same server with the same options (token included). This is what a
+        pickled or copied env carries instead of its connection.
+
+        Raises:
+            TypeError: This transport cannot be reopened from an address.
+        """
+        raise TypeError(f"{type(self).__name__} cannot be reopened in a copy or a pickle")
+
+    def __reduce__(self) -> tuple[Any, ...]:
+        # A copy is a new connection with the same options, never a shared one.
+        url, kwargs = self.connect_args()
+        from codimad._connect import connect  # _connect imports this module
+
+        return (functools.partial(connect, url, **kwargs), ())
 
     def __enter__(self) -> Transport:
         return self

@@ -334,6 +334,9 @@ class ZenohTransport(Transport):
         self.timeout = timeout
         self._encoding = _ENCODINGS[encoding]
         self._attachment = _attachment(token)
+        self._token = token
+        self._connect_timeout = connect_timeout
+        self._allow_remote = allow_remote
         self._queriers: dict[str, tuple[zenoh.Querier, zenoh.Querier]] = {}
         self._closed = False
         self._session = _open(self.endpoint, connect_timeout)
@@ -477,6 +480,18 @@ class ZenohTransport(Transport):
         except ServerError as e:
             if e.code not in ("unknown_session", "session_closed"):
                 raise
+
+    def connect_args(self) -> tuple[str, dict[str, Any]]:  # noqa: D102 - see Transport
+        # The server id found by discovery is pinned: a copy talks to the
+        # same server even if others have joined the network since.
+        return f"zenoh:{self.endpoint}", {
+            "server_id": self.server_id,
+            "token": self._token,
+            "timeout": self.timeout,
+            "encoding": self.encoding,
+            "connect_timeout": self._connect_timeout,
+            "allow_remote": self._allow_remote,
+        }
 
     def close(self) -> None:
         """Undeclares the queriers and closes the zenoh session."""

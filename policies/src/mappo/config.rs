@@ -15,12 +15,14 @@ pub enum ActorKind {
 }
 
 impl std::str::FromStr for ActorKind {
-    type Err = String;
-    fn from_str(s: &str) -> Result<Self, String> {
+    type Err = crate::PolicyError;
+    fn from_str(s: &str) -> Result<Self, crate::PolicyError> {
         match s {
             "oracle" => Ok(Self::Oracle),
             "local" | "mappo-local" => Ok(Self::Local),
-            o => Err(format!("unknown actor `{o}` (oracle or local)")),
+            o => Err(crate::PolicyError::Config(format!(
+                "unknown actor `{o}` (oracle or local)"
+            ))),
         }
     }
 }
@@ -127,7 +129,7 @@ impl Default for MappoConfig {
 impl MappoConfig {
     /// A named preset: `cpu` (the default, about 1M env steps), `demo`
     /// (a few minutes), `paper` (5M env steps, the paper's budget).
-    pub fn preset(name: &str) -> Result<Self, String> {
+    pub fn preset(name: &str) -> Result<Self, crate::PolicyError> {
         let base = Self::default();
         match name {
             "cpu" => Ok(base),
@@ -143,21 +145,27 @@ impl MappoConfig {
                 num_envs: 64,
                 ..base
             }),
-            o => Err(format!("unknown preset `{o}` (demo, cpu, paper)")),
+            o => Err(crate::PolicyError::Config(format!(
+                "unknown preset `{o}` (demo, cpu, paper)"
+            ))),
         }
     }
 
     /// The preset `name` as used for `task`: the box oracle also reads the
     /// global state vector (`state_input`). From maps alone it did not learn
     /// to bring two robots to the box within the cpu budget (docs/mappo.md).
-    pub fn preset_for(name: &str, task: codimad_sim::TaskKind) -> Result<Self, String> {
+    pub fn preset_for(name: &str, task: codimad_sim::TaskKind) -> Result<Self, crate::PolicyError> {
         let mut c = Self::preset(name)?;
         c.state_input = task == codimad_sim::TaskKind::BoxPushing;
         Ok(c)
     }
 
     /// Checks the values that would make training ill-defined.
-    pub fn validate(&self) -> Result<(), String> {
+    pub fn validate(&self) -> Result<(), crate::PolicyError> {
+        self.problems().map_err(crate::PolicyError::Config)
+    }
+
+    fn problems(&self) -> Result<(), String> {
         if self.num_envs == 0 || self.rollout_len == 0 || self.chunk_len == 0 {
             return Err("num_envs, rollout_len and chunk_len must be positive".into());
         }

@@ -11,6 +11,6 @@ pub mod value_norm;
 pub use config::{ActorKind, MappoConfig};
 pub use model::{MappoModel, ObsLayout};
 pub use trainer::{
-    clipped_value_loss, evaluate, huber, ppo_policy_loss, train, EvalSummary, IterStats,
+    clipped_value_loss, evaluate, huber, ppo_policy_loss, train, EvalSummary, IterStats, RunSpec,
 };
 pub use value_norm::ValueNorm;

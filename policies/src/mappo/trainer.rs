@@ -6,7 +6,6 @@ use std::path::Path;
 use std::time::Instant;
 
 use candle_core::{DType, Device, Tensor, Var};
-use candle_nn::{AdamW, Optimizer, ParamsAdamW};
 use codimad_sim::rng::SimRng;
 use codimad_sim::{EnvConfig, EpisodeInfo, View, CELLS};
 use serde::{Deserialize, Serialize};
@@ -18,6 +17,7 @@ use crate::mappo::gae::gae;
 use crate::mappo::model::{write_json_atomic, MappoModel, ModelMeta};
 use crate::mappo::value_norm::ValueNorm;
 use crate::nn::{clip_grad_norm, gaussian_log_prob};
+use crate::optim::{AdamParams, AdamW};
 
 /// Deterministic evaluation results.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -184,93 +184,220 @@ pub fn evaluate(
     )
 }
 
-/// Trains a MAPPO actor of `kind` on `env` (which must render
-/// `ObsLayout::views`), writing checkpoints and `metrics.jsonl` into
-/// `out_dir`; with `resume`, continues from `out_dir/checkpoint`.
-#[allow(clippy::too_many_arguments)]
+/// Salt of the run's sampling generator, reseeded at every (re)start as
+/// `seed ^ iteration * RNG_SALT`.
+const RNG_SALT: u64 = 0x9E37_79B9;
+
+/// The training batch restarts at seed `seed + RESET_STRIDE * iteration`.
+const RESET_STRIDE: u64 = 1_000_003;
+
+/// The deterministic evaluations use seeds from `EVAL_SEED_SALT ^ seed`.
+const EVAL_SEED_SALT: u64 = 1_000_000_007;
+
+/// The actor's and the critic's Adam moments in a checkpoint.
+const ADAM_ACTOR: &str = "adam_actor.safetensors";
+const ADAM_CRITIC: &str = "adam_critic.safetensors";
+
+/// What a MAPPO run trains and where it writes.
+#[derive(Debug, Clone, Copy)]
+pub struct RunSpec<'a> {
+    /// The task config (its `max_speed` scales the actions).
+    pub env_cfg: &'a EnvConfig,
+    /// Oracle or Local actor.
+    pub kind: ActorKind,
+    /// The hyperparameters.
+    pub cfg: &'a MappoConfig,
+    /// The run seed (weights, sampling, env seeds).
+    pub seed: u64,
+    /// Run folder: `metrics.jsonl`, `checkpoint/`.
+    pub out_dir: &'a Path,
+    /// Continue from `out_dir/checkpoint`.
+    pub resume: bool,
+}
+
+/// Trains a MAPPO actor on `env` (which must render `ObsLayout::views`),
+/// writing checkpoints and `metrics.jsonl` into `spec.out_dir`; with
+/// `spec.resume`, continues from `out_dir/checkpoint`. `on_iter` sees every
+/// iteration's figures.
 pub fn train(
     env: &mut dyn TrainEnv,
     eval_env: &mut dyn TrainEnv,
-    env_cfg: &EnvConfig,
-    kind: ActorKind,
-    cfg: &MappoConfig,
-    seed: u64,
-    out_dir: &Path,
-    resume: bool,
+    spec: &RunSpec<'_>,
     on_iter: &mut dyn FnMut(&IterStats),
 ) -> PolicyResult<MappoModel> {
-    cfg.validate().map_err(PolicyError::Config)?;
-    let dev = Device::Cpu;
-    let (m, n, s) = (env.num_envs(), env.n_robots(), env.state_dim());
-    let k = m * n;
-    let t_len = cfg.rollout_len;
-    let ckpt = out_dir.join("checkpoint");
-    std::fs::create_dir_all(out_dir).map_err(io_err(out_dir))?;
-    let meta = ModelMeta {
-        kind,
-        config: cfg.clone(),
-        state_dim: s,
-        n_robots: n,
-        env: env_cfg.clone(),
-    };
-    let (mut model, mut state) = if resume && ckpt.join("model.json").exists() {
-        let (model, _) = MappoModel::load(&ckpt)?;
-        let p = ckpt.join("train_state.json");
-        let text = std::fs::read_to_string(&p).map_err(io_err(&p))?;
-        let st: TrainState = serde_json::from_str(&text).map_err(|e| PolicyError::BadFile {
-            path: p.clone(),
-            reason: e.to_string(),
-        })?;
-        (model, st)
-    } else {
-        let model = MappoModel::new(kind, cfg, s, n, seed)?;
-        (
-            model,
-            TrainState {
-                iteration: 0,
-                env_steps: 0,
-                value_norm: ValueNorm::default(),
-                wall_s: 0.0,
-                seed,
-            },
-        )
-    };
-    model.max_speed = env_cfg.common.max_speed;
-    let adam = |lr: f64| ParamsAdamW {
-        lr,
-        eps: cfg.adam_eps,
-        weight_decay: 0.0,
-        ..ParamsAdamW::default()
-    };
-    let actor_vars: Vec<Var> = model.actor_vars.all_vars();
-    let critic_vars: Vec<Var> = model.critic_vars.all_vars();
-    let mut opt_a = AdamW::new(actor_vars.clone(), adam(cfg.actor_lr))?;
-    let mut opt_c = AdamW::new(critic_vars.clone(), adam(cfg.critic_lr))?;
-    let metrics_path = out_dir.join("metrics.jsonl");
-    let mut metrics = std::fs::OpenOptions::new()
-        .create(true)
-        .append(resume)
-        .write(true)
-        .truncate(!resume)
-        .open(&metrics_path)
-        .map_err(io_err(&metrics_path))?;
-
-    let c = model.layout.channels();
-    let obs_len = c * CELLS;
-    let hdim = model.actor.hidden();
-    let ci = model.critic_in;
-    let vmax = model.max_speed;
-    let mut rng = SimRng::new(seed ^ (state.iteration as u64).wrapping_mul(0x9E37_79B9));
-    env.reset(seed.wrapping_add(1_000_003 * state.iteration as u64))?;
-    let mut h = vec![0.0f32; k * hdim];
-    let mut mask = vec![0.0f32; k];
-    let mut buf_obs = Vec::new();
-    let mut buf_ci = Vec::new();
-    let total_iters = cfg.total_env_steps.div_ceil((m * t_len) as u64) as usize;
-    let run_start = Instant::now() - std::time::Duration::from_secs_f64(state.wall_s);
-
-    while state.iteration < total_iters {
+    let mut run = TrainRun::open(env, spec)?;
+    run.restart(env)?;
+    while run.state.iteration < run.total_iters {
         let it_start = Instant::now();
+        let (ro, ended) = run.collect(env)?;
+        let collect_s = it_start.elapsed().as_secs_f64();
+        let update_start = Instant::now();
+        let (adv, ret) = run.advantages(env, &ro)?;
+        let upd = run.update(&ro, &adv, &ret)?;
+        let times = Times {
+            iteration: it_start,
+            collect_s,
+            update_s: update_start.elapsed().as_secs_f64(),
+        };
+        let checkpointed = run.log(eval_env, &ended, &upd, &times, on_iter)?;
+        if checkpointed && run.state.iteration < run.total_iters {
+            // Go on exactly as a run resumed from this checkpoint would.
+            run.restart(env)?;
+        }
+    }
+    Ok(run.model)
+}
+
+/// Loss figures of one PPO update (means over the last epoch's mini-batches).
+struct UpdateStats {
+    policy_loss: f64,
+    value_loss: f64,
+    approx_kl: f64,
+    clip_frac: f64,
+    actor_grad_norm: f64,
+}
+
+/// When an iteration began and how long its two halves took.
+struct Times {
+    iteration: Instant,
+    collect_s: f64,
+    update_s: f64,
+}
+
+/// One training run: the model, its optimisers and the state carried from
+/// iteration to iteration (hidden states, masks, the sampling generator).
+struct TrainRun<'a> {
+    spec: RunSpec<'a>,
+    cfg: &'a MappoConfig,
+    model: MappoModel,
+    state: TrainState,
+    meta: ModelMeta,
+    opt_a: AdamW,
+    opt_c: AdamW,
+    actor_vars: Vec<Var>,
+    critic_vars: Vec<Var>,
+    metrics: std::fs::File,
+    metrics_path: std::path::PathBuf,
+    ckpt: std::path::PathBuf,
+    rng: SimRng,
+    /// (M, N, state length).
+    dims: (usize, usize, usize),
+    h: Vec<f32>,
+    mask: Vec<f32>,
+    buf_obs: Vec<f32>,
+    buf_ci: Vec<f32>,
+    total_iters: usize,
+    run_start: Instant,
+}
+
+impl<'a> TrainRun<'a> {
+    /// A new run, or the one checkpointed in `out_dir` when resuming.
+    fn open(env: &dyn TrainEnv, spec: &RunSpec<'a>) -> PolicyResult<Self> {
+        let cfg = spec.cfg;
+        cfg.validate()?;
+        let (m, n, s) = (env.num_envs(), env.n_robots(), env.state_dim());
+        let ckpt = spec.out_dir.join("checkpoint");
+        std::fs::create_dir_all(spec.out_dir).map_err(io_err(spec.out_dir))?;
+        let meta = ModelMeta {
+            kind: spec.kind,
+            config: cfg.clone(),
+            state_dim: s,
+            n_robots: n,
+            env: spec.env_cfg.clone(),
+        };
+        let (mut model, state) = if spec.resume && ckpt.join("model.json").exists() {
+            (MappoModel::load(&ckpt)?.0, load_state(&ckpt)?)
+        } else {
+            let model = MappoModel::new(spec.kind, cfg, s, n, spec.seed)?;
+            (model, TrainState::new(spec.seed))
+        };
+        model.max_speed = spec.env_cfg.common.max_speed;
+        let adam = |lr: f64| AdamParams {
+            eps: cfg.adam_eps,
+            ..AdamParams::new(lr, 0.0)
+        };
+        let actor_vars: Vec<Var> = model.actor_vars.all_vars();
+        let critic_vars: Vec<Var> = model.critic_vars.all_vars();
+        let mut opt_a = AdamW::new(&model.actor_vars, adam(cfg.actor_lr))?;
+        let mut opt_c = AdamW::new(&model.critic_vars, adam(cfg.critic_lr))?;
+        if spec.resume && state.iteration > 0 {
+            // Checkpoints of older versions have no moments: start from zero.
+            for (opt, name) in [(&mut opt_a, ADAM_ACTOR), (&mut opt_c, ADAM_CRITIC)] {
+                let path = ckpt.join(name);
+                if path.exists() {
+                    opt.load(&path)?;
+                }
+            }
+        }
+        let metrics_path = spec.out_dir.join("metrics.jsonl");
+        let metrics = std::fs::OpenOptions::new()
+            .create(true)
+            .append(spec.resume)
+            .write(true)
+            .truncate(!spec.resume)
+            .open(&metrics_path)
+            .map_err(io_err(&metrics_path))?;
+        let k = m * n;
+        let hdim = model.actor.hidden();
+        let rng = SimRng::new(spec.seed);
+        let total_iters = cfg.total_env_steps.div_ceil((m * cfg.rollout_len) as u64) as usize;
+        let run_start = Instant::now() - std::time::Duration::from_secs_f64(state.wall_s);
+        Ok(Self {
+            spec: *spec,
+            cfg,
+            model,
+            state,
+            meta,
+            opt_a,
+            opt_c,
+            actor_vars,
+            critic_vars,
+            metrics,
+            metrics_path,
+            ckpt,
+            rng,
+            dims: (m, n, s),
+            h: vec![0.0f32; k * hdim],
+            mask: vec![0.0f32; k],
+            buf_obs: Vec::new(),
+            buf_ci: Vec::new(),
+            total_iters,
+            run_start,
+        })
+    }
+
+    /// Where a run starts, and where it goes on after every checkpoint:
+    /// the batch reset with seeds `seed + RESET_STRIDE * iteration`, the
+    /// sampling generator reseeded, hidden states and masks zero. A run
+    /// resumed from a checkpoint therefore goes on exactly as the
+    /// uninterrupted run did (the Adam moments and ValueNorm are in the
+    /// checkpoint too).
+    fn restart(&mut self, env: &mut dyn TrainEnv) -> PolicyResult<()> {
+        let it = self.state.iteration as u64;
+        let seed = self.spec.seed;
+        self.rng = SimRng::new(seed ^ it.wrapping_mul(RNG_SALT));
+        env.reset(seed.wrapping_add(RESET_STRIDE.wrapping_mul(it)))?;
+        self.h.fill(0.0);
+        self.mask.fill(0.0);
+        Ok(())
+    }
+
+    /// The critic's values of the (state, robot id) rows in `ci`.
+    fn values(&self, ci: &[f32]) -> PolicyResult<Vec<f32>> {
+        let k = ci.len() / self.model.critic_in;
+        let x = Tensor::from_slice(ci, (k, self.model.critic_in), &Device::Cpu)?;
+        Ok(self.model.critic.forward(&x)?.to_vec1::<f32>()?)
+    }
+
+    /// Collects one rollout of `rollout_len` steps, sampling the actor; also
+    /// returns the infos of the episodes that ended.
+    fn collect(&mut self, env: &mut dyn TrainEnv) -> PolicyResult<(Rollout, Vec<EpisodeInfo>)> {
+        let dev = Device::Cpu;
+        let (m, n, s) = self.dims;
+        let k = m * n;
+        let t_len = self.cfg.rollout_len;
+        let c = self.model.layout.channels();
+        let (obs_len, hdim, ci) = (c * CELLS, self.model.actor.hidden(), self.model.critic_in);
         let mut ro = Rollout {
             obs: Vec::with_capacity(t_len * k * obs_len),
             h0: Vec::with_capacity(t_len * k * hdim),
@@ -283,94 +410,108 @@ pub fn train(
             critic_in: Vec::with_capacity(t_len * k * ci),
         };
         let mut ended: Vec<EpisodeInfo> = Vec::new();
-        let log_std: Vec<f32> = model.actor.log_std.to_vec1::<f32>()?;
+        let log_std: Vec<f32> = self.model.actor.log_std.to_vec1::<f32>()?;
         let std: Vec<f32> = log_std.iter().map(|l| l.exp()).collect();
         for _t in 0..t_len {
-            model.layout.assemble(&*env, &mut buf_obs);
-            critic_input(env.view(View::State), m, n, s, &mut buf_ci);
-            let x =
-                Tensor::from_slice(&buf_obs, (k, c, codimad_sim::GRID, codimad_sim::GRID), &dev)?;
-            let ht = Tensor::from_slice(&h, (k, hdim), &dev)?;
-            let mk = Tensor::from_slice(&mask, (k, 1), &dev)?;
-            let (mean, h2) = model.actor.step(&x, &ht, &mk)?;
-            let v = model
-                .critic
-                .forward(&Tensor::from_slice(&buf_ci, (k, ci), &dev)?)?
-                .to_vec1::<f32>()?;
+            self.model.layout.assemble(&*env, &mut self.buf_obs);
+            critic_input(env.view(View::State), m, n, s, &mut self.buf_ci);
+            let grid = (k, c, codimad_sim::GRID, codimad_sim::GRID);
+            let x = Tensor::from_slice(&self.buf_obs, grid, &dev)?;
+            let ht = Tensor::from_slice(&self.h, (k, hdim), &dev)?;
+            let mk = Tensor::from_slice(&self.mask, (k, 1), &dev)?;
+            let (mean, h2) = self.model.actor.step(&x, &ht, &mk)?;
+            let v = self.values(&self.buf_ci)?;
             let mean = mean.flatten_all()?.to_vec1::<f32>()?;
-            let mut u = vec![0.0f32; k * 2];
-            let mut lp = vec![0.0f32; k];
-            let ln2pi = (2.0 * std::f32::consts::PI).ln();
-            for i in 0..k {
-                for d in 0..2 {
-                    let eps = rng.normal_f32();
-                    u[2 * i + d] = mean[2 * i + d] + std[d] * eps;
-                    lp[i] += -0.5 * eps * eps - log_std[d] - 0.5 * ln2pi;
-                }
-            }
-            ro.obs.extend_from_slice(&buf_obs);
-            ro.h0.extend_from_slice(&h);
-            ro.masks.extend_from_slice(&mask);
+            let (u, lp) = self.sample(&mean, &std, &log_std);
+            ro.obs.extend_from_slice(&self.buf_obs);
+            ro.h0.extend_from_slice(&self.h);
+            ro.masks.extend_from_slice(&self.mask);
             ro.actions.extend_from_slice(&u);
             ro.logp.extend_from_slice(&lp);
             ro.values.extend_from_slice(&v);
-            ro.critic_in.extend_from_slice(&buf_ci);
-            h = h2.flatten_all()?.to_vec1::<f32>()?;
-            let act: Vec<f32> = u.iter().map(|x| x * vmax).collect();
+            ro.critic_in.extend_from_slice(&self.buf_ci);
+            self.h = h2.flatten_all()?.to_vec1::<f32>()?;
+            let act: Vec<f32> = u.iter().map(|x| x * self.model.max_speed).collect();
             env.step(&act)?;
-            // Truncated episodes bootstrap from the value of their final state.
-            let trunc: Vec<usize> = (0..m)
-                .filter(|&e| env.truncated()[e] && !env.terminated()[e])
-                .collect();
-            let mut boot = vec![0.0f32; m];
-            if !trunc.is_empty() {
-                let fin = env.final_view(View::State);
-                let mut fci = Vec::new();
-                critic_input(fin, m, n, s, &mut fci);
-                let fv = model
-                    .critic
-                    .forward(&Tensor::from_slice(&fci, (k, ci), &dev)?)?
-                    .to_vec1::<f32>()?;
-                for &e in &trunc {
-                    // All robots share the state; use robot 0's id row.
-                    let v = fv[e * n];
-                    boot[e] = cfg.gamma
-                        * if cfg.value_norm {
-                            state.value_norm.denormalize(v)
-                        } else {
-                            v
-                        };
-                }
-            }
-            for e in 0..m {
+            let boot = self.bootstrap_truncated(env)?;
+            for (e, &b) in boot.iter().enumerate() {
                 let done = env.terminated()[e] || env.truncated()[e];
                 for a in 0..n {
-                    ro.rewards.push(env.reward()[e] + boot[e]);
+                    ro.rewards.push(env.reward()[e] + b);
                     ro.dones.push(done);
-                    mask[e * n + a] = if done { 0.0 } else { 1.0 };
+                    self.mask[e * n + a] = if done { 0.0 } else { 1.0 };
                 }
                 if let Some(info) = env.final_info()[e] {
                     ended.push(info);
                 }
             }
         }
-        let collect_s = it_start.elapsed().as_secs_f64();
-        let update_start = Instant::now();
-        // Bootstrap values after the last step.
-        critic_input(env.view(View::State), m, n, s, &mut buf_ci);
-        let last = model
-            .critic
-            .forward(&Tensor::from_slice(&buf_ci, (k, ci), &dev)?)?
-            .to_vec1::<f32>()?;
-        let denorm = |v: f32, vn: &ValueNorm| if cfg.value_norm { vn.denormalize(v) } else { v };
-        let values_d: Vec<f32> = ro
-            .values
-            .iter()
-            .map(|&v| denorm(v, &state.value_norm))
+        Ok((ro, ended))
+    }
+
+    /// Samples `u = mean + std * eps` for every robot, with its log-density.
+    fn sample(&mut self, mean: &[f32], std: &[f32], log_std: &[f32]) -> (Vec<f32>, Vec<f32>) {
+        let k = mean.len() / 2;
+        let mut u = vec![0.0f32; k * 2];
+        let mut lp = vec![0.0f32; k];
+        let ln2pi = (2.0 * std::f32::consts::PI).ln();
+        for i in 0..k {
+            for d in 0..2 {
+                let eps = self.rng.normal_f32();
+                u[2 * i + d] = mean[2 * i + d] + std[d] * eps;
+                lp[i] += -0.5 * eps * eps - log_std[d] - 0.5 * ln2pi;
+            }
+        }
+        (u, lp)
+    }
+
+    /// `gamma V(final state)` for each env truncated (not terminated) in the
+    /// last step, 0 for the others: truncated episodes bootstrap from the
+    /// value of their final state.
+    fn bootstrap_truncated(&self, env: &dyn TrainEnv) -> PolicyResult<Vec<f32>> {
+        let (m, n, s) = self.dims;
+        let trunc: Vec<usize> = (0..m)
+            .filter(|&e| env.truncated()[e] && !env.terminated()[e])
             .collect();
-        let last_d: Vec<f32> = last.iter().map(|&v| denorm(v, &state.value_norm)).collect();
-        let mut adv = vec![0.0f32; t_len * k];
-        let mut ret = vec![0.0f32; t_len * k];
+        let mut boot = vec![0.0f32; m];
+        if trunc.is_empty() {
+            return Ok(boot);
+        }
+        let mut fci = Vec::new();
+        critic_input(env.final_view(View::State), m, n, s, &mut fci);
+        let fv = self.values(&fci)?;
+        for &e in &trunc {
+            // All robots share the state; use robot 0's id row.
+            boot[e] = self.cfg.gamma * self.denorm(fv[e * n]);
+        }
+        Ok(boot)
+    }
+
+    fn denorm(&self, v: f32) -> f32 {
+        if self.cfg.value_norm {
+            self.state.value_norm.denormalize(v)
+        } else {
+            v
+        }
+    }
+
+    /// GAE advantages (normalised) and returns (value-normalised when the
+    /// config says so); updates the value normaliser.
+    fn advantages(
+        &mut self,
+        env: &dyn TrainEnv,
+        ro: &Rollout,
+    ) -> PolicyResult<(Vec<f32>, Vec<f32>)> {
+        let (m, n, s) = self.dims;
+        let len = self.cfg.rollout_len * m * n;
+        // Bootstrap values after the last step.
+        critic_input(env.view(View::State), m, n, s, &mut self.buf_ci);
+        let last = self.values(&self.buf_ci)?;
+        let values_d: Vec<f32> = ro.values.iter().map(|&v| self.denorm(v)).collect();
+        let last_d: Vec<f32> = last.iter().map(|&v| self.denorm(v)).collect();
+        let mut adv = vec![0.0f32; len];
+        let mut ret = vec![0.0f32; len];
+        let cfg = self.cfg;
         gae(
             &ro.rewards,
             &ro.dones,
@@ -382,155 +523,235 @@ pub fn train(
             &mut ret,
         );
         if cfg.value_norm {
-            state.value_norm.update(&ret);
+            self.state.value_norm.update(&ret);
         }
         let ret_n: Vec<f32> = if cfg.value_norm {
-            ret.iter().map(|&r| state.value_norm.normalize(r)).collect()
+            ret.iter()
+                .map(|&r| self.state.value_norm.normalize(r))
+                .collect()
         } else {
-            ret.clone()
+            ret
         };
         let am = adv.iter().sum::<f32>() / adv.len() as f32;
         let asd = (adv.iter().map(|a| (a - am).powi(2)).sum::<f32>() / adv.len() as f32).sqrt();
         let adv_n: Vec<f32> = adv.iter().map(|a| (a - am) / (asd + 1e-5)).collect();
+        Ok((adv_n, ret_n))
+    }
 
-        // PPO epochs over chunks of `chunk_len` steps of one robot's sequence.
-        let l = cfg.chunk_len;
+    /// PPO epochs over chunks of `chunk_len` steps of one robot's sequence.
+    fn update(&mut self, ro: &Rollout, adv: &[f32], ret: &[f32]) -> PolicyResult<UpdateStats> {
+        let (m, n, _) = self.dims;
+        let k = m * n;
+        let l = self.cfg.chunk_len;
         let chunks: Vec<(usize, usize)> = (0..k)
-            .flat_map(|j| (0..t_len / l).map(move |q| (j, q)))
+            .flat_map(|j| (0..self.cfg.rollout_len / l).map(move |q| (j, q)))
             .collect();
         let mut order: Vec<usize> = (0..chunks.len()).collect();
-        let (mut pl_sum, mut vl_sum, mut kl_sum, mut cf_sum, mut nb) = (0.0, 0.0, 0.0, 0.0, 0usize);
-        let mut grad_norm = 0.0;
-        for epoch in 0..cfg.ppo_epochs {
+        let mut sums = [0.0f64; 4];
+        let (mut nb, mut grad_norm) = (0usize, 0.0);
+        for epoch in 0..self.cfg.ppo_epochs {
             // Fisher-Yates with the run's generator.
             for i in (1..order.len()).rev() {
-                let j = (rng.next_u64() % (i as u64 + 1)) as usize;
+                let j = (self.rng.next_u64() % (i as u64 + 1)) as usize;
                 order.swap(i, j);
             }
-            let per = order.len().div_ceil(cfg.num_mini_batch);
+            let per = order.len().div_ceil(self.cfg.num_mini_batch);
             for mb in order.chunks(per) {
-                let b = mb.len();
-                let mut h0 = Vec::with_capacity(b * hdim);
-                for &ci_ in mb {
-                    let (j, q) = chunks[ci_];
-                    let t = q * l;
-                    h0.extend_from_slice(&ro.h0[(t * k + j) * hdim..(t * k + j + 1) * hdim]);
-                }
-                let mut hh = Tensor::from_vec(h0, (b, hdim), &dev)?;
-                let mut means = Vec::with_capacity(l);
-                let (mut g_act, mut g_lp, mut g_adv, mut g_ret, mut g_v, mut g_ci) = (
-                    Vec::new(),
-                    Vec::new(),
-                    Vec::new(),
-                    Vec::new(),
-                    Vec::new(),
-                    Vec::new(),
-                );
-                for step in 0..l {
-                    let mut xo = Vec::with_capacity(b * obs_len);
-                    let mut mk = Vec::with_capacity(b);
-                    for &ci_ in mb {
-                        let (j, q) = chunks[ci_];
-                        let i = (q * l + step) * k + j;
-                        xo.extend_from_slice(&ro.obs[i * obs_len..(i + 1) * obs_len]);
-                        mk.push(ro.masks[i]);
-                        g_act.extend_from_slice(&ro.actions[2 * i..2 * i + 2]);
-                        g_lp.push(ro.logp[i]);
-                        g_adv.push(adv_n[i]);
-                        g_ret.push(ret_n[i]);
-                        g_v.push(ro.values[i]);
-                        g_ci.extend_from_slice(&ro.critic_in[i * ci..(i + 1) * ci]);
+                let rows: Vec<(usize, usize)> = mb.iter().map(|&i| chunks[i]).collect();
+                let (figures, norm) = self.mini_batch(ro, adv, ret, &rows)?;
+                grad_norm = norm;
+                if epoch + 1 == self.cfg.ppo_epochs {
+                    for (s, f) in sums.iter_mut().zip(figures) {
+                        *s += f;
                     }
-                    let x =
-                        Tensor::from_vec(xo, (b, c, codimad_sim::GRID, codimad_sim::GRID), &dev)?;
-                    let mk = Tensor::from_vec(mk, (b, 1), &dev)?;
-                    let (mu, h2) = model.actor.step(&x, &hh, &mk)?;
-                    means.push(mu);
-                    hh = h2;
-                }
-                let rows = b * l;
-                let mean = Tensor::cat(&means, 0)?;
-                let act = Tensor::from_vec(g_act, (rows, 2), &dev)?;
-                let old_lp = Tensor::from_vec(g_lp, rows, &dev)?;
-                let advt = Tensor::from_vec(g_adv, rows, &dev)?;
-                let lp = gaussian_log_prob(&act, &mean, &model.actor.log_std)?;
-                let (policy_loss, ratio) = ppo_policy_loss(&lp, &old_lp, &advt, cfg.clip)?;
-                let ent_const = 2.0 * (0.5 + 0.5 * (2.0 * std::f64::consts::PI).ln());
-                let entropy = (model.actor.log_std.sum_all()? + ent_const)?;
-                let actor_loss = (&policy_loss - (&entropy * cfg.entropy_coef as f64)?)?;
-                let mut ga = actor_loss.backward()?;
-                grad_norm = clip_grad_norm(&mut ga, &actor_vars, cfg.max_grad_norm)?;
-                opt_a.step(&ga)?;
-
-                let v = model
-                    .critic
-                    .forward(&Tensor::from_vec(g_ci, (rows, ci), &dev)?)?;
-                let old_v = Tensor::from_vec(g_v, rows, &dev)?;
-                let rett = Tensor::from_vec(g_ret, rows, &dev)?;
-                let value_loss =
-                    clipped_value_loss(&v, &old_v, &rett, cfg.value_clip, cfg.huber_delta)?;
-                let mut gc = value_loss.backward()?;
-                clip_grad_norm(&mut gc, &critic_vars, cfg.max_grad_norm)?;
-                opt_c.step(&gc)?;
-
-                if epoch + 1 == cfg.ppo_epochs {
-                    pl_sum += scalar(&policy_loss)?;
-                    vl_sum += scalar(&value_loss)?;
-                    kl_sum += scalar(&(&old_lp - &lp)?.mean_all()?)?;
-                    let clipped = ((&ratio - 1.0)?.abs()?.gt(cfg.clip as f64)?)
-                        .to_dtype(DType::F32)?
-                        .mean_all()?;
-                    cf_sum += scalar(&clipped)?;
                     nb += 1;
                 }
             }
         }
-        let update_s = update_start.elapsed().as_secs_f64();
-        state.iteration += 1;
-        state.env_steps += (m * t_len) as u64;
-        state.wall_s = run_start.elapsed().as_secs_f64();
-        let es = codimad_sim::RolloutSummary::from_infos(&ended);
+        let mean = |x: f64| x / nb.max(1) as f64;
+        Ok(UpdateStats {
+            policy_loss: mean(sums[0]),
+            value_loss: mean(sums[1]),
+            approx_kl: mean(sums[2]),
+            clip_frac: mean(sums[3]),
+            actor_grad_norm: grad_norm,
+        })
+    }
+
+    /// One actor and one critic step on the chunks `mb` ((robot, chunk)
+    /// pairs): the actor re-run through each chunk from its stored hidden
+    /// state. Returns (policy loss, value loss, approx KL, clip fraction)
+    /// and the actor's gradient norm before clipping.
+    fn mini_batch(
+        &mut self,
+        ro: &Rollout,
+        adv: &[f32],
+        ret: &[f32],
+        mb: &[(usize, usize)],
+    ) -> PolicyResult<([f64; 4], f64)> {
+        let dev = Device::Cpu;
+        let cfg = self.cfg;
+        let (m, n, _) = self.dims;
+        let k = m * n;
+        let l = cfg.chunk_len;
+        let c = self.model.layout.channels();
+        let (obs_len, hdim, ci) = (c * CELLS, self.model.actor.hidden(), self.model.critic_in);
+        let b = mb.len();
+        let mut h0 = Vec::with_capacity(b * hdim);
+        for &(j, q) in mb {
+            let t = q * l;
+            h0.extend_from_slice(&ro.h0[(t * k + j) * hdim..(t * k + j + 1) * hdim]);
+        }
+        let mut hh = Tensor::from_vec(h0, (b, hdim), &dev)?;
+        let mut means = Vec::with_capacity(l);
+        let (mut g_act, mut g_lp, mut g_adv, mut g_ret, mut g_v, mut g_ci) = (
+            Vec::new(),
+            Vec::new(),
+            Vec::new(),
+            Vec::new(),
+            Vec::new(),
+            Vec::new(),
+        );
+        for step in 0..l {
+            let mut xo = Vec::with_capacity(b * obs_len);
+            let mut mk = Vec::with_capacity(b);
+            for &(j, q) in mb {
+                let i = (q * l + step) * k + j;
+                xo.extend_from_slice(&ro.obs[i * obs_len..(i + 1) * obs_len]);
+                mk.push(ro.masks[i]);
+                g_act.extend_from_slice(&ro.actions[2 * i..2 * i + 2]);
+                g_lp.push(ro.logp[i]);
+                g_adv.push(adv[i]);
+                g_ret.push(ret[i]);
+                g_v.push(ro.values[i]);
+                g_ci.extend_from_slice(&ro.critic_in[i * ci..(i + 1) * ci]);
+            }
+            let x = Tensor::from_vec(xo, (b, c, codimad_sim::GRID, codimad_sim::GRID), &dev)?;
+            let mk = Tensor::from_vec(mk, (b, 1), &dev)?;
+            let (mu, h2) = self.model.actor.step(&x, &hh, &mk)?;
+            means.push(mu);
+            hh = h2;
+        }
+        let rows = b * l;
+        let mean = Tensor::cat(&means, 0)?;
+        let act = Tensor::from_vec(g_act, (rows, 2), &dev)?;
+        let old_lp = Tensor::from_vec(g_lp, rows, &dev)?;
+        let advt = Tensor::from_vec(g_adv, rows, &dev)?;
+        let lp = gaussian_log_prob(&act, &mean, &self.model.actor.log_std)?;
+        let (policy_loss, ratio) = ppo_policy_loss(&lp, &old_lp, &advt, cfg.clip)?;
+        let ent_const = 2.0 * (0.5 + 0.5 * (2.0 * std::f64::consts::PI).ln());
+        let entropy = (self.model.actor.log_std.sum_all()? + ent_const)?;
+        let actor_loss = (&policy_loss - (&entropy * cfg.entropy_coef as f64)?)?;
+        let mut ga = actor_loss.backward()?;
+        let grad_norm = clip_grad_norm(&mut ga, &self.actor_vars, cfg.max_grad_norm)?;
+        self.opt_a.step(&ga)?;
+
+        let v = self
+            .model
+            .critic
+            .forward(&Tensor::from_vec(g_ci, (rows, ci), &dev)?)?;
+        let old_v = Tensor::from_vec(g_v, rows, &dev)?;
+        let rett = Tensor::from_vec(g_ret, rows, &dev)?;
+        let value_loss = clipped_value_loss(&v, &old_v, &rett, cfg.value_clip, cfg.huber_delta)?;
+        let mut gc = value_loss.backward()?;
+        clip_grad_norm(&mut gc, &self.critic_vars, cfg.max_grad_norm)?;
+        self.opt_c.step(&gc)?;
+
+        let clipped = ((&ratio - 1.0)?.abs()?.gt(cfg.clip as f64)?)
+            .to_dtype(DType::F32)?
+            .mean_all()?;
+        let figures = [
+            scalar(&policy_loss)?,
+            scalar(&value_loss)?,
+            scalar(&(&old_lp - &lp)?.mean_all()?)?,
+            scalar(&clipped)?,
+        ];
+        Ok((figures, grad_norm))
+    }
+
+    /// Ends an iteration: the evaluation when due, the metrics line, the
+    /// callback and the checkpoint when due; says whether it wrote one.
+    fn log(
+        &mut self,
+        eval_env: &mut dyn TrainEnv,
+        ended: &[EpisodeInfo],
+        upd: &UpdateStats,
+        times: &Times,
+        on_iter: &mut dyn FnMut(&IterStats),
+    ) -> PolicyResult<bool> {
+        let cfg = self.cfg;
+        let steps = (self.dims.0 * cfg.rollout_len) as u64;
+        self.state.iteration += 1;
+        self.state.env_steps += steps;
+        self.state.wall_s = self.run_start.elapsed().as_secs_f64();
+        let es = codimad_sim::RolloutSummary::from_infos(ended);
         let nan_if_none = |x: f64| if ended.is_empty() { f64::NAN } else { x };
-        let is_last = state.iteration == total_iters;
-        let eval = if is_last || (cfg.eval_every > 0 && state.iteration % cfg.eval_every == 0) {
-            Some(EvalSummary::from_infos(&evaluate(
-                &model,
-                eval_env,
-                cfg.eval_episodes,
-                1_000_000_007 ^ seed,
-            )?))
+        let it = self.state.iteration;
+        let is_last = it == self.total_iters;
+        let eval = if is_last || (cfg.eval_every > 0 && it.is_multiple_of(cfg.eval_every)) {
+            let seed = EVAL_SEED_SALT ^ self.spec.seed;
+            let infos = evaluate(&self.model, eval_env, cfg.eval_episodes, seed)?;
+            Some(EvalSummary::from_infos(&infos))
         } else {
             None
         };
         let stats = IterStats {
-            iteration: state.iteration,
-            env_steps: state.env_steps,
-            steps_per_s: (m * t_len) as f64 / it_start.elapsed().as_secs_f64(),
+            iteration: it,
+            env_steps: self.state.env_steps,
+            steps_per_s: steps as f64 / times.iteration.elapsed().as_secs_f64(),
             episodes: ended.len(),
             mean_return: nan_if_none(es.return_mean),
             metric_mean: nan_if_none(es.metric_mean),
             success_rate: nan_if_none(es.success_rate),
             collisions_mean: nan_if_none(es.collisions_mean),
-            policy_loss: pl_sum / nb.max(1) as f64,
-            value_loss: vl_sum / nb.max(1) as f64,
-            entropy: ent_of(&model)?,
-            approx_kl: kl_sum / nb.max(1) as f64,
-            clip_frac: cf_sum / nb.max(1) as f64,
-            actor_grad_norm: grad_norm,
-            collect_s,
-            update_s,
-            wall_s: state.wall_s,
+            policy_loss: upd.policy_loss,
+            value_loss: upd.value_loss,
+            entropy: ent_of(&self.model)?,
+            approx_kl: upd.approx_kl,
+            clip_frac: upd.clip_frac,
+            actor_grad_norm: upd.actor_grad_norm,
+            collect_s: times.collect_s,
+            update_s: times.update_s,
+            wall_s: self.state.wall_s,
             eval,
         };
         let line = serde_json::to_string(&stats).map_err(|e| PolicyError::Config(e.to_string()))?;
-        writeln!(metrics, "{line}").map_err(io_err(&metrics_path))?;
+        writeln!(self.metrics, "{line}").map_err(io_err(&self.metrics_path))?;
         on_iter(&stats);
-        if is_last || state.iteration % cfg.checkpoint_every.max(1) == 0 {
-            model.save(&ckpt, &meta)?;
-            write_json_atomic(&ckpt.join("train_state.json"), &state)?;
+        let due = is_last || it.is_multiple_of(cfg.checkpoint_every.max(1));
+        if due {
+            self.model.save(&self.ckpt, &self.meta)?;
+            for (opt, name) in [(&self.opt_a, ADAM_ACTOR), (&self.opt_c, ADAM_CRITIC)] {
+                let (tmp, path) = (self.ckpt.join(format!(".{name}.tmp")), self.ckpt.join(name));
+                opt.save(&tmp)?;
+                std::fs::rename(&tmp, &path).map_err(io_err(&path))?;
+            }
+            // The state is written last: it names a complete checkpoint.
+            write_json_atomic(&self.ckpt.join("train_state.json"), &self.state)?;
+        }
+        Ok(due)
+    }
+}
+
+impl TrainState {
+    fn new(seed: u64) -> Self {
+        Self {
+            iteration: 0,
+            env_steps: 0,
+            value_norm: ValueNorm::default(),
+            wall_s: 0.0,
+            seed,
         }
     }
-    Ok(model)
+}
+
+fn load_state(ckpt: &Path) -> PolicyResult<TrainState> {
+    let p = ckpt.join("train_state.json");
+    let text = std::fs::read_to_string(&p).map_err(io_err(&p))?;
+    serde_json::from_str(&text).map_err(|e| PolicyError::BadFile {
+        path: p.clone(),
+        reason: e.to_string(),
+    })
 }
 
 fn ent_of(model: &MappoModel) -> PolicyResult<f64> {

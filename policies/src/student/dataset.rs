@@ -116,12 +116,14 @@ impl Keep {
 }
 
 impl std::str::FromStr for Keep {
-    type Err = String;
-    fn from_str(s: &str) -> Result<Self, String> {
+    type Err = crate::PolicyError;
+    fn from_str(s: &str) -> Result<Self, crate::PolicyError> {
         match s {
             "clean" => Ok(Self::Clean),
             "cut-at-collision" => Ok(Self::CutAtCollision),
-            o => Err(format!("unknown filter `{o}` (clean, cut-at-collision)")),
+            o => Err(PolicyError::Config(format!(
+                "unknown filter `{o}` (clean, cut-at-collision)"
+            ))),
         }
     }
 }
@@ -278,167 +280,246 @@ pub fn record_on(
         ));
     }
     let m = env.num_envs();
-    let n = env.n_robots();
     std::fs::create_dir_all(out).map_err(io_err(out))?;
-    let tag = format!(
-        "{:x}",
-        std::time::SystemTime::now()
-            .duration_since(std::time::UNIX_EPOCH)
-            .map(|d| d.as_nanos())
-            .unwrap_or(0)
-    );
-    let mut shards = Vec::new();
-    let mut pending: Vec<Episode> = Vec::new();
-    let (mut kept, mut failed, mut collided, mut run) = (0usize, 0usize, 0usize, 0usize);
-    let mut kept_cut = 0usize;
-    let mut seq = 0u32;
-    let (mut sum, mut sq, mut count) = ([0f64; 2], [0f64; 2], 0f64);
+    let mut rec = Recorder::new(out, env.n_robots(), keep, episodes_per_shard);
     let vmax = meta.env.common.max_speed;
     let mut round = 0u64;
-    let mut obs = Vec::new();
-    let dev = Device::Cpu;
-    while run < episodes {
-        let this = m.min(episodes - run);
+    while rec.run < episodes {
+        let this = m.min(episodes - rec.run);
         env.reset(seed.wrapping_add(round * m as u64))?;
-        let mut cur: Vec<Episode> = (0..m)
-            .map(|_| Episode {
-                obs: vec![Vec::new(); n],
-                act: vec![Vec::new(); n],
-            })
-            .collect();
-        let mut finished: Vec<Option<EpisodeInfo>> = vec![None; m];
-        // Rows before the first collision of each env's episode.
-        let mut clean_rows: Vec<Option<usize>> = vec![None; m];
-        let hdim = model.actor.hidden();
-        let mut h = Tensor::zeros((m * n, hdim), DType::F32, &dev)?;
-        let mut mask = vec![0.0f32; m * n];
-        while finished[..this].iter().any(Option::is_none) {
-            model.layout.assemble(&*env, &mut obs);
-            let x = Tensor::from_slice(&obs, (m * n, model.layout.channels(), GRID, GRID), &dev)?;
-            let (mean, h2) =
-                model
-                    .actor
-                    .step(&x, &h, &Tensor::from_slice(&mask, (m * n, 1), &dev)?)?;
-            h = h2;
-            let mean = mean.flatten_all()?.to_vec1::<f32>()?;
-            // The executed command: the mean in arena units, norm-clipped as the env does.
-            let mut act = vec![0.0f32; m * n * 2];
-            for i in 0..m * n {
-                let (vx, vy) = (mean[2 * i] * vmax, mean[2 * i + 1] * vmax);
-                let s = (vx * vx + vy * vy).sqrt();
-                let f = if s > vmax { vmax / s } else { 1.0 };
-                act[2 * i] = vx * f;
-                act[2 * i + 1] = vy * f;
-            }
-            let student = env.view(View::Student);
-            for e in 0..this {
-                if finished[e].is_some() {
-                    continue;
-                }
-                for r in 0..n {
-                    let i = e * n + r;
-                    cur[e].obs[r].push(student[i * 4 * CELLS..(i + 1) * 4 * CELLS].to_vec());
-                    cur[e].act[r].push([act[2 * i], act[2 * i + 1]]);
-                }
-            }
-            env.step(&act)?;
-            for e in 0..m {
-                let ended = env.terminated()[e] || env.truncated()[e];
-                for r in 0..n {
-                    mask[e * n + r] = if ended { 0.0 } else { 1.0 };
-                }
-                if e < this && finished[e].is_none() {
-                    if clean_rows[e].is_none() && env.collisions().get(e).is_some_and(|&c| c > 0) {
-                        // The row just pushed holds the action that collided.
-                        clean_rows[e] = Some(cur[e].act[0].len() - 1);
-                    }
-                    finished[e] = env.final_info()[e];
-                }
-            }
-        }
-        for (e, info) in finished.into_iter().take(this).enumerate() {
-            let info = info.ok_or_else(|| PolicyError::Env("episode without final info".into()))?;
-            run += 1;
-            let rows = keep.rows(info.success, info.collisions, clean_rows[e]);
-            let cut = rows.flatten();
-            if !info.success {
-                failed += 1;
-            } else if rows.is_none() {
-                collided += 1;
-            } else {
-                kept += 1;
-                let mut ep = std::mem::replace(
-                    &mut cur[e],
-                    Episode {
-                        obs: Vec::new(),
-                        act: Vec::new(),
-                    },
-                );
-                if let Some(k) = cut {
-                    kept_cut += 1;
-                    ep.obs.iter_mut().for_each(|o| o.truncate(k));
-                    ep.act.iter_mut().for_each(|a| a.truncate(k));
-                }
-                for a in ep.act.iter().flatten() {
-                    for d in 0..2 {
-                        sum[d] += a[d] as f64;
-                        sq[d] += (a[d] as f64).powi(2);
-                    }
-                    count += 1.0;
-                }
-                pending.push(ep);
-                if pending.len() >= episodes_per_shard {
-                    let name = format!("shard-{tag}-{:05}.safetensors", shards.len());
-                    shards.push(write_shard(out, &name, &pending, seq)?);
-                    seq += (pending.len() * n) as u32;
-                    pending.clear();
-                }
-            }
-            progress(run, kept);
+        for (ep, info, clean_rows) in roll_round(env, &model, vmax, this)? {
+            rec.add(ep, info, clean_rows)?;
+            progress(rec.run, rec.kept);
         }
         round += 1;
     }
-    if !pending.is_empty() {
-        let name = format!("shard-{tag}-{:05}.safetensors", shards.len());
-        shards.push(write_shard(out, &name, &pending, seq)?);
-    }
-    let c = count.max(1.0);
-    let mean = [(sum[0] / c) as f32, (sum[1] / c) as f32];
-    let std = [
-        ((sq[0] / c - (sum[0] / c).powi(2)).max(0.0).sqrt() as f32).max(1e-3),
-        ((sq[1] / c - (sum[1] / c).powi(2)).max(0.0).sqrt() as f32).max(1e-3),
-    ];
-    let manifest = Manifest {
-        format: FORMAT.into(),
-        task: meta.env.kind().name().into(),
-        env: env_cfg.clone(),
-        oracle: oracle_dir.display().to_string(),
-        oracle_hash: file_hash(&oracle_dir.join("actor.safetensors"))?,
-        episodes_run: run,
-        episodes_kept: kept,
-        discarded_failed: failed,
-        discarded_collision: collided,
-        keep,
-        kept_cut,
-        n_robots: n,
-        rows: shards.iter().map(|s| s.rows).sum(),
-        shards,
-        action_stats: ActionStats { mean, std },
-        seed,
-    };
+    let manifest = rec.finish(&meta.env, env_cfg, oracle_dir, seed)?;
     // Commit point, then remove what the old manifest listed (and orphans).
-    let manifest_path = out.join("manifest.json");
-    write_json_atomic(&manifest_path, &manifest)?;
-    let keep: Vec<&str> = manifest.shards.iter().map(|s| s.file.as_str()).collect();
+    write_json_atomic(&out.join("manifest.json"), &manifest)?;
+    let listed: Vec<&str> = manifest.shards.iter().map(|s| s.file.as_str()).collect();
     if let Ok(rd) = std::fs::read_dir(out) {
         for e in rd.flatten() {
             let name = e.file_name().to_string_lossy().into_owned();
-            if name.starts_with("shard-") && !keep.contains(&name.as_str()) {
+            if name.starts_with("shard-") && !listed.contains(&name.as_str()) {
                 std::fs::remove_file(e.path()).ok();
             }
         }
     }
     Ok(manifest)
+}
+
+/// One round on a freshly reset batch: the oracle (its Gaussian mean,
+/// norm-clipped as the env does) drives every env until each of the first
+/// `this` has ended its episode. Returns those episodes with their infos
+/// and the rows before each one's first collision.
+fn roll_round(
+    env: &mut dyn TrainEnv,
+    model: &MappoModel,
+    vmax: f32,
+    this: usize,
+) -> PolicyResult<Vec<(Episode, EpisodeInfo, Option<usize>)>> {
+    let (m, n) = (env.num_envs(), env.n_robots());
+    let dev = Device::Cpu;
+    let mut cur: Vec<Episode> = (0..m)
+        .map(|_| Episode {
+            obs: vec![Vec::new(); n],
+            act: vec![Vec::new(); n],
+        })
+        .collect();
+    let mut finished: Vec<Option<EpisodeInfo>> = vec![None; m];
+    // Rows before the first collision of each env's episode.
+    let mut clean_rows: Vec<Option<usize>> = vec![None; m];
+    let mut h = Tensor::zeros((m * n, model.actor.hidden()), DType::F32, &dev)?;
+    let mut mask = vec![0.0f32; m * n];
+    let mut obs = Vec::new();
+    while finished[..this].iter().any(Option::is_none) {
+        model.layout.assemble(&*env, &mut obs);
+        let x = Tensor::from_slice(&obs, (m * n, model.layout.channels(), GRID, GRID), &dev)?;
+        let mk = Tensor::from_slice(&mask, (m * n, 1), &dev)?;
+        let (mean, h2) = model.actor.step(&x, &h, &mk)?;
+        h = h2;
+        let act = executed(&mean.flatten_all()?.to_vec1::<f32>()?, vmax);
+        let student = env.view(View::Student);
+        for e in (0..this).filter(|&e| finished[e].is_none()) {
+            for r in 0..n {
+                let i = e * n + r;
+                cur[e].obs[r].push(student[i * 4 * CELLS..(i + 1) * 4 * CELLS].to_vec());
+                cur[e].act[r].push([act[2 * i], act[2 * i + 1]]);
+            }
+        }
+        env.step(&act)?;
+        for e in 0..m {
+            let ended = env.terminated()[e] || env.truncated()[e];
+            mask[e * n..(e + 1) * n].fill(if ended { 0.0 } else { 1.0 });
+            if e < this && finished[e].is_none() {
+                if clean_rows[e].is_none() && env.collisions().get(e).is_some_and(|&c| c > 0) {
+                    // The row just pushed holds the action that collided.
+                    clean_rows[e] = Some(cur[e].act[0].len() - 1);
+                }
+                finished[e] = env.final_info()[e];
+            }
+        }
+    }
+    cur.into_iter()
+        .zip(finished)
+        .zip(clean_rows)
+        .take(this)
+        .map(|((ep, info), clean)| {
+            let info = info.ok_or_else(|| PolicyError::Env("episode without final info".into()))?;
+            Ok((ep, info, clean))
+        })
+        .collect()
+}
+
+/// The executed commands of unit-scale means: in arena units, norm-clipped
+/// to `vmax` as the env does.
+fn executed(mean: &[f32], vmax: f32) -> Vec<f32> {
+    let mut act = vec![0.0f32; mean.len()];
+    for (a, u) in act.chunks_exact_mut(2).zip(mean.chunks_exact(2)) {
+        let (vx, vy) = (u[0] * vmax, u[1] * vmax);
+        let s = (vx * vx + vy * vy).sqrt();
+        let f = if s > vmax { vmax / s } else { 1.0 };
+        a[0] = vx * f;
+        a[1] = vy * f;
+    }
+    act
+}
+
+/// The recording's bookkeeping: what was kept and why not, the action
+/// statistics, and the shards written so far.
+struct Recorder<'a> {
+    out: &'a Path,
+    n: usize,
+    keep: Keep,
+    per_shard: usize,
+    /// Names the shard files of this recording.
+    tag: String,
+    shards: Vec<ShardInfo>,
+    pending: Vec<Episode>,
+    seq: u32,
+    run: usize,
+    kept: usize,
+    kept_cut: usize,
+    failed: usize,
+    collided: usize,
+    sum: [f64; 2],
+    sq: [f64; 2],
+    count: f64,
+}
+
+impl<'a> Recorder<'a> {
+    fn new(out: &'a Path, n: usize, keep: Keep, per_shard: usize) -> Self {
+        let tag = format!(
+            "{:x}",
+            std::time::SystemTime::now()
+                .duration_since(std::time::UNIX_EPOCH)
+                .map(|d| d.as_nanos())
+                .unwrap_or(0)
+        );
+        Self {
+            out,
+            n,
+            keep,
+            per_shard,
+            tag,
+            shards: Vec::new(),
+            pending: Vec::new(),
+            seq: 0,
+            run: 0,
+            kept: 0,
+            kept_cut: 0,
+            failed: 0,
+            collided: 0,
+            sum: [0.0; 2],
+            sq: [0.0; 2],
+            count: 0.0,
+        }
+    }
+
+    /// Counts a finished episode and keeps it (maybe cut) if the filter says so.
+    fn add(
+        &mut self,
+        mut ep: Episode,
+        info: EpisodeInfo,
+        clean_rows: Option<usize>,
+    ) -> PolicyResult<()> {
+        self.run += 1;
+        let rows = self.keep.rows(info.success, info.collisions, clean_rows);
+        if !info.success {
+            self.failed += 1;
+            return Ok(());
+        }
+        let Some(cut) = rows else {
+            self.collided += 1;
+            return Ok(());
+        };
+        self.kept += 1;
+        if let Some(k) = cut {
+            self.kept_cut += 1;
+            ep.obs.iter_mut().for_each(|o| o.truncate(k));
+            ep.act.iter_mut().for_each(|a| a.truncate(k));
+        }
+        for a in ep.act.iter().flatten() {
+            for (d, &x) in a.iter().enumerate() {
+                self.sum[d] += x as f64;
+                self.sq[d] += (x as f64).powi(2);
+            }
+            self.count += 1.0;
+        }
+        self.pending.push(ep);
+        if self.pending.len() >= self.per_shard {
+            self.flush()?;
+        }
+        Ok(())
+    }
+
+    /// Writes the pending episodes as the next shard.
+    fn flush(&mut self) -> PolicyResult<()> {
+        let name = format!("shard-{}-{:05}.safetensors", self.tag, self.shards.len());
+        self.shards
+            .push(write_shard(self.out, &name, &self.pending, self.seq)?);
+        self.seq += (self.pending.len() * self.n) as u32;
+        self.pending.clear();
+        Ok(())
+    }
+
+    /// The last shard and the manifest.
+    fn finish(
+        mut self,
+        oracle_env: &EnvConfig,
+        env_cfg: &EnvConfig,
+        oracle_dir: &Path,
+        seed: u64,
+    ) -> PolicyResult<Manifest> {
+        if !self.pending.is_empty() {
+            self.flush()?;
+        }
+        let c = self.count.max(1.0);
+        let (sum, sq) = (self.sum, self.sq);
+        let mean = [(sum[0] / c) as f32, (sum[1] / c) as f32];
+        let std = [
+            ((sq[0] / c - (sum[0] / c).powi(2)).max(0.0).sqrt() as f32).max(1e-3),
+            ((sq[1] / c - (sum[1] / c).powi(2)).max(0.0).sqrt() as f32).max(1e-3),
+        ];
+        Ok(Manifest {
+            format: FORMAT.into(),
+            task: oracle_env.kind().name().into(),
+            env: env_cfg.clone(),
+            oracle: oracle_dir.display().to_string(),
+            oracle_hash: file_hash(&oracle_dir.join("actor.safetensors"))?,
+            episodes_run: self.run,
+            episodes_kept: self.kept,
+            discarded_failed: self.failed,
+            discarded_collision: self.collided,
+            keep: self.keep,
+            kept_cut: self.kept_cut,
+            n_robots: self.n,
+            rows: self.shards.iter().map(|s| s.rows).sum(),
+            shards: self.shards,
+            action_stats: ActionStats { mean, std },
+            seed,
+        })
+    }
 }
 
 /// A loaded dataset, rows in file order.
@@ -607,7 +688,10 @@ mod tests {
             "too short"
         );
         assert_eq!(Keep::CutAtCollision.rows(false, 1, Some(40)), None);
-        assert_eq!("cut-at-collision".parse::<Keep>(), Ok(Keep::CutAtCollision));
+        assert_eq!(
+            "cut-at-collision".parse::<Keep>().ok(),
+            Some(Keep::CutAtCollision)
+        );
         assert!("cut".parse::<Keep>().is_err());
     }
 }

@@ -25,15 +25,15 @@ pub enum StudentKind {
 }
 
 impl std::str::FromStr for StudentKind {
-    type Err = String;
-    fn from_str(s: &str) -> Result<Self, String> {
+    type Err = crate::PolicyError;
+    fn from_str(s: &str) -> Result<Self, crate::PolicyError> {
         match s {
             "codimad" => Ok(Self::Codimad),
             "bc-rnn" => Ok(Self::BcRnn),
             "codimad-no-rnn" => Ok(Self::CodimadNoRnn),
-            o => Err(format!(
+            o => Err(PolicyError::Config(format!(
                 "unknown student `{o}` (codimad, bc-rnn, codimad-no-rnn)"
-            )),
+            ))),
         }
     }
 }

@@ -29,7 +29,7 @@ impl Default for ScheduleConfig {
     }
 }
 
-/// Precomputed schedule: `alpha_bar[k]` for k = 0..=T (alpha_bar[0] = 1).
+/// Precomputed schedule: `alpha_bar[k]` for k = 0..=T (`alpha_bar[0] = 1`).
 #[derive(Debug, Clone)]
 pub struct Schedule {
     /// beta_k for k = 1..=T, at index k - 1.

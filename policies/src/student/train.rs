@@ -473,34 +473,11 @@ pub fn train_student(
     let metrics_path = out.join("metrics.jsonl");
     for epoch in state.epoch + 1..=cfg.epochs {
         let t0 = std::time::Instant::now();
-        let order = &mut state.order;
-        for i in (1..order.len()).rev() {
-            let j = (rng.next_u64() % (i as u64 + 1)) as usize;
-            order.swap(i, j);
-        }
-        let (mut loss_sum, mut nb, mut samples) = (0.0f64, 0usize, 0usize);
-        let batch: Vec<Window> = order.iter().map(|&k| p.train[k]).collect();
-        for mb in batch.chunks(per_batch(cfg, &p)) {
-            let (loss, n) = batch_loss(
-                &run.net,
-                &sched,
-                cfg,
-                &p,
-                mb,
-                &VelInput::Augment(cfg),
-                &mut rng,
-            )?;
-            run.opt.backward_step(&loss)?;
-            copy_vars(&run.vm, &run.ema, cfg.ema_decay)?;
-            loss_sum += loss.to_scalar::<f32>()? as f64;
-            nb += 1;
-            samples += n;
-            state.steps += 1;
-        }
+        let (loss, samples) = train_epoch(&mut run, &mut state, &mut rng, &p, &sched, cfg)?;
         let secs = t0.elapsed().as_secs_f64();
         let s = EpochStats {
             epoch,
-            loss: loss_sum / nb.max(1) as f64,
+            loss,
             heldout_loss: heldout_loss(&run.ema_net, &sched, cfg, &p, VelInput::Asis)?,
             heldout_loss_blank_vel: heldout_loss(&run.ema_net, &sched, cfg, &p, VelInput::Blank)?,
             steps: state.steps,
@@ -521,25 +498,63 @@ pub fn train_student(
         run.save(&state_dir, &state)?;
         on_epoch(&s);
     }
+    write_student(data, dataset_dir, cfg, &run, &state, out)
+}
+
+/// One pass over the training windows in a fresh shuffled order; returns
+/// the mean mini-batch loss and the samples seen.
+fn train_epoch(
+    run: &mut Run,
+    state: &mut TrainState,
+    rng: &mut SimRng,
+    p: &Prepared,
+    sched: &Schedule,
+    cfg: &StudentConfig,
+) -> PolicyResult<(f64, usize)> {
+    let order = &mut state.order;
+    for i in (1..order.len()).rev() {
+        let j = (rng.next_u64() % (i as u64 + 1)) as usize;
+        order.swap(i, j);
+    }
+    let (mut loss_sum, mut nb, mut samples) = (0.0f64, 0usize, 0usize);
+    let batch: Vec<Window> = order.iter().map(|&k| p.train[k]).collect();
+    for mb in batch.chunks(per_batch(cfg, p)) {
+        let (loss, n) = batch_loss(&run.net, sched, cfg, p, mb, &VelInput::Augment(cfg), rng)?;
+        run.opt.backward_step(&loss)?;
+        copy_vars(&run.vm, &run.ema, cfg.ema_decay)?;
+        loss_sum += loss.to_scalar::<f32>()? as f64;
+        nb += 1;
+        samples += n;
+        state.steps += 1;
+    }
+    Ok((loss_sum / nb.max(1) as f64, samples))
+}
+
+/// Writes the trained student: the best held-out epoch's EMA weights when
+/// `keep_best` (else the last epoch's), and `student.json`.
+fn write_student(
+    data: &Dataset,
+    dataset_dir: &Path,
+    cfg: &StudentConfig,
+    run: &Run,
+    state: &TrainState,
+    out: &Path,
+) -> PolicyResult<()> {
+    let best = state.best.filter(|_| cfg.keep_best);
     let meta = StudentMeta {
-        kind,
+        kind: state.kind,
         config: cfg.clone(),
         action_stats: data.manifest.action_stats.clone(),
         env: data.manifest.env.clone(),
-        seed,
+        seed: state.seed,
         dataset: dataset_dir.display().to_string(),
         oracle_hash: data.manifest.oracle_hash.clone(),
-        epoch: Some(
-            state
-                .best
-                .filter(|_| cfg.keep_best)
-                .map_or(state.epoch, |(e, _)| e),
-        ),
+        epoch: Some(best.map_or(state.epoch, |(e, _)| e)),
     };
     let path = out.join("student.safetensors");
-    match state.best.filter(|_| cfg.keep_best) {
+    match best {
         Some(_) => {
-            let best = state_dir.join("best.safetensors");
+            let best = out.join("train-state").join("best.safetensors");
             std::fs::copy(&best, &path).map_err(io_err(&best))?;
         }
         None => save_vars(&run.ema, &path)?,

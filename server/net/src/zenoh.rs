@@ -1,6 +1,6 @@
 //! The zenoh adapter: the same handler, bodies and errors as HTTP
 //! ([`Service::handle`]), as one queryable under `codimad/<server-id>/**`.
-//! It only turns a query into a [`Call`] and the [`Answer`] into a reply;
+//! It only turns a query into a [`Call`] and the [`Answer`](crate::handler::Answer) into a reply;
 //! the keys are [`Op::key`]'s (crate `codimad-proto`).
 //!
 //! Key space (all relative to `codimad/<server-id>/`):
@@ -25,7 +25,7 @@
 //! Queries arrive in a callback on zenoh's receiving thread. Cheap ones are
 //! answered right there, with no thread hand-off: `info`, `tasks`, session
 //! `info` and `close`, errors found before any work, and the `reset` and
-//! `step` of a small batch (at most [`ZenohState::inline_agents`] robots in
+//! `step` of a small batch (at most [`ZenohState::with_inline_agents`] robots in
 //! all, default [`INLINE_AGENTS`]: a few tens of microseconds). The rest
 //! (`create`, larger steps) go through a channel to a small pool of worker
 //! threads, so a long step never holds up zenoh's reception for other

@@ -29,15 +29,17 @@ pub enum AutoresetMode {
 }
 
 impl std::str::FromStr for AutoresetMode {
-    type Err = String;
-    fn from_str(s: &str) -> Result<Self, String> {
+    type Err = crate::SimError;
+    fn from_str(s: &str) -> Result<Self, crate::SimError> {
         match s {
             "next_step" | "NextStep" => Ok(Self::NextStep),
             "same_step" | "SameStep" => Ok(Self::SameStep),
             "disabled" | "Disabled" => Ok(Self::Disabled),
-            o => Err(format!(
-                "unknown autoreset mode `{o}` (next_step, same_step, disabled)"
-            )),
+            o => Err(crate::SimError::UnknownName {
+                what: "autoreset mode",
+                name: o.to_string(),
+                expected: "next_step, same_step, disabled",
+            }),
         }
     }
 }

@@ -388,156 +388,176 @@ impl EnvConfig {
     /// Checks every field; the error names the first one out of range.
     pub fn validate(&self) -> SimResult<()> {
         let c = &self.common;
-        let bad = |field: &str, reason: &str| {
-            Err(SimError::InvalidConfig {
-                field: field.to_string(),
-                reason: reason.to_string(),
-            })
-        };
-        let pos = |v: f32| v.is_finite() && v > 0.0;
-        let nonneg = |v: f32| v.is_finite() && v >= 0.0;
-        if !(c.arena_size.is_finite() && (50.0..=2000.0).contains(&c.arena_size)) {
-            return bad("common.arena_size", "must be in [50, 2000]");
-        }
-        if !(1..=MAX_ROBOTS).contains(&c.n_robots) {
-            return bad("common.n_robots", "must be in 1..=8");
-        }
-        if !(1..=100_000).contains(&c.horizon) {
-            return bad("common.horizon", "must be in 1..=100000");
-        }
-        if !(pos(c.dt) && c.dt <= 1.0) {
-            return bad("common.dt", "must be in (0, 1]");
-        }
-        if !(1..=16).contains(&c.substeps) {
-            return bad("common.substeps", "must be in 1..=16");
-        }
-        if !(pos(c.robot_radius) && c.robot_radius < c.arena_size / 20.0) {
-            return bad(
-                "common.robot_radius",
-                "must be positive and below arena_size / 20",
-            );
-        }
-        if !pos(c.robot_mass) {
-            return bad("common.robot_mass", "must be positive");
-        }
-        if !pos(c.max_speed) {
-            return bad("common.max_speed", "must be positive");
-        }
-        if c.obstacles_min > c.obstacles_max || c.obstacles_max > MAX_OBSTACLES {
-            return bad(
-                "common.obstacles_max",
-                "need obstacles_min <= obstacles_max <= 16",
-            );
-        }
-        if !(pos(c.obstacle_half_min) && c.obstacle_half_min <= c.obstacle_half_max)
-            || c.obstacle_half_max > c.arena_size / 8.0
-        {
-            return bad(
-                "common.obstacle_half_min",
-                "need 0 < obstacle_half_min <= obstacle_half_max <= arena_size / 8",
-            );
-        }
-        if !nonneg(c.spawn_clearance) {
-            return bad("common.spawn_clearance", "must be >= 0");
-        }
-        if !(pos(c.lidar_range) && c.lidar_range <= c.arena_size) {
-            return bad("common.lidar_range", "must be in (0, arena_size]");
-        }
-        if !(pos(c.sensing_radius) && c.sensing_radius <= c.arena_size * 1.5) {
-            return bad("common.sensing_radius", "must be in (0, 1.5 * arena_size]");
-        }
-        if !nonneg(c.collision_penalty) {
-            return bad("common.collision_penalty", "must be >= 0");
-        }
-        if !nonneg(c.contact_tolerance) {
-            return bad("common.contact_tolerance", "must be >= 0");
-        }
+        validate_common(c)?;
         match &self.task {
-            TaskParams::Coverage(t) => {
-                if !(pos(t.cell_size) && t.cell_size <= c.arena_size / 4.0) {
-                    return bad("task.cell_size", "must be in (0, arena_size / 4]");
-                }
-                if !pos(t.coverage_radius) {
-                    return bad("task.coverage_radius", "must be positive");
-                }
-                if !(t.completion_fraction > 0.0 && t.completion_fraction <= 1.0) {
-                    return bad("task.completion_fraction", "must be in (0, 1]");
-                }
-                if !(t.success_fraction > 0.0 && t.success_fraction <= 1.0) {
-                    return bad("task.success_fraction", "must be in (0, 1]");
-                }
-                if !(t.reward_per_cell.is_finite() && t.completion_bonus.is_finite()) {
-                    return bad("task.reward_per_cell", "rewards must be finite");
-                }
-            }
-            TaskParams::Pursuit(t) => {
-                if !pos(t.evader_radius) {
-                    return bad("task.evader_radius", "must be positive");
-                }
-                if !pos(t.evader_speed_ratio) {
-                    return bad("task.evader_speed_ratio", "must be positive");
-                }
-                if !(pos(t.capture_radius) && t.capture_radius > c.robot_radius) {
-                    return bad("task.capture_radius", "must exceed common.robot_radius");
-                }
-                if !(pos(t.evader_sense_range) && pos(t.wall_range) && pos(t.field_saturation)) {
-                    return bad(
-                        "task.evader_sense_range",
-                        "ranges and saturation must be positive",
-                    );
-                }
-                if !(nonneg(t.pursuer_gain) && nonneg(t.wall_gain) && nonneg(t.swirl)) {
-                    return bad("task.pursuer_gain", "gains must be >= 0");
-                }
-                if !(nonneg(t.spawn_distance) && t.spawn_distance < c.arena_size / 2.0) {
-                    return bad("task.spawn_distance", "must be in [0, arena_size / 2)");
-                }
-                if !(t.capture_bonus.is_finite() && t.shaping_coef.is_finite()) {
-                    return bad("task.capture_bonus", "rewards must be finite");
-                }
-            }
-            TaskParams::BoxPushing(t) => {
-                if !(pos(t.box_half) && t.box_half < c.arena_size / 8.0) {
-                    return bad("task.box_half", "must be in (0, arena_size / 8)");
-                }
-                if !nonneg(t.friction_ratio) {
-                    return bad("task.friction_ratio", "must be >= 0");
-                }
-                if !pos(t.box_mobility) {
-                    return bad("task.box_mobility", "must be positive");
-                }
-                if !pos(t.goal_radius) {
-                    return bad("task.goal_radius", "must be positive");
-                }
-                if !(nonneg(t.goal_distance_min)
-                    && t.goal_distance_min <= t.goal_distance_max
-                    && t.goal_distance_max < c.arena_size)
-                {
-                    return bad(
-                        "task.goal_distance_max",
-                        "need 0 <= goal_distance_min <= goal_distance_max < arena_size",
-                    );
-                }
-                if !(t.box_wall_margin > t.box_half && t.box_wall_margin < c.arena_size / 2.0 - 1.0)
-                {
-                    return bad(
-                        "task.box_wall_margin",
-                        "must be in (box_half, arena_size / 2 - 1)",
-                    );
-                }
-                if !(t.progress_coef.is_finite()
-                    && t.contact_bonus.is_finite()
-                    && t.approach_coef.is_finite()
-                    && t.slot_coef.is_finite()
-                    && t.press_coef.is_finite()
-                    && t.success_bonus.is_finite())
-                {
-                    return bad("task.progress_coef", "rewards must be finite");
-                }
-            }
+            TaskParams::Coverage(t) => validate_coverage(c, t),
+            TaskParams::Pursuit(t) => validate_pursuit(c, t),
+            TaskParams::BoxPushing(t) => validate_box(c, t),
         }
-        Ok(())
     }
+}
+
+/// An `invalid_config` error for `field`.
+fn bad(field: &str, reason: &str) -> SimResult<()> {
+    Err(SimError::InvalidConfig {
+        field: field.to_string(),
+        reason: reason.to_string(),
+    })
+}
+
+fn pos(v: f32) -> bool {
+    v.is_finite() && v > 0.0
+}
+
+fn nonneg(v: f32) -> bool {
+    v.is_finite() && v >= 0.0
+}
+
+fn validate_common(c: &CommonConfig) -> SimResult<()> {
+    if !(c.arena_size.is_finite() && (50.0..=2000.0).contains(&c.arena_size)) {
+        return bad("common.arena_size", "must be in [50, 2000]");
+    }
+    if !(1..=MAX_ROBOTS).contains(&c.n_robots) {
+        return bad("common.n_robots", "must be in 1..=8");
+    }
+    if !(1..=100_000).contains(&c.horizon) {
+        return bad("common.horizon", "must be in 1..=100000");
+    }
+    if !(pos(c.dt) && c.dt <= 1.0) {
+        return bad("common.dt", "must be in (0, 1]");
+    }
+    if !(1..=16).contains(&c.substeps) {
+        return bad("common.substeps", "must be in 1..=16");
+    }
+    if !(pos(c.robot_radius) && c.robot_radius < c.arena_size / 20.0) {
+        return bad(
+            "common.robot_radius",
+            "must be positive and below arena_size / 20",
+        );
+    }
+    if !pos(c.robot_mass) {
+        return bad("common.robot_mass", "must be positive");
+    }
+    if !pos(c.max_speed) {
+        return bad("common.max_speed", "must be positive");
+    }
+    if c.obstacles_min > c.obstacles_max || c.obstacles_max > MAX_OBSTACLES {
+        return bad(
+            "common.obstacles_max",
+            "need obstacles_min <= obstacles_max <= 16",
+        );
+    }
+    if !(pos(c.obstacle_half_min) && c.obstacle_half_min <= c.obstacle_half_max)
+        || c.obstacle_half_max > c.arena_size / 8.0
+    {
+        return bad(
+            "common.obstacle_half_min",
+            "need 0 < obstacle_half_min <= obstacle_half_max <= arena_size / 8",
+        );
+    }
+    if !nonneg(c.spawn_clearance) {
+        return bad("common.spawn_clearance", "must be >= 0");
+    }
+    if !(pos(c.lidar_range) && c.lidar_range <= c.arena_size) {
+        return bad("common.lidar_range", "must be in (0, arena_size]");
+    }
+    if !(pos(c.sensing_radius) && c.sensing_radius <= c.arena_size * 1.5) {
+        return bad("common.sensing_radius", "must be in (0, 1.5 * arena_size]");
+    }
+    if !nonneg(c.collision_penalty) {
+        return bad("common.collision_penalty", "must be >= 0");
+    }
+    if !nonneg(c.contact_tolerance) {
+        return bad("common.contact_tolerance", "must be >= 0");
+    }
+    Ok(())
+}
+
+fn validate_coverage(c: &CommonConfig, t: &CoverageConfig) -> SimResult<()> {
+    if !(pos(t.cell_size) && t.cell_size <= c.arena_size / 4.0) {
+        return bad("task.cell_size", "must be in (0, arena_size / 4]");
+    }
+    if !pos(t.coverage_radius) {
+        return bad("task.coverage_radius", "must be positive");
+    }
+    if !(t.completion_fraction > 0.0 && t.completion_fraction <= 1.0) {
+        return bad("task.completion_fraction", "must be in (0, 1]");
+    }
+    if !(t.success_fraction > 0.0 && t.success_fraction <= 1.0) {
+        return bad("task.success_fraction", "must be in (0, 1]");
+    }
+    if !(t.reward_per_cell.is_finite() && t.completion_bonus.is_finite()) {
+        return bad("task.reward_per_cell", "rewards must be finite");
+    }
+    Ok(())
+}
+
+fn validate_pursuit(c: &CommonConfig, t: &PursuitConfig) -> SimResult<()> {
+    if !pos(t.evader_radius) {
+        return bad("task.evader_radius", "must be positive");
+    }
+    if !pos(t.evader_speed_ratio) {
+        return bad("task.evader_speed_ratio", "must be positive");
+    }
+    if !(pos(t.capture_radius) && t.capture_radius > c.robot_radius) {
+        return bad("task.capture_radius", "must exceed common.robot_radius");
+    }
+    if !(pos(t.evader_sense_range) && pos(t.wall_range) && pos(t.field_saturation)) {
+        return bad(
+            "task.evader_sense_range",
+            "ranges and saturation must be positive",
+        );
+    }
+    if !(nonneg(t.pursuer_gain) && nonneg(t.wall_gain) && nonneg(t.swirl)) {
+        return bad("task.pursuer_gain", "gains must be >= 0");
+    }
+    if !(nonneg(t.spawn_distance) && t.spawn_distance < c.arena_size / 2.0) {
+        return bad("task.spawn_distance", "must be in [0, arena_size / 2)");
+    }
+    if !(t.capture_bonus.is_finite() && t.shaping_coef.is_finite()) {
+        return bad("task.capture_bonus", "rewards must be finite");
+    }
+    Ok(())
+}
+
+fn validate_box(c: &CommonConfig, t: &BoxConfig) -> SimResult<()> {
+    if !(pos(t.box_half) && t.box_half < c.arena_size / 8.0) {
+        return bad("task.box_half", "must be in (0, arena_size / 8)");
+    }
+    if !nonneg(t.friction_ratio) {
+        return bad("task.friction_ratio", "must be >= 0");
+    }
+    if !pos(t.box_mobility) {
+        return bad("task.box_mobility", "must be positive");
+    }
+    if !pos(t.goal_radius) {
+        return bad("task.goal_radius", "must be positive");
+    }
+    if !(nonneg(t.goal_distance_min)
+        && t.goal_distance_min <= t.goal_distance_max
+        && t.goal_distance_max < c.arena_size)
+    {
+        return bad(
+            "task.goal_distance_max",
+            "need 0 <= goal_distance_min <= goal_distance_max < arena_size",
+        );
+    }
+    if !(t.box_wall_margin > t.box_half && t.box_wall_margin < c.arena_size / 2.0 - 1.0) {
+        return bad(
+            "task.box_wall_margin",
+            "must be in (box_half, arena_size / 2 - 1)",
+        );
+    }
+    if !(t.progress_coef.is_finite()
+        && t.contact_bonus.is_finite()
+        && t.approach_coef.is_finite()
+        && t.slot_coef.is_finite()
+        && t.press_coef.is_finite()
+        && t.success_bonus.is_finite())
+    {
+        return bad("task.progress_coef", "rewards must be finite");
+    }
+    Ok(())
 }
 
 /// RFC 7386-style merge of `patch` into `base` (objects merge, the rest replaces).

@@ -45,6 +45,17 @@ pub enum SimError {
         /// The offending value.
         value: f32,
     },
+    /// A name (of an autoreset mode, a team, a view) is not one of those
+    /// this build knows.
+    #[error("unknown {what} `{name}` (expected {expected})")]
+    UnknownName {
+        /// What was named: `autoreset mode`, `team`, `view`.
+        what: &'static str,
+        /// The name given.
+        name: String,
+        /// The names accepted.
+        expected: &'static str,
+    },
     /// With autoreset disabled, an environment whose episode has ended was stepped.
     #[error("env {0} has finished its episode and autoreset is disabled: reset it (with a mask) before stepping")]
     NeedsReset(usize),

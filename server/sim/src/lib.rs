@@ -19,7 +19,7 @@
 //!
 //! # Layout
 //! - [`config`]: every task parameter, with documented defaults.
-//! - [`env`]: one environment (physics, reward, views of one episode).
+//! - [`env`](mod@env): one environment (physics, reward, views of one episode).
 //! - [`batch`]: M environments stepped in parallel into preallocated buffers.
 //! - [`obs`]: the views and grid conventions.
 //! - [`tasks`]: coverage, pursuit-evasion, box pushing.

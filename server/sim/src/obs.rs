@@ -67,15 +67,15 @@ impl View {
 }
 
 impl std::str::FromStr for View {
-    type Err = String;
-    fn from_str(s: &str) -> Result<Self, String> {
+    type Err = crate::SimError;
+    fn from_str(s: &str) -> Result<Self, crate::SimError> {
         View::ALL
             .into_iter()
             .find(|v| v.name() == s)
-            .ok_or_else(|| {
-                format!(
-                    "unknown view `{s}` (expected oracle_local, oracle_global, student or state)"
-                )
+            .ok_or_else(|| crate::SimError::UnknownName {
+                what: "view",
+                name: s.to_string(),
+                expected: "oracle_local, oracle_global, student or state",
             })
     }
 }

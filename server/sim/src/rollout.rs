@@ -22,12 +22,16 @@ pub enum TeamKind {
 }
 
 impl std::str::FromStr for TeamKind {
-    type Err = String;
-    fn from_str(s: &str) -> Result<Self, String> {
+    type Err = crate::SimError;
+    fn from_str(s: &str) -> Result<Self, crate::SimError> {
         match s {
             "scripted" => Ok(Self::Scripted),
             "random" => Ok(Self::Random),
-            o => Err(format!("unknown team `{o}` (scripted or random)")),
+            o => Err(crate::SimError::UnknownName {
+                what: "team",
+                name: o.to_string(),
+                expected: "scripted or random",
+            }),
         }
     }
 }

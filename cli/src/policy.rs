@@ -1,0 +1,132 @@
+//! `--policy KIND[:PATH]`, parsed in one place for `eval` and `watch`, and
+//! the loading of what it names.
+
+use std::path::PathBuf;
+
+use anyhow::{bail, Context, Result};
+use codimad_policies::eval::{Controller, MappoController, StudentController};
+use codimad_policies::student::{StudentKind, StudentPolicy};
+use codimad_sim::{EnvConfig, TaskKind, TeamKind};
+
+/// The kinds `--policy` takes, for help and errors.
+pub const POLICY_HELP: &str =
+    "oracle, mappo-local, codimad, bc-rnn, codimad-no-rnn (KIND:PATH), scripted, random";
+
+/// A policy as `--policy` names it.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub enum PolicySpec {
+    /// A hand-written team of the simulation (`scripted`, `random`): it
+    /// reads the simulation's state, so it runs in-process only.
+    Team(TeamKind),
+    /// A `train-mappo` checkpoint folder (`oracle:PATH`, `mappo-local:PATH`;
+    /// the checkpoint says which actor it holds).
+    Mappo(PathBuf),
+    /// A `train-student` folder of the given kind.
+    Student(StudentKind, PathBuf),
+}
+
+impl std::str::FromStr for PolicySpec {
+    type Err = anyhow::Error;
+
+    fn from_str(s: &str) -> Result<Self> {
+        let (kind, path) = match s.split_once(':') {
+            Some((k, p)) if !p.is_empty() => (k, Some(PathBuf::from(p))),
+            Some((k, _)) => (k, None),
+            None => (s, None),
+        };
+        Ok(match (kind, path) {
+            ("scripted", None) => PolicySpec::Team(TeamKind::Scripted),
+            ("random", None) => PolicySpec::Team(TeamKind::Random),
+            ("scripted" | "random", Some(_)) => bail!("--policy {kind} takes no path"),
+            ("oracle" | "mappo-local", Some(p)) => PolicySpec::Mappo(p),
+            (k, Some(p)) => match k.parse::<StudentKind>() {
+                Ok(sk) => PolicySpec::Student(sk, p),
+                Err(_) => bail!("unknown policy kind `{k}` ({POLICY_HELP})"),
+            },
+            (k, None) => match k {
+                "oracle" | "mappo-local" | "codimad" | "bc-rnn" | "codimad-no-rnn" => {
+                    bail!("--policy {k} needs a path: {k}:PATH")
+                }
+                _ => bail!("unknown policy kind `{k}` ({POLICY_HELP})"),
+            },
+        })
+    }
+}
+
+/// A learned policy, loaded, with the task config it was trained on.
+pub struct Loaded {
+    /// The controller.
+    pub controller: Box<dyn Controller>,
+    /// Its task config (the student's, with its sensing radius).
+    pub env: EnvConfig,
+}
+
+impl PolicySpec {
+    /// Loads a learned policy, checking that it was trained on `task`;
+    /// `seed` seeds a student's sampling noise. `None` for a team.
+    pub fn load(&self, task: TaskKind, seed: u64) -> Result<Option<Loaded>> {
+        let loaded = match self {
+            PolicySpec::Team(_) => return Ok(None),
+            PolicySpec::Mappo(p) => {
+                let (c, env) =
+                    MappoController::load(p).with_context(|| format!("loading {}", p.display()))?;
+                Loaded {
+                    controller: Box::new(c),
+                    env,
+                }
+            }
+            PolicySpec::Student(kind, p) => {
+                let pol = StudentPolicy::load(p, seed)
+                    .with_context(|| format!("loading {}", p.display()))?;
+                anyhow::ensure!(
+                    pol.meta().kind == *kind,
+                    "{} holds a {} student, not {}",
+                    p.display(),
+                    pol.meta().kind.name(),
+                    kind.name()
+                );
+                let env = pol.meta().env.clone();
+                Loaded {
+                    controller: Box::new(StudentController(pol)),
+                    env,
+                }
+            }
+        };
+        anyhow::ensure!(
+            loaded.env.kind() == task,
+            "the policy was trained on `{}`, not `{task}`",
+            loaded.env.kind()
+        );
+        Ok(Some(loaded))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn policy_specs_parse() {
+        let p = |s: &str| s.parse::<PolicySpec>();
+        assert_eq!(p("scripted").unwrap(), PolicySpec::Team(TeamKind::Scripted));
+        assert_eq!(p("random").unwrap(), PolicySpec::Team(TeamKind::Random));
+        assert_eq!(
+            p("oracle:ck/o").unwrap(),
+            PolicySpec::Mappo(PathBuf::from("ck/o"))
+        );
+        assert_eq!(
+            p("bc-rnn:ck/s").unwrap(),
+            PolicySpec::Student(StudentKind::BcRnn, PathBuf::from("ck/s"))
+        );
+        for (bad, says) in [
+            ("oracle", "needs a path"),
+            ("codimad:", "needs a path"),
+            ("scripted:x", "takes no path"),
+            ("sarsa:x", "unknown policy kind"),
+            ("sarsa", "unknown policy kind"),
+        ] {
+            let e = p(bad).unwrap_err().to_string();
+            assert!(e.contains(says), "{bad}: {e}");
+        }
+    }
+}

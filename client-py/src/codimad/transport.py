@@ -10,7 +10,7 @@ exactly like the safetensors body of docs/protocol.md (``reward``
 ``float32[M]``, ``terminated`` ``uint8[M]``, ``final_student`` ...), so the
 code that interprets them exists once.
 
-This module imports no transport: the back ends import it, and
+This module imports no back end: the back ends import it, and
 :mod:`codimad._connect` imports them.
 
 A transport holds sockets, locks or a zenoh session, none of which can be
@@ -23,7 +23,8 @@ from __future__ import annotations
 
 import abc
 import functools
-from typing import Any
+from collections.abc import Callable
+from typing import Any, cast
 
 import numpy as np
 import numpy.typing as npt
@@ -98,11 +99,11 @@ class Transport(abc.ABC):
         raise TypeError(f"{type(self).__name__} cannot be reopened in a copy or a pickle")
 
     def __reduce__(self) -> tuple[Any, ...]:
-        # A copy is a new connection with the same options, never a shared one.
+        # A copy is a new connection with the same options, never a shared
+        # one: the transport's own class, called as `connect` would call it.
         url, kwargs = self.connect_args()
-        from codimad._connect import connect  # _connect imports this module
-
-        return (functools.partial(connect, url, **kwargs), ())
+        cls = cast(Callable[..., Transport], type(self))
+        return (functools.partial(cls, url, **kwargs), ())
 
     def __enter__(self) -> Transport:
         return self

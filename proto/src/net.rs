@@ -310,6 +310,8 @@ mod tests {
             .to_zenoh()
             .is_err());
         assert!(NetConfig::client(&[]).to_zenoh().is_err());
+        // Only a config is built here (no session is opened, nothing is
+        // sent): the opt-in is what lets a non-loopback endpoint through.
         let remote = NetConfig {
             allow_remote: true,
             ..NetConfig::peer(&["tcp/0.0.0.0:7447"], &[])

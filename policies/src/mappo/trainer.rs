@@ -558,9 +558,10 @@ impl<'a> TrainRun<'a> {
             let per = order.len().div_ceil(self.cfg.num_mini_batch);
             for mb in order.chunks(per) {
                 let rows: Vec<(usize, usize)> = mb.iter().map(|&i| chunks[i]).collect();
-                let (figures, norm) = self.mini_batch(ro, adv, ret, &rows)?;
+                let last_epoch = epoch + 1 == self.cfg.ppo_epochs;
+                let (figures, norm) = self.mini_batch(ro, adv, ret, &rows, last_epoch)?;
                 grad_norm = norm;
-                if epoch + 1 == self.cfg.ppo_epochs {
+                if let Some(figures) = figures {
                     for (s, f) in sums.iter_mut().zip(figures) {
                         *s += f;
                     }
@@ -581,14 +582,16 @@ impl<'a> TrainRun<'a> {
     /// One actor and one critic step on the chunks `mb` ((robot, chunk)
     /// pairs): the actor re-run through each chunk from its stored hidden
     /// state. Returns (policy loss, value loss, approx KL, clip fraction)
-    /// and the actor's gradient norm before clipping.
+    /// when `figures` (they are reported for the last epoch only) and the
+    /// actor's gradient norm before clipping.
     fn mini_batch(
         &mut self,
         ro: &Rollout,
         adv: &[f32],
         ret: &[f32],
         mb: &[(usize, usize)],
-    ) -> PolicyResult<([f64; 4], f64)> {
+        figures: bool,
+    ) -> PolicyResult<(Option<[f64; 4]>, f64)> {
         let dev = Device::Cpu;
         let cfg = self.cfg;
         let (m, n, _) = self.dims;
@@ -657,6 +660,9 @@ impl<'a> TrainRun<'a> {
         clip_grad_norm(&mut gc, &self.critic_vars, cfg.max_grad_norm)?;
         self.opt_c.step(&gc)?;
 
+        if !figures {
+            return Ok((None, grad_norm));
+        }
         let clipped = ((&ratio - 1.0)?.abs()?.gt(cfg.clip as f64)?)
             .to_dtype(DType::F32)?
             .mean_all()?;
@@ -666,7 +672,7 @@ impl<'a> TrainRun<'a> {
             scalar(&(&old_lp - &lp)?.mean_all()?)?,
             scalar(&clipped)?,
         ];
-        Ok((figures, grad_norm))
+        Ok((Some(figures), grad_norm))
     }
 
     /// Ends an iteration: the evaluation when due, the metrics line, the

@@ -76,6 +76,15 @@ impl<B: std::ops::Deref<Target = [u8]>> std::fmt::Debug for Answer<B> {
 }
 
 impl<B> Answer<B> {
+    /// A 200 answer with an encoded body.
+    fn ok(format: Format, body: Body<B>) -> Self {
+        Answer {
+            status: Status::Ok,
+            format,
+            body,
+        }
+    }
+
     fn json<T: serde::Serialize>(status: Status, v: &T) -> ApiResult<Self> {
         let bytes = serde_json::to_vec(v)
             .map_err(|e| ApiError::new(ErrorCode::Internal, format!("encoding JSON: {e}")))?;
@@ -172,7 +181,7 @@ impl Service {
         match call.op {
             Op::Info => Answer::json(Status::Ok, &self.info()),
             Op::Tasks => Answer::json(Status::Ok, &serde_json::json!({ "tasks": self.tasks() })),
-            Op::Create => self.handle_create(call),
+            Op::Create => self.handle_create(call, req_fmt),
             Op::Session { id, op } => match op {
                 SessionOp::Info => Answer::json(Status::Ok, &self.batch_info(id)?),
                 SessionOp::Close => {
@@ -185,11 +194,7 @@ impl Service {
                     let body = self.reset(id, &req, |env| {
                         codec::encode_reset_response_in(env, resp_fmt, alloc)
                     })?;
-                    Ok(Answer {
-                        status: Status::Ok,
-                        format: resp_fmt,
-                        body,
-                    })
+                    Ok(Answer::ok(resp_fmt, body))
                 }
                 SessionOp::Step => {
                     let (m, n) = self.dims(id)?;
@@ -197,21 +202,15 @@ impl Service {
                     let body = self.step(id, &actions, |env| {
                         codec::encode_step_response_in(env, resp_fmt, alloc)
                     })?;
-                    Ok(Answer {
-                        status: Status::Ok,
-                        format: resp_fmt,
-                        body,
-                    })
+                    Ok(Answer::ok(resp_fmt, body))
                 }
             },
         }
     }
 
     /// `create`: a JSON body (a body named safetensors is refused).
-    fn handle_create<B>(&self, call: Call<'_>) -> ApiResult<Answer<B>> {
-        if call.content_type.is_some()
-            && Format::from_content_type(call.content_type)? != Format::Json
-        {
+    fn handle_create<B>(&self, call: Call<'_>, req_fmt: Format) -> ApiResult<Answer<B>> {
+        if call.content_type.is_some() && req_fmt != Format::Json {
             return Err(ApiError::new(
                 ErrorCode::UnsupportedMediaType,
                 "create takes a JSON body (application/json)",

@@ -84,9 +84,9 @@ impl ZenohState {
 
     /// Whether a query on `key` is cheap enough to answer on zenoh's thread
     /// (a key of no operation is an error answer: cheap).
-    fn answers_inline(&self, key: &str) -> bool {
-        match Op::from_key(self.service.server_id(), key) {
-            Ok(op) => self.service.runs_inline(&op, self.inline_agents),
+    fn answers_inline(&self, op: &ApiResult<Op>) -> bool {
+        match op {
+            Ok(op) => self.service.runs_inline(op, self.inline_agents),
             Err(_) => true,
         }
     }
@@ -123,10 +123,10 @@ fn answer(
     state: &ZenohState,
     session: &Session,
     query: &Query,
+    op: &Op,
 ) -> ApiResult<(String, Format, ZBytes)> {
     let svc = &state.service;
     let key = query.key_expr().as_str();
-    let op = Op::from_key(svc.server_id(), key)?;
     let opts = QueryOptions::parse(query.attachment().map(|a| a.to_bytes()).as_deref())?;
     let body = query.payload().map(|p| p.to_bytes());
     // No encoding, or zenoh's default `zenoh/bytes`: not named (as a
@@ -136,7 +136,7 @@ fn answer(
         .filter(|e| **e != Encoding::ZENOH_BYTES && **e != Encoding::default())
         .map(|e| e.to_string());
     let call = Call {
-        op: &op,
+        op,
         content_type: content_type.as_deref(),
         accept: opts.accept.as_deref(),
         body: body.as_deref().unwrap_or_default(),
@@ -145,7 +145,7 @@ fn answer(
     let a = svc.handle(call, |len| shm_buffer(session, len))?;
     // Discovery asks `codimad/*/info`: the reply names this server.
     let reply_key = match op {
-        Op::Info => op.key(svc.server_id()),
+        Op::Info => Op::Info.key(svc.server_id()),
         _ => key.to_owned(),
     };
     let bytes = match a.body {
@@ -155,18 +155,28 @@ fn answer(
     Ok((reply_key, a.format, bytes))
 }
 
-fn handle(state: &ZenohState, session: &Session, query: Query) {
+/// A query with the operation its key asks for, parsed once on arrival.
+type Routed = (Query, ApiResult<Op>);
+
+fn handle(state: &ZenohState, session: &Session, (query, op): Routed) {
     let t0 = Instant::now();
-    let result = answer(state, session, &query);
-    reply(state, query, result, t0);
+    let result = match &op {
+        Ok(op) => answer(state, session, &query, op),
+        Err(e) => Err(e.clone()),
+    };
+    reply(state, query, op.ok().as_ref(), result, t0);
 }
 
 /// Counts a query in the service's metrics (route `zenoh:<op label>`,
 /// method `QUERY`, the HTTP status of the answer).
-fn count(state: &ZenohState, key: &str, result: &ApiResult<(String, Format, ZBytes)>, t0: Instant) {
+fn count(
+    state: &ZenohState,
+    op: Option<&Op>,
+    result: &ApiResult<(String, Format, ZBytes)>,
+    t0: Instant,
+) {
     let m = state.service.metrics();
-    let op = Op::from_key(state.service.server_id(), key).ok();
-    let label = op.as_ref().map_or_else(
+    let label = op.map_or_else(
         || "zenoh:unmatched".to_string(),
         |op| format!("zenoh:{}", op.label()),
     );
@@ -179,7 +189,7 @@ fn count(state: &ZenohState, key: &str, result: &ApiResult<(String, Format, ZByt
     };
     m.request(&label, "QUERY", status);
     let is_step = matches!(
-        &op,
+        op,
         Some(Op::Session {
             op: SessionOp::Step,
             ..
@@ -194,13 +204,14 @@ fn count(state: &ZenohState, key: &str, result: &ApiResult<(String, Format, ZByt
 fn reply(
     state: &ZenohState,
     query: Query,
+    op: Option<&Op>,
     mut result: ApiResult<(String, Format, ZBytes)>,
     t0: Instant,
 ) {
     if let Some(late) = state.service.late(t0) {
         result = Err(late);
     }
-    count(state, query.key_expr().as_str(), &result, t0);
+    count(state, op, &result, t0);
     let sent = match result {
         Ok((key, fmt, bytes)) => query
             .reply(key, bytes)
@@ -236,14 +247,14 @@ fn worker_count() -> usize {
 pub const POOL_QUEUE: usize = 1024;
 
 fn worker(
-    queries: &flume::Receiver<Query>,
+    queries: &flume::Receiver<Routed>,
     state: &ZenohState,
     session: &Session,
     stop: &AtomicBool,
 ) {
     loop {
         match queries.recv_timeout(Duration::from_millis(50)) {
-            Ok(query) => handle(state, session, query),
+            Ok(routed) => handle(state, session, routed),
             // Stopped, and the queue is drained: every query got its answer.
             Err(flume::RecvTimeoutError::Timeout) if stop.load(Ordering::Relaxed) => break,
             Err(flume::RecvTimeoutError::Timeout) => {}
@@ -255,20 +266,21 @@ fn worker(
 /// Routes a query: answered here on zenoh's thread when cheap, else queued
 /// for the workers (refused when the queue is full; answered here when no
 /// worker is left).
-fn dispatch(state: &ZenohState, session: &Session, to_pool: &flume::Sender<Query>, query: Query) {
-    if state.answers_inline(query.key_expr().as_str()) {
-        return handle(state, session, query);
+fn dispatch(state: &ZenohState, session: &Session, to_pool: &flume::Sender<Routed>, query: Query) {
+    let op = Op::from_key(state.service.server_id(), query.key_expr().as_str());
+    if state.answers_inline(&op) {
+        return handle(state, session, (query, op));
     }
-    match to_pool.try_send(query) {
+    match to_pool.try_send((query, op)) {
         Ok(()) => {}
-        Err(flume::TrySendError::Full(query)) => {
+        Err(flume::TrySendError::Full((query, op))) => {
             let e = ApiError::new(
                 ErrorCode::LimitExceeded,
                 format!("the server has {POOL_QUEUE} queries waiting for a worker; retry later"),
             );
-            reply(state, query, Err(e), Instant::now());
+            reply(state, query, op.ok().as_ref(), Err(e), Instant::now());
         }
-        Err(flume::TrySendError::Disconnected(query)) => handle(state, session, query),
+        Err(flume::TrySendError::Disconnected(routed)) => handle(state, session, routed),
     }
 }
 
@@ -281,7 +293,7 @@ pub async fn serve(
     shutdown: impl Future<Output = ()> + Send,
 ) -> ::zenoh::Result<()> {
     let key = format!("{KEY_ROOT}/{}/**", state.service.server_id());
-    let (to_pool, from_zenoh) = flume::bounded::<Query>(POOL_QUEUE);
+    let (to_pool, from_zenoh) = flume::bounded::<Routed>(POOL_QUEUE);
     let stop = Arc::new(AtomicBool::new(false));
     let mut workers = Vec::new();
     for i in 0..worker_count() {
@@ -337,12 +349,12 @@ mod tests {
         let small = svc.create(CreateBatch::new(TaskKind::Coverage, 2)).unwrap();
         let large = svc.create(CreateBatch::new(TaskKind::Coverage, 6)).unwrap();
         let st = ZenohState::new(svc.clone());
-        let key = |s: &str, op: &str| format!("codimad/s1/sessions/{s}/{op}");
+        let key = |s: &str, op: &str| Op::from_key("s1", &format!("codimad/s1/sessions/{s}/{op}"));
         assert!(st.answers_inline(&key(&small.session_id, "step")));
         assert!(!st.answers_inline(&key(&large.session_id, "step")));
-        assert!(!st.answers_inline("codimad/s1/create"));
+        assert!(!st.answers_inline(&Op::from_key("s1", "codimad/s1/create")));
         for cheap in ["codimad/s1/info", "codimad/*/info", "codimad/s1/nope"] {
-            assert!(st.answers_inline(cheap), "{cheap}");
+            assert!(st.answers_inline(&Op::from_key("s1", cheap)), "{cheap}");
         }
         // The threshold is a setting; 0 sends every step to the pool.
         let none = ZenohState::new(svc.clone()).with_inline_agents(0);

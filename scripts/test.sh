@@ -90,6 +90,11 @@ PY
     wait "$server" 2>/dev/null || true
     trap - EXIT
     rm -f "$log"
+
+    step "OpenAPI document against the server (schemathesis)"
+    # Pinned: a newer schemathesis may add checks (scripts/schemathesis.toml).
+    "$venv/bin/python" -m pip install --quiet --disable-pip-version-check 'schemathesis==4.32.5'
+    CODIMAD_BIN="$bin" scripts/schemathesis.sh "$venv"
 }
 python_stage
 

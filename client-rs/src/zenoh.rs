@@ -32,7 +32,7 @@ pub const DEFAULT_SPIN: Duration = Duration::from_micros(500);
 /// last round trip: a batch whose replies come back within `max` polls for
 /// up to twice its last round trip (capped at `max`); one with slower
 /// replies (a large M) sleeps at once and costs no CPU. Waking a sleeping
-/// thread took about 130 µs of a 350 µs step at M = 1 on two cores.
+/// thread is a large share of a small step (docs/benchmarks.md).
 #[derive(Debug)]
 struct Spin {
     max: Duration,

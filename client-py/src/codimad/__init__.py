@@ -15,6 +15,8 @@ Start a server (``codimad serve``, see docs/protocol.md), then::
 
 Layout:
     - :mod:`codimad.transport`: the :class:`Transport` interface and :func:`connect`.
+    - :mod:`codimad.protocol`: the JSON messages as typed dicts (:class:`ServerInfo`,
+      :class:`TaskInfo`, :class:`CreateBatch`, :class:`BatchInfo`, ...).
     - :mod:`codimad.http`: :class:`HttpTransport` (safetensors or JSON bodies).
     - :mod:`codimad.zenoh`: ``ZenohTransport`` (needs the ``zenoh`` extra; imported
       on demand by :func:`connect` for ``zenoh:tcp/...`` addresses).
@@ -37,6 +39,7 @@ from codimad._types import Tensors
 from codimad.batch import DEFAULT_URL, EpisodeInfo, RemoteBatch, StepResult, default_url
 from codimad.errors import CodimadError, ErrorCode, ServerError, TransportError
 from codimad.http import HttpTransport
+from codimad.protocol import BatchInfo, CreateBatch, ServerInfo, TaskInfo
 from codimad.transport import Transport
 
 if TYPE_CHECKING:
@@ -50,13 +53,17 @@ except _metadata.PackageNotFoundError:  # pragma: no cover - run from a source t
 __all__ = [
     "DEFAULT_URL",
     "GYM_IDS",
+    "BatchInfo",
     "CodimadError",
+    "CreateBatch",
     "EpisodeInfo",
     "ErrorCode",
     "HttpTransport",
     "RemoteBatch",
     "ServerError",
+    "ServerInfo",
     "StepResult",
+    "TaskInfo",
     "Tensors",
     "Transport",
     "TransportError",

@@ -4,12 +4,13 @@ from __future__ import annotations
 
 from typing import Any
 
+from codimad.protocol import ConfigOverrides
 from codimad.transport import Transport
 
 
 def build_config(
     transport: Transport, task: str, task_config: dict[str, Any]
-) -> dict[str, Any] | None:
+) -> ConfigOverrides | None:
     """The ``config`` override of a create request from flat keywords.
 
     ``horizon=300, capture_radius=8`` becomes
@@ -36,7 +37,7 @@ def build_config(
         else:
             known = sorted(set(defaults["common"]) | set(defaults["task"]) - {"kind"})
             raise ValueError(f"unknown config key {key!r} for task {task!r}; known: {known}")
-    out: dict[str, Any] = {}
+    out: ConfigOverrides = {}
     if common:
         out["common"] = common
     if section:

@@ -9,7 +9,7 @@ bytes.
 from __future__ import annotations
 
 import json
-from typing import Any
+from typing import Any, Literal, cast
 
 import numpy as np
 import numpy.typing as npt
@@ -18,6 +18,7 @@ from safetensors.numpy import save as st_save
 
 from codimad._types import Tensors
 from codimad.errors import ServerError, TransportError
+from codimad.protocol import JsonResetAnswer, JsonStepAnswer, JsonTensor
 
 #: Media types of the two body formats.
 SAFETENSORS = "application/octet-stream"
@@ -26,8 +27,10 @@ JSON = "application/json"
 #: The ``encoding=`` names a transport accepts.
 ENCODINGS = ("safetensors", "json")
 
-# The per-episode fields of a step and their tensor dtypes (docs/protocol.md, "Step").
-_FINAL_FIELDS: dict[str, tuple[str, type[np.generic]]] = {
+# The per-episode fields of a step (the keys of EpisodeInfoDict) and their
+# tensor dtypes (docs/protocol.md, "Step").
+_FinalField = Literal["metric", "success", "collisions", "length", "episode_return", "terminated"]
+_FINAL_FIELDS: dict[_FinalField, tuple[str, type[np.generic]]] = {
     "metric": ("final_metric", np.float32),
     "success": ("final_success", np.uint8),
     "collisions": ("final_collisions", np.uint32),
@@ -103,7 +106,7 @@ def error_from(body: bytes, status: int | None = None) -> ServerError | None:
         return None
 
 
-def _array(t: dict[str, Any]) -> npt.NDArray[np.float32]:
+def _array(t: JsonTensor) -> npt.NDArray[np.float32]:
     # JSON carries each f32 in its shortest round-trip form: float32(float64(x))
     # gives back the exact bits.
     out: npt.NDArray[np.float32] = (
@@ -112,11 +115,12 @@ def _array(t: dict[str, Any]) -> npt.NDArray[np.float32]:
     return out
 
 
-def tensors_from_json(body: dict[str, Any]) -> Tensors:
+def tensors_from_json(body: JsonResetAnswer | JsonStepAnswer) -> Tensors:
     """Turns a JSON reset/step answer into the tensors of the safetensors answer."""
     out: Tensors = {name: _array(t) for name, t in body["obs"].items()}
     if "reward" not in body:
         return out
+    body = cast(JsonStepAnswer, body)  # only a step answer has rewards
     out["reward"] = np.asarray(body["reward"], dtype=np.float64).astype(np.float32)
     out["terminated"] = np.asarray(body["terminated"], dtype=np.uint8)
     out["truncated"] = np.asarray(body["truncated"], dtype=np.uint8)

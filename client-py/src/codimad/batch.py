@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import os
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 import numpy.typing as npt
@@ -17,6 +17,15 @@ import numpy.typing as npt
 from codimad._connect import connect
 from codimad._copies import reduce_to
 from codimad._types import Tensors
+from codimad.protocol import (
+    AutoresetMode,
+    BatchInfo,
+    ConfigOverrides,
+    CreateBatch,
+    EpisodeInfoDict,
+    TaskName,
+    ViewName,
+)
 from codimad.transport import Transport
 
 #: The server address used when none is given: ``$CODIMAD_URL`` or the server's default.
@@ -36,7 +45,7 @@ VIEW_CHANNELS = {"oracle_local": 2, "oracle_global": 3, "student": 4}
 #: Side of every observation grid.
 GRID = 32
 
-_TASK_ALIASES = {
+_TASK_ALIASES: dict[str, TaskName] = {
     "coverage": "coverage",
     "pursuit": "pursuit",
     "pursuit_evasion": "pursuit",
@@ -57,7 +66,7 @@ def random_seed() -> int:
     return int(np.random.default_rng().integers(2**63))
 
 
-def task_name(task: str) -> str:
+def task_name(task: str) -> TaskName:
     """The server's name of ``task`` (accepts ``pursuit_evasion``, ``BoxPushing``, ...)."""
     key = task.lower().replace("-", "_")
     if key not in _TASK_ALIASES:
@@ -100,8 +109,8 @@ class EpisodeInfo:
     terminated: bool
     """Ended by termination (True) or truncation at the horizon (False)."""
 
-    def as_dict(self) -> dict[str, Any]:
-        """The fields as a plain dict of Python scalars."""
+    def as_dict(self) -> EpisodeInfoDict:
+        """The fields as a plain dict of Python scalars (the JSON ``final_info`` entry)."""
         return {
             "metric": self.metric,
             "success": self.success,
@@ -167,19 +176,20 @@ class RemoteBatch:
         seed: int = 0,
         views: tuple[str, ...] | list[str] = ("student",),
         autoreset: str = "next_step",
-        config: dict[str, Any] | None = None,
+        config: ConfigOverrides | None = None,
         token: str | None = None,
     ) -> None:
         self._owns_transport = transport is None
         self.transport = (
             transport if transport is not None else connect(url or default_url(), token=token)
         )
-        request: dict[str, Any] = {
+        # Views and autoreset go as given: the server refuses unknown names.
+        request: CreateBatch = {
             "task": task_name(task),
             "num_envs": int(num_envs),
             "seed": int(seed),
-            "views": list(views),
-            "autoreset": autoreset,
+            "views": cast(list[ViewName], list(views)),
+            "autoreset": cast(AutoresetMode, autoreset),
         }
         if n_robots is not None:
             request["n_robots"] = int(n_robots)
@@ -195,7 +205,7 @@ class RemoteBatch:
             "config": config,
         }
         try:
-            self.spec: dict[str, Any] = self.transport.create(request)
+            self.spec: BatchInfo = self.transport.create(request)
         except BaseException:
             if self._owns_transport:
                 self.transport.close()

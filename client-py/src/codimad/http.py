@@ -8,7 +8,7 @@ congruence tests: both carry bitwise the same values).
 from __future__ import annotations
 
 import json
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 import numpy.typing as npt
@@ -18,6 +18,7 @@ import urllib3
 from codimad import _wire
 from codimad._types import Tensors
 from codimad.errors import ServerError, TransportError
+from codimad.protocol import BatchInfo, CreateBatch, ServerInfo, TaskInfo
 from codimad.transport import Transport
 
 _JSON = _wire.JSON
@@ -149,17 +150,17 @@ class HttpTransport(Transport):
         except TransportError:
             return False
 
-    def server_info(self) -> dict[str, Any]:  # noqa: D102 - documented in Transport
-        return dict(self._json("GET", "/v1/info"))
+    def server_info(self) -> ServerInfo:  # noqa: D102 - documented in Transport
+        return cast(ServerInfo, dict(self._json("GET", "/v1/info")))
 
-    def tasks(self) -> list[dict[str, Any]]:  # noqa: D102
+    def tasks(self) -> list[TaskInfo]:  # noqa: D102
         return list(self._json("GET", "/v1/tasks")["tasks"])
 
-    def create(self, request: dict[str, Any]) -> dict[str, Any]:  # noqa: D102
-        return dict(self._json("POST", "/v1/sessions", request))
+    def create(self, request: CreateBatch) -> BatchInfo:  # noqa: D102
+        return cast(BatchInfo, dict(self._json("POST", "/v1/sessions", request)))
 
-    def session_info(self, session_id: str) -> dict[str, Any]:  # noqa: D102
-        return dict(self._json("GET", f"/v1/sessions/{session_id}"))
+    def session_info(self, session_id: str) -> BatchInfo:  # noqa: D102
+        return cast(BatchInfo, dict(self._json("GET", f"/v1/sessions/{session_id}")))
 
     def reset(  # noqa: D102
         self,

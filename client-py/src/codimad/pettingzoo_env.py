@@ -13,6 +13,7 @@ from codimad._config import build_config
 from codimad._connect import connect
 from codimad._copies import reduce_to
 from codimad.batch import POLICY_VIEWS, RemoteBatch, compose, default_url, random_seed, task_name
+from codimad.protocol import BatchInfo
 from codimad.spaces import robot_action_space, robot_observation_space, state_space
 from codimad.transport import Transport
 
@@ -115,7 +116,7 @@ class CodimadParallelEnv(ParallelEnv[AgentID, npt.NDArray[np.float32], npt.NDArr
         return self.action_spaces[agent]
 
     @property
-    def spec(self) -> dict[str, Any]:
+    def spec(self) -> BatchInfo:
         """The server's BatchInfo of the underlying session."""
         return self._batch.spec
 

@@ -8,7 +8,10 @@ picks one from the address. Every transport returns reset and step results
 in one neutral form, a :data:`~codimad._types.Tensors` dict named and typed
 exactly like the safetensors body of docs/protocol.md (``reward``
 ``float32[M]``, ``terminated`` ``uint8[M]``, ``final_student`` ...), so the
-code that interprets them exists once.
+code that interprets them exists once. The JSON control messages are the
+typed dicts of :mod:`codimad.protocol` (:class:`~codimad.protocol.ServerInfo`,
+:class:`~codimad.protocol.TaskInfo`, :class:`~codimad.protocol.CreateBatch`,
+:class:`~codimad.protocol.BatchInfo`).
 
 This module imports no back end: the back ends import it, and
 :mod:`codimad._connect` imports them.
@@ -30,6 +33,7 @@ import numpy as np
 import numpy.typing as npt
 
 from codimad._types import Tensors
+from codimad.protocol import BatchInfo, CreateBatch, ServerInfo, TaskInfo
 
 __all__ = ["Tensors", "Transport"]
 
@@ -42,19 +46,19 @@ class Transport(abc.ABC):
     """
 
     @abc.abstractmethod
-    def server_info(self) -> dict[str, Any]:
+    def server_info(self) -> ServerInfo:
         """The server's description (name, version, protocol, limits)."""
 
     @abc.abstractmethod
-    def tasks(self) -> list[dict[str, Any]]:
+    def tasks(self) -> list[TaskInfo]:
         """One description per served task, with its default config."""
 
     @abc.abstractmethod
-    def create(self, request: dict[str, Any]) -> dict[str, Any]:
+    def create(self, request: CreateBatch) -> BatchInfo:
         """Creates a session from a ``CreateBatch`` request; returns its BatchInfo."""
 
     @abc.abstractmethod
-    def session_info(self, session_id: str) -> dict[str, Any]:
+    def session_info(self, session_id: str) -> BatchInfo:
         """The BatchInfo of a live session."""
 
     @abc.abstractmethod

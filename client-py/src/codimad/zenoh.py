@@ -35,7 +35,7 @@ import re
 import time
 import urllib.parse
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 import numpy.typing as npt
@@ -50,6 +50,7 @@ except ImportError as e:  # an optional dependency
 from codimad import _wire
 from codimad._types import Tensors
 from codimad.errors import ServerError, TransportError
+from codimad.protocol import BatchInfo, CreateBatch, ServerInfo, TaskInfo
 from codimad.transport import Transport
 
 #: First chunk of every key.
@@ -219,7 +220,7 @@ def _first_reply(key: str, replies: zenoh.handlers.Handler[zenoh.Reply]) -> byte
 
 def _discover(
     session: zenoh.Session, attachment: bytes | None, wait: float
-) -> tuple[list[dict[str, Any]], list[ServerError]]:
+) -> tuple[list[ServerInfo], list[ServerError]]:
     """The infos of every server answering ``codimad/*/info``, and the refusals."""
     try:
         replies = session.get(
@@ -231,7 +232,7 @@ def _discover(
         )
     except zenoh.ZError as e:
         raise TransportError(f"zenoh query {DISCOVERY_KEY!r} failed: {e}") from e
-    infos: list[dict[str, Any]] = []
+    infos: list[ServerInfo] = []
     refusals: list[ServerError] = []
     for reply in replies:
         try:
@@ -242,7 +243,7 @@ def _discover(
         except (TransportError, ValueError):
             continue  # not a CoDiMAD server, or a timeout: nothing to list
         if isinstance(info, dict) and isinstance(info.get("server_id"), str):
-            infos.append(info)
+            infos.append(cast(ServerInfo, info))
     infos.sort(key=lambda i: str(i["server_id"]))
     return infos, refusals
 
@@ -253,7 +254,7 @@ def discover(
     token: str | None = None,
     wait: float = 2.0,
     allow_remote: bool = False,
-) -> list[dict[str, Any]]:
+) -> list[ServerInfo]:
     """The ServerInfo of every CoDiMAD server reachable through a zenoh endpoint.
 
     Args:
@@ -264,7 +265,7 @@ def discover(
         allow_remote: Accept non-loopback endpoints.
 
     Returns:
-        One ``info`` dict per server, sorted by ``server_id``.
+        One :class:`~codimad.protocol.ServerInfo` per server, sorted by ``server_id``.
 
     Example:
         >>> [i["server_id"] for i in discover("tcp/127.0.0.1:7447")]  # doctest: +SKIP
@@ -445,19 +446,19 @@ class ZenohTransport(Transport):
 
     # ------------------------------------------------------------------ routes
 
-    def server_info(self) -> dict[str, Any]:  # noqa: D102 - documented in Transport
-        return dict(self._json("info"))
+    def server_info(self) -> ServerInfo:  # noqa: D102 - documented in Transport
+        return cast(ServerInfo, dict(self._json("info")))
 
-    def tasks(self) -> list[dict[str, Any]]:  # noqa: D102
+    def tasks(self) -> list[TaskInfo]:  # noqa: D102
         return list(self._json("tasks")["tasks"])
 
-    def create(self, request: dict[str, Any]) -> dict[str, Any]:  # noqa: D102
-        return dict(self._json("create", request))
+    def create(self, request: CreateBatch) -> BatchInfo:  # noqa: D102
+        return cast(BatchInfo, dict(self._json("create", request)))
 
-    def session_info(self, session_id: str) -> dict[str, Any]:  # noqa: D102
+    def session_info(self, session_id: str) -> BatchInfo:  # noqa: D102
         if not _SESSION_ID.fullmatch(session_id):
             raise ValueError(f"{session_id!r} is not a session id")
-        return dict(self._json(f"sessions/{session_id}/info"))
+        return cast(BatchInfo, dict(self._json(f"sessions/{session_id}/info")))
 
     def reset(  # noqa: D102
         self,

@@ -381,8 +381,8 @@ impl Service {
     }
 
     /// Whether a step or reset of session `id` is cheap enough to run on a
-    /// transport's own I/O thread rather than be handed to a worker (two
-    /// thread wake-ups, about 100 µs on two cores): a batch of at most
+    /// transport's own I/O thread rather than be handed to a worker (a hand-off
+    /// costs two thread wake-ups, see docs/benchmarks.md): a batch of at most
     /// `max_agents` robots in all (envs × robots) that no other call holds
     /// right now, or an id that fails (the answer is an error). Never waits.
     /// The lock is let go before the call takes it again: should another

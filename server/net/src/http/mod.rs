@@ -36,6 +36,7 @@ use crate::error::{ApiError, ApiResult, ErrorCode};
 use crate::handler::{no_buffer, public, Answer, Call, Status};
 use crate::op::{Op, SessionOp};
 use crate::service::{Service, INLINE_AGENTS};
+use crate::Limits;
 
 /// The OpenAPI 3 document served at `/v1/openapi.json`.
 pub const OPENAPI: &str = include_str!("openapi.json");
@@ -45,14 +46,18 @@ pub const OPENAPI: &str = include_str!("openapi.json");
 pub struct AppState {
     service: Service,
     viewer: Arc<viewer::ViewerState>,
+    /// The OpenAPI document of this server's mode (token, limits).
+    openapi: Arc<str>,
 }
 
 impl AppState {
     /// State over a service (its token, limits and metrics apply).
     pub fn new(service: Service) -> Self {
+        let openapi = served_openapi(service.token().is_some(), service.limits()).into();
         Self {
             service,
             viewer: Arc::new(viewer::ViewerState::default()),
+            openapi,
         }
     }
 
@@ -177,8 +182,51 @@ async fn metrics_text(State(s): State<AppState>) -> Response {
         .into_response()
 }
 
-async fn openapi() -> Response {
-    ([(CONTENT_TYPE, codec::JSON_MEDIA_TYPE)], OPENAPI).into_response()
+async fn openapi(State(s): State<AppState>) -> Response {
+    let body = s.openapi.to_string();
+    ([(CONTENT_TYPE, codec::JSON_MEDIA_TYPE)], body).into_response()
+}
+
+/// [`OPENAPI`] as this server answers: without a token, no security
+/// requirement, no `401` and no `?token=` parameter; `num_envs` bounded by
+/// the server's limit. A client (or schemathesis) reading it gets what the
+/// server does, not what some other server might.
+pub fn served_openapi(token: bool, limits: &Limits) -> String {
+    let Ok(mut doc) = serde_json::from_str::<serde_json::Value>(OPENAPI) else {
+        return OPENAPI.to_string();
+    };
+    doc["components"]["schemas"]["CreateBatch"]["properties"]["num_envs"]["maximum"] =
+        limits.max_envs_per_batch.into();
+    if !token {
+        strip_auth(&mut doc);
+    }
+    serde_json::to_string_pretty(&doc).unwrap_or_else(|_| OPENAPI.to_string())
+}
+
+/// Removes the bearer requirement, the `401` answers and the `token` query
+/// parameters of an OpenAPI document.
+fn strip_auth(doc: &mut serde_json::Value) {
+    use serde_json::Value;
+    if let Some(o) = doc.as_object_mut() {
+        o.remove("security");
+    }
+    if let Some(c) = doc["components"].as_object_mut() {
+        c.remove("securitySchemes");
+    }
+    let Some(paths) = doc["paths"].as_object_mut() else {
+        return;
+    };
+    for item in paths.values_mut().filter_map(Value::as_object_mut) {
+        for op in item.values_mut().filter_map(Value::as_object_mut) {
+            op.remove("security");
+            if let Some(r) = op.get_mut("responses").and_then(Value::as_object_mut) {
+                r.remove("401");
+            }
+            if let Some(ps) = op.get_mut("parameters").and_then(Value::as_array_mut) {
+                ps.retain(|p| p["name"] != "token");
+            }
+        }
+    }
 }
 
 /// Answers a protocol route through the one handler: on this task when
@@ -493,6 +541,39 @@ mod tests {
             }
         }
         out
+    }
+
+    /// The served document says what this server does: a server without a
+    /// token asks for none and never answers 401; one with a token keeps
+    /// them; `num_envs` is bounded by the server's limit.
+    #[test]
+    fn the_served_openapi_document_follows_the_servers_mode() {
+        let limits = Limits {
+            max_envs_per_batch: 7,
+            ..Limits::default()
+        };
+        let open: serde_json::Value =
+            serde_json::from_str(&served_openapi(false, &limits)).unwrap();
+        let text = open.to_string();
+        assert!(!text.contains("\"401\""), "a 401 left");
+        assert!(!text.contains("security"), "a security requirement left");
+        assert!(
+            !text.contains("\"name\":\"token\""),
+            "a token parameter left"
+        );
+        let max =
+            &open["components"]["schemas"]["CreateBatch"]["properties"]["num_envs"]["maximum"];
+        assert_eq!(max, 7);
+        let locked: serde_json::Value =
+            serde_json::from_str(&served_openapi(true, &limits)).unwrap();
+        assert_eq!(locked["security"][0]["bearer"], serde_json::json!([]));
+        let step = &locked["paths"]["/v1/sessions/{id}/step"]["post"]["responses"];
+        assert!(step.get("401").is_some() && step.get("410").is_some());
+        // Everything else is the embedded document.
+        let mut embedded: serde_json::Value = serde_json::from_str(OPENAPI).unwrap();
+        embedded["components"]["schemas"]["CreateBatch"]["properties"]["num_envs"]["maximum"] =
+            7.into();
+        assert_eq!(locked, embedded);
     }
 
     /// The error codes are one list in three places: the Rust `ErrorCode`,

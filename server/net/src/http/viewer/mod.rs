@@ -39,6 +39,9 @@ const INDEX_HTML: &str = include_str!("assets/index.html");
 const APP_JS: &str = include_str!("assets/app.js");
 const STYLE_CSS: &str = include_str!("assets/style.css");
 
+/// Fewest frames per second a stream may ask for (one every 100 s).
+const MIN_FPS: f32 = 0.01;
+
 /// Frames per second of a stream unless `?fps=` says otherwise.
 pub const DEFAULT_FPS: f32 = 20.0;
 /// Most frames per second of a stream.
@@ -278,9 +281,10 @@ pub(super) async fn stream(
     ViewerQuery(q): ViewerQuery,
 ) -> HttpResult<Response> {
     let fps = q.fps.unwrap_or(DEFAULT_FPS);
-    if !(fps.is_finite() && fps > 0.0) {
+    // From MIN_FPS up, served at most MAX_FPS (a huge one parses as inf).
+    if fps.is_nan() || fps < MIN_FPS {
         return Err(
-            ApiError::bad_request(format!("fps must be a positive number, got {fps}")).into(),
+            ApiError::bad_request(format!("fps must be at least {MIN_FPS}, got {fps}")).into(),
         );
     }
     let fps = fps.min(MAX_FPS);

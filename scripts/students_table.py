@@ -32,7 +32,7 @@ def cell(values: list[float]) -> str:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--tasks", nargs="+", default=["pursuit", "box"])
+    ap.add_argument("--tasks", nargs="+", default=["coverage", "pursuit", "box"])
     ap.add_argument("--root", default="checkpoints")
     a = ap.parse_args()
     print("| task | student | seeds | metric % (95 % CI over seeds) | collisions / episode | per seed (metric / collisions) |")

@@ -36,6 +36,7 @@ pub mod zenoh;
 #[cfg(feature = "zenoh")]
 pub use self::zenoh::{discover, open_session, ZenohBatch, ZenohClient};
 pub use codimad_proto as proto;
+pub use codimad_proto::ndarray;
 #[cfg(feature = "zenoh")]
 pub use codimad_proto::net::{NetConfig, ZenohMode};
 pub use codimad_proto::{

@@ -135,3 +135,50 @@ fn fused_rejects_a_view_of_the_wrong_size() {
         2
     );
 }
+
+/// The fused student reads a batch's `[M, N, 4, 32, 32]` array view in
+/// place, with the bits of the flat slice; a strided view (every other env)
+/// is read as its copy; anything but `[..., 4, 32, 32]` is refused.
+#[test]
+fn fused_takes_the_batchs_array_view() {
+    use codimad_sim::ndarray::{s, Axis};
+    use codimad_sim::{AutoresetMode, BatchConfig, VecEnv};
+    let dir = checkpoint("codimad-s0");
+    let mut by_slice = FusedStudent::load(&dir, 3).expect("fused student");
+    let mut by_view = FusedStudent::load(&dir, 3).expect("fused student");
+    let env = by_slice.meta().env.clone();
+    let batch = VecEnv::new(BatchConfig {
+        env,
+        num_envs: 4,
+        seed: 8,
+        views: ViewSet::student(),
+        autoreset: AutoresetMode::SameStep,
+    })
+    .expect("batch");
+    let view = batch.obs_array(View::Student).expect("student view");
+    assert_eq!(view.shape(), &[4, 3, 4, 32, 32]);
+    let reset = vec![true; 12];
+    let flat = batch.buffers().view(View::Student);
+    let a = by_slice.act(flat, &reset).unwrap();
+    assert_eq!(by_view.act_view(view.view(), &reset).unwrap(), a);
+
+    // Envs 0 and 2 only: a strided view, against the copied rows.
+    let every_other = view.slice_axis(Axis(0), codimad_sim::ndarray::Slice::from(..).step_by(2));
+    assert!(every_other.as_slice().is_none(), "the view is strided");
+    let rows: Vec<f32> = [0usize, 2]
+        .iter()
+        .flat_map(|&e| {
+            view.slice(s![e, .., .., .., ..])
+                .iter()
+                .copied()
+                .collect::<Vec<_>>()
+        })
+        .collect();
+    let mut by_copy = FusedStudent::load(&dir, 5).expect("fused student");
+    let mut by_strided = FusedStudent::load(&dir, 5).expect("fused student");
+    let want = by_copy.act(&rows, &reset[..6]).unwrap();
+    assert_eq!(by_strided.act_view(every_other, &reset[..6]).unwrap(), want);
+
+    let state_like = codimad_sim::ndarray::ArrayD::<f32>::zeros(vec![4, 21]);
+    assert!(by_view.act_view(state_like.view(), &reset[..4]).is_err());
+}

@@ -33,6 +33,9 @@ pub mod wire;
 
 pub use codec::Format;
 pub use error::{ApiCode, ApiError, ApiResult, ErrorCode};
+/// The array crate of [`Observation::array`], re-exported so that users
+/// name the same version.
+pub use ndarray;
 pub use op::{Op, SessionOp};
 pub use wire::{
     BatchInfo, BoxSpace, CreateBatch, LimitsInfo, Observation, ResetRequest, ServerInfo,

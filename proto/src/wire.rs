@@ -273,10 +273,30 @@ pub struct Observation {
     pub views: Vec<(View, Tensor)>,
 }
 
+impl Tensor {
+    /// The data as a zero-copy array of [`Self::shape`] (`None` when the
+    /// shape does not match the data's length).
+    pub fn array(&self) -> Option<ndarray::ArrayViewD<'_, f32>> {
+        ndarray::ArrayViewD::from_shape(ndarray::IxDyn(&self.shape), &self.data).ok()
+    }
+}
+
 impl Observation {
     /// The array of one view, if it was rendered.
     pub fn get(&self, view: View) -> Option<&Tensor> {
         self.views.iter().find(|(v, _)| *v == view).map(|(_, t)| t)
+    }
+
+    /// One view as a zero-copy array: `[M, N, C, 32, 32]` for the grids,
+    /// `[M, S]` for the state (`None` when it was not rendered).
+    pub fn array(&self, view: View) -> Option<ndarray::ArrayViewD<'_, f32>> {
+        self.get(view)?.array()
+    }
+
+    /// A grid view as a typed `[M, N, C, 32, 32]` array (`None` for the
+    /// state or a view not rendered).
+    pub fn grid(&self, view: View) -> Option<ndarray::ArrayView5<'_, f32>> {
+        self.array(view)?.into_dimensionality::<ndarray::Ix5>().ok()
     }
 
     /// Whether no view is present.
@@ -310,5 +330,47 @@ pub fn per_env(view: View, n: usize, s: usize) -> usize {
     match view {
         View::State => s,
         v => n * v.channels() * CELLS,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn tensors_are_arrays_of_their_shape_or_none() {
+        let t = Tensor {
+            shape: vec![2, 1, 4, 32, 32],
+            data: (0..2 * 4 * 1024).map(|i| i as f32).collect(),
+        };
+        let a = t.array().expect("shape fits");
+        assert_eq!(a.shape(), &[2, 1, 4, 32, 32]);
+        assert_eq!(
+            a[[1, 0, 2, 3, 4].as_slice()],
+            (((4 + 2) * 32 + 3) * 32 + 4) as f32
+        );
+        let obs = Observation {
+            views: vec![(View::Student, t.clone())],
+        };
+        assert_eq!(
+            obs.grid(View::Student).map(|g| g.dim()),
+            Some((2, 1, 4, 32, 32))
+        );
+        assert!(obs.array(View::State).is_none());
+        let short = Tensor {
+            shape: vec![2, 3],
+            data: vec![0.0; 5],
+        };
+        assert!(short.array().is_none(), "6 cells, 5 values");
+        let state = Observation {
+            views: vec![(
+                View::State,
+                Tensor {
+                    shape: vec![2, 3],
+                    data: vec![0.0; 6],
+                },
+            )],
+        };
+        assert!(state.grid(View::State).is_none(), "a state is no grid");
     }
 }

@@ -486,6 +486,30 @@ impl FusedStudent {
             .collect())
     }
 
+    /// [`Self::act`] on an array of student views: `[B, 4, 32, 32]`, or
+    /// `[M, N, 4, 32, 32]` as a batch hands them out (`VecEnv::obs_array`,
+    /// `Observation::array`), read as `B = M N` robots in row-major order.
+    /// A view that is not in standard layout (a slice with strides) is
+    /// copied once; a standard one is read in place.
+    pub fn act_view(
+        &mut self,
+        student_view: codimad_sim::ndarray::ArrayViewD<'_, f32>,
+        reset: &[bool],
+    ) -> PolicyResult<Vec<f32>> {
+        let shape = student_view.shape();
+        let tail = [StudentObs::CHANNELS, GRID, GRID];
+        if shape.len() < 4 || shape[shape.len() - 3..] != tail {
+            return Err(PolicyError::Config(format!(
+                "student observations must be [..., 4, 32, 32], got {shape:?}"
+            )));
+        }
+        let data = student_view.as_standard_layout();
+        match data.as_slice() {
+            Some(flat) => self.act(flat, reset),
+            None => Err(PolicyError::Config("student view not contiguous".into())),
+        }
+    }
+
     /// Patch encoder into `buf.e` (`[B, H]`), then the GRU into `self.h`.
     fn encode(&mut self, obs: &[f32], reset: &[bool]) {
         let b = reset.len();

@@ -3,13 +3,14 @@
 
 use std::sync::Arc;
 
+use ndarray::{ArrayView5, ArrayViewD, Ix5, IxDyn};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use crate::config::EnvConfig;
 use crate::env::{Env, EpisodeInfo};
 use crate::error::{SimError, SimResult};
-use crate::obs::{View, ViewSet, CELLS};
+use crate::obs::{View, ViewSet, CELLS, GRID};
 
 /// What happens when an episode ends inside a batch (Gymnasium 1.x names).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default, Serialize, Deserialize)]
@@ -398,6 +399,58 @@ impl VecEnv {
     /// ended in the last step (other rows hold stale data).
     pub fn final_obs(&self) -> &Buffers {
         &self.final_obs
+    }
+
+    /// The shape of view `v` in this batch: `[M, N, C, 32, 32]` for the
+    /// grids, `[M, S]` for the state.
+    pub fn view_shape(&self, v: View) -> Vec<usize> {
+        let m = self.num_envs();
+        match v {
+            View::State => vec![m, self.state_dim],
+            _ => vec![m, self.n_robots(), v.channels(), GRID, GRID],
+        }
+    }
+
+    /// The observation of view `v` after the last reset or step, as a
+    /// zero-copy array of [`Self::view_shape`] (`None` when the view is not
+    /// rendered).
+    ///
+    /// ```
+    /// use codimad_sim::{AutoresetMode, BatchConfig, EnvConfig, TaskKind, VecEnv, View, ViewSet};
+    /// let batch = VecEnv::new(BatchConfig {
+    ///     env: EnvConfig::new(TaskKind::Pursuit),
+    ///     num_envs: 2,
+    ///     seed: 0,
+    ///     views: ViewSet::student(),
+    ///     autoreset: AutoresetMode::SameStep,
+    /// })
+    /// .unwrap();
+    /// let obs = batch.obs_array(View::Student).unwrap();
+    /// assert_eq!(obs.shape(), &[2, 3, 4, 32, 32]);
+    /// let lidar_of_robot_1_in_env_0 = obs.slice(codimad_sim::ndarray::s![0, 1, 0, .., ..]);
+    /// assert_eq!(lidar_of_robot_1_in_env_0.shape(), &[32, 32]);
+    /// ```
+    pub fn obs_array(&self, v: View) -> Option<ArrayViewD<'_, f32>> {
+        self.array_of(&self.out, v)
+    }
+
+    /// [`Self::obs_array`] of a grid view, typed `[M, N, C, 32, 32]`
+    /// (`None` for the state or a view not rendered).
+    pub fn grid_array(&self, v: View) -> Option<ArrayView5<'_, f32>> {
+        self.obs_array(v)?.into_dimensionality::<Ix5>().ok()
+    }
+
+    /// SameStep mode: [`Self::final_obs`] of view `v` as an array (rows of
+    /// envs whose episode did not end hold stale data).
+    pub fn final_obs_array(&self, v: View) -> Option<ArrayViewD<'_, f32>> {
+        self.array_of(&self.final_obs, v)
+    }
+
+    fn array_of<'a>(&self, buf: &'a Buffers, v: View) -> Option<ArrayViewD<'a, f32>> {
+        if !self.cfg.views.contains(v) {
+            return None;
+        }
+        ArrayViewD::from_shape(IxDyn(&self.view_shape(v)), buf.view(v)).ok()
     }
 
     /// Infos of the episodes that ended in the last step, by env.

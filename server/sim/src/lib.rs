@@ -51,6 +51,9 @@ pub use config::{
 };
 pub use env::{Env, EpisodeInfo, StepOutcome};
 pub use error::{SimError, SimResult};
+/// The array crate of [`VecEnv::obs_array`], re-exported so that users
+/// name the same version.
+pub use ndarray;
 pub use obs::{read_velocity, View, ViewSet, CELLS, GRID};
 pub use rollout::{rollout_team, RolloutSummary, TeamKind};
 pub use scripted::{RandomTeam, ScriptedTeam, Team};

@@ -416,3 +416,52 @@ fn driving_into_a_wall_counts_one_collision_start() {
     }
     assert_eq!(total, 2);
 }
+
+/// `obs_array` hands out the buffers as `[M, N, C, 32, 32]` and `[M, S]`
+/// arrays without copying, indexed as numpy would: element
+/// `[e, r, c, y, x]` is flat index `(((e N + r) C + c) 32 + y) 32 + x`.
+#[test]
+fn observations_are_zero_copy_arrays_in_numpy_order() {
+    let all = ViewSet::of(&[
+        View::OracleLocal,
+        View::OracleGlobal,
+        View::Student,
+        View::State,
+    ]);
+    let mut b = batch(TaskKind::BoxPushing, 3, 5, all, AutoresetMode::SameStep);
+    b.step(&actions_for(0..3, 3, 0)).unwrap();
+    let n = b.n_robots();
+    for v in [View::OracleLocal, View::OracleGlobal, View::Student] {
+        let a = b.grid_array(v).expect("rendered");
+        let c = v.channels();
+        assert_eq!(a.shape(), &[3, n, c, 32, 32]);
+        let flat = b.buffers().view(v);
+        assert_eq!(
+            a.as_slice().map(<[f32]>::as_ptr),
+            Some(flat.as_ptr()),
+            "{v:?} copied"
+        );
+        let (e, r, ch, y, x) = (2, n - 1, c - 1, 17, 5);
+        assert_eq!(
+            a[[e, r, ch, y, x]],
+            flat[(((e * n + r) * c + ch) * 32 + y) * 32 + x]
+        );
+    }
+    let s = b.obs_array(View::State).expect("state");
+    assert_eq!(s.shape(), &[3, b.state_dim()]);
+    assert!(b.grid_array(View::State).is_none(), "the state is no grid");
+    let only_student = batch(
+        TaskKind::Coverage,
+        2,
+        1,
+        ViewSet::student(),
+        AutoresetMode::SameStep,
+    );
+    assert!(only_student.obs_array(View::OracleLocal).is_none());
+    assert_eq!(
+        only_student
+            .final_obs_array(View::Student)
+            .map(|a| a.shape().to_vec()),
+        Some(vec![2, 3, 4, 32, 32])
+    );
+}

@@ -12,11 +12,12 @@
 //! loopback HTTP server in this process) unless `--server` names another
 //! one or `in-process`.
 
+use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
-use clap::Args;
+use clap::{Args, ValueEnum};
 use codimad_policies::eval::{
     evaluate_on, Controller, MappoController, MeanStd, StudentController,
 };
@@ -37,8 +38,8 @@ pub struct PipelineArgs {
     task: String,
     /// demo (one task end to end in minutes, small budgets), cpu (the
     /// reproduction on a laptop-class CPU) or paper (the paper's budgets).
-    #[arg(long, default_value = "demo")]
-    preset: String,
+    #[arg(long, value_enum, default_value_t = Preset::Demo)]
+    preset: Preset,
     /// Output folder (one sub-folder per task, results.md, results.json).
     #[arg(long, default_value = "runs/pipeline-demo")]
     out: PathBuf,
@@ -60,12 +61,36 @@ pub struct PipelineArgs {
     budget: Option<String>,
 }
 
+/// A pipeline preset: its budgets ([`Budget::preset`]) and its MAPPO
+/// network sizes and rollout shape (`MappoConfig::preset`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum Preset {
+    /// One task end to end in minutes, small budgets.
+    Demo,
+    /// The reproduction on a laptop-class CPU.
+    Cpu,
+    /// The paper's budgets.
+    Paper,
+}
+
+impl Preset {
+    /// The preset's name (`demo`, `cpu`, `paper`).
+    pub fn name(self) -> &'static str {
+        match self {
+            Preset::Demo => "demo",
+            Preset::Cpu => "cpu",
+            Preset::Paper => "paper",
+        }
+    }
+}
+
 /// The budgets of a preset.
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields)]
 pub struct Budget {
     /// MAPPO preset (network sizes, rollout shape).
-    pub mappo_preset: String,
+    pub mappo_preset: Preset,
     /// Oracle training env steps.
     pub oracle_steps: u64,
     /// MAPPO-Local training env steps.
@@ -101,10 +126,10 @@ pub struct Budget {
 
 impl Budget {
     /// The budgets of `preset`.
-    pub fn preset(preset: &str) -> Result<Self> {
-        Ok(match preset {
-            "demo" => Self {
-                mappo_preset: "demo".into(),
+    pub fn preset(preset: Preset) -> Self {
+        match preset {
+            Preset::Demo => Self {
+                mappo_preset: Preset::Demo,
                 oracle_steps: 150_000,
                 local_steps: 30_000,
                 record_episodes: 600,
@@ -118,8 +143,8 @@ impl Budget {
                 eval_seeds: 1,
                 eval_episodes: 50,
             },
-            "cpu" => Self {
-                mappo_preset: "cpu".into(),
+            Preset::Cpu => Self {
+                mappo_preset: Preset::Cpu,
                 oracle_steps: 800_000,
                 local_steps: 400_000,
                 record_episodes: 600,
@@ -133,8 +158,8 @@ impl Budget {
                 eval_seeds: 3,
                 eval_episodes: 200,
             },
-            "paper" => Self {
-                mappo_preset: "paper".into(),
+            Preset::Paper => Self {
+                mappo_preset: Preset::Paper,
                 oracle_steps: 5_000_000,
                 local_steps: 5_000_000,
                 record_episodes: 1000,
@@ -148,8 +173,7 @@ impl Budget {
                 eval_seeds: 3,
                 eval_episodes: 200,
             },
-            o => bail!("unknown preset `{o}` (demo, cpu, paper)"),
-        })
+        }
     }
 }
 
@@ -164,58 +188,141 @@ fn empty_object() -> serde_json::Value {
 /// One Table II cell: (metric mean, std, collisions mean, std).
 pub type Cell = (f64, f64, f64, f64);
 
-/// The paper's Table II per policy and task (coverage, pursuit, box).
-pub const PAPER: [(&str, [Cell; 3]); 5] = [
-    (
-        "oracle",
-        [
-            (97.6, 0.3, 0.42, 0.22),
-            (99.1, 0.6, 0.83, 0.15),
-            (98.2, 1.4, 1.18, 0.05),
-        ],
-    ),
-    (
-        "mappo-local",
-        [
-            (83.7, 1.0, 0.71, 0.22),
-            (14.2, 1.0, 1.89, 0.40),
-            (18.0, 4.3, 1.17, 0.13),
-        ],
-    ),
-    (
-        "bc-rnn",
-        [
-            (80.9, 0.9, 10.37, 1.15),
-            (90.3, 1.7, 3.41, 0.48),
-            (6.5, 2.5, 10.32, 0.67),
-        ],
-    ),
-    (
-        "codimad-no-rnn",
-        [
-            (94.8, 0.3, 0.81, 0.10),
-            (84.0, 3.5, 1.41, 0.27),
-            (68.9, 0.5, 2.39, 0.27),
-        ],
-    ),
-    (
-        "codimad",
-        [
-            (95.7, 0.7, 0.55, 0.08),
-            (90.6, 1.8, 0.80, 0.06),
-            (72.2, 0.5, 2.37, 0.20),
-        ],
-    ),
-];
+/// A row of Table II: the oracle, the baseline and the three students.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Method {
+    /// The privileged MAPPO oracle.
+    Oracle,
+    /// MAPPO on the local view, without distillation.
+    MappoLocal,
+    /// The regression student.
+    BcRnn,
+    /// The diffusion student without its GRU.
+    CodimadNoRnn,
+    /// The paper's student.
+    Codimad,
+}
 
-/// Display names, in table order.
-pub const POLICIES: [(&str, &str); 5] = [
-    ("oracle", "MAPPO-Oracle (privileged)"),
-    ("mappo-local", "MAPPO-Local"),
-    ("bc-rnn", "BC-RNN"),
-    ("codimad-no-rnn", "CoDiMAD w/o RNN"),
-    ("codimad", "CoDiMAD"),
-];
+impl Method {
+    /// Table II's rows, in its order.
+    pub const ALL: [Method; 5] = [
+        Method::Oracle,
+        Method::MappoLocal,
+        Method::BcRnn,
+        Method::CodimadNoRnn,
+        Method::Codimad,
+    ];
+
+    /// The key of `results.json` (`mappo-local`, ...).
+    pub fn key(self) -> &'static str {
+        match self {
+            Method::Oracle => "oracle",
+            Method::MappoLocal => "mappo-local",
+            Method::BcRnn => "bc-rnn",
+            Method::CodimadNoRnn => "codimad-no-rnn",
+            Method::Codimad => "codimad",
+        }
+    }
+
+    /// The name in the table.
+    pub fn display(self) -> &'static str {
+        match self {
+            Method::Oracle => "MAPPO-Oracle (privileged)",
+            Method::MappoLocal => "MAPPO-Local",
+            Method::BcRnn => "BC-RNN",
+            Method::CodimadNoRnn => "CoDiMAD w/o RNN",
+            Method::Codimad => "CoDiMAD",
+        }
+    }
+
+    /// The student of this row, if it is one.
+    fn student(kind: StudentKind) -> Method {
+        match kind {
+            StudentKind::Codimad => Method::Codimad,
+            StudentKind::BcRnn => Method::BcRnn,
+            StudentKind::CodimadNoRnn => Method::CodimadNoRnn,
+        }
+    }
+
+    /// The paper's Table II cells (coverage, pursuit, box).
+    pub fn paper(self) -> [Cell; 3] {
+        match self {
+            Method::Oracle => [
+                (97.6, 0.3, 0.42, 0.22),
+                (99.1, 0.6, 0.83, 0.15),
+                (98.2, 1.4, 1.18, 0.05),
+            ],
+            Method::MappoLocal => [
+                (83.7, 1.0, 0.71, 0.22),
+                (14.2, 1.0, 1.89, 0.40),
+                (18.0, 4.3, 1.17, 0.13),
+            ],
+            Method::BcRnn => [
+                (80.9, 0.9, 10.37, 1.15),
+                (90.3, 1.7, 3.41, 0.48),
+                (6.5, 2.5, 10.32, 0.67),
+            ],
+            Method::CodimadNoRnn => [
+                (94.8, 0.3, 0.81, 0.10),
+                (84.0, 3.5, 1.41, 0.27),
+                (68.9, 0.5, 2.39, 0.27),
+            ],
+            Method::Codimad => [
+                (95.7, 0.7, 0.55, 0.08),
+                (90.6, 1.8, 0.80, 0.06),
+                (72.2, 0.5, 2.37, 0.20),
+            ],
+        }
+    }
+}
+
+/// One method's evaluation on one task: means and standard deviations over
+/// its seeds (students: one per student seed), and each seed's summary.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct MethodEval {
+    /// Mean over seeds of the per-seed metric mean.
+    pub metric_mean: f64,
+    /// Standard deviation over seeds of the per-seed metric mean.
+    pub metric_std: f64,
+    /// Mean over seeds of the per-seed collisions per episode.
+    pub collisions_mean: f64,
+    /// Standard deviation of those.
+    pub collisions_std: f64,
+    /// Seeds evaluated.
+    pub seeds: usize,
+    /// Episodes per seed.
+    pub episodes: usize,
+    /// Each seed's summary.
+    pub per_seed: Vec<RolloutSummary>,
+}
+
+impl MethodEval {
+    fn of(per_seed: Vec<RolloutSummary>) -> Self {
+        let m = MeanStd::of(&per_seed.iter().map(|r| r.metric_mean).collect::<Vec<_>>());
+        let c = MeanStd::of(
+            &per_seed
+                .iter()
+                .map(|r| r.collisions_mean)
+                .collect::<Vec<_>>(),
+        );
+        Self {
+            metric_mean: m.mean,
+            metric_std: m.std,
+            collisions_mean: c.mean,
+            collisions_std: c.std,
+            seeds: per_seed.len(),
+            episodes: per_seed.first().map(|r| r.episodes).unwrap_or(0),
+            per_seed,
+        }
+    }
+}
+
+/// One task's Table II column: every method evaluated.
+pub type TaskEval = BTreeMap<Method, MethodEval>;
+
+/// The pipeline's results by task name (`results.json`'s `results`).
+pub type Results = BTreeMap<String, TaskEval>;
 
 const STUDENTS: [StudentKind; 3] = [
     StudentKind::Codimad,
@@ -331,7 +438,7 @@ fn train_mappo_stage(
     dir: &Path,
     resume: bool,
 ) -> Result<serde_json::Value> {
-    let mut cfg = MappoConfig::preset_for(&ctx.budget.mappo_preset, env_cfg.kind())
+    let mut cfg = MappoConfig::preset_for(ctx.budget.mappo_preset.name(), env_cfg.kind())
         .map_err(anyhow::Error::msg)?;
     cfg.total_env_steps = steps;
     let layout = ObsLayout::new(kind);
@@ -388,23 +495,6 @@ fn eval_one(
     Ok(RolloutSummary::from_infos(&infos))
 }
 
-fn summary(per_seed: &[RolloutSummary]) -> serde_json::Value {
-    let m = MeanStd::of(&per_seed.iter().map(|r| r.metric_mean).collect::<Vec<_>>());
-    let c = MeanStd::of(
-        &per_seed
-            .iter()
-            .map(|r| r.collisions_mean)
-            .collect::<Vec<_>>(),
-    );
-    serde_json::json!({
-        "metric_mean": m.mean, "metric_std": m.std,
-        "collisions_mean": c.mean, "collisions_std": c.std,
-        "seeds": per_seed.len(),
-        "episodes": per_seed.first().map(|r| r.episodes).unwrap_or(0),
-        "per_seed": per_seed,
-    })
-}
-
 /// One task through every stage; returns its evaluation.
 fn run_task(
     ctx: Ctx<'_>,
@@ -412,7 +502,7 @@ fn run_task(
     task: TaskKind,
     out: &Path,
     oracle: Option<&Path>,
-) -> Result<serde_json::Value> {
+) -> Result<TaskEval> {
     let t = TaskRun::new(ctx, task, out)?;
     let oracle = match oracle {
         Some(p) => t.given_oracle(log, p)?,
@@ -505,7 +595,7 @@ impl<'a> TaskRun<'a> {
         let mut inputs = serde_json::json!({"stage": "oracle", "env": self.cfg_json, "mappo": b.mappo_preset, "steps": b.oracle_steps});
         // The box oracle reads the state (`MappoConfig::preset_for`): a
         // map-only box oracle of an older version is not reused.
-        if MappoConfig::preset_for(&b.mappo_preset, self.task).is_ok_and(|c| c.state_input) {
+        if MappoConfig::preset_for(b.mappo_preset.name(), self.task).is_ok_and(|c| c.state_input) {
             inputs["state_input"] = true.into();
         }
         let label = self.label(1, "oracle (MAPPO, privileged)");
@@ -657,24 +747,24 @@ impl<'a> TaskRun<'a> {
         oracle: &Oracle,
         local: &Done,
         students: &[String],
-    ) -> Result<serde_json::Value> {
+    ) -> Result<TaskEval> {
         let b = self.budget;
         let dir = self.tdir.join("eval");
         let inputs = serde_json::json!({"stage": "eval", "oracle": oracle.hash, "local": local.hash, "students": students, "seeds": b.eval_seeds, "episodes": b.eval_episodes});
         let (_, eval) = stage(log, &self.label(5, "evaluation"), &dir, inputs, |_, _| {
-            let mut out = serde_json::Map::new();
+            let mut out = TaskEval::new();
             let total = (2 * b.eval_seeds + 3 * b.student_seeds) * b.eval_episodes;
             let bar = bar(total as u64, "episodes")?;
-            for (name, dir) in [
-                ("oracle", oracle.dir.clone()),
-                ("mappo-local", local.dir.join("checkpoint")),
+            for (method, dir) in [
+                (Method::Oracle, oracle.dir.clone()),
+                (Method::MappoLocal, local.dir.join("checkpoint")),
             ] {
-                bar.set_message(name.to_string());
+                bar.set_message(method.key().to_string());
                 let (mut c, cfg) = MappoController::load(&dir)?;
                 let per: Vec<RolloutSummary> = (0..b.eval_seeds)
                     .map(|s| eval_one(self.ctx, &mut c, &cfg, s, &bar))
                     .collect::<Result<_>>()?;
-                out.insert(name.into(), summary(&per));
+                out.insert(method, MethodEval::of(per));
             }
             for kind in STUDENTS {
                 bar.set_message(kind.name().to_string());
@@ -686,12 +776,13 @@ impl<'a> TaskRun<'a> {
                         eval_one(self.ctx, &mut StudentController(pol), &cfg, s, &bar)
                     })
                     .collect::<Result<_>>()?;
-                out.insert(kind.name().into(), summary(&per));
+                out.insert(Method::student(kind), MethodEval::of(per));
             }
             bar.finish_and_clear();
-            Ok(serde_json::Value::Object(out))
+            Ok(serde_json::to_value(&out)?)
         })?;
-        Ok(eval)
+        // (a record of an older version that does not read back is redone)
+        serde_json::from_value(eval).context("the evaluation's stage.json")
     }
 
     /// Stage 6: training curves, Fig. 4 (pursuit) and Fig. 5 (not box).
@@ -753,31 +844,32 @@ fn fnv1a(bytes: &[u8]) -> String {
     format!("{h:016x}")
 }
 
-fn fmt_cell(v: &serde_json::Value) -> (String, String) {
-    let f = |k: &str| v[k].as_f64().unwrap_or(f64::NAN);
+fn fmt_cell(v: &MethodEval) -> (String, String) {
     (
-        format!("{:.1} ± {:.1}", f("metric_mean"), f("metric_std")),
-        format!("{:.2} ± {:.2}", f("collisions_mean"), f("collisions_std")),
+        format!("{:.1} ± {:.1}", v.metric_mean, v.metric_std),
+        format!("{:.2} ± {:.2}", v.collisions_mean, v.collisions_std),
     )
 }
 
 /// `results.md` in Table II layout, ours beside the paper's.
-fn results_md(preset: &str, results: &serde_json::Value, log: &[String], backend: &str) -> String {
+fn results_md(preset: Preset, results: &Results, log: &[String], backend: &str) -> String {
     let tasks = [TaskKind::Coverage, TaskKind::Pursuit, TaskKind::BoxPushing];
     let mut s = String::new();
     s.push_str(&format!(
-        "# Table II, reproduced (preset `{preset}`)\n\nWritten by `codimad pipeline --preset {preset}`; environments on the {backend}.\n"
+        "# Table II, reproduced (preset `{}`)\n\nWritten by `codimad pipeline --preset {}`; environments on the {backend}.\n",
+        preset.name(),
+        preset.name()
     ));
-    if preset == "demo" {
+    if preset == Preset::Demo {
         s.push_str("\n**Demo budgets**: a few minutes of training per stage. These numbers show that the flow runs end to end; they are not a reproduction of the paper (use `--preset cpu`).\n");
     }
     s.push_str("\nEach cell: ours (mean ± std across seeds) / paper. Metric: coverage rate, capture rate, success rate (%); collisions per episode (inter-robot + obstacle).\n\n");
     s.push_str("| Method | Coverage % | Collisions | Pursuit capture % | Collisions | Box success % | Collisions |\n|---|---|---|---|---|---|---|\n");
-    for (i, (key, name)) in POLICIES.iter().enumerate() {
-        s.push_str(&format!("| {name} |"));
+    for method in Method::ALL {
+        s.push_str(&format!("| {} |", method.display()));
         for (t, task) in tasks.iter().enumerate() {
-            let p = PAPER[i].1[t];
-            match results.get(task.name()).and_then(|r| r.get(*key)) {
+            let p = method.paper()[t];
+            match results.get(task.name()).and_then(|r| r.get(&method)) {
                 Some(v) => {
                     let (m, c) = fmt_cell(v);
                     s.push_str(&format!(" {m} / {:.1} | {c} / {:.2} |", p.0, p.2));
@@ -792,7 +884,8 @@ fn results_md(preset: &str, results: &serde_json::Value, log: &[String], backend
         let Some(r) = results.get(task.name()) else {
             continue;
         };
-        let g = |k: &str, f: &str| r.get(k).and_then(|v| v[f].as_f64());
+        let metric = |m: Method| r.get(&m).map(|v| v.metric_mean);
+        let collisions = |m: Method| r.get(&m).map(|v| v.collisions_mean);
         let claim = |ok: Option<bool>, text: String| {
             format!(
                 "- {}: {text}\n",
@@ -803,11 +896,8 @@ fn results_md(preset: &str, results: &serde_json::Value, log: &[String], backend
                 }
             )
         };
-        let (cm, bm) = (g("codimad", "metric_mean"), g("bc-rnn", "metric_mean"));
-        let (cc, bc) = (
-            g("codimad", "collisions_mean"),
-            g("bc-rnn", "collisions_mean"),
-        );
+        let (cm, bm) = (metric(Method::Codimad), metric(Method::BcRnn));
+        let (cc, bc) = (collisions(Method::Codimad), collisions(Method::BcRnn));
         s.push_str(&format!("**{}**\n", task.name()));
         s.push_str(&claim(
             cm.zip(bm).map(|(a, b)| a >= b),
@@ -826,7 +916,7 @@ fn results_md(preset: &str, results: &serde_json::Value, log: &[String], backend
             ),
         ));
         if task != TaskKind::Coverage {
-            let lm = g("mappo-local", "metric_mean");
+            let lm = metric(Method::MappoLocal);
             s.push_str(&claim(
                 cm.zip(lm).map(|(a, b)| a > b),
                 format!(
@@ -837,7 +927,7 @@ fn results_md(preset: &str, results: &serde_json::Value, log: &[String], backend
             ));
         }
         if task == TaskKind::Pursuit {
-            let nm = g("codimad-no-rnn", "metric_mean");
+            let nm = metric(Method::CodimadNoRnn);
             s.push_str(&claim(
                 cm.zip(nm).map(|(a, b)| a >= b),
                 format!(
@@ -856,6 +946,43 @@ fn results_md(preset: &str, results: &serde_json::Value, log: &[String], backend
     s
 }
 
+/// `results.json`: the preset, its budget, our results and the paper's.
+#[derive(Serialize, Deserialize)]
+pub struct ResultsFile {
+    /// The preset run.
+    pub preset: Preset,
+    /// Its budgets, after `--budget`.
+    pub budget: Budget,
+    /// Our Table II, by task name.
+    pub results: Results,
+    /// The paper's Table II (coverage, pursuit, box per method).
+    pub paper: BTreeMap<Method, [PaperCell; 3]>,
+}
+
+/// One of the paper's Table II cells.
+#[derive(Clone, Copy, Debug, Serialize, Deserialize)]
+pub struct PaperCell {
+    /// Metric mean (%).
+    pub metric_mean: f64,
+    /// Its standard deviation.
+    pub metric_std: f64,
+    /// Collisions per episode.
+    pub collisions_mean: f64,
+    /// Their standard deviation.
+    pub collisions_std: f64,
+}
+
+impl From<Cell> for PaperCell {
+    fn from(c: Cell) -> Self {
+        Self {
+            metric_mean: c.0,
+            metric_std: c.1,
+            collisions_mean: c.2,
+            collisions_std: c.3,
+        }
+    }
+}
+
 /// Runs the pipeline.
 pub fn run(a: PipelineArgs) -> Result<()> {
     let tasks: Vec<TaskKind> = match a.task.as_str() {
@@ -868,7 +995,7 @@ pub fn run(a: PipelineArgs) -> Result<()> {
         a.oracle.is_none() || tasks.len() == 1,
         "--oracle names one oracle: use it with one --task"
     );
-    let mut budget = Budget::preset(&a.preset)?;
+    let mut budget = Budget::preset(a.preset);
     if let Some(s) = a.budget.as_deref() {
         budget = crate::patch_config(budget, s, "--budget")?;
     }
@@ -879,7 +1006,7 @@ pub fn run(a: PipelineArgs) -> Result<()> {
     let backend = Backend::new(&a.server, a.server_token.clone())?;
     println!(
         "pipeline: preset {} ({}), tasks {}, environments on the {}, output {}",
-        a.preset,
+        a.preset.name(),
         serde_json::to_string(&budget)?,
         tasks
             .iter()
@@ -897,23 +1024,27 @@ pub fn run(a: PipelineArgs) -> Result<()> {
     let mut log = Vec::new();
     let t0 = Instant::now();
     let results_path = a.out.join("results.json");
-    let mut all: serde_json::Value = std::fs::read_to_string(&results_path)
+    // The other tasks' results of an earlier run into the same folder.
+    let mut all: Results = std::fs::read_to_string(&results_path)
         .ok()
-        .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
-        .and_then(|v| v.get("results").cloned())
-        .unwrap_or_else(|| serde_json::json!({}));
+        .and_then(|t| serde_json::from_str::<ResultsFile>(&t).ok())
+        .map(|f| f.results)
+        .unwrap_or_default();
     for task in tasks {
         let r = run_task(ctx, &mut log, task, &a.out, a.oracle.as_deref())?;
-        all[task.name()] = r;
+        all.insert(task.name().to_string(), r);
     }
-    let json = serde_json::json!({
-        "preset": a.preset,
-        "budget": budget,
-        "results": all,
-        "paper": PAPER.iter().map(|(k, v)| (k.to_string(), serde_json::Value::Array(v.iter().map(|c| serde_json::json!({"metric_mean": c.0, "metric_std": c.1, "collisions_mean": c.2, "collisions_std": c.3})).collect()))).collect::<serde_json::Map<_, _>>(),
-    });
-    std::fs::write(&results_path, serde_json::to_vec_pretty(&json)?)?;
-    let md = results_md(&a.preset, &all, &log, &backend.describe());
+    let file = ResultsFile {
+        preset: a.preset,
+        budget,
+        paper: Method::ALL
+            .iter()
+            .map(|&m| (m, m.paper().map(PaperCell::from)))
+            .collect(),
+        results: all,
+    };
+    std::fs::write(&results_path, serde_json::to_vec_pretty(&file)?)?;
+    let md = results_md(a.preset, &file.results, &log, &backend.describe());
     std::fs::write(a.out.join("results.md"), &md)?;
     println!("\n{md}");
     println!(

@@ -18,8 +18,8 @@ pub struct TrainArgs {
     #[arg(long, default_value = "oracle")]
     actor: ActorKind,
     /// demo, cpu or paper.
-    #[arg(long, default_value = "cpu")]
-    preset: String,
+    #[arg(long, value_enum, default_value_t = crate::pipeline::Preset::Cpu)]
+    preset: crate::pipeline::Preset,
     /// Override the preset's training budget (env steps).
     #[arg(long)]
     steps: Option<u64>,
@@ -49,7 +49,7 @@ pub struct TrainArgs {
 
 pub fn run(a: TrainArgs) -> Result<()> {
     let env_cfg = crate::env_config(a.task, None, a.config.as_deref())?;
-    let mut cfg = MappoConfig::preset_for(&a.preset, a.task).map_err(anyhow::Error::msg)?;
+    let mut cfg = MappoConfig::preset_for(a.preset.name(), a.task).map_err(anyhow::Error::msg)?;
     if let Some(s) = a.mappo.as_deref() {
         cfg = crate::patch_config(cfg, s, "--mappo")?;
     }

@@ -85,6 +85,7 @@ pub struct EnvBenchArgs {
     json: bool,
 }
 
+/// Runs `codimad bench ...`.
 pub fn run(cmd: BenchCmd) -> Result<()> {
     match cmd {
         BenchCmd::Env(a) => env_bench(a),

@@ -47,6 +47,7 @@ fn seed_base(s: usize) -> u64 {
     3_000_000 + 100_000 * s as u64
 }
 
+/// Runs `codimad eval`.
 pub fn run(a: EvalArgs) -> Result<()> {
     let spec: PolicySpec = a.policy.parse()?;
     let bar = ProgressBar::new((a.seeds * a.episodes) as u64);

@@ -35,6 +35,7 @@ pub struct Image {
 }
 
 impl Image {
+    /// A `w` × `h` image filled with `bg`.
     pub fn new(w: usize, h: usize, bg: [u8; 3]) -> Self {
         Self {
             w,
@@ -43,10 +44,12 @@ impl Image {
         }
     }
 
+    /// Width in pixels.
     pub fn width(&self) -> usize {
         self.w
     }
 
+    /// Height in pixels.
     pub fn height(&self) -> usize {
         self.h
     }
@@ -61,6 +64,7 @@ impl Image {
         }
     }
 
+    /// Sets pixel (x, y) to `c` (outside the image: nothing).
     pub fn set(&mut self, x: usize, y: usize, c: [u8; 3]) {
         if x < self.w && y < self.h {
             let k = (y * self.w + x) * 3;
@@ -68,6 +72,7 @@ impl Image {
         }
     }
 
+    /// Fills the rectangle [x0, x1) × [y0, y1) with `c`.
     pub fn fill_rect(&mut self, x0: f32, y0: f32, x1: f32, y1: f32, c: [u8; 3]) {
         let (xa, xb) = (x0.max(0.0) as usize, (x1.max(0.0) as usize).min(self.w));
         let (ya, yb) = (y0.max(0.0) as usize, (y1.max(0.0) as usize).min(self.h));
@@ -78,6 +83,7 @@ impl Image {
         }
     }
 
+    /// A disc (or, with `ring`, its outline) of radius `r` at (cx, cy).
     pub fn disc(&mut self, cx: f32, cy: f32, r: f32, c: [u8; 3], ring: bool) {
         let (x0, x1) = ((cx - r - 1.0).max(0.0) as usize, (cx + r + 1.0) as usize);
         let (y0, y1) = ((cy - r - 1.0).max(0.0) as usize, (cy + r + 1.0) as usize);
@@ -91,6 +97,7 @@ impl Image {
         }
     }
 
+    /// Writes the image as PNG.
     pub fn save(&self, path: &Path) -> Result<()> {
         let tmp = path.with_extension("png.tmp");
         let f =
@@ -255,6 +262,7 @@ pub fn draw_arena(env: &Env, highlight: Option<usize>) -> Image {
     img
 }
 
+/// Runs `codimad render-obs`.
 pub fn run(a: RenderObsArgs) -> Result<()> {
     std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
     for task in TaskKind::ALL {

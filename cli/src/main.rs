@@ -1,28 +1,14 @@
 //! `codimad`: the one command line of the project.
 //!
-//! It is a thin layer: every subcommand parses flags and calls a library
-//! (the simulation, the server, the client and the policies).
-
-mod backend;
-mod bench;
-mod bench_transport;
-mod eval;
-mod figures;
-mod font;
-mod golden;
-mod images;
-mod pipeline;
-mod plot;
-mod policy;
-mod record;
-mod replay;
-mod rollout;
-mod serve;
-mod train;
-mod train_student;
-mod watch;
+//! It is a thin layer: every subcommand parses flags and calls its module
+//! of the `codimad` library (cli/src/lib.rs), which calls the simulation,
+//! the server, the client and the policies.
 
 use anyhow::Result;
+use codimad::{
+    bench, eval, figures, golden, images, pipeline, plot, record, rollout, serve, train,
+    train_student, watch,
+};
 
 /// mimalloc rather than the system allocator: a step at M = 64 moves
 /// several 3 MiB buffers (observations, encoded bodies, socket reads), and
@@ -107,44 +93,4 @@ fn main() -> Result<()> {
         Command::Pipeline(a) => pipeline::run(a),
         Command::Watch(a) => watch::run(a),
     }
-}
-
-/// Parses a task config override given on the command line as JSON.
-pub(crate) fn env_config(
-    task: codimad_sim::TaskKind,
-    n_robots: Option<usize>,
-    config: Option<&str>,
-) -> Result<codimad_sim::EnvConfig> {
-    let mut overrides: serde_json::Value = match config {
-        Some(s) => {
-            serde_json::from_str(s).map_err(|e| anyhow::anyhow!("--config is not JSON: {e}"))?
-        }
-        None => serde_json::json!({}),
-    };
-    if let Some(n) = n_robots {
-        overrides["common"]["n_robots"] = serde_json::json!(n);
-    }
-    Ok(codimad_sim::EnvConfig::with_overrides(task, &overrides)?)
-}
-
-/// Overrides top-level fields of `cfg` with a JSON object from the flag
-/// `flag`; unknown fields are errors (configs with `deny_unknown_fields`
-/// would reject them anyway, this names the flag).
-pub(crate) fn patch_config<T: serde::Serialize + serde::de::DeserializeOwned>(
-    cfg: T,
-    json: &str,
-    flag: &str,
-) -> Result<T> {
-    use anyhow::Context;
-    let patch: serde_json::Value =
-        serde_json::from_str(json).with_context(|| format!("{flag} is not JSON"))?;
-    let mut base = serde_json::to_value(&cfg)?;
-    for (k, v) in patch
-        .as_object()
-        .with_context(|| format!("{flag} must be a JSON object"))?
-    {
-        anyhow::ensure!(base.get(k).is_some(), "unknown field `{k}` in {flag}");
-        base[k] = v.clone();
-    }
-    Ok(serde_json::from_value(base)?)
 }

@@ -26,7 +26,7 @@ use codimad_policies::student::dataset::{record_on, record_views, student_env, D
 use codimad_policies::student::{train_student, StudentConfig, StudentKind, StudentPolicy};
 use codimad_sim::{EnvConfig, RolloutSummary, TaskKind};
 
-use crate::backend::Backend;
+use crate::backend::{Backend, ServerSpec};
 use indicatif::{ProgressBar, ProgressStyle};
 use serde::{Deserialize, Serialize};
 
@@ -983,7 +983,104 @@ impl From<Cell> for PaperCell {
     }
 }
 
-/// Runs the pipeline.
+/// One run of the pipeline, as a library call: `codimad pipeline` builds
+/// one from its flags, tests build one directly.
+pub struct Pipeline {
+    /// The tasks, in order.
+    pub tasks: Vec<TaskKind>,
+    /// The preset (named in results.md).
+    pub preset: Preset,
+    /// The budgets: the preset's, or overridden.
+    pub budget: Budget,
+    /// Output folder (one sub-folder per task, results.md, results.json).
+    pub out: PathBuf,
+    /// An oracle checkpoint to distil instead of training one (one task).
+    pub oracle: Option<PathBuf>,
+    /// Where the environments run.
+    pub server: ServerSpec,
+    /// Bearer token of `server`.
+    pub server_token: Option<String>,
+}
+
+impl Pipeline {
+    /// `task` with `preset`'s budgets into `out`, on the embedded server.
+    pub fn new(task: TaskKind, preset: Preset, out: impl Into<PathBuf>) -> Self {
+        Self {
+            tasks: vec![task],
+            preset,
+            budget: Budget::preset(preset),
+            out: out.into(),
+            oracle: None,
+            server: ServerSpec::Embedded,
+            server_token: None,
+        }
+    }
+
+    /// Runs every stage of every task (skipping those already done), writes
+    /// results.json and results.md, and returns what results.json holds.
+    pub fn run(&self) -> Result<ResultsFile> {
+        let (tasks, budget) = (&self.tasks, &self.budget);
+        anyhow::ensure!(!tasks.is_empty(), "no task to run");
+        anyhow::ensure!(
+            self.oracle.is_none() || tasks.len() == 1,
+            "--oracle names one oracle: use it with one --task"
+        );
+        anyhow::ensure!(
+            budget.student_seeds >= 1 && budget.eval_seeds >= 1 && budget.eval_episodes >= 1,
+            "--budget: student_seeds, eval_seeds and eval_episodes must be at least 1"
+        );
+        let backend = Backend::new(&self.server, self.server_token.clone())?;
+        let names: Vec<&str> = tasks.iter().map(|t| t.name()).collect();
+        println!(
+            "pipeline: preset {} ({}), tasks {}, environments on the {}, output {}",
+            self.preset.name(),
+            serde_json::to_string(budget)?,
+            names.join(", "),
+            backend.describe(),
+            self.out.display()
+        );
+        std::fs::create_dir_all(&self.out)?;
+        let ctx = Ctx {
+            budget,
+            backend: &backend,
+        };
+        let mut log = Vec::new();
+        let t0 = Instant::now();
+        let results_path = self.out.join("results.json");
+        // The other tasks' results of an earlier run into the same folder.
+        let mut all: Results = std::fs::read_to_string(&results_path)
+            .ok()
+            .and_then(|t| serde_json::from_str::<ResultsFile>(&t).ok())
+            .map(|f| f.results)
+            .unwrap_or_default();
+        for &task in tasks {
+            let r = run_task(ctx, &mut log, task, &self.out, self.oracle.as_deref())?;
+            all.insert(task.name().to_string(), r);
+        }
+        let file = ResultsFile {
+            preset: self.preset,
+            budget: budget.clone(),
+            paper: Method::ALL
+                .iter()
+                .map(|&m| (m, m.paper().map(PaperCell::from)))
+                .collect(),
+            results: all,
+        };
+        std::fs::write(&results_path, serde_json::to_vec_pretty(&file)?)?;
+        let md = results_md(self.preset, &file.results, &log, &backend.describe());
+        std::fs::write(self.out.join("results.md"), &md)?;
+        println!("\n{md}");
+        println!(
+            "pipeline finished in {:.0} s: {} and {}",
+            t0.elapsed().as_secs_f64(),
+            self.out.join("results.md").display(),
+            results_path.display()
+        );
+        Ok(file)
+    }
+}
+
+/// `codimad pipeline`: the flags into a [`Pipeline`], run.
 pub fn run(a: PipelineArgs) -> Result<()> {
     let tasks: Vec<TaskKind> = match a.task.as_str() {
         "all" => TaskKind::ALL.to_vec(),
@@ -991,67 +1088,19 @@ pub fn run(a: PipelineArgs) -> Result<()> {
             .parse()
             .map_err(|e| anyhow::anyhow!("--task: {e} (or all)"))?],
     };
-    anyhow::ensure!(
-        a.oracle.is_none() || tasks.len() == 1,
-        "--oracle names one oracle: use it with one --task"
-    );
     let mut budget = Budget::preset(a.preset);
     if let Some(s) = a.budget.as_deref() {
         budget = crate::patch_config(budget, s, "--budget")?;
     }
-    anyhow::ensure!(
-        budget.student_seeds >= 1 && budget.eval_seeds >= 1 && budget.eval_episodes >= 1,
-        "--budget: student_seeds, eval_seeds and eval_episodes must be at least 1"
-    );
-    let backend = Backend::new(&a.server, a.server_token.clone())?;
-    println!(
-        "pipeline: preset {} ({}), tasks {}, environments on the {}, output {}",
-        a.preset.name(),
-        serde_json::to_string(&budget)?,
-        tasks
-            .iter()
-            .map(|t| t.name())
-            .collect::<Vec<_>>()
-            .join(", "),
-        backend.describe(),
-        a.out.display()
-    );
-    std::fs::create_dir_all(&a.out)?;
-    let ctx = Ctx {
-        budget: &budget,
-        backend: &backend,
-    };
-    let mut log = Vec::new();
-    let t0 = Instant::now();
-    let results_path = a.out.join("results.json");
-    // The other tasks' results of an earlier run into the same folder.
-    let mut all: Results = std::fs::read_to_string(&results_path)
-        .ok()
-        .and_then(|t| serde_json::from_str::<ResultsFile>(&t).ok())
-        .map(|f| f.results)
-        .unwrap_or_default();
-    for task in tasks {
-        let r = run_task(ctx, &mut log, task, &a.out, a.oracle.as_deref())?;
-        all.insert(task.name().to_string(), r);
-    }
-    let file = ResultsFile {
+    Pipeline {
+        tasks,
         preset: a.preset,
         budget,
-        paper: Method::ALL
-            .iter()
-            .map(|&m| (m, m.paper().map(PaperCell::from)))
-            .collect(),
-        results: all,
-    };
-    std::fs::write(&results_path, serde_json::to_vec_pretty(&file)?)?;
-    let md = results_md(a.preset, &file.results, &log, &backend.describe());
-    std::fs::write(a.out.join("results.md"), &md)?;
-    println!("\n{md}");
-    println!(
-        "pipeline finished in {:.0} s: {} and {}",
-        t0.elapsed().as_secs_f64(),
-        a.out.join("results.md").display(),
-        results_path.display()
-    );
+        out: a.out,
+        oracle: a.oracle,
+        server: a.server,
+        server_token: a.server_token,
+    }
+    .run()?;
     Ok(())
 }

@@ -30,7 +30,9 @@ const COLORS: [[u8; 3]; 6] = [
 
 /// One panel: several (x, y) series with a title.
 pub struct Panel<'a> {
+    /// The figure's title.
     pub title: &'a str,
+    /// The curves: a legend name and its (x, y) points.
     pub series: Vec<(String, Vec<(f64, f64)>)>,
 }
 
@@ -217,6 +219,7 @@ fn fmt_tick(v: f64, step: f64) -> String {
     }
 }
 
+/// Runs `codimad plot-training`.
 pub fn run(a: PlotArgs) -> Result<()> {
     let out = a
         .out

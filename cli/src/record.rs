@@ -49,6 +49,7 @@ pub struct RecordArgs {
     save: crate::replay::SaveArgs,
 }
 
+/// Runs `codimad record`.
 pub fn run(a: RecordArgs) -> Result<()> {
     let bar = ProgressBar::new(a.episodes as u64);
     bar.set_style(ProgressStyle::with_template(

@@ -34,6 +34,7 @@ pub struct RolloutArgs {
     json: bool,
 }
 
+/// Runs `codimad rollout`.
 pub fn run(a: RolloutArgs) -> Result<()> {
     let cfg = crate::env_config(a.task, a.n_robots, a.config.as_deref())?;
     let bar = ProgressBar::new(a.episodes as u64);

@@ -107,6 +107,7 @@ fn service(a: &ServeArgs) -> Result<Service> {
     Ok(service.with_token(a.token.clone()))
 }
 
+/// Runs `codimad serve` until Ctrl-C.
 pub fn run(a: ServeArgs) -> Result<()> {
     tracing_subscriber::fmt()
         .with_env_filter(

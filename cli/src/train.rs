@@ -47,6 +47,7 @@ pub struct TrainArgs {
     server_token: Option<String>,
 }
 
+/// Runs `codimad train-mappo`.
 pub fn run(a: TrainArgs) -> Result<()> {
     let env_cfg = crate::env_config(a.task, None, a.config.as_deref())?;
     let mut cfg = MappoConfig::preset_for(a.preset.name(), a.task).map_err(anyhow::Error::msg)?;

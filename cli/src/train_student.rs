@@ -35,6 +35,7 @@ pub struct TrainStudentArgs {
     resume: bool,
 }
 
+/// Runs `codimad train-student`.
 pub fn run(a: TrainStudentArgs) -> Result<()> {
     let mut cfg = StudentConfig::default();
     if let Some(s) = a.config.as_deref() {

@@ -275,6 +275,7 @@ fn try_open(url: &str) {
     }
 }
 
+/// Runs `codimad watch`.
 pub fn run(a: WatchArgs) -> Result<()> {
     anyhow::ensure!((1..=64).contains(&a.envs), "--envs must be in 1..=64");
     let (mut driver, env_cfg) = load_driver(&a)?;

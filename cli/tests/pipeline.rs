@@ -6,6 +6,9 @@
 use std::path::Path;
 use std::process::Command;
 
+use codimad::pipeline::{Budget, Method, Pipeline, Preset};
+use codimad_sim::TaskKind;
+
 fn pipeline(out: &Path, budget: &str) -> String {
     let repo = Path::new(env!("CARGO_MANIFEST_DIR")).parent().unwrap();
     let o = Command::new(env!("CARGO_BIN_EXE_codimad"))
@@ -108,5 +111,35 @@ fn pipeline_runs_every_stage_and_resumes() {
         .collect();
     assert_eq!(reran.len(), 1, "{third}");
     assert!(reran[0].contains("evaluation"), "{third}");
+
+    // The same run as a library call (every stage up to date): the typed
+    // results are those results.json holds.
+    let repo = Path::new(env!("CARGO_MANIFEST_DIR")).parent().unwrap();
+    let mut run = Pipeline::new(TaskKind::Pursuit, Preset::Demo, &dir);
+    run.oracle = Some(repo.join("checkpoints/pursuit/oracle"));
+    run.budget = Budget {
+        local_steps: 1600,
+        record_episodes: 16,
+        min_kept: 3,
+        student_epochs: 1,
+        eval_episodes: 6,
+        ..Budget::preset(Preset::Demo)
+    };
+    let file = run.run().expect("the pipeline as a library");
+    let pursuit = &file.results["pursuit"];
+    assert_eq!(pursuit.len(), Method::ALL.len());
+    for (m, e) in pursuit {
+        assert_eq!(e.episodes, 6, "{m:?}");
+        assert_eq!(e.per_seed.len(), e.seeds, "{m:?}");
+    }
+    let on_disk: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(dir.join("results.json")).unwrap()).unwrap();
+    assert_eq!(serde_json::to_value(&file).unwrap(), on_disk);
+    assert_eq!(
+        pursuit[&Method::Codimad].metric_mean,
+        on_disk["results"]["pursuit"]["codimad"]["metric_mean"]
+            .as_f64()
+            .unwrap()
+    );
     std::fs::remove_dir_all(&dir).ok();
 }

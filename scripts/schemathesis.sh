@@ -4,12 +4,12 @@
 # without a token and one with a token, both on 127.0.0.1. Zero failures
 # means the served document says exactly what the server does.
 #
-#   scripts/schemathesis.sh [VENV]   # VENV: a venv with schemathesis (default client-py/.venv)
+#   scripts/schemathesis.sh [VENV]   # VENV: a venv with schemathesis (default client-py/.venv-schemathesis)
 #
 # Needs target/release/codimad. The servers are stopped (by PID) on exit.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-venv="${1:-client-py/.venv}"
+venv="${1:-client-py/.venv-schemathesis}"
 bin="${CODIMAD_BIN:-target/release/codimad}"
 st="$venv/bin/schemathesis"
 [[ -x "$st" ]] || { echo "schemathesis is not installed in $venv" >&2; exit 1; }
@@ -19,28 +19,41 @@ pids=()
 cleanup() { for p in "${pids[@]}"; do kill "$p" 2>/dev/null || true; done; wait 2>/dev/null || true; }
 trap cleanup EXIT
 
-free_port() { "$venv/bin/python" -c 'import socket; s = socket.socket(); s.bind(("127.0.0.1", 0)); print(s.getsockname()[1])'; }
+# Two free loopback ports, both sockets held while picking (so they differ).
+read -r open_port locked_port < <("$venv/bin/python" -c 'import socket; s, t = socket.socket(), socket.socket(); s.bind(("127.0.0.1", 0)); t.bind(("127.0.0.1", 0)); print(s.getsockname()[1], t.getsockname()[1])')
 
 # Small limits: fuzzed creates stay cheap (the served document states them).
 limits=(--max-envs 8 --max-sessions 16)
 token="schemathesis-$RANDOM"
-open_port=$(free_port)
 "$bin" serve --http "127.0.0.1:$open_port" "${limits[@]}" >/dev/null 2>&1 &
 pids+=($!)
-locked_port=$(free_port)
 "$bin" serve --http "127.0.0.1:$locked_port" --token "$token" "${limits[@]}" >/dev/null 2>&1 &
 pids+=($!)
 
+# Waits for the server on port $1, then checks that GET /v1/info without a
+# token answers $2 (200 open, 401 locked): the right server is on the port.
 wait_up() {
-    for _ in $(seq 100); do
-        "$venv/bin/python" -c "import urllib.request, sys; urllib.request.urlopen('http://127.0.0.1:$1/healthz')" 2>/dev/null && return 0
-        sleep 0.1
-    done
-    echo "server on port $1 did not start" >&2
-    return 1
+    "$venv/bin/python" - "$1" "$2" <<'PY'
+import sys, time, urllib.error, urllib.request
+port, want = sys.argv[1], int(sys.argv[2])
+for _ in range(200):
+    try:
+        urllib.request.urlopen(f"http://127.0.0.1:{port}/healthz", timeout=1)
+        break
+    except OSError:
+        time.sleep(0.05)
+else:
+    sys.exit(f"server on port {port} did not start")
+try:
+    got = urllib.request.urlopen(f"http://127.0.0.1:{port}/v1/info", timeout=5).status
+except urllib.error.HTTPError as e:
+    got = e.code
+if got != want:
+    sys.exit(f"port {port}: GET /v1/info answered {got}, expected {want}")
+PY
 }
-wait_up "$open_port"
-wait_up "$locked_port"
+wait_up "$open_port" 200
+wait_up "$locked_port" 401
 
 run() { # label url [extra args]
     local label=$1 url=$2

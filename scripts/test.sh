@@ -36,6 +36,19 @@ step "tests"
 cargo test --release --workspace
 
 step "python client (client-py)"
+# A virtual environment at $1 unless one is there.
+make_venv() {
+    local py="${PYTHON:-python3}" dir=$1
+    if [[ ! -x "$dir/bin/python" ]]; then
+        # Debian's python3 may lack ensurepip (python3-venv): fall back to virtualenv.
+        "$py" -m venv "$dir" 2>/dev/null || {
+            rm -rf "$dir"
+            # (PIP_BREAK_SYSTEM_PACKAGES: a --user install on a PEP 668 system)
+            PIP_BREAK_SYSTEM_PACKAGES=1 "$py" -m pip install --quiet --user virtualenv
+            "$py" -m virtualenv --quiet "$dir"
+        }
+    fi
+}
 python_stage() {
     # Set CODIMAD_SKIP_PYTHON=1 to run the Rust checks only.
     if [[ "${CODIMAD_SKIP_PYTHON:-0}" == 1 ]]; then
@@ -43,16 +56,8 @@ python_stage() {
         return
     fi
     cargo build --release -p codimad
-    local py="${PYTHON:-python3}" venv=client-py/.venv
-    if [[ ! -x "$venv/bin/python" ]]; then
-        # Debian's python3 may lack ensurepip (python3-venv): fall back to virtualenv.
-        "$py" -m venv "$venv" 2>/dev/null || {
-            rm -rf "$venv"
-            # (PIP_BREAK_SYSTEM_PACKAGES: a --user install on a PEP 668 system)
-            PIP_BREAK_SYSTEM_PACKAGES=1 "$py" -m pip install --quiet --user virtualenv
-            "$py" -m virtualenv --quiet "$venv"
-        }
-    fi
+    local venv=client-py/.venv
+    make_venv "$venv"
     "$venv/bin/python" -m pip install --quiet --disable-pip-version-check -e 'client-py[test]'
     "$venv/bin/ruff" check client-py
     "$venv/bin/ruff" format --check client-py
@@ -92,9 +97,12 @@ PY
     rm -f "$log"
 
     step "OpenAPI document against the server (schemathesis)"
+    # Its own venv, so that its pins never change the client's test tools.
     # Pinned: a newer schemathesis may add checks (scripts/schemathesis.toml).
-    "$venv/bin/python" -m pip install --quiet --disable-pip-version-check 'schemathesis==4.32.5'
-    CODIMAD_BIN="$bin" scripts/schemathesis.sh "$venv"
+    local stv=client-py/.venv-schemathesis
+    make_venv "$stv"
+    "$stv/bin/python" -m pip install --quiet --disable-pip-version-check 'schemathesis==4.32.5'
+    CODIMAD_BIN="$bin" scripts/schemathesis.sh "$stv"
 }
 python_stage
 

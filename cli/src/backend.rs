@@ -7,7 +7,7 @@ use std::time::Duration;
 
 use anyhow::{bail, Context, Result};
 use codimad_client::{EnvBatch, Format, HttpClient, ZenohClient};
-use codimad_policies::envs::{ClientEnv, LocalEnv, TrainEnv};
+use codimad_policies::envs::{local_env, ClientEnv, TrainEnv};
 use codimad_server::http::BackgroundServer;
 use codimad_server::zenoh::NetConfig;
 use codimad_server::{CreateBatch, Limits};
@@ -167,7 +167,7 @@ impl Backend {
         }
         match self {
             Backend::InProcess => Ok(Opened {
-                env: Box::new(LocalEnv::new(cfg.clone(), m, seed, views)?),
+                env: Box::new(local_env(cfg.clone(), m, seed, views)?),
                 session_id: None,
             }),
             Backend::Http(c, _) => wrap(c.create(&req()?, Format::Safetensors)?, cfg),

@@ -96,7 +96,7 @@ pub fn run(cmd: BenchCmd) -> Result<()> {
 }
 
 fn mappo_bench(a: MappoBenchArgs) -> Result<()> {
-    use codimad_policies::envs::LocalEnv;
+    use codimad_policies::envs::local_env;
     use codimad_policies::mappo::{self, MappoConfig, ObsLayout};
     let env_cfg = crate::env_config(a.task, None, None)?;
     // The cpu preset as training uses it for this task (the box oracle reads the state).
@@ -110,8 +110,8 @@ fn mappo_bench(a: MappoBenchArgs) -> Result<()> {
         ..base
     };
     let views = ObsLayout::new(a.actor).views();
-    let mut env = LocalEnv::new(env_cfg.clone(), cfg.num_envs, 0, views)?;
-    let mut eval_env = LocalEnv::new(env_cfg.clone(), 1, 0, views)?;
+    let mut env = local_env(env_cfg.clone(), cfg.num_envs, 0, views)?;
+    let mut eval_env = local_env(env_cfg.clone(), 1, 0, views)?;
     let dir = std::env::temp_dir().join(format!("codimad-bench-mappo-{}", std::process::id()));
     let mut stats = Vec::new();
     let spec = mappo::RunSpec {

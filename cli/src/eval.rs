@@ -2,7 +2,7 @@
 
 use anyhow::{bail, Result};
 use clap::Args;
-use codimad_policies::eval::{evaluate_on, Controller, MeanStd};
+use codimad_policies::eval::{evaluate_on, Controller};
 use codimad_sim::{rollout_team, EnvConfig, EpisodeInfo, RolloutSummary, TaskKind};
 use indicatif::{ProgressBar, ProgressStyle};
 
@@ -112,22 +112,16 @@ fn report(a: &EvalArgs, per_seed: &[RolloutSummary]) -> Result<()> {
             r.episodes
         );
     }
-    let metric = MeanStd::of(&per_seed.iter().map(|r| r.metric_mean).collect::<Vec<_>>());
-    let coll = MeanStd::of(
-        &per_seed
-            .iter()
-            .map(|r| r.collisions_mean)
-            .collect::<Vec<_>>(),
-    );
+    let e = crate::pipeline::MethodEval::of(per_seed.to_vec());
     println!(
         "{} {}: {} {:.1} ± {:.1}, collisions {:.2} ± {:.2} over {} seeds × {} episodes",
         a.task,
         a.policy,
         a.task.metric_name(),
-        metric.mean,
-        metric.std,
-        coll.mean,
-        coll.std,
+        e.metric_mean,
+        e.metric_std,
+        e.collisions_mean,
+        e.collisions_std,
         a.seeds,
         a.episodes
     );
@@ -138,10 +132,10 @@ fn report(a: &EvalArgs, per_seed: &[RolloutSummary]) -> Result<()> {
                 "task": a.task.name(),
                 "policy": a.policy,
                 "metric": a.task.metric_name(),
-                "metric_mean": metric.mean,
-                "metric_std": metric.std,
-                "collisions_mean": coll.mean,
-                "collisions_std": coll.std,
+                "metric_mean": e.metric_mean,
+                "metric_std": e.metric_std,
+                "collisions_mean": e.collisions_mean,
+                "collisions_std": e.collisions_std,
                 "episodes": a.episodes,
                 "seeds": a.seeds,
                 "per_seed": per_seed,

@@ -4,7 +4,7 @@
 use std::path::Path;
 
 use anyhow::{Context, Result};
-use codimad_policies::envs::{LocalEnv, TrainEnv};
+use codimad_policies::envs::{local_env, TrainEnv};
 use codimad_policies::student::dataset::Dataset;
 use codimad_policies::student::StudentPolicy;
 use codimad_sim::{View, ViewSet, CELLS};
@@ -286,10 +286,9 @@ pub fn fig5(codimad: &Path, bc: &Path, out: &Path) -> Result<()> {
     let mut panels = Vec::new();
     for (name, dir) in [("CoDiMAD", codimad), ("BC-RNN", bc)] {
         let env_cfg = StudentPolicy::load(dir, 0)?.meta().env.clone();
-        let mut start =
-            LocalEnv::new(env_cfg.clone(), 1, 4_000_000, ViewSet::of(&[View::Student]))?;
+        let mut start = local_env(env_cfg.clone(), 1, 4_000_000, ViewSet::of(&[View::Student]))?;
         start.reset(4_000_000)?;
-        let mut img = draw_arena(&start.inner().envs()[0], None);
+        let mut img = draw_arena(&start.batch().vec_env().envs()[0], None);
         let s = 3.0;
         let side = env_cfg.common.arena_size;
         let colors = [
@@ -302,8 +301,7 @@ pub fn fig5(codimad: &Path, bc: &Path, out: &Path) -> Result<()> {
         let mut metrics = Vec::new();
         for k in 0..5u64 {
             let mut pol = StudentPolicy::load(dir, k)?;
-            let mut env =
-                LocalEnv::new(env_cfg.clone(), 1, 4_000_000, ViewSet::of(&[View::Student]))?;
+            let mut env = local_env(env_cfg.clone(), 1, 4_000_000, ViewSet::of(&[View::Student]))?;
             env.reset(4_000_000)?;
             let n = env.n_robots();
             let mut reset = vec![true; n];
@@ -315,7 +313,7 @@ pub fn fig5(codimad: &Path, bc: &Path, out: &Path) -> Result<()> {
                     metrics.push(info.metric);
                     break;
                 }
-                for p in env.inner().envs()[0].robot_positions() {
+                for p in env.batch().vec_env().envs()[0].robot_positions() {
                     img.disc(p.x * s, (side - p.y) * s, 1.2, colors[k as usize], false);
                 }
             }

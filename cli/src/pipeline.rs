@@ -236,15 +236,6 @@ impl Method {
         }
     }
 
-    /// The student of this row, if it is one.
-    fn student(kind: StudentKind) -> Method {
-        match kind {
-            StudentKind::Codimad => Method::Codimad,
-            StudentKind::BcRnn => Method::BcRnn,
-            StudentKind::CodimadNoRnn => Method::CodimadNoRnn,
-        }
-    }
-
     /// The paper's Table II cells (coverage, pursuit, box).
     pub fn paper(self) -> [Cell; 3] {
         match self {
@@ -277,6 +268,17 @@ impl Method {
     }
 }
 
+impl From<StudentKind> for Method {
+    /// The row of a student.
+    fn from(kind: StudentKind) -> Self {
+        match kind {
+            StudentKind::Codimad => Method::Codimad,
+            StudentKind::BcRnn => Method::BcRnn,
+            StudentKind::CodimadNoRnn => Method::CodimadNoRnn,
+        }
+    }
+}
+
 /// One method's evaluation on one task: means and standard deviations over
 /// its seeds (students: one per student seed), and each seed's summary.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -298,7 +300,8 @@ pub struct MethodEval {
 }
 
 impl MethodEval {
-    fn of(per_seed: Vec<RolloutSummary>) -> Self {
+    /// The aggregate of per-seed summaries.
+    pub fn of(per_seed: Vec<RolloutSummary>) -> Self {
         let m = MeanStd::of(&per_seed.iter().map(|r| r.metric_mean).collect::<Vec<_>>());
         let c = MeanStd::of(
             &per_seed
@@ -751,38 +754,52 @@ impl<'a> TaskRun<'a> {
         let b = self.budget;
         let dir = self.tdir.join("eval");
         let inputs = serde_json::json!({"stage": "eval", "oracle": oracle.hash, "local": local.hash, "students": students, "seeds": b.eval_seeds, "episodes": b.eval_episodes});
-        let (_, eval) = stage(log, &self.label(5, "evaluation"), &dir, inputs, |_, _| {
-            let mut out = TaskEval::new();
-            let total = (2 * b.eval_seeds + 3 * b.student_seeds) * b.eval_episodes;
-            let bar = bar(total as u64, "episodes")?;
-            for (method, dir) in [
-                (Method::Oracle, oracle.dir.clone()),
-                (Method::MappoLocal, local.dir.join("checkpoint")),
-            ] {
-                bar.set_message(method.key().to_string());
-                let (mut c, cfg) = MappoController::load(&dir)?;
-                let per: Vec<RolloutSummary> = (0..b.eval_seeds)
-                    .map(|s| eval_one(self.ctx, &mut c, &cfg, s, &bar))
-                    .collect::<Result<_>>()?;
-                out.insert(method, MethodEval::of(per));
+        let label = self.label(5, "evaluation");
+        let work = |_: &Path, _: bool| Ok(serde_json::to_value(self.evaluate(oracle, local)?)?);
+        let (_, eval) = stage(log, &label, &dir, inputs.clone(), work)?;
+        match serde_json::from_value(eval) {
+            Ok(e) => Ok(e),
+            Err(e) => {
+                // A record of an older layout: redone once.
+                println!("{label}: its stage.json does not read back ({e}), redoing");
+                std::fs::remove_file(dir.join("stage.json"))?;
+                let (_, eval) = stage(log, &label, &dir, inputs, work)?;
+                serde_json::from_value(eval).context("the evaluation's stage.json")
             }
-            for kind in STUDENTS {
-                bar.set_message(kind.name().to_string());
-                let per: Vec<RolloutSummary> = (0..b.student_seeds)
-                    .map(|s| {
-                        let dir = self.tdir.join(format!("{}-s{s}", kind.name()));
-                        let pol = StudentPolicy::load(&dir, s as u64)?;
-                        let cfg = pol.meta().env.clone();
-                        eval_one(self.ctx, &mut StudentController(pol), &cfg, s, &bar)
-                    })
-                    .collect::<Result<_>>()?;
-                out.insert(Method::student(kind), MethodEval::of(per));
-            }
-            bar.finish_and_clear();
-            Ok(serde_json::to_value(&out)?)
-        })?;
-        // (a record of an older version that does not read back is redone)
-        serde_json::from_value(eval).context("the evaluation's stage.json")
+        }
+    }
+
+    /// Every method over the budget's seeds × episodes.
+    fn evaluate(&self, oracle: &Oracle, local: &Done) -> Result<TaskEval> {
+        let b = self.budget;
+        let mut out = TaskEval::new();
+        let total = (2 * b.eval_seeds + 3 * b.student_seeds) * b.eval_episodes;
+        let bar = bar(total as u64, "episodes")?;
+        for (method, dir) in [
+            (Method::Oracle, oracle.dir.clone()),
+            (Method::MappoLocal, local.dir.join("checkpoint")),
+        ] {
+            bar.set_message(method.key().to_string());
+            let (mut c, cfg) = MappoController::load(&dir)?;
+            let per: Vec<RolloutSummary> = (0..b.eval_seeds)
+                .map(|s| eval_one(self.ctx, &mut c, &cfg, s, &bar))
+                .collect::<Result<_>>()?;
+            out.insert(method, MethodEval::of(per));
+        }
+        for kind in STUDENTS {
+            bar.set_message(kind.name().to_string());
+            let per: Vec<RolloutSummary> = (0..b.student_seeds)
+                .map(|s| {
+                    let dir = self.tdir.join(format!("{}-s{s}", kind.name()));
+                    let pol = StudentPolicy::load(&dir, s as u64)?;
+                    let cfg = pol.meta().env.clone();
+                    eval_one(self.ctx, &mut StudentController(pol), &cfg, s, &bar)
+                })
+                .collect::<Result<_>>()?;
+            out.insert(Method::from(kind), MethodEval::of(per));
+        }
+        bar.finish_and_clear();
+        Ok(out)
     }
 
     /// Stage 6: training curves, Fig. 4 (pursuit) and Fig. 5 (not box).
@@ -1047,12 +1064,7 @@ impl Pipeline {
         let mut log = Vec::new();
         let t0 = Instant::now();
         let results_path = self.out.join("results.json");
-        // The other tasks' results of an earlier run into the same folder.
-        let mut all: Results = std::fs::read_to_string(&results_path)
-            .ok()
-            .and_then(|t| serde_json::from_str::<ResultsFile>(&t).ok())
-            .map(|f| f.results)
-            .unwrap_or_default();
+        let mut all = earlier_results(&results_path);
         for &task in tasks {
             let r = run_task(ctx, &mut log, task, &self.out, self.oracle.as_deref())?;
             all.insert(task.name().to_string(), r);
@@ -1080,6 +1092,31 @@ impl Pipeline {
     }
 }
 
+/// The results of an earlier run into the same folder, task by task (the
+/// other tasks of a `--task X` run stay in results.json); a task that does
+/// not read back is left out, with a warning.
+fn earlier_results(path: &Path) -> Results {
+    let Some(v) = std::fs::read_to_string(path)
+        .ok()
+        .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
+    else {
+        return Results::new();
+    };
+    let mut out = Results::new();
+    for (task, r) in v["results"].as_object().into_iter().flatten() {
+        match serde_json::from_value::<TaskEval>(r.clone()) {
+            Ok(e) => {
+                out.insert(task.clone(), e);
+            }
+            Err(e) => println!(
+                "warning: {}: the results of `{task}` do not read back ({e}); left out",
+                path.display()
+            ),
+        }
+    }
+    out
+}
+
 /// `codimad pipeline`: the flags into a [`Pipeline`], run.
 pub fn run(a: PipelineArgs) -> Result<()> {
     let tasks: Vec<TaskKind> = match a.task.as_str() {
@@ -1103,4 +1140,27 @@ pub fn run(a: PipelineArgs) -> Result<()> {
     }
     .run()?;
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The hand-written names are the serde names (results.json keys, the
+    /// stage hashes' `mappo` field) and the clap values.
+    #[test]
+    fn names_agree_with_serde_and_clap() {
+        for m in Method::ALL {
+            assert_eq!(serde_json::to_value(m).unwrap(), m.key());
+        }
+        for p in [Preset::Demo, Preset::Cpu, Preset::Paper] {
+            assert_eq!(serde_json::to_value(p).unwrap(), p.name());
+            let clap_name = p.to_possible_value().map(|v| v.get_name().to_string());
+            assert_eq!(clap_name.as_deref(), Some(p.name()));
+            assert_eq!(Budget::preset(p).mappo_preset, p);
+        }
+        for k in STUDENTS {
+            assert_eq!(Method::from(k).key(), k.name());
+        }
+    }
 }

@@ -112,10 +112,28 @@ fn pipeline_runs_every_stage_and_resumes() {
     assert_eq!(reran.len(), 1, "{third}");
     assert!(reran[0].contains("evaluation"), "{third}");
 
-    // The same run as a library call (every stage up to date): the typed
-    // results are those results.json holds.
+    library_run(&dir);
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+/// Every stage's record, to see that nothing reran.
+fn records(dir: &Path) -> Vec<(std::path::PathBuf, Vec<u8>)> {
+    let mut out = Vec::new();
+    for e in std::fs::read_dir(dir.join("pursuit")).unwrap().flatten() {
+        let p = e.path().join("stage.json");
+        if let Ok(b) = std::fs::read(&p) {
+            out.push((p, b));
+        }
+    }
+    out.sort();
+    out
+}
+
+/// The last run again as a library call: every stage is up to date (no
+/// record rewritten), and the typed results are those results.json holds.
+fn library_run(dir: &Path) {
     let repo = Path::new(env!("CARGO_MANIFEST_DIR")).parent().unwrap();
-    let mut run = Pipeline::new(TaskKind::Pursuit, Preset::Demo, &dir);
+    let mut run = Pipeline::new(TaskKind::Pursuit, Preset::Demo, dir);
     run.oracle = Some(repo.join("checkpoints/pursuit/oracle"));
     run.budget = Budget {
         local_steps: 1600,
@@ -125,21 +143,20 @@ fn pipeline_runs_every_stage_and_resumes() {
         eval_episodes: 6,
         ..Budget::preset(Preset::Demo)
     };
+    let before = records(dir);
+    assert_eq!(before.len(), 6, "{before:?}");
     let file = run.run().expect("the pipeline as a library");
+    assert!(records(dir) == before, "a stage reran");
     let pursuit = &file.results["pursuit"];
     assert_eq!(pursuit.len(), Method::ALL.len());
     for (m, e) in pursuit {
-        assert_eq!(e.episodes, 6, "{m:?}");
-        assert_eq!(e.per_seed.len(), e.seeds, "{m:?}");
+        let seeds = match m {
+            Method::Oracle | Method::MappoLocal => run.budget.eval_seeds,
+            _ => run.budget.student_seeds,
+        };
+        assert_eq!((e.seeds, e.episodes), (seeds, 6), "{m:?}");
     }
     let on_disk: serde_json::Value =
         serde_json::from_slice(&std::fs::read(dir.join("results.json")).unwrap()).unwrap();
     assert_eq!(serde_json::to_value(&file).unwrap(), on_disk);
-    assert_eq!(
-        pursuit[&Method::Codimad].metric_mean,
-        on_disk["results"]["pursuit"]["codimad"]["metric_mean"]
-            .as_f64()
-            .unwrap()
-    );
-    std::fs::remove_dir_all(&dir).ok();
 }

@@ -1,7 +1,7 @@
 //! The in-process back end: a `VecEnv` in this process, no serialisation.
 
 use codimad_proto::{codec, BatchInfo, CreateBatch, Observation, StepOutput};
-use codimad_sim::VecEnv;
+use codimad_sim::{BatchConfig, VecEnv};
 
 use crate::{ClientResult, EnvBatch};
 
@@ -17,6 +17,20 @@ impl LocalBatch {
         let env = VecEnv::new(req.batch_config()?)?;
         let info = BatchInfo::of("local".into(), &env);
         Ok(Self { env, info })
+    }
+
+    /// Builds a batch from a simulation config (as [`Self::new`] once the
+    /// request is parsed).
+    pub fn from_config(cfg: BatchConfig) -> ClientResult<Self> {
+        let env = VecEnv::new(cfg)?;
+        let info = BatchInfo::of("local".into(), &env);
+        Ok(Self { env, info })
+    }
+
+    /// The observations now, without a reset (after creation: those of
+    /// the creation seeds).
+    pub fn observation(&self) -> Observation {
+        codec::observation(&self.env)
     }
 
     /// The simulation, for inspection.

@@ -1,10 +1,12 @@
 //! The environment interface of the learning workers.
 //!
 //! [`TrainEnv`] is the few operations a trainer or evaluator needs of a
-//! batch; it is implemented for the in-process [`VecEnv`] here and for the
-//! network clients by `codimad-client`.
+//! batch, over the last step's outputs. Every batch is a `codimad-client`
+//! `EnvBatch` (in-process [`LocalBatch`], HTTP, zenoh): [`ClientEnv`] holds
+//! one and its last outputs; [`local_env`] builds the in-process one.
 
-use codimad_sim::{AutoresetMode, BatchConfig, EnvConfig, EpisodeInfo, VecEnv, View, ViewSet};
+use codimad_client::LocalBatch;
+use codimad_sim::{AutoresetMode, BatchConfig, EnvConfig, EpisodeInfo, View, ViewSet};
 
 use crate::error::PolicyResult;
 
@@ -36,68 +38,32 @@ pub trait TrainEnv {
     fn final_info(&self) -> &[Option<EpisodeInfo>];
 }
 
-/// The in-process batch.
-pub struct LocalEnv {
-    inner: VecEnv,
-}
+/// The in-process batch: the client's [`LocalBatch`] (the one in-process
+/// implementation of `EnvBatch`) seen as a [`TrainEnv`].
+pub type LocalEnv = ClientEnv<LocalBatch>;
 
-impl LocalEnv {
-    /// A SameStep batch of `num_envs` envs of `env` rendering `views`.
-    pub fn new(env: EnvConfig, num_envs: usize, seed: u64, views: ViewSet) -> PolicyResult<Self> {
-        Ok(Self {
-            inner: VecEnv::new(BatchConfig {
-                env,
-                num_envs,
-                seed,
-                views,
-                autoreset: AutoresetMode::SameStep,
-            })?,
-        })
-    }
-
-    /// The wrapped batch.
-    pub fn inner(&self) -> &VecEnv {
-        &self.inner
-    }
-}
-
-impl TrainEnv for LocalEnv {
-    fn num_envs(&self) -> usize {
-        self.inner.num_envs()
-    }
-    fn n_robots(&self) -> usize {
-        self.inner.n_robots()
-    }
-    fn state_dim(&self) -> usize {
-        self.inner.state_dim()
-    }
-    fn reset(&mut self, seed: u64) -> PolicyResult<()> {
-        Ok(self.inner.reset_seeded(seed)?)
-    }
-    fn step(&mut self, actions: &[f32]) -> PolicyResult<()> {
-        Ok(self.inner.step(actions)?)
-    }
-    fn view(&self, v: View) -> &[f32] {
-        self.inner.buffers().view(v)
-    }
-    fn final_view(&self, v: View) -> &[f32] {
-        self.inner.final_obs().view(v)
-    }
-    fn reward(&self) -> &[f32] {
-        &self.inner.buffers().reward
-    }
-    fn terminated(&self) -> &[bool] {
-        &self.inner.buffers().terminated
-    }
-    fn truncated(&self) -> &[bool] {
-        &self.inner.buffers().truncated
-    }
-    fn collisions(&self) -> &[u32] {
-        &self.inner.buffers().collisions
-    }
-    fn final_info(&self) -> &[Option<EpisodeInfo>] {
-        self.inner.final_info()
-    }
+/// A same_step in-process batch of `num_envs` envs of `env` rendering
+/// `views`, env `i` at its creation seed `seed + i` (not reset again).
+pub fn local_env(
+    env: EnvConfig,
+    num_envs: usize,
+    seed: u64,
+    views: ViewSet,
+) -> PolicyResult<LocalEnv> {
+    let batch = LocalBatch::from_config(BatchConfig {
+        env,
+        num_envs,
+        seed,
+        views,
+        autoreset: AutoresetMode::SameStep,
+    })
+    .map_err(client_err)?;
+    let obs = batch.observation();
+    Ok(ClientEnv {
+        batch,
+        obs,
+        last: Default::default(),
+    })
 }
 
 /// Any `codimad-client` batch (in-process or over the network) as a

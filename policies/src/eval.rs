@@ -9,7 +9,7 @@ use candle_core::{DType, Device, Tensor};
 use codimad_sim::{EnvConfig, EpisodeInfo, View, ViewSet, GRID};
 use serde::{Deserialize, Serialize};
 
-use crate::envs::{LocalEnv, TrainEnv};
+use crate::envs::{local_env, TrainEnv};
 use crate::error::{PolicyError, PolicyResult};
 use crate::mappo::MappoModel;
 use crate::student::StudentPolicy;
@@ -99,7 +99,7 @@ pub fn evaluate_controller(
     progress: &mut dyn FnMut(usize),
 ) -> PolicyResult<Vec<EpisodeInfo>> {
     let m = num_envs.min(episodes).max(1);
-    let mut env = LocalEnv::new(env_cfg.clone(), m, seed, ctrl.views())?;
+    let mut env = local_env(env_cfg.clone(), m, seed, ctrl.views())?;
     evaluate_on(ctrl, &mut env, episodes, seed, progress)
 }
 
@@ -174,7 +174,7 @@ impl MeanStd {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::envs::LocalEnv;
+    use crate::envs::local_env;
     use crate::mappo::{ActorKind, MappoConfig, ObsLayout};
     use codimad_sim::{EnvConfig, TaskKind};
 
@@ -182,7 +182,7 @@ mod tests {
     fn the_controller_keeps_no_graph_between_steps() {
         let env_cfg = EnvConfig::new(TaskKind::Pursuit);
         let views = ObsLayout::new(ActorKind::Oracle).views();
-        let mut env = LocalEnv::new(env_cfg.clone(), 2, 0, views).unwrap();
+        let mut env = local_env(env_cfg.clone(), 2, 0, views).unwrap();
         env.reset(0).unwrap();
         let cfg = MappoConfig::default();
         let state_dim = codimad_sim::Env::state_dim(&env_cfg);

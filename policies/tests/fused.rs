@@ -17,7 +17,7 @@
 
 use std::path::PathBuf;
 
-use codimad_policies::envs::{LocalEnv, TrainEnv};
+use codimad_policies::envs::{local_env, TrainEnv};
 use codimad_policies::student::{FusedStudent, StudentKind, StudentPolicy};
 use codimad_sim::{View, ViewSet};
 
@@ -54,7 +54,7 @@ fn compare(name: &str, kind: StudentKind) -> (f32, f32, f32, usize, f32) {
     let mut no_reset = FusedStudent::load(&dir, seed).expect("fused student");
     assert_eq!(fused.kind(), kind);
     let env_cfg = candle.meta().env.clone();
-    let mut env = LocalEnv::new(env_cfg, ENVS, 100, ViewSet::of(&[View::Student])).expect("env");
+    let mut env = local_env(env_cfg, ENVS, 100, ViewSet::of(&[View::Student])).expect("env");
     env.reset(100).expect("reset");
     let n = env.n_robots();
     let mut reset = vec![true; ENVS * n];

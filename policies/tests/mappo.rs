@@ -2,7 +2,7 @@
 //! values, checkpoints round-trip, and a short run improves the return.
 
 use candle_core::{DType, Device, Tensor};
-use codimad_policies::envs::{LocalEnv, TrainEnv};
+use codimad_policies::envs::{local_env, TrainEnv};
 use codimad_policies::mappo::{self, ActorKind, MappoConfig, MappoModel, ObsLayout};
 use codimad_policies::nn::gaussian_log_prob;
 use codimad_sim::{EnvConfig, TaskKind, GRID};
@@ -144,7 +144,7 @@ fn save_load_gives_identical_actions() {
     model.save(&dir, &meta).unwrap();
     let (back, meta2) = MappoModel::load(&dir).unwrap();
     assert_eq!(meta2.kind, ActorKind::Oracle);
-    let mut env = LocalEnv::new(env_cfg, 3, 5, ObsLayout::new(ActorKind::Oracle).views()).unwrap();
+    let mut env = local_env(env_cfg, 3, 5, ObsLayout::new(ActorKind::Oracle).views()).unwrap();
     let a = mappo::evaluate(&model, &mut env, 3, 11).unwrap();
     let b = mappo::evaluate(&back, &mut env, 3, 11).unwrap();
     assert_eq!(a, b);
@@ -170,8 +170,8 @@ fn a_short_run_on_an_easy_config_improves_the_return() {
         ..MappoConfig::default()
     };
     let views = ObsLayout::new(ActorKind::Local).views();
-    let mut env = LocalEnv::new(env_cfg.clone(), cfg.num_envs, 1, views).unwrap();
-    let mut eval_env = LocalEnv::new(env_cfg.clone(), 16, 0, views).unwrap();
+    let mut env = local_env(env_cfg.clone(), cfg.num_envs, 1, views).unwrap();
+    let mut eval_env = local_env(env_cfg.clone(), 16, 0, views).unwrap();
     let before = {
         let m = MappoModel::new(ActorKind::Local, &cfg, env.state_dim(), 1, 3).unwrap();
         let infos = mappo::evaluate(&m, &mut eval_env, 16, 99).unwrap();
@@ -247,8 +247,8 @@ fn a_resumed_run_ends_bitwise_equal_to_an_uninterrupted_one() {
     let views = ObsLayout::new(ActorKind::Local).views();
     let base = std::env::temp_dir().join(format!("codimad-mappo-resume-{}", std::process::id()));
     let run = |dir: &std::path::Path, iters: u64, resume: bool| {
-        let mut env = LocalEnv::new(env_cfg.clone(), 2, 0, views).unwrap();
-        let mut eval_env = LocalEnv::new(env_cfg.clone(), 2, 0, views).unwrap();
+        let mut env = local_env(env_cfg.clone(), 2, 0, views).unwrap();
+        let mut eval_env = local_env(env_cfg.clone(), 2, 0, views).unwrap();
         let c = cfg(iters);
         let spec = mappo::RunSpec {
             env_cfg: &env_cfg,

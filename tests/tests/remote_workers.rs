@@ -6,7 +6,7 @@
 use std::time::Duration;
 
 use codimad_client::{HttpClient, LocalBatch, ZenohClient};
-use codimad_policies::envs::{ClientEnv, LocalEnv, TrainEnv};
+use codimad_policies::envs::{local_env, ClientEnv, TrainEnv};
 use codimad_policies::eval::{evaluate_controller, evaluate_on, MappoController};
 use codimad_policies::mappo::{self, ActorKind, MappoConfig, ObsLayout};
 use codimad_server::http::{BackgroundOptions, BackgroundServer};
@@ -147,7 +147,7 @@ fn a_mappo_run_is_bit_identical_in_process_over_http_and_over_zenoh() {
     let (zenoh, zenoh_stats) = short_run(&mut env, &mut eval_env, &base.join("zenoh"));
 
     let env_cfg = EnvConfig::with_overrides(TaskKind::Coverage, &overrides).unwrap();
-    let mut lenv = LocalEnv::new(env_cfg, 2, 5, layout.views()).unwrap();
+    let mut lenv = local_env(env_cfg, 2, 5, layout.views()).unwrap();
     let mut leval = ClientEnv::new(LocalBatch::new(req(0)).unwrap()).unwrap();
     let (local, local_stats) = short_run(&mut lenv, &mut leval, &base.join("local"));
 

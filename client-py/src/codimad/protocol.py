@@ -7,7 +7,7 @@ from ``server_info()``, ``tasks()``, ``create()`` and ``session_info()``, the
 ``CreateBatch`` request it takes, and the JSON reset/step bodies.
 
 They are plain dicts at run time; the types only tell a type checker which
-keys exist and what their values are. tests/test_transport.py checks them
+keys exist and what their values are. tests/test_protocol.py checks them
 against what a live server answers and against its OpenAPI document, so a
 change on either side fails a test.
 

@@ -16,7 +16,7 @@ use candle_core::{DType, Device, Tensor};
 use codimad_sim::{EnvConfig, EpisodeInfo, View, ViewSet, CELLS, GRID};
 use serde::{Deserialize, Serialize};
 
-use crate::envs::{LocalEnv, TrainEnv};
+use crate::envs::{local_env, TrainEnv};
 use crate::error::{io_err, PolicyError, PolicyResult};
 use crate::mappo::model::{write_json_atomic, MappoModel};
 
@@ -237,7 +237,7 @@ pub fn record(
     let (model, meta) = MappoModel::load(oracle_dir)?;
     let m = num_envs.min(episodes).max(1);
     let env_cfg = student_env(&meta.env, sensing_radius)?;
-    let mut env = LocalEnv::new(env_cfg.clone(), m, seed, record_views(&model))?;
+    let mut env = local_env(env_cfg.clone(), m, seed, record_views(&model))?;
     record_on(
         &mut env,
         &env_cfg,

@@ -47,13 +47,13 @@ pub struct AppState {
     service: Service,
     viewer: Arc<viewer::ViewerState>,
     /// The OpenAPI document of this server's mode (token, limits).
-    openapi: Arc<str>,
+    openapi: Bytes,
 }
 
 impl AppState {
     /// State over a service (its token, limits and metrics apply).
     pub fn new(service: Service) -> Self {
-        let openapi = served_openapi(service.token().is_some(), service.limits()).into();
+        let openapi = Bytes::from(served_openapi(service.token().is_some(), service.limits()));
         Self {
             service,
             viewer: Arc::new(viewer::ViewerState::default()),
@@ -183,8 +183,8 @@ async fn metrics_text(State(s): State<AppState>) -> Response {
 }
 
 async fn openapi(State(s): State<AppState>) -> Response {
-    let body = s.openapi.to_string();
-    ([(CONTENT_TYPE, codec::JSON_MEDIA_TYPE)], body).into_response()
+    // (a cheap clone: the bytes are shared)
+    ([(CONTENT_TYPE, codec::JSON_MEDIA_TYPE)], s.openapi.clone()).into_response()
 }
 
 /// [`OPENAPI`] as this server answers: without a token, no security

@@ -310,13 +310,12 @@ mod tests {
             .to_zenoh()
             .is_err());
         assert!(NetConfig::client(&[]).to_zenoh().is_err());
-        // Only a config is built here (no session is opened, nothing is
-        // sent): the opt-in is what lets a non-loopback endpoint through.
-        let remote = NetConfig {
+        // The opt-in does not lift the transport rule (TCP only).
+        let opted_in = NetConfig {
             allow_remote: true,
-            ..NetConfig::peer(&["tcp/0.0.0.0:7447"], &[])
+            ..NetConfig::peer(&["udp/127.0.0.1:7447"], &[])
         };
-        assert!(remote.to_zenoh().is_ok());
+        assert!(opted_in.to_zenoh().is_err());
         assert!("hub".parse::<ZenohMode>().is_err());
         assert_eq!("router".parse::<ZenohMode>().unwrap(), ZenohMode::Router);
     }

@@ -1,13 +1,13 @@
 //! Where a worker's environments run: in this process, on the embedded
 //! server (a loopback HTTP server inside this process), on a server over
-//! HTTP, or on a server of a zenoh network. The workers see only
-//! `TrainEnv`, so they run unchanged on each.
+//! HTTP, or on a server of a zenoh network. The workers see only a
+//! `WorkerEnv` over a `codimad-client` batch, so they run unchanged on each.
 
 use std::time::Duration;
 
 use anyhow::{bail, Context, Result};
 use codimad_client::{EnvBatch, Format, HttpClient, ZenohClient};
-use codimad_policies::envs::{local_env, ClientEnv, TrainEnv};
+use codimad_policies::envs::{local_env, ClientEnv, WorkerEnv};
 use codimad_server::http::BackgroundServer;
 use codimad_server::zenoh::NetConfig;
 use codimad_server::{CreateBatch, Limits};
@@ -85,7 +85,7 @@ pub enum Backend {
 /// A batch a [`Backend`] made, with the server session holding it.
 pub struct Opened {
     /// The batch, as the workers see it.
-    pub env: Box<dyn TrainEnv>,
+    pub env: Box<WorkerEnv<'static>>,
     /// The session id on the server (`None` in-process).
     pub session_id: Option<String>,
 }
@@ -137,7 +137,7 @@ impl Backend {
         m: usize,
         seed: u64,
         views: ViewSet,
-    ) -> Result<Box<dyn TrainEnv>> {
+    ) -> Result<Box<WorkerEnv<'static>>> {
         Ok(self.open(cfg, m, seed, views)?.env)
     }
 

@@ -165,7 +165,7 @@ fn run_ctrl(
         Some(sv) => {
             let views = c.views();
             let mut renv =
-                crate::replay::RecordingEnv::new(env, m, seed_base(s), views, a.episodes, sv)?;
+                crate::replay::recording_env(env, m, seed_base(s), views, a.episodes, sv)?;
             evaluate_on(c, &mut renv, a.episodes, seed_base(s), progress)?
         }
     })

@@ -4,7 +4,7 @@
 use std::path::Path;
 
 use anyhow::{Context, Result};
-use codimad_policies::envs::{local_env, TrainEnv};
+use codimad_policies::envs::local_env;
 use codimad_policies::student::dataset::Dataset;
 use codimad_policies::student::StudentPolicy;
 use codimad_sim::{View, ViewSet, CELLS};

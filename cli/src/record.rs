@@ -72,9 +72,9 @@ pub fn run(a: RecordArgs) -> Result<()> {
     let views = dataset::record_views(&model);
     let env_cfg = dataset::student_env(&meta.env, a.sensing_radius)?;
     let backend = crate::backend::Backend::new(&a.server, a.server_token.clone())?;
-    let mut env: Box<dyn codimad_policies::envs::TrainEnv + '_> = match saver.as_mut() {
+    let mut env: Box<codimad_policies::envs::WorkerEnv<'_>> = match saver.as_mut() {
         None => backend.env(&env_cfg, m, a.seed, views)?,
-        Some(sv) => Box::new(crate::replay::RecordingEnv::new(
+        Some(sv) => Box::new(crate::replay::recording_env(
             &env_cfg, m, a.seed, views, a.episodes, sv,
         )?),
     };

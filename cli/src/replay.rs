@@ -2,7 +2,7 @@
 //! record`: whole episodes written as replay files for the viewer (format:
 //! `codimad_server::http::viewer::replay`, documented in docs/viewer.md).
 //!
-//! Saving must not change what is evaluated or recorded. [`RecordingEnv`]
+//! Saving must not change what is evaluated or recorded. [`RecordingBatch`]
 //! is the in-process batch the policies' loops run on, with the same
 //! same-step autoreset, seeds and bits as `LocalEnv`; it only adds a look
 //! at each env after every step (it steps a batch with autoreset disabled
@@ -14,8 +14,9 @@
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result};
-use codimad_policies::envs::TrainEnv;
-use codimad_policies::PolicyResult;
+use codimad_client::{BatchInfo, ClientError, ClientResult, EnvBatch, Observation, StepOutput};
+use codimad_policies::envs::ClientEnv;
+use codimad_server::codec;
 use codimad_server::http::viewer::frame::{ObsGrids, Scene, State};
 use codimad_server::http::viewer::replay::{
     self, ReplayFrame, ReplayHeader, REPLAY_FORMAT, REPLAY_SUFFIX, REPLAY_VERSION,
@@ -164,21 +165,21 @@ impl Tape {
     }
 }
 
-fn io_policy_err(e: std::io::Error) -> codimad_policies::PolicyError {
-    codimad_policies::PolicyError::Env(format!("saving an episode: {e}"))
+fn io_client_err(e: std::io::Error) -> ClientError {
+    ClientError::Io(std::io::Error::new(
+        e.kind(),
+        format!("saving an episode: {e}"),
+    ))
 }
 
-/// The in-process same-step batch of the evaluation and recording loops,
-/// saving episodes on the way (see the module documentation).
-pub struct RecordingEnv<'a> {
+/// The in-process same-step batch of the evaluation and recording loops
+/// ([`recording_env`]), saving episodes on the way (see the module
+/// documentation): an [`EnvBatch`] like `LocalBatch`, with the same
+/// outputs bit for bit.
+pub struct RecordingBatch<'a> {
     batch: VecEnv,
-    reward: Vec<f32>,
-    terminated: Vec<bool>,
-    truncated: Vec<bool>,
-    collisions: Vec<u32>,
-    final_info: Vec<Option<EpisodeInfo>>,
-    /// The final observations, `[M, N, C, 32, 32]` per view in `View::ALL` order.
-    final_views: [Vec<f32>; 4],
+    /// The batch's description, in `same_step` mode as its outputs are.
+    info: BatchInfo,
     tapes: Vec<Option<Tape>>,
     /// Episodes the loop counts; round r counts envs `0 .. min(M, episodes - r M)`.
     episodes: usize,
@@ -186,10 +187,24 @@ pub struct RecordingEnv<'a> {
     saver: &'a mut EpisodeSaver,
 }
 
-impl<'a> RecordingEnv<'a> {
-    /// `num_envs` envs of `env` seeded from `seed`, rendering `views` and
-    /// the grids, for a loop that runs `episodes` episodes in rounds.
-    pub fn new(
+/// `num_envs` envs of `env` seeded from `seed`, rendering `views` and the
+/// grids, for a loop that runs `episodes` episodes in rounds (each round
+/// starts with a reset of the whole batch), as the workers' env.
+pub fn recording_env<'a>(
+    env: &EnvConfig,
+    num_envs: usize,
+    seed: u64,
+    views: ViewSet,
+    episodes: usize,
+    saver: &'a mut EpisodeSaver,
+) -> Result<ClientEnv<RecordingBatch<'a>>> {
+    let batch = RecordingBatch::new(env, num_envs, seed, views, episodes, saver)?;
+    let obs = codec::observation(&batch.batch);
+    Ok(ClientEnv::at_creation(batch, obs)?)
+}
+
+impl<'a> RecordingBatch<'a> {
+    fn new(
         env: &EnvConfig,
         num_envs: usize,
         seed: u64,
@@ -204,110 +219,96 @@ impl<'a> RecordingEnv<'a> {
             views: views.union(grid_views()),
             autoreset: AutoresetMode::Disabled,
         })?;
+        let mut info = BatchInfo::of("recording".into(), &batch);
+        info.autoreset = AutoresetMode::SameStep;
         let m = batch.num_envs();
-        let final_views = View::ALL.map(|v| vec![0.0; batch.buffers().view(v).len()]);
         Ok(Self {
             batch,
-            reward: vec![0.0; m],
-            terminated: vec![false; m],
-            truncated: vec![false; m],
-            collisions: vec![0; m],
-            final_info: vec![None; m],
-            final_views,
+            info,
             tapes: (0..m).map(|_| None).collect(),
             episodes,
             rounds: 0,
             saver,
         })
     }
-}
 
-impl TrainEnv for RecordingEnv<'_> {
-    fn num_envs(&self) -> usize {
-        self.batch.num_envs()
-    }
-    fn n_robots(&self) -> usize {
-        self.batch.n_robots()
-    }
-    fn state_dim(&self) -> usize {
-        self.batch.state_dim()
-    }
-    fn reset(&mut self, seed: u64) -> PolicyResult<()> {
-        self.batch.reset_seeded(seed)?;
+    /// Starts the tapes of a round: the counted envs, lowest seeds first.
+    fn start_round(&mut self) {
         let m = self.batch.num_envs();
-        self.reward.fill(0.0);
-        self.terminated.fill(false);
-        self.truncated.fill(false);
-        self.collisions.fill(0);
-        self.final_info.fill(None);
-        // Record the counted envs of this round, lowest seeds first.
         let counted = m.min(self.episodes.saturating_sub(self.rounds * m));
         let k = counted.min(self.saver.remaining());
         for (e, tape) in self.tapes.iter_mut().enumerate() {
             *tape = (e < k).then(|| Tape::start(&self.batch, e));
         }
         self.rounds += 1;
+    }
+
+    /// Adds the step to every running tape and saves the ended ones.
+    fn capture(&mut self, out: &StepOutput) -> ClientResult<()> {
+        for (e, tape) in self.tapes.iter_mut().enumerate() {
+            if let Some(t) = tape {
+                t.capture(&self.batch, e, out.reward[e]);
+            }
+            if let Some(info) = out.final_info[e] {
+                if let Some(t) = tape.take() {
+                    self.saver.save(t, info).map_err(io_client_err)?;
+                }
+            }
+        }
         Ok(())
     }
-    fn step(&mut self, actions: &[f32]) -> PolicyResult<()> {
+}
+
+/// `obs` with the rows of envs that did not end zeroed (what a `same_step`
+/// batch answers as `final_obs`).
+fn ended_rows(mut obs: Observation, ended: &[bool]) -> Observation {
+    for (_, t) in &mut obs.views {
+        let per = t.data.len() / ended.len().max(1);
+        for (row, &done) in t.data.chunks_mut(per.max(1)).zip(ended) {
+            if !done {
+                row.fill(0.0);
+            }
+        }
+    }
+    obs
+}
+
+impl EnvBatch for RecordingBatch<'_> {
+    fn spec(&self) -> &BatchInfo {
+        &self.info
+    }
+
+    /// A reset of the whole batch starts a round; a masked one resets the
+    /// marked envs and stops their tapes.
+    fn reset(&mut self, seeds: Option<&[u64]>, mask: Option<&[bool]>) -> ClientResult<Observation> {
+        self.batch.reset(seeds, mask)?;
+        match mask {
+            None => self.start_round(),
+            Some(mask) => {
+                for (tape, &m) in self.tapes.iter_mut().zip(mask) {
+                    if m {
+                        *tape = None;
+                    }
+                }
+            }
+        }
+        Ok(codec::observation(&self.batch))
+    }
+
+    fn step(&mut self, actions: &[f32]) -> ClientResult<StepOutput> {
         // No env is done here: ended ones were reset at the end of the last step.
         self.batch.step(actions)?;
-        let b = self.batch.buffers();
-        self.reward.copy_from_slice(&b.reward);
-        self.terminated.copy_from_slice(&b.terminated);
-        self.truncated.copy_from_slice(&b.truncated);
-        self.collisions.copy_from_slice(&b.collisions);
-        self.final_info.copy_from_slice(self.batch.final_info());
-        let m = self.batch.num_envs();
-        let ended: Vec<bool> = (0..m).map(|e| self.final_info[e].is_some()).collect();
-        for e in 0..m {
-            if let Some(tape) = &mut self.tapes[e] {
-                tape.capture(&self.batch, e, self.reward[e]);
-            }
-            if let Some(info) = self.final_info[e] {
-                if let Some(tape) = self.tapes[e].take() {
-                    self.saver.save(tape, info).map_err(io_policy_err)?;
-                }
-            }
-        }
-        if ended.iter().any(|&d| d) {
+        let mut out = codec::step_output(&self.batch);
+        self.capture(&out)?;
+        let ended: Vec<bool> = out.final_info.iter().map(Option::is_some).collect();
+        if ended.contains(&true) {
             // Same-step autoreset: keep the final observations, then reset
             // the ended envs from their own generators, as `VecEnv` does.
-            for (k, v) in View::ALL.into_iter().enumerate() {
-                let buf = self.batch.buffers().view(v);
-                if buf.is_empty() {
-                    continue;
-                }
-                let per = buf.len() / m;
-                for e in (0..m).filter(|&e| ended[e]) {
-                    self.final_views[k][e * per..(e + 1) * per]
-                        .copy_from_slice(&buf[e * per..(e + 1) * per]);
-                }
-            }
+            out.final_obs = ended_rows(std::mem::take(&mut out.obs), &ended);
             self.batch.reset(None, Some(&ended))?;
+            out.obs = codec::observation(&self.batch);
         }
-        Ok(())
-    }
-    fn view(&self, v: View) -> &[f32] {
-        self.batch.buffers().view(v)
-    }
-    fn final_view(&self, v: View) -> &[f32] {
-        &self.final_views[v as usize]
-    }
-    fn reward(&self) -> &[f32] {
-        &self.reward
-    }
-    fn terminated(&self) -> &[bool] {
-        &self.terminated
-    }
-    fn truncated(&self) -> &[bool] {
-        &self.truncated
-    }
-    fn collisions(&self) -> &[u32] {
-        &self.collisions
-    }
-    fn final_info(&self) -> &[Option<EpisodeInfo>] {
-        &self.final_info
+        Ok(out)
     }
 }
 
@@ -388,4 +389,51 @@ pub fn rollout_team_saving(
         start += m;
     }
     Ok(infos)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use codimad_client::LocalBatch;
+    use codimad_sim::TaskKind;
+
+    /// The recording batch answers what the in-process `same_step` batch
+    /// answers (equal outputs), across episode ends, while it saves episodes.
+    #[test]
+    fn recording_batch_answers_as_local_batch() {
+        let dir = std::env::temp_dir().join(format!("codimad-recbatch-{}", std::process::id()));
+        let mut env = EnvConfig::new(TaskKind::Pursuit);
+        env.common.horizon = 7;
+        let views = ViewSet::of(&[View::Student, View::State]);
+        let (m, seed) = (3, 11);
+        let mut saver = EpisodeSaver::new(&dir, 2, "test", "random").unwrap();
+        let mut rec = RecordingBatch::new(&env, m, seed, views, 6, &mut saver).unwrap();
+        let mut local = LocalBatch::from_config(BatchConfig {
+            env: env.clone(),
+            num_envs: m,
+            seed,
+            views: views.union(grid_views()),
+            autoreset: AutoresetMode::SameStep,
+        })
+        .unwrap();
+        assert_eq!(rec.spec().autoreset, AutoresetMode::SameStep);
+        let seeds: Vec<u64> = (0..m as u64).map(|i| 100 + i).collect();
+        assert_eq!(
+            rec.reset(Some(&seeds), None).unwrap(),
+            local.reset(Some(&seeds), None).unwrap()
+        );
+        let mut ends = 0;
+        for t in 0..20 {
+            let actions: Vec<f32> = (0..m * env.common.n_robots * 2)
+                .map(|i| ((i * 7 + t * 3) % 11) as f32 - 5.0)
+                .collect();
+            let (a, b) = (rec.step(&actions).unwrap(), local.step(&actions).unwrap());
+            assert_eq!(a, b, "step {t}");
+            ends += a.final_info.iter().flatten().count();
+        }
+        assert!(ends >= 2 * m, "episodes ended: {ends}");
+        drop(rec);
+        assert_eq!(saver.saved().len(), 2);
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
 }

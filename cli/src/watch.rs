@@ -11,13 +11,13 @@ use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context, Result};
 use clap::Args;
-use codimad_policies::envs::TrainEnv;
+use codimad_client::{BatchInfo, ClientResult, EnvBatch, Observation, StepOutput};
+use codimad_policies::envs::ClientEnv;
 use codimad_policies::eval::Controller;
-use codimad_policies::PolicyResult;
 use codimad_server::http::{BackgroundOptions, BackgroundServer, ViewerOptions};
-use codimad_server::{ApiError, CreateBatch, Limits, Service};
+use codimad_server::{codec, CreateBatch, Limits, ResetRequest, Service};
 use codimad_sim::{
-    AutoresetMode, EnvConfig, EpisodeInfo, RandomTeam, ScriptedTeam, TaskKind, Team, TeamKind, View,
+    AutoresetMode, EnvConfig, EpisodeInfo, RandomTeam, ScriptedTeam, TaskKind, Team, TeamKind,
 };
 
 /// Arguments of `codimad watch`.
@@ -64,6 +64,13 @@ pub struct WatchArgs {
     no_open: bool,
 }
 
+/// What steps the session: a team on the service, or a policy on the
+/// session as its env.
+enum Stepper {
+    Teams(Vec<Box<dyn Team>>),
+    Policy(Box<dyn Controller>, Box<ClientEnv<ServiceBatch>>),
+}
+
 /// What chooses the commands.
 enum Driver {
     /// A hand-written team per env, reading the envs' states.
@@ -91,130 +98,42 @@ fn load_driver(a: &WatchArgs) -> Result<(Driver, EnvConfig)> {
     })
 }
 
-fn api_err(e: ApiError) -> codimad_policies::PolicyError {
-    codimad_policies::PolicyError::Env(e.to_string())
-}
-
-/// A same-step session of the service as a [`TrainEnv`], for the learned
-/// policies (the outputs of each step are copied out under the lock).
-struct ServiceEnv {
+/// A same-step session of the service as an [`EnvBatch`], for the learned
+/// policies: the outputs of each step are copied out under the lock, as
+/// the in-process `LocalBatch` copies them.
+struct ServiceBatch {
     svc: Service,
-    id: String,
-    m: usize,
-    n: usize,
-    state_dim: usize,
-    views: [Vec<f32>; 4],
-    final_views: [Vec<f32>; 4],
-    reward: Vec<f32>,
-    terminated: Vec<bool>,
-    truncated: Vec<bool>,
-    collisions: Vec<u32>,
-    final_info: Vec<Option<EpisodeInfo>>,
+    info: BatchInfo,
 }
 
-impl ServiceEnv {
-    fn new(svc: Service, id: String) -> Result<Self> {
-        let info = svc.batch_info(&id)?;
-        let mut me = Self {
-            svc,
-            id,
-            m: info.num_envs,
-            n: info.n_robots,
-            state_dim: info.state_dim,
-            views: Default::default(),
-            final_views: Default::default(),
-            reward: vec![0.0; info.num_envs],
-            terminated: vec![false; info.num_envs],
-            truncated: vec![false; info.num_envs],
-            collisions: vec![0; info.num_envs],
-            final_info: vec![None; info.num_envs],
-        };
-        me.svc.inspect(&me.id, |b| {
-            for v in View::ALL {
-                me.views[v as usize] = b.buffers().view(v).to_vec();
-            }
-        })?;
-        Ok(me)
+impl ServiceBatch {
+    /// The session `id` as the workers' env, at its observations now.
+    fn open(svc: Service, id: &str) -> Result<ClientEnv<Self>> {
+        let info = svc.batch_info(id)?;
+        let obs = svc.inspect(id, codec::observation)?;
+        Ok(ClientEnv::at_creation(Self { svc, info }, obs)?)
     }
 }
 
-impl TrainEnv for ServiceEnv {
-    fn num_envs(&self) -> usize {
-        self.m
+impl EnvBatch for ServiceBatch {
+    fn spec(&self) -> &BatchInfo {
+        &self.info
     }
-    fn n_robots(&self) -> usize {
-        self.n
-    }
-    fn state_dim(&self) -> usize {
-        self.state_dim
-    }
-    fn reset(&mut self, seed: u64) -> PolicyResult<()> {
-        let seeds: Vec<u64> = (0..self.m as u64).map(|i| seed.wrapping_add(i)).collect();
-        let req = codimad_server::ResetRequest {
-            seeds: Some(seeds),
-            mask: None,
+
+    fn reset(&mut self, seeds: Option<&[u64]>, mask: Option<&[bool]>) -> ClientResult<Observation> {
+        let req = ResetRequest {
+            seeds: seeds.map(<[u64]>::to_vec),
+            mask: mask.map(<[bool]>::to_vec),
         };
-        let views = self
+        Ok(self
             .svc
-            .reset(&self.id, &req, |b| {
-                Ok(View::ALL.map(|v| b.buffers().view(v).to_vec()))
-            })
-            .map_err(api_err)?;
-        self.views = views;
-        self.reward.fill(0.0);
-        self.terminated.fill(false);
-        self.truncated.fill(false);
-        self.collisions.fill(0);
-        self.final_info.fill(None);
-        Ok(())
+            .reset(&self.info.session_id, &req, |b| Ok(codec::observation(b)))?)
     }
-    fn step(&mut self, actions: &[f32]) -> PolicyResult<()> {
-        let out = self
-            .svc
-            .step(&self.id, actions, |b| {
-                let o = b.buffers();
-                Ok((
-                    View::ALL.map(|v| o.view(v).to_vec()),
-                    View::ALL.map(|v| b.final_obs().view(v).to_vec()),
-                    o.reward.clone(),
-                    o.terminated.clone(),
-                    o.truncated.clone(),
-                    o.collisions.clone(),
-                    b.final_info().to_vec(),
-                ))
-            })
-            .map_err(api_err)?;
-        (
-            self.views,
-            self.final_views,
-            self.reward,
-            self.terminated,
-            self.truncated,
-            self.collisions,
-            self.final_info,
-        ) = out;
-        Ok(())
-    }
-    fn view(&self, v: View) -> &[f32] {
-        &self.views[v as usize]
-    }
-    fn final_view(&self, v: View) -> &[f32] {
-        &self.final_views[v as usize]
-    }
-    fn reward(&self) -> &[f32] {
-        &self.reward
-    }
-    fn terminated(&self) -> &[bool] {
-        &self.terminated
-    }
-    fn truncated(&self) -> &[bool] {
-        &self.truncated
-    }
-    fn collisions(&self) -> &[u32] {
-        &self.collisions
-    }
-    fn final_info(&self) -> &[Option<EpisodeInfo>] {
-        &self.final_info
+
+    fn step(&mut self, actions: &[f32]) -> ClientResult<StepOutput> {
+        Ok(self.svc.step(&self.info.session_id, actions, |b| {
+            Ok(codec::step_output(b))
+        })?)
     }
 }
 
@@ -306,7 +225,7 @@ fn announce_viewer(a: &WatchArgs, base: &str, id: &str) {
 }
 
 /// Any policy on a session of the embedded server, with its viewer.
-fn run_embedded(a: &WatchArgs, mut driver: Driver, env_cfg: &EnvConfig, fps: f32) -> Result<()> {
+fn run_embedded(a: &WatchArgs, driver: Driver, env_cfg: &EnvConfig, fps: f32) -> Result<()> {
     let server = BackgroundServer::spawn_with_viewer(
         BackgroundOptions {
             limits: Limits::default(),
@@ -341,44 +260,39 @@ fn run_embedded(a: &WatchArgs, mut driver: Driver, env_cfg: &EnvConfig, fps: f32
     );
     let stop = stop_on_signals();
     let (m, n) = (info.num_envs, info.n_robots);
-    let mut senv = match &driver {
-        Driver::Policy(_) => Some(ServiceEnv::new(svc.clone(), id.clone())?),
-        Driver::Teams(_) => None,
+    let mut stepper = match driver {
+        Driver::Policy(c) => Stepper::Policy(c, Box::new(ServiceBatch::open(svc.clone(), &id)?)),
+        Driver::Teams(t) => Stepper::Teams(t),
     };
     let mut reset = vec![true; m * n];
     let mut actions = vec![0.0f32; m * n * 2];
     let period = Duration::from_secs_f64(1.0 / fps as f64);
     let mut next = Instant::now();
     let mut done = 0usize;
-    let mut seeds: Vec<u64> = svc.inspect(&id, |b| b.envs().iter().map(|e| e.seed()).collect())?;
+    let seeds_now = || svc.inspect(&id, |b| b.envs().iter().map(|e| e.seed()).collect());
+    let mut seeds: Vec<u64> = seeds_now()?;
     while !stop.load(Ordering::SeqCst) {
-        match (&mut driver, &mut senv) {
-            (Driver::Teams(teams), _) => svc.inspect(&id, |b| {
-                for ((e, t), out) in b
-                    .envs()
-                    .iter()
-                    .zip(teams.iter_mut())
-                    .zip(actions.chunks_mut(n * 2))
-                {
-                    t.act(e, out);
-                }
-            })?,
-            (Driver::Policy(c), Some(env)) => actions = c.act(env, &reset)?,
-            (Driver::Policy(_), None) => unreachable!("a policy always has its env"),
-        }
-        let (ended, now_seeds): (Vec<Option<EpisodeInfo>>, Vec<u64>) = match &mut senv {
-            Some(env) => {
-                env.step(&actions)?;
-                let s = svc.inspect(&id, |b| b.envs().iter().map(|e| e.seed()).collect())?;
-                (env.final_info().to_vec(), s)
+        let ended: Vec<Option<EpisodeInfo>> = match &mut stepper {
+            Stepper::Teams(teams) => {
+                svc.inspect(&id, |b| {
+                    for ((e, t), out) in b
+                        .envs()
+                        .iter()
+                        .zip(teams.iter_mut())
+                        .zip(actions.chunks_mut(n * 2))
+                    {
+                        t.act(e, out);
+                    }
+                })?;
+                svc.step(&id, &actions, |b| Ok(b.final_info().to_vec()))?
             }
-            None => svc.step(&id, &actions, |b| {
-                Ok((
-                    b.final_info().to_vec(),
-                    b.envs().iter().map(|e| e.seed()).collect(),
-                ))
-            })?,
+            Stepper::Policy(c, env) => {
+                actions = c.act(&**env, &reset)?;
+                env.step(&actions)?;
+                env.final_info().to_vec()
+            }
         };
+        let now_seeds = seeds_now()?;
         for (e, info) in ended.iter().enumerate() {
             let ended_now = info.is_some();
             reset[e * n..(e + 1) * n]

@@ -67,6 +67,10 @@ pub enum ClientError {
     /// The answer could not be read.
     #[error("protocol error: {0}")]
     Protocol(String),
+    /// A local file operation of a batch failed (a decorator saving
+    /// episodes, for example).
+    #[error("i/o error: {0}")]
+    Io(#[from] std::io::Error),
 }
 
 impl ClientError {

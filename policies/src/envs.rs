@@ -1,46 +1,30 @@
-//! The environment interface of the learning workers.
+//! The environment of the learning workers.
 //!
-//! [`TrainEnv`] is the few operations a trainer or evaluator needs of a
-//! batch, over the last step's outputs. Every batch is a `codimad-client`
-//! `EnvBatch` (in-process [`LocalBatch`], HTTP, zenoh): [`ClientEnv`] holds
-//! one and its last outputs; [`local_env`] builds the in-process one.
+//! There is one environment trait, `codimad-client`'s [`EnvBatch`]: the
+//! in-process [`LocalBatch`], HTTP, zenoh and any decorator (the CLI's
+//! episode recorder, the viewer's service session) implement it.
+//! [`ClientEnv`] holds one batch and the outputs of its last step, which is
+//! what a trainer or evaluator reads; the workers take a [`WorkerEnv`],
+//! a `ClientEnv` over any batch, so they run unchanged in-process or remote.
+//!
+//! # Layout
+//! - [`ClientEnv`]: a batch and its last step's outputs, reset with
+//!   consecutive seeds, read by view.
+//! - [`WorkerEnv`]: the type-erased `ClientEnv<dyn EnvBatch>` the workers
+//!   take (a `&mut ClientEnv<B>` coerces to it).
+//! - [`local_env`]: the in-process one.
 
-use codimad_client::LocalBatch;
+use codimad_client::{EnvBatch, LocalBatch, Observation, StepOutput};
 use codimad_sim::{AutoresetMode, BatchConfig, EnvConfig, EpisodeInfo, View, ViewSet};
 
-use crate::error::PolicyResult;
-
-/// A batch of M environments with N robots, in SameStep autoreset mode.
-pub trait TrainEnv {
-    /// M.
-    fn num_envs(&self) -> usize;
-    /// N.
-    fn n_robots(&self) -> usize;
-    /// Length of one env's global state vector.
-    fn state_dim(&self) -> usize;
-    /// Resets every env, env `i` with seed `seed + i`.
-    fn reset(&mut self, seed: u64) -> PolicyResult<()>;
-    /// Steps with `[M, N, 2]` velocity commands.
-    fn step(&mut self, actions: &[f32]) -> PolicyResult<()>;
-    /// The current observation of a view (`[M, N, C, 32, 32]` or `[M, S]`).
-    fn view(&self, v: View) -> &[f32];
-    /// The final observation of envs whose episode ended in the last step.
-    fn final_view(&self, v: View) -> &[f32];
-    /// `[M]` team rewards of the last step.
-    fn reward(&self) -> &[f32];
-    /// `[M]` termination flags of the last step.
-    fn terminated(&self) -> &[bool];
-    /// `[M]` truncation flags of the last step.
-    fn truncated(&self) -> &[bool];
-    /// `[M]` collision starts in the last step.
-    fn collisions(&self) -> &[u32];
-    /// Infos of the episodes that ended in the last step.
-    fn final_info(&self) -> &[Option<EpisodeInfo>];
-}
+use crate::error::{PolicyError, PolicyResult};
 
 /// The in-process batch: the client's [`LocalBatch`] (the one in-process
-/// implementation of `EnvBatch`) seen as a [`TrainEnv`].
+/// implementation of [`EnvBatch`]).
 pub type LocalEnv = ClientEnv<LocalBatch>;
+
+/// What the workers take: a [`ClientEnv`] over any batch.
+pub type WorkerEnv<'a> = ClientEnv<dyn EnvBatch + 'a>;
 
 /// A same_step in-process batch of `num_envs` envs of `env` rendering
 /// `views`, env `i` at its creation seed `seed + i` (not reset again).
@@ -59,95 +43,116 @@ pub fn local_env(
     })
     .map_err(client_err)?;
     let obs = batch.observation();
-    Ok(ClientEnv {
-        batch,
-        obs,
-        last: Default::default(),
-    })
+    ClientEnv::at_creation(batch, obs)
 }
 
-/// Any `codimad-client` batch (in-process or over the network) as a
-/// [`TrainEnv`]: the workers run unchanged against a remote server. The
-/// batch must be in `same_step` autoreset mode.
-pub struct ClientEnv<B: codimad_client::EnvBatch> {
+/// A batch of M environments with N robots in `same_step` autoreset mode,
+/// with the outputs of its last step. `B` is any [`EnvBatch`]
+/// (in-process or over the network); `ClientEnv<B>` coerces to
+/// [`WorkerEnv`].
+pub struct ClientEnv<B: EnvBatch + ?Sized> {
+    obs: Observation,
+    last: StepOutput,
     batch: B,
-    obs: codimad_client::Observation,
-    last: codimad_client::StepOutput,
 }
 
-impl<B: codimad_client::EnvBatch> ClientEnv<B> {
-    /// Wraps a batch (resetting it with its creation seeds).
+impl<B: EnvBatch> ClientEnv<B> {
+    /// Wraps a batch, resetting it with its creation seeds.
     pub fn new(mut batch: B) -> PolicyResult<Self> {
-        if batch.spec().autoreset != AutoresetMode::SameStep {
-            return Err(crate::PolicyError::Config(
-                "workers need a same_step batch".into(),
-            ));
-        }
+        same_step(&batch)?;
         let obs = batch.reset(None, None).map_err(client_err)?;
-        Ok(Self {
-            batch,
-            obs,
-            last: Default::default(),
-        })
+        Self::at_creation(batch, obs)
     }
 
+    /// Wraps a batch that was created and not stepped, whose observations
+    /// now are `obs` (no reset).
+    pub fn at_creation(batch: B, obs: Observation) -> PolicyResult<Self> {
+        same_step(&batch)?;
+        Ok(Self {
+            obs,
+            last: StepOutput::default(),
+            batch,
+        })
+    }
+}
+
+fn same_step<B: EnvBatch + ?Sized>(batch: &B) -> PolicyResult<()> {
+    if batch.spec().autoreset == AutoresetMode::SameStep {
+        Ok(())
+    } else {
+        Err(PolicyError::Config("workers need a same_step batch".into()))
+    }
+}
+
+fn client_err(e: codimad_client::ClientError) -> PolicyError {
+    PolicyError::Env(e.to_string())
+}
+
+fn view_of(o: &Observation, v: View) -> &[f32] {
+    o.get(v).map(|t| t.data.as_slice()).unwrap_or(&[])
+}
+
+impl<B: EnvBatch + ?Sized> ClientEnv<B> {
     /// The wrapped batch.
     pub fn batch(&self) -> &B {
         &self.batch
     }
-}
-
-fn client_err(e: codimad_client::ClientError) -> crate::PolicyError {
-    crate::PolicyError::Env(e.to_string())
-}
-
-fn view_of(o: &codimad_client::Observation, v: View) -> &[f32] {
-    o.get(v).map(|t| t.data.as_slice()).unwrap_or(&[])
-}
-
-impl<B: codimad_client::EnvBatch> TrainEnv for ClientEnv<B> {
-    fn num_envs(&self) -> usize {
+    /// M.
+    pub fn num_envs(&self) -> usize {
         self.batch.num_envs()
     }
-    fn n_robots(&self) -> usize {
+    /// N.
+    pub fn n_robots(&self) -> usize {
         self.batch.n_robots()
     }
-    fn state_dim(&self) -> usize {
+    /// Length of one env's global state vector.
+    pub fn state_dim(&self) -> usize {
         self.batch.spec().state_dim
     }
-    fn reset(&mut self, seed: u64) -> PolicyResult<()> {
+    /// Resets every env, env `i` with seed `seed + i`.
+    pub fn reset(&mut self, seed: u64) -> PolicyResult<()> {
         let seeds: Vec<u64> = (0..self.num_envs() as u64)
             .map(|i| seed.wrapping_add(i))
             .collect();
         self.obs = self.batch.reset(Some(&seeds), None).map_err(client_err)?;
-        self.last = Default::default();
+        self.last = StepOutput::default();
         Ok(())
     }
-    fn step(&mut self, actions: &[f32]) -> PolicyResult<()> {
+    /// Steps with `[M, N, 2]` velocity commands.
+    pub fn step(&mut self, actions: &[f32]) -> PolicyResult<()> {
         let mut out = self.batch.step(actions).map_err(client_err)?;
         self.obs = std::mem::take(&mut out.obs);
         self.last = out;
         Ok(())
     }
-    fn view(&self, v: View) -> &[f32] {
+    /// The current observation of a view (`[M, N, C, 32, 32]` or `[M, S]`;
+    /// empty when the batch does not render it).
+    pub fn view(&self, v: View) -> &[f32] {
         view_of(&self.obs, v)
     }
-    fn final_view(&self, v: View) -> &[f32] {
+    /// The final observation of envs whose episode ended in the last step
+    /// (rows of the other envs are zero; empty when none ended).
+    pub fn final_view(&self, v: View) -> &[f32] {
         view_of(&self.last.final_obs, v)
     }
-    fn reward(&self) -> &[f32] {
+    /// `[M]` team rewards of the last step.
+    pub fn reward(&self) -> &[f32] {
         &self.last.reward
     }
-    fn terminated(&self) -> &[bool] {
+    /// `[M]` termination flags of the last step.
+    pub fn terminated(&self) -> &[bool] {
         &self.last.terminated
     }
-    fn truncated(&self) -> &[bool] {
+    /// `[M]` truncation flags of the last step.
+    pub fn truncated(&self) -> &[bool] {
         &self.last.truncated
     }
-    fn collisions(&self) -> &[u32] {
+    /// `[M]` collision starts in the last step.
+    pub fn collisions(&self) -> &[u32] {
         &self.last.collisions
     }
-    fn final_info(&self) -> &[Option<EpisodeInfo>] {
+    /// Infos of the episodes that ended in the last step.
+    pub fn final_info(&self) -> &[Option<EpisodeInfo>] {
         &self.last.final_info
     }
 }

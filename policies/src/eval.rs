@@ -1,5 +1,5 @@
 //! Evaluation of any controller (MAPPO actor, student, scripted, random)
-//! over whole episodes through [`TrainEnv`]: every env contributes its
+//! over whole episodes through a [`WorkerEnv`]: every env contributes its
 //! first episode of each round, so short episodes are not over-counted.
 
 use std::borrow::Borrow;
@@ -9,7 +9,7 @@ use candle_core::{DType, Device, Tensor};
 use codimad_sim::{EnvConfig, EpisodeInfo, View, ViewSet, GRID};
 use serde::{Deserialize, Serialize};
 
-use crate::envs::{local_env, TrainEnv};
+use crate::envs::{local_env, WorkerEnv};
 use crate::error::{PolicyError, PolicyResult};
 use crate::mappo::MappoModel;
 use crate::student::StudentPolicy;
@@ -19,7 +19,7 @@ pub trait Controller {
     /// Views the env must render.
     fn views(&self) -> ViewSet;
     /// Commands for the batch; `reset[i]` marks robots whose episode just started.
-    fn act(&mut self, env: &dyn TrainEnv, reset: &[bool]) -> PolicyResult<Vec<f32>>;
+    fn act(&mut self, env: &WorkerEnv<'_>, reset: &[bool]) -> PolicyResult<Vec<f32>>;
 }
 
 /// A MAPPO actor used deterministically (the Gaussian mean); owns its model
@@ -48,7 +48,7 @@ impl<M: Borrow<MappoModel>> Controller for MappoController<M> {
     fn views(&self) -> ViewSet {
         self.model.borrow().layout.views()
     }
-    fn act(&mut self, env: &dyn TrainEnv, reset: &[bool]) -> PolicyResult<Vec<f32>> {
+    fn act(&mut self, env: &WorkerEnv<'_>, reset: &[bool]) -> PolicyResult<Vec<f32>> {
         let model = self.model.borrow();
         let dev = Device::Cpu;
         let k = reset.len();
@@ -83,7 +83,7 @@ impl Controller for StudentController {
     fn views(&self) -> ViewSet {
         ViewSet::of(&[View::Student])
     }
-    fn act(&mut self, env: &dyn TrainEnv, reset: &[bool]) -> PolicyResult<Vec<f32>> {
+    fn act(&mut self, env: &WorkerEnv<'_>, reset: &[bool]) -> PolicyResult<Vec<f32>> {
         self.0.act(env.view(View::Student), reset)
     }
 }
@@ -108,7 +108,7 @@ pub fn evaluate_controller(
 /// `seed + round * M + i`.
 pub fn evaluate_on(
     ctrl: &mut dyn Controller,
-    env: &mut dyn TrainEnv,
+    env: &mut WorkerEnv<'_>,
     episodes: usize,
     seed: u64,
     progress: &mut dyn FnMut(usize),

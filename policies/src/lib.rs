@@ -8,7 +8,8 @@
 //! - [`envs`]: the environment interface the workers drive.
 //!
 //! Workers never touch the simulation directly: they step a batch through
-//! [`envs::TrainEnv`], so the same trainer can run in-process or remote.
+//! an [`envs::WorkerEnv`] (any `codimad-client` batch), so the same trainer
+//! can run in-process or remote.
 
 pub mod envs;
 pub mod error;

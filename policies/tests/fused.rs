@@ -17,7 +17,7 @@
 
 use std::path::PathBuf;
 
-use codimad_policies::envs::{local_env, TrainEnv};
+use codimad_policies::envs::local_env;
 use codimad_policies::student::{FusedStudent, StudentKind, StudentPolicy};
 use codimad_sim::{View, ViewSet};
 

@@ -2,7 +2,7 @@
 //! values, checkpoints round-trip, and a short run improves the return.
 
 use candle_core::{DType, Device, Tensor};
-use codimad_policies::envs::{local_env, TrainEnv};
+use codimad_policies::envs::local_env;
 use codimad_policies::mappo::{self, ActorKind, MappoConfig, MappoModel, ObsLayout};
 use codimad_policies::nn::gaussian_log_prob;
 use codimad_sim::{EnvConfig, TaskKind, GRID};

@@ -6,7 +6,7 @@
 use std::time::Duration;
 
 use codimad_client::{HttpClient, LocalBatch, ZenohClient};
-use codimad_policies::envs::{local_env, ClientEnv, TrainEnv};
+use codimad_policies::envs::{local_env, ClientEnv, WorkerEnv};
 use codimad_policies::eval::{evaluate_controller, evaluate_on, MappoController};
 use codimad_policies::mappo::{self, ActorKind, MappoConfig, ObsLayout};
 use codimad_server::http::{BackgroundOptions, BackgroundServer};
@@ -59,8 +59,8 @@ fn shipped_oracle_gives_the_same_episodes_over_http() {
 /// A short MAPPO-Local run on `env`/`eval_env`: the model and the
 /// per-iteration mean returns.
 fn short_run(
-    env: &mut dyn TrainEnv,
-    eval_env: &mut dyn TrainEnv,
+    env: &mut WorkerEnv<'_>,
+    eval_env: &mut WorkerEnv<'_>,
     dir: &std::path::Path,
 ) -> (mappo::MappoModel, Vec<f64>) {
     let overrides = serde_json::json!({"common": {"horizon": 20}});

@@ -67,7 +67,7 @@ impl ObsLayout {
 
     /// Writes the actor input `[M * N, C, 32, 32]` (robot-major within each
     /// env) from the view buffers of a batch of `m` envs of `n` robots.
-    pub fn assemble(self, env: &dyn crate::envs::TrainEnv, out: &mut Vec<f32>) {
+    pub fn assemble(self, env: &crate::envs::WorkerEnv<'_>, out: &mut Vec<f32>) {
         out.clear();
         match self.kind {
             ActorKind::Local => out.extend_from_slice(env.view(View::Student)),

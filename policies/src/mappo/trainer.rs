@@ -10,7 +10,7 @@ use codimad_sim::rng::SimRng;
 use codimad_sim::{EnvConfig, EpisodeInfo, View, CELLS};
 use serde::{Deserialize, Serialize};
 
-use crate::envs::TrainEnv;
+use crate::envs::WorkerEnv;
 use crate::error::{io_err, PolicyError, PolicyResult};
 use crate::mappo::config::{ActorKind, MappoConfig};
 use crate::mappo::gae::gae;
@@ -171,7 +171,7 @@ fn scalar(t: &Tensor) -> PolicyResult<f64> {
 /// (seeds `seed + round * M + i`). Returns one info per episode.
 pub fn evaluate(
     model: &MappoModel,
-    env: &mut dyn TrainEnv,
+    env: &mut WorkerEnv<'_>,
     episodes: usize,
     seed: u64,
 ) -> PolicyResult<Vec<EpisodeInfo>> {
@@ -220,8 +220,8 @@ pub struct RunSpec<'a> {
 /// `spec.resume`, continues from `out_dir/checkpoint`. `on_iter` sees every
 /// iteration's figures.
 pub fn train(
-    env: &mut dyn TrainEnv,
-    eval_env: &mut dyn TrainEnv,
+    env: &mut WorkerEnv<'_>,
+    eval_env: &mut WorkerEnv<'_>,
     spec: &RunSpec<'_>,
     on_iter: &mut dyn FnMut(&IterStats),
 ) -> PolicyResult<MappoModel> {
@@ -292,7 +292,7 @@ struct TrainRun<'a> {
 
 impl<'a> TrainRun<'a> {
     /// A new run, or the one checkpointed in `out_dir` when resuming.
-    fn open(env: &dyn TrainEnv, spec: &RunSpec<'a>) -> PolicyResult<Self> {
+    fn open(env: &WorkerEnv<'_>, spec: &RunSpec<'a>) -> PolicyResult<Self> {
         let cfg = spec.cfg;
         cfg.validate()?;
         let (m, n, s) = (env.num_envs(), env.n_robots(), env.state_dim());
@@ -372,7 +372,7 @@ impl<'a> TrainRun<'a> {
     /// resumed from a checkpoint therefore goes on exactly as the
     /// uninterrupted run did (the Adam moments and ValueNorm are in the
     /// checkpoint too).
-    fn restart(&mut self, env: &mut dyn TrainEnv) -> PolicyResult<()> {
+    fn restart(&mut self, env: &mut WorkerEnv<'_>) -> PolicyResult<()> {
         let it = self.state.iteration as u64;
         let seed = self.spec.seed;
         self.rng = SimRng::new(seed ^ it.wrapping_mul(RNG_SALT));
@@ -391,7 +391,7 @@ impl<'a> TrainRun<'a> {
 
     /// Collects one rollout of `rollout_len` steps, sampling the actor; also
     /// returns the infos of the episodes that ended.
-    fn collect(&mut self, env: &mut dyn TrainEnv) -> PolicyResult<(Rollout, Vec<EpisodeInfo>)> {
+    fn collect(&mut self, env: &mut WorkerEnv<'_>) -> PolicyResult<(Rollout, Vec<EpisodeInfo>)> {
         let dev = Device::Cpu;
         let (m, n, s) = self.dims;
         let k = m * n;
@@ -468,7 +468,7 @@ impl<'a> TrainRun<'a> {
     /// `gamma V(final state)` for each env truncated (not terminated) in the
     /// last step, 0 for the others: truncated episodes bootstrap from the
     /// value of their final state.
-    fn bootstrap_truncated(&self, env: &dyn TrainEnv) -> PolicyResult<Vec<f32>> {
+    fn bootstrap_truncated(&self, env: &WorkerEnv<'_>) -> PolicyResult<Vec<f32>> {
         let (m, n, s) = self.dims;
         let trunc: Vec<usize> = (0..m)
             .filter(|&e| env.truncated()[e] && !env.terminated()[e])
@@ -499,7 +499,7 @@ impl<'a> TrainRun<'a> {
     /// config says so); updates the value normaliser.
     fn advantages(
         &mut self,
-        env: &dyn TrainEnv,
+        env: &WorkerEnv<'_>,
         ro: &Rollout,
     ) -> PolicyResult<(Vec<f32>, Vec<f32>)> {
         let (m, n, s) = self.dims;
@@ -679,7 +679,7 @@ impl<'a> TrainRun<'a> {
     /// callback and the checkpoint when due; says whether it wrote one.
     fn log(
         &mut self,
-        eval_env: &mut dyn TrainEnv,
+        eval_env: &mut WorkerEnv<'_>,
         ended: &[EpisodeInfo],
         upd: &UpdateStats,
         times: &Times,

@@ -16,7 +16,7 @@ use candle_core::{DType, Device, Tensor};
 use codimad_sim::{EnvConfig, EpisodeInfo, View, ViewSet, CELLS, GRID};
 use serde::{Deserialize, Serialize};
 
-use crate::envs::{local_env, TrainEnv};
+use crate::envs::{local_env, WorkerEnv};
 use crate::error::{io_err, PolicyError, PolicyResult};
 use crate::mappo::model::{write_json_atomic, MappoModel};
 
@@ -262,7 +262,7 @@ pub fn record_views(model: &MappoModel) -> ViewSet {
 /// and the students are evaluated on it.
 #[allow(clippy::too_many_arguments)]
 pub fn record_on(
-    env: &mut dyn TrainEnv,
+    env: &mut WorkerEnv<'_>,
     env_cfg: &EnvConfig,
     keep: Keep,
     oracle_dir: &Path,
@@ -313,7 +313,7 @@ pub fn record_on(
 /// `this` has ended its episode. Returns those episodes with their infos
 /// and the rows before each one's first collision.
 fn roll_round(
-    env: &mut dyn TrainEnv,
+    env: &mut WorkerEnv<'_>,
     model: &MappoModel,
     vmax: f32,
     this: usize,

@@ -33,7 +33,7 @@ use candle_core::{Device, Tensor};
 use codimad_sim::rng::SimRng;
 use codimad_sim::{View, ViewSet, CELLS, GRID};
 
-use crate::envs::TrainEnv;
+use crate::envs::WorkerEnv;
 use crate::error::{PolicyError, PolicyResult};
 use crate::eval::Controller;
 use crate::student::model::{StudentKind, StudentObs};
@@ -641,7 +641,7 @@ impl Controller for FusedStudent {
     fn views(&self) -> ViewSet {
         ViewSet::of(&[View::Student])
     }
-    fn act(&mut self, env: &dyn TrainEnv, reset: &[bool]) -> PolicyResult<Vec<f32>> {
+    fn act(&mut self, env: &WorkerEnv<'_>, reset: &[bool]) -> PolicyResult<Vec<f32>> {
         FusedStudent::act(self, env.view(View::Student), reset)
     }
 }

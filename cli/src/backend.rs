@@ -152,6 +152,7 @@ impl Backend {
                 seed,
                 views: views.iter().collect(),
                 autoreset: AutoresetMode::SameStep,
+                obs_encoding: Default::default(),
             })
         };
         fn wrap<B: EnvBatch + 'static>(b: B, cfg: &EnvConfig) -> Result<Opened> {

@@ -1,7 +1,10 @@
 //! `codimad bench transport`: steps/s and round-trip latency of every
-//! back end of `EnvBatch` (in-process, HTTP-JSON, HTTP-binary, zenoh) on a
-//! server embedded in this process (loopback, its own runtime), so client
-//! and server share the machine's cores as on one host.
+//! back end of `EnvBatch` (in-process, HTTP-JSON, HTTP-binary, zenoh, each
+//! binary one also with the `packed` observation encoding) on a server
+//! embedded in this process (loopback, its own runtime), so client and
+//! server share the machine's cores as on one host. With `--link
+//! RATE[,DELAY]` the network transports go through a shaping proxy on
+//! loopback ([`crate::link`]), as across a real link.
 
 use std::io::{Read, Write};
 use std::net::{TcpListener, TcpStream};
@@ -9,11 +12,14 @@ use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result};
 use clap::Args;
-use codimad_client::{EnvBatch, Format, HttpClient, LocalBatch, ZenohClient};
+use clap::ValueEnum;
+use codimad_client::{EnvBatch, Format, HttpClient, LocalBatch, ObsEncoding, ZenohClient};
 use codimad_server::http::{BackgroundOptions, BackgroundServer};
 use codimad_server::zenoh::NetConfig;
 use codimad_server::CreateBatch;
 use codimad_sim::TaskKind;
+
+use crate::link::{LinkSpec, ShapedLink};
 
 /// Arguments of `codimad bench transport`.
 #[derive(Args)]
@@ -28,11 +34,14 @@ pub struct TransportBenchArgs {
     /// in between scaled; JSON gets a quarter).
     #[arg(long)]
     steps: Option<usize>,
-    /// Only these transports (comma separated): in-process, http-json,
-    /// http-binary, zenoh, zenoh-json, tcp-floor (a bare loopback TCP round
-    /// trip of the step answer's size: the floor of any TCP transport).
+    /// Only these transports (comma separated; default: all).
     #[arg(long, value_delimiter = ',')]
-    only: Vec<String>,
+    only: Vec<Transport>,
+    /// Run the network transports through a shaping proxy on 127.0.0.1:
+    /// RATE[,DELAY], e.g. `1gbit,0.25ms` or `100mbit,1ms` (rate each way,
+    /// added one-way delay).
+    #[arg(long, value_name = "RATE[,DELAY]")]
+    link: Option<LinkSpec>,
     /// The timed steps of each transport are split over this many rounds,
     /// every transport taking its turn in each (so that a slow spell of a
     /// shared machine does not fall on one transport only).
@@ -43,14 +52,46 @@ pub struct TransportBenchArgs {
     json: bool,
 }
 
-const TRANSPORTS: [&str; 6] = [
-    "in-process",
-    "http-json",
-    "http-binary",
-    "zenoh",
-    "zenoh-json",
-    "tcp-floor",
-];
+/// What one row steps.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+enum Transport {
+    /// `LocalBatch`: no transport at all.
+    InProcess,
+    /// HTTP with JSON bodies.
+    HttpJson,
+    /// HTTP with safetensors bodies, `f32` views.
+    HttpBinary,
+    /// HTTP with safetensors bodies, `packed` views.
+    HttpPacked,
+    /// zenoh with safetensors bodies (shared memory for large answers).
+    Zenoh,
+    /// zenoh with safetensors bodies, `packed` views.
+    ZenohPacked,
+    /// zenoh with JSON bodies.
+    ZenohJson,
+    /// A bare TCP round trip of the `f32` step answer's size: the floor of
+    /// any TCP transport.
+    TcpFloor,
+}
+
+impl Transport {
+    fn name(self) -> &'static str {
+        match self {
+            Transport::InProcess => "in-process",
+            Transport::HttpJson => "http-json",
+            Transport::HttpBinary => "http-binary",
+            Transport::HttpPacked => "http-packed",
+            Transport::Zenoh => "zenoh",
+            Transport::ZenohPacked => "zenoh-packed",
+            Transport::ZenohJson => "zenoh-json",
+            Transport::TcpFloor => "tcp-floor",
+        }
+    }
+
+    fn is_json(self) -> bool {
+        matches!(self, Transport::HttpJson | Transport::ZenohJson)
+    }
+}
 
 /// The floor of any TCP transport: a 64-byte request out and an answer of
 /// the step's size back over a plain loopback socket (no HTTP, no codec, a
@@ -58,10 +99,12 @@ const TRANSPORTS: [&str; 6] = [
 struct TcpFloor {
     stream: TcpStream,
     answer: Vec<u8>,
+    _link: Option<ShapedLink>,
 }
 
 impl TcpFloor {
-    fn start(bytes: usize) -> Result<Self> {
+    /// A floor answering `bytes`, through a shaped `link` when given.
+    fn start(bytes: usize, link: Option<LinkSpec>) -> Result<Self> {
         let listener = TcpListener::bind("127.0.0.1:0").context("tcp-floor: bind")?;
         let addr = listener.local_addr()?;
         std::thread::Builder::new().name("tcp-floor".into()).spawn(
@@ -77,11 +120,14 @@ impl TcpFloor {
                 Ok(())
             },
         )?;
-        let stream = TcpStream::connect(addr).context("tcp-floor: connect")?;
+        let link = link.map(|l| ShapedLink::start(addr, l)).transpose()?;
+        let to = link.as_ref().map_or(addr, ShapedLink::addr);
+        let stream = TcpStream::connect(to).context("tcp-floor: connect")?;
         stream.set_nodelay(true)?;
         Ok(Self {
             stream,
             answer: vec![0u8; bytes],
+            _link: link,
         })
     }
 
@@ -122,13 +168,18 @@ struct Run {
     secs: f64,
 }
 
+/// The commands every row steps with.
+fn bench_actions(batch: &dyn EnvBatch) -> Vec<f32> {
+    let len = batch.num_envs() * batch.n_robots() * 2;
+    let max = batch.action_space().high;
+    (0..len)
+        .map(|i| ((i % 7) as f32 - 3.0) / 3.0 * max)
+        .collect()
+}
+
 impl Run {
     fn batch(name: &'static str, batch: Box<dyn EnvBatch>, steps: usize) -> Result<Self> {
-        let len = batch.num_envs() * batch.n_robots() * 2;
-        let max = batch.action_space().high;
-        let actions: Vec<f32> = (0..len)
-            .map(|i| ((i % 7) as f32 - 3.0) / 3.0 * max)
-            .collect();
+        let actions = bench_actions(batch.as_ref());
         let m = batch.num_envs();
         Self::new(name, m, Stepper::Batch(batch, actions), steps)
     }
@@ -172,79 +223,151 @@ impl Run {
     }
 }
 
-/// Bytes of one safetensors step answer of `req` (what the floor carries).
-fn answer_bytes(req: &CreateBatch) -> Result<usize> {
+/// Bytes of one safetensors step answer of `req` with its views in `enc`
+/// (after a step of the bench's actions).
+fn answer_bytes(req: &CreateBatch, enc: ObsEncoding) -> Result<usize> {
     let mut b = LocalBatch::new(req.clone())?;
-    let actions = vec![0.0; b.num_envs() * b.n_robots() * 2];
+    let actions = bench_actions(&b);
     let out = b.step(&actions)?;
-    Ok(codimad_server::codec::encode_step_output(&out, Format::Safetensors)?.len())
+    Ok(codimad_server::codec::encode_step_output(&out, Format::Safetensors, enc)?.len())
+}
+
+/// The clients of the embedded server, through the shaped link when one
+/// is asked for.
+struct Clients {
+    http: HttpClient,
+    zenoh: ZenohClient,
+    link: Option<LinkSpec>,
+    _links: Vec<ShapedLink>,
+    _server: BackgroundServer,
+}
+
+fn loopback_addr(s: &str) -> Result<std::net::SocketAddr> {
+    s.parse()
+        .with_context(|| format!("`{s}` is not a loopback socket address"))
+}
+
+impl Clients {
+    fn connect(link: Option<LinkSpec>) -> Result<Self> {
+        // Across a link, as between hosts: no shared memory.
+        let shm = link.is_none();
+        let server = BackgroundServer::spawn_with(BackgroundOptions {
+            zenoh: Some(NetConfig {
+                shared_memory: shm,
+                ..NetConfig::peer(&["tcp/127.0.0.1:0"], &[])
+            }),
+            ..BackgroundOptions::default()
+        })
+        .context("cannot start the embedded server")?;
+        let endpoint = server
+            .zenoh_endpoint
+            .clone()
+            .context("the embedded server has no zenoh endpoint")?;
+        let (mut url, mut zendpoint, mut links) = (server.url(), endpoint.clone(), Vec::new());
+        if let Some(spec) = link {
+            let http_up = loopback_addr(url.trim_start_matches("http://").trim_end_matches('/'))?;
+            let zenoh_up = loopback_addr(endpoint.trim_start_matches("tcp/"))?;
+            let (h, z) = (
+                ShapedLink::start(http_up, spec)?,
+                ShapedLink::start(zenoh_up, spec)?,
+            );
+            url = format!("http://{}", h.addr());
+            zendpoint = format!("tcp/{}", z.addr());
+            links = vec![h, z];
+        }
+        let net = NetConfig {
+            shared_memory: shm,
+            ..NetConfig::client(&[&zendpoint])
+        };
+        let session =
+            codimad_client::open_session(&net).context("cannot open the zenoh session")?;
+        let zenoh = ZenohClient::connect(
+            session,
+            server.service.server_id(),
+            None,
+            Duration::from_secs(30),
+        )
+        .context("cannot reach the embedded server over zenoh")?;
+        Ok(Self {
+            http: HttpClient::new(&url),
+            zenoh,
+            link,
+            _links: links,
+            _server: server,
+        })
+    }
+
+    /// The row of `t` for batches of `req`, `n` timed steps.
+    fn run(&self, t: Transport, req: &CreateBatch, n: usize) -> Result<Run> {
+        let packed = CreateBatch {
+            obs_encoding: ObsEncoding::Packed,
+            ..req.clone()
+        };
+        let st = Format::Safetensors;
+        let batch: Box<dyn EnvBatch> = match t {
+            Transport::InProcess => Box::new(LocalBatch::new(req.clone())?),
+            Transport::HttpJson => Box::new(self.http.create(req, Format::Json)?),
+            Transport::HttpBinary => Box::new(self.http.create(req, st)?),
+            Transport::HttpPacked => Box::new(self.http.create(&packed, st)?),
+            Transport::Zenoh => Box::new(self.zenoh.create(req, st)?),
+            Transport::ZenohPacked => Box::new(self.zenoh.create(&packed, st)?),
+            Transport::ZenohJson => Box::new(self.zenoh.create(req, Format::Json)?),
+            Transport::TcpFloor => {
+                let floor = TcpFloor::start(answer_bytes(req, ObsEncoding::F32)?, self.link)?;
+                return Run::new(t.name(), req.num_envs, Stepper::Floor(floor), n);
+            }
+        };
+        Run::batch(t.name(), batch, n)
+    }
 }
 
 /// Runs the benchmark.
 pub fn run(a: TransportBenchArgs) -> Result<()> {
-    for t in &a.only {
-        anyhow::ensure!(
-            TRANSPORTS.contains(&t.as_str()),
-            "unknown transport `{t}` in --only (one of {})",
-            TRANSPORTS.join(", ")
-        );
-    }
-    let wanted = |t: &str| a.only.is_empty() || a.only.iter().any(|o| o == t);
+    let wanted = |t: Transport| a.only.is_empty() || a.only.contains(&t);
     let sizes = match a.envs {
         Some(0) => anyhow::bail!("--envs must be at least 1"),
         Some(m) => vec![m],
         None => vec![1, 64],
     };
-    let server = BackgroundServer::spawn_with(BackgroundOptions {
-        zenoh: Some(NetConfig::peer(&["tcp/127.0.0.1:0"], &[])),
-        ..BackgroundOptions::default()
-    })
-    .context("cannot start the embedded server")?;
-    let http = HttpClient::new(&server.url());
-    let endpoint = server
-        .zenoh_endpoint
-        .clone()
-        .context("the embedded server has no zenoh endpoint")?;
-    let session = codimad_client::open_session(&NetConfig::client(&[&endpoint]))
-        .context("cannot open the zenoh session")?;
-    let zenoh = ZenohClient::connect(
-        session,
-        server.service.server_id(),
-        None,
-        Duration::from_secs(10),
-    )
-    .context("cannot reach the embedded server over zenoh")?;
+    let clients = Clients::connect(a.link)?;
     let threads = std::env::var("RAYON_NUM_THREADS").unwrap_or_default();
+    let link = a.link.map_or("loopback, no shaping".to_string(), |l| {
+        format!("shaped link {l}")
+    });
     println!(
-        "task {}, student view, server in this process (loopback), RAYON_NUM_THREADS={threads}",
+        "task {}, student view, server in this process ({link}), RAYON_NUM_THREADS={threads}",
         a.task
     );
     let mut results = Vec::new();
     for m in sizes {
-        let steps = a.steps.unwrap_or((3000 / m.max(1)).clamp(300, 3000));
+        // A shaped link is slow per step: fewer steps by default.
+        let default = if a.link.is_some() { 1000 } else { 3000 };
+        let steps = a
+            .steps
+            .unwrap_or((default / m.max(1)).clamp(default / 10, default));
         let req = CreateBatch::new(a.task, m);
+        let (f32_bytes, packed_bytes) = (
+            answer_bytes(&req, ObsEncoding::F32)?,
+            answer_bytes(&req, ObsEncoding::Packed)?,
+        );
+        println!(
+            "M={m}: step answer {:.0} bytes per env-step in f32, {:.0} packed ({:.1}x smaller)",
+            f32_bytes as f64 / m as f64,
+            packed_bytes as f64 / m as f64,
+            f32_bytes as f64 / packed_bytes as f64
+        );
         let mut runs = Vec::new();
-        for name in TRANSPORTS.iter().copied().filter(|t| wanted(t)) {
-            let n = if name.ends_with("json") {
+        for t in Transport::value_variants()
+            .iter()
+            .copied()
+            .filter(|t| wanted(*t))
+        {
+            let n = if t.is_json() {
                 (steps / 4).max(20)
             } else {
                 steps
             };
-            let run = match name {
-                "in-process" => Run::batch(name, Box::new(LocalBatch::new(req.clone())?), n)?,
-                "http-json" => Run::batch(name, Box::new(http.create(&req, Format::Json)?), n)?,
-                "http-binary" => {
-                    Run::batch(name, Box::new(http.create(&req, Format::Safetensors)?), n)?
-                }
-                "zenoh" => Run::batch(name, Box::new(zenoh.create(&req, Format::Safetensors)?), n)?,
-                "zenoh-json" => Run::batch(name, Box::new(zenoh.create(&req, Format::Json)?), n)?,
-                "tcp-floor" => {
-                    let floor = TcpFloor::start(answer_bytes(&req)?)?;
-                    Run::new(name, m, Stepper::Floor(floor), n)?
-                }
-                _ => unreachable!("checked above"),
-            };
-            runs.push(run);
+            runs.push(clients.run(t, &req, n)?);
         }
         // Interleaved: every transport gets a slice of every round, so a
         // slow spell of the machine falls on all of them alike.
@@ -269,7 +392,10 @@ pub fn run(a: TransportBenchArgs) -> Result<()> {
         print_ratios(&results, m);
     }
     if a.json {
-        println!("{}", serde_json::json!({ "results": results }));
+        println!(
+            "{}",
+            serde_json::json!({ "link": a.link.map(|l| l.to_string()), "results": results })
+        );
     }
     Ok(())
 }

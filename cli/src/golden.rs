@@ -235,6 +235,7 @@ pub fn run(a: GoldenArgs) -> Result<()> {
         seed: a.seed,
         views: a.views.clone(),
         autoreset: a.autoreset,
+        obs_encoding: Default::default(),
     };
     let mut env = VecEnv::new(req.batch_config()?)?;
     let (m, n) = (env.num_envs(), env.n_robots());

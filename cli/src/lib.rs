@@ -7,7 +7,8 @@
 //! - [`pipeline`]: the whole paper flow (stages, budgets, typed results).
 //! - [`train`], [`record`], [`train_student`], [`eval`]: one stage each.
 //! - [`serve`], [`watch`], [`rollout`], [`golden`]: the server and its uses.
-//! - [`bench`](mod@bench): the benchmarks; [`plot`], [`figures`], [`images`]: figures.
+//! - [`bench`](mod@bench): the benchmarks, with [`link`], the shaped loopback link of
+//!   `bench transport --link`; [`plot`], [`figures`], [`images`]: figures.
 //! - [`backend`]: `--server`, parsed once. Private: `policy` (`--policy`), the plotting
 //!   helpers and the transport benchmark.
 
@@ -19,6 +20,7 @@ pub mod figures;
 mod font;
 pub mod golden;
 pub mod images;
+pub mod link;
 pub mod pipeline;
 pub mod plot;
 mod policy;

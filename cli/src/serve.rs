@@ -131,6 +131,7 @@ pub fn run(a: ServeArgs) -> Result<()> {
         connect: a.zenoh_connect.clone(),
         multicast_scouting: false,
         allow_remote: a.allow_remote,
+        shared_memory: true,
     });
     if let Some(net) = &zenoh_net {
         // Fail before binding anything.

@@ -251,6 +251,7 @@ fn run_embedded(a: &WatchArgs, driver: Driver, env_cfg: &EnvConfig, fps: f32) ->
         seed: a.seed,
         views: views.iter().collect(),
         autoreset: AutoresetMode::SameStep,
+        obs_encoding: Default::default(),
     })?;
     let id = info.session_id.clone();
     announce_viewer(a, &server.url(), &id);

@@ -10,6 +10,8 @@ fixed actions drawn in advance (NextStep autoreset, resets inside the
 timing), N = 3, student view:
 
 - ``batch``: :class:`codimad.RemoteBatch` alone (wire tensors, no Gymnasium);
+- ``batch-packed``: the same with ``obs_encoding="packed"``, decoding included
+  (numpy, :mod:`codimad.packed`);
 - ``vector``: :class:`codimad.gym_env.CodimadVectorEnv` (what a Gymnasium user gets,
   the global state view included);
 - ``parallel``: the PettingZoo env (M = 1 only, per-agent dicts);
@@ -78,6 +80,8 @@ def bench(kind: str, url: str, task: str, m: int, steps: int) -> list[dict[str, 
 
     with RemoteBatch(task, m, url=url) as b:
         record("batch", _timed(b.step, actions, steps, m))
+    with RemoteBatch(task, m, url=url, obs_encoding="packed") as b:
+        record("batch-packed", _timed(b.step, actions, steps, m))
     envs = CodimadVectorEnv(task, m, url=url, seed=0)
     envs.reset(seed=0)
     record("vector", _timed(envs.step, actions, steps, m))

@@ -40,8 +40,8 @@ pub use codimad_proto::ndarray;
 #[cfg(feature = "zenoh")]
 pub use codimad_proto::net::{NetConfig, ZenohMode};
 pub use codimad_proto::{
-    ApiCode, BatchInfo, BoxSpace, CreateBatch, ErrorCode, Format, Observation, StepOutput, Tensor,
-    ViewSpec,
+    ApiCode, BatchInfo, BoxSpace, CreateBatch, ErrorCode, Format, ObsEncoding, Observation,
+    StepOutput, Tensor, ViewSpec,
 };
 pub use http::{HttpBatch, HttpClient};
 pub use local::LocalBatch;

@@ -15,7 +15,8 @@ use serde::ser::{SerializeMap, Serializer};
 use serde::{Deserialize, Serialize};
 
 use crate::error::{ApiError, ApiResult, ErrorCode};
-use crate::wire::{Observation, ResetRequest, StepOutput, Tensor};
+use crate::pack;
+use crate::wire::{ObsEncoding, Observation, ResetRequest, StepOutput, Tensor};
 
 /// The canonical media type of safetensors bodies.
 pub const SAFETENSORS_MEDIA_TYPE: &str = "application/octet-stream";
@@ -636,6 +637,11 @@ fn obs_owned(o: Vec<ObsItem<'_>>) -> Observation {
     }
 }
 
+/// With `packed`, the renderer's velocity parameters ([`pack::velocity_hints`]).
+fn velocity_hints(env: &VecEnv, enc: ObsEncoding) -> Option<Vec<[f32; 2]>> {
+    (enc == ObsEncoding::Packed).then(|| pack::velocity_hints(env))
+}
+
 /// The observations of a batch, owned (what a reset returns in-process).
 pub fn observation(env: &VecEnv) -> Observation {
     obs_owned(env_obs(env))
@@ -657,8 +663,9 @@ pub fn step_output(env: &VecEnv) -> StepOutput {
 }
 
 /// Encodes the observations of a batch (the reset response).
-pub fn encode_reset_response(env: &VecEnv, fmt: Format) -> ApiResult<Vec<u8>> {
-    encode_obs_only(&env_obs(env), fmt)
+pub fn encode_reset_response(env: &VecEnv, fmt: Format, enc: ObsEncoding) -> ApiResult<Vec<u8>> {
+    let hints = velocity_hints(env, enc);
+    encode_obs_only_in(&env_obs(env), fmt, enc, hints.as_deref(), no_buffer).map(Body::into_vec)
 }
 
 /// [`encode_reset_response`], safetensors bodies written into the buffer
@@ -666,19 +673,22 @@ pub fn encode_reset_response(env: &VecEnv, fmt: Format) -> ApiResult<Vec<u8>> {
 pub fn encode_reset_response_in<T: DerefMut<Target = [u8]>>(
     env: &VecEnv,
     fmt: Format,
+    enc: ObsEncoding,
     alloc: impl FnOnce(usize) -> Option<T>,
 ) -> ApiResult<Body<T>> {
-    encode_obs_only_in(&env_obs(env), fmt, alloc)
+    let hints = velocity_hints(env, enc);
+    encode_obs_only_in(&env_obs(env), fmt, enc, hints.as_deref(), alloc)
 }
 
 /// Encodes an owned observation (the reset response).
-pub fn encode_observation(o: &Observation, fmt: Format) -> ApiResult<Vec<u8>> {
-    encode_obs_only(&obs_ref(o), fmt)
+pub fn encode_observation(o: &Observation, fmt: Format, enc: ObsEncoding) -> ApiResult<Vec<u8>> {
+    encode_obs_only_in(&obs_ref(o), fmt, enc, None, no_buffer).map(Body::into_vec)
 }
 
 /// Encodes the last step of a batch (the step response).
-pub fn encode_step_response(env: &VecEnv, fmt: Format) -> ApiResult<Vec<u8>> {
-    encode_out(&env_out(env), fmt)
+pub fn encode_step_response(env: &VecEnv, fmt: Format, enc: ObsEncoding) -> ApiResult<Vec<u8>> {
+    let hints = velocity_hints(env, enc);
+    encode_out_in(&env_out(env), fmt, enc, hints.as_deref(), no_buffer).map(Body::into_vec)
 }
 
 /// [`encode_step_response`], safetensors bodies written into the buffer
@@ -686,14 +696,16 @@ pub fn encode_step_response(env: &VecEnv, fmt: Format) -> ApiResult<Vec<u8>> {
 pub fn encode_step_response_in<T: DerefMut<Target = [u8]>>(
     env: &VecEnv,
     fmt: Format,
+    enc: ObsEncoding,
     alloc: impl FnOnce(usize) -> Option<T>,
 ) -> ApiResult<Body<T>> {
-    encode_out_in(&env_out(env), fmt, alloc)
+    let hints = velocity_hints(env, enc);
+    encode_out_in(&env_out(env), fmt, enc, hints.as_deref(), alloc)
 }
 
 /// Encodes an owned step output (the step response).
-pub fn encode_step_output(o: &StepOutput, fmt: Format) -> ApiResult<Vec<u8>> {
-    encode_out(
+pub fn encode_step_output(o: &StepOutput, fmt: Format, enc: ObsEncoding) -> ApiResult<Vec<u8>> {
+    encode_out_in(
         &OutRef {
             obs: obs_ref(&o.obs),
             reward: &o.reward,
@@ -704,7 +716,11 @@ pub fn encode_step_output(o: &StepOutput, fmt: Format) -> ApiResult<Vec<u8>> {
             final_obs: obs_ref(&o.final_obs),
         },
         fmt,
+        enc,
+        None,
+        no_buffer,
     )
+    .map(Body::into_vec)
 }
 
 /// `{"student": {"shape": [...], "data": [...]}, ...}`
@@ -725,13 +741,11 @@ impl Serialize for ObsJson<'_, '_> {
     }
 }
 
-fn encode_obs_only(obs: &[ObsItem<'_>], fmt: Format) -> ApiResult<Vec<u8>> {
-    encode_obs_only_in(obs, fmt, no_buffer).map(Body::into_vec)
-}
-
 fn encode_obs_only_in<T: DerefMut<Target = [u8]>>(
     obs: &[ObsItem<'_>],
     fmt: Format,
+    enc: ObsEncoding,
+    hints: Option<&[[f32; 2]]>,
     alloc: impl FnOnce(usize) -> Option<T>,
 ) -> ApiResult<Body<T>> {
     match fmt {
@@ -742,23 +756,66 @@ fn encode_obs_only_in<T: DerefMut<Target = [u8]>>(
             }
             json_bytes(&R { obs: ObsJson(obs) }).map(Body::Vec)
         }
-        Format::Safetensors => serialize_in(obs_tensors(obs), alloc),
+        Format::Safetensors => serialize_in(obs_tensors(obs, enc, hints), alloc),
     }
 }
 
-fn obs_tensors<'a>(obs: &'a [ObsItem<'_>]) -> Vec<(String, Owned<'a>)> {
-    obs.iter()
-        .map(|(v, shape, d)| (v.name().to_string(), f32_tensor(shape.clone(), d)))
-        .collect()
+fn obs_tensors<'a>(
+    obs: &'a [ObsItem<'_>],
+    enc: ObsEncoding,
+    hints: Option<&[[f32; 2]]>,
+) -> Vec<(String, Owned<'a>)> {
+    let mut t = Vec::with_capacity(2 * obs.len());
+    push_views(&mut t, "", obs, enc, hints);
+    t
 }
 
-fn encode_out(r: &OutRef<'_>, fmt: Format) -> ApiResult<Vec<u8>> {
-    encode_out_in(r, fmt, no_buffer).map(Body::into_vec)
+/// The tensors of some views: `{prefix}{view}` in `f32`, or (`packed`, grid
+/// views) `{prefix}{view}.codes` and `{prefix}{view}.packed`.
+fn push_views<'a>(
+    t: &mut Vec<(String, Owned<'a>)>,
+    prefix: &str,
+    obs: &'a [ObsItem<'_>],
+    enc: ObsEncoding,
+    hints: Option<&[[f32; 2]]>,
+) {
+    for (v, shape, d) in obs {
+        let g = codimad_sim::GRID;
+        let grid = shape.len() == 5 && shape[3] == g && shape[4] == g && d.len() % (g * g) == 0;
+        if enc == ObsEncoding::Packed && *v != View::State && grid {
+            let (codes, bytes) = pack::pack(d, v.channels(), hints);
+            let name = format!("{prefix}{}", v.name());
+            let n = bytes.len();
+            t.push((
+                format!("{name}{CODES_SUFFIX}"),
+                Owned {
+                    dtype: Dtype::U8,
+                    shape: shape[..3].to_vec(),
+                    src: Src::Bytes(codes),
+                },
+            ));
+            t.push((
+                format!("{name}{PACKED_SUFFIX}"),
+                Owned {
+                    dtype: Dtype::U8,
+                    shape: vec![n],
+                    src: Src::Bytes(bytes),
+                },
+            ));
+        } else {
+            t.push((
+                format!("{prefix}{}", v.name()),
+                f32_tensor(shape.clone(), d),
+            ));
+        }
+    }
 }
 
 fn encode_out_in<T: DerefMut<Target = [u8]>>(
     r: &OutRef<'_>,
     fmt: Format,
+    enc: ObsEncoding,
+    hints: Option<&[[f32; 2]]>,
     alloc: impl FnOnce(usize) -> Option<T>,
 ) -> ApiResult<Body<T>> {
     match fmt {
@@ -784,16 +841,18 @@ fn encode_out_in<T: DerefMut<Target = [u8]>>(
             })
             .map(Body::Vec)
         }
-        Format::Safetensors => serialize_in(out_tensors(r), alloc),
+        Format::Safetensors => serialize_in(out_tensors(r, enc, hints), alloc),
     }
 }
 
-fn out_tensors<'a>(r: &'a OutRef<'_>) -> Vec<(String, Owned<'a>)> {
+fn out_tensors<'a>(
+    r: &'a OutRef<'_>,
+    enc: ObsEncoding,
+    hints: Option<&[[f32; 2]]>,
+) -> Vec<(String, Owned<'a>)> {
     let m = r.reward.len();
-    let mut t: Vec<(String, Owned<'_>)> = Vec::with_capacity(16);
-    for (v, shape, d) in &r.obs {
-        t.push((v.name().to_string(), f32_tensor(shape.clone(), d)));
-    }
+    let mut t: Vec<(String, Owned<'_>)> = Vec::with_capacity(24);
+    push_views(&mut t, "", &r.obs, enc, hints);
     t.push(("reward".into(), f32_tensor(vec![m], r.reward)));
     t.push(("terminated".into(), u8_tensor(r.terminated.iter().copied())));
     t.push(("truncated".into(), u8_tensor(r.truncated.iter().copied())));
@@ -822,9 +881,8 @@ fn out_tensors<'a>(r: &'a OutRef<'_>) -> Vec<(String, Owned<'a>)> {
         "final_terminated".into(),
         u8_tensor(get_b(|i| i.terminated)),
     ));
-    for (v, shape, d) in &r.final_obs {
-        t.push((format!("final_{}", v.name()), f32_tensor(shape.clone(), d)));
-    }
+    // The final states are gone (reset): no hints for their planes.
+    push_views(&mut t, "final_", &r.final_obs, enc, None);
     t
 }
 
@@ -865,11 +923,58 @@ fn obs_from_json(map: BTreeMap<String, TensorJson>) -> ApiResult<Observation> {
 fn obs_from_safetensors(st: &SafeTensors<'_>, prefix: &str) -> ApiResult<Observation> {
     let mut views = Vec::new();
     for v in View::ALL {
-        if let Some((shape, data)) = read_f32(st, &format!("{prefix}{}", v.name()))? {
+        let name = format!("{prefix}{}", v.name());
+        if let Some((shape, data)) = read_f32(st, &name)? {
             views.push((v, Tensor { shape, data }));
+        } else if let Some(t) = read_packed(st, &name, v)? {
+            views.push((v, t));
         }
     }
     Ok(Observation { views })
+}
+
+/// Suffix of a packed view's plane codes.
+pub const CODES_SUFFIX: &str = ".codes";
+/// Suffix of a packed view's plane bytes.
+pub const PACKED_SUFFIX: &str = ".packed";
+
+fn u8_data<'a>(st: &'a SafeTensors<'_>, name: &str) -> ApiResult<Option<(Vec<usize>, &'a [u8])>> {
+    let Ok(t) = st.tensor(name) else {
+        return Ok(None);
+    };
+    if t.dtype() != Dtype::U8 {
+        return Err(ApiError::new(
+            ErrorCode::WrongDtype,
+            format!("`{name}` must be U8, got {}", dtype_name(t.dtype())),
+        ));
+    }
+    Ok(Some((t.shape().to_vec(), t.data())))
+}
+
+/// A packed grid view `name` (its `.codes` and `.packed` tensors), decoded
+/// to `f32` `[M, N, C, 32, 32]`.
+fn read_packed(st: &SafeTensors<'_>, name: &str, v: View) -> ApiResult<Option<Tensor>> {
+    let codes_name = format!("{name}{CODES_SUFFIX}");
+    let packed_name = format!("{name}{PACKED_SUFFIX}");
+    let Some((shape, codes)) = u8_data(st, &codes_name)? else {
+        return Ok(None);
+    };
+    let (_, bytes) = require(u8_data(st, &packed_name)?, &packed_name)?;
+    if shape.len() != 3 || shape[2] != v.channels() {
+        return Err(ApiError::new(
+            ErrorCode::ShapeMismatch,
+            format!(
+                "`{codes_name}` must be [M, N, {}], got {shape:?}",
+                v.channels()
+            ),
+        ));
+    }
+    let data = pack::unpack(codes, bytes)?;
+    let g = codimad_sim::GRID;
+    Ok(Some(Tensor {
+        shape: vec![shape[0], shape[1], shape[2], g, g],
+        data,
+    }))
 }
 
 const STEP_TENSORS: [&str; 11] = [
@@ -888,6 +993,10 @@ const STEP_TENSORS: [&str; 11] = [
 
 fn is_view_name(s: &str) -> bool {
     View::ALL.iter().any(|v| v.name() == s)
+        || [CODES_SUFFIX, PACKED_SUFFIX].iter().any(|suffix| {
+            s.strip_suffix(suffix)
+                .is_some_and(|g| View::ALL.iter().any(|v| *v != View::State && v.name() == g))
+        })
 }
 
 /// Decodes a reset response (client side).

@@ -17,6 +17,7 @@
 //! # Layout
 //! - [`wire`]: the JSON control messages and the owned step results.
 //! - [`codec`]: the safetensors and JSON bodies of reset and step.
+//! - [`pack`]: the exact `packed` observation encoding of grid planes.
 //! - [`error`]: [`ApiError`], its stable [`ErrorCode`]s, and [`ApiCode`] for
 //!   a code a client may not know yet.
 //! - [`op`]: [`Op`], the operations every transport carries, and the zenoh
@@ -29,6 +30,7 @@ pub mod error;
 #[cfg(feature = "zenoh")]
 pub mod net;
 pub mod op;
+pub mod pack;
 pub mod wire;
 
 pub use codec::Format;
@@ -38,6 +40,6 @@ pub use error::{ApiCode, ApiError, ApiResult, ErrorCode};
 pub use ndarray;
 pub use op::{Op, SessionOp};
 pub use wire::{
-    BatchInfo, BoxSpace, CreateBatch, LimitsInfo, Observation, ResetRequest, ServerInfo,
-    StepOutput, TaskInfo, Tensor, ViewSpec, PROTOCOL_VERSION,
+    BatchInfo, BoxSpace, CreateBatch, LimitsInfo, ObsEncoding, Observation, ResetRequest,
+    ServerInfo, StepOutput, TaskInfo, Tensor, ViewSpec, PROTOCOL_VERSION,
 };

@@ -75,6 +75,10 @@ pub struct NetConfig {
     pub multicast_scouting: bool,
     /// Accept endpoints that are not loopback addresses.
     pub allow_remote: bool,
+    /// zenoh's shared memory for large payloads between processes of one
+    /// host (on by default; off, every byte crosses the socket, as between
+    /// hosts).
+    pub shared_memory: bool,
 }
 
 impl Default for NetConfig {
@@ -85,6 +89,7 @@ impl Default for NetConfig {
             connect: Vec::new(),
             multicast_scouting: false,
             allow_remote: false,
+            shared_memory: true,
         }
     }
 }
@@ -168,6 +173,9 @@ impl NetConfig {
         set(&mut c, "connect/exit_on_failure", "false".into())?;
         // No administration space to answer for; no timestamps needed.
         set(&mut c, "adminspace/enabled", "false".into())?;
+        if !self.shared_memory {
+            set(&mut c, "transport/shared_memory/enabled", "false".into())?;
+        }
         // Expert tuning: `CODIMAD_ZENOH_CONFIG="key=json5;key=json5"` sets
         // any other zenoh config key (docs/protocol.md). Endpoints and
         // scouting stay as checked above.

@@ -38,6 +38,34 @@ pub struct CreateBatch {
     /// Autoreset mode (default `next_step`).
     #[serde(default)]
     pub autoreset: AutoresetMode,
+    /// How the grid views travel in safetensors bodies (default `f32`).
+    #[serde(default)]
+    pub obs_encoding: ObsEncoding,
+}
+
+/// How a session's grid views travel in safetensors bodies, chosen at
+/// creation. Decoded, both give the same `f32` bits (docs/protocol.md,
+/// "Observation encodings"); JSON bodies always carry `f32` lists.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ObsEncoding {
+    /// One little-endian `f32` tensor per view.
+    #[default]
+    F32,
+    /// Exact per-plane packing ([`crate::pack`]): binary planes as bits,
+    /// {0, 0.5, 1} planes in 2 bits, the ego-velocity field as its two
+    /// scalars, `state` as `f32`.
+    Packed,
+}
+
+impl ObsEncoding {
+    /// The wire name.
+    pub fn name(self) -> &'static str {
+        match self {
+            ObsEncoding::F32 => "f32",
+            ObsEncoding::Packed => "packed",
+        }
+    }
 }
 
 fn default_views() -> Vec<View> {
@@ -55,6 +83,7 @@ impl CreateBatch {
             seed: 0,
             views: default_views(),
             autoreset: AutoresetMode::NextStep,
+            obs_encoding: ObsEncoding::F32,
         }
     }
 }
@@ -180,6 +209,9 @@ pub struct BatchInfo {
     pub config: EnvConfig,
     /// The seed of env 0 at creation.
     pub seed: u64,
+    /// How the grid views travel in safetensors bodies.
+    #[serde(default)]
+    pub obs_encoding: ObsEncoding,
 }
 
 impl BatchInfo {
@@ -202,6 +234,7 @@ impl BatchInfo {
                 .collect(),
             config: cfg.env.clone(),
             seed: cfg.seed,
+            obs_encoding: ObsEncoding::F32,
         }
     }
 }

@@ -1,9 +1,10 @@
 //! One seeded action sequence through the in-process batch, HTTP and zenoh,
-//! each with safetensors and with JSON bodies: the same bits come back.
+//! each with safetensors (`f32` and `packed` views) and with JSON bodies:
+//! the same bits come back.
 
 mod util;
 
-use codimad_client::{EnvBatch, Format, HttpClient, LocalBatch, StepOutput};
+use codimad_client::{EnvBatch, Format, HttpClient, LocalBatch, ObsEncoding, StepOutput};
 use codimad_server::CreateBatch;
 use codimad_sim::{AutoresetMode, TaskKind, View};
 use util::{start_dual_server, start_server, zenoh_client, Mix};
@@ -64,13 +65,21 @@ fn check(task: TaskKind, m: usize, autoreset: AutoresetMode, views: Vec<View>, s
     req.seed = seed;
     req.views = views;
     req.autoreset = autoreset;
+    let packed = CreateBatch {
+        obs_encoding: ObsEncoding::Packed,
+        ..req.clone()
+    };
     let mut batches: Vec<Box<dyn EnvBatch>> = vec![
         Box::new(LocalBatch::new(req.clone()).unwrap()),
         Box::new(client.create(&req, Format::Safetensors).unwrap()),
         Box::new(client.create(&req, Format::Json).unwrap()),
         Box::new(zclient.create(&req, Format::Safetensors).unwrap()),
         Box::new(zclient.create(&req, Format::Json).unwrap()),
+        Box::new(client.create(&packed, Format::Safetensors).unwrap()),
+        Box::new(client.create(&packed, Format::Json).unwrap()),
+        Box::new(zclient.create(&packed, Format::Safetensors).unwrap()),
     ];
+    assert_eq!(batches[5].spec().obs_encoding, ObsEncoding::Packed);
     run(&mut batches, seed);
     drop(batches);
     assert_eq!(server.service.session_count(), 0, "dropped batches close");
@@ -96,6 +105,19 @@ fn pursuit_same_step_with_final_obs_is_bitwise_equal() {
         vec![View::Student, View::State],
         11,
     );
+}
+
+/// Every task with every view in same_step mode: the `final_*` views too
+/// (and, through the packed back ends, every plane form of every channel).
+#[test]
+fn every_task_and_view_with_final_obs_is_bitwise_equal() {
+    for (task, seed) in [
+        (TaskKind::Coverage, 21),
+        (TaskKind::Pursuit, 22),
+        (TaskKind::BoxPushing, 23),
+    ] {
+        check(task, 3, AutoresetMode::SameStep, View::ALL.to_vec(), seed);
+    }
 }
 
 /// 6 envs x 3 robots: over the 16-robot threshold, so both servers step it

@@ -29,6 +29,7 @@ fn create(
         seed,
         views,
         autoreset: AutoresetMode::SameStep,
+        obs_encoding: Default::default(),
     }
 }
 

@@ -17,12 +17,14 @@ import numpy.typing as npt
 from codimad._connect import connect
 from codimad._copies import reduce_to
 from codimad._types import Tensors
+from codimad.packed import unpack_views
 from codimad.protocol import (
     AutoresetMode,
     BatchInfo,
     ConfigOverrides,
     CreateBatch,
     EpisodeInfoDict,
+    ObsEncoding,
     TaskName,
     ViewName,
 )
@@ -152,6 +154,11 @@ class RemoteBatch:
         views: Wire views to render: ``student``, ``oracle_local``,
             ``oracle_global``, ``state``.
         autoreset: ``next_step``, ``same_step`` or ``disabled``.
+        obs_encoding: How the grid views travel: ``f32`` (default) or
+            ``packed`` (exact and about 40x smaller; decoded here to the same
+            float32 bits, see :mod:`codimad.packed`). JSON bodies are f32.
+        unpack: With ``packed``, decode the views (default). False hands
+            out the raw ``V.codes`` / ``V.packed`` tensors instead.
         config: Overrides merged into the task's default config
             (``{"common": {...}, "task": {...}}``, see docs/tasks.md).
         token: Bearer token of the server.
@@ -178,6 +185,8 @@ class RemoteBatch:
         autoreset: str = "next_step",
         config: ConfigOverrides | None = None,
         token: str | None = None,
+        obs_encoding: str = "f32",
+        unpack: bool = True,
     ) -> None:
         self._owns_transport = transport is None
         self.transport = (
@@ -190,6 +199,7 @@ class RemoteBatch:
             "seed": int(seed),
             "views": cast(list[ViewName], list(views)),
             "autoreset": cast(AutoresetMode, autoreset),
+            "obs_encoding": cast(ObsEncoding, obs_encoding),
         }
         if n_robots is not None:
             request["n_robots"] = int(n_robots)
@@ -203,6 +213,8 @@ class RemoteBatch:
             "views": tuple(views),
             "autoreset": autoreset,
             "config": config,
+            "obs_encoding": obs_encoding,
+            "unpack": unpack,
         }
         try:
             self.spec: BatchInfo = self.transport.create(request)
@@ -218,6 +230,8 @@ class RemoteBatch:
         self.horizon: int = int(self.spec["config"]["common"]["horizon"])
         self.views: tuple[str, ...] = tuple(v["name"] for v in self.spec["views"])
         self.autoreset: str = str(self.spec["autoreset"])
+        self.obs_encoding: str = str(self.spec.get("obs_encoding", "f32"))
+        self._unpack = unpack and self.obs_encoding == "packed"
         self._closed = False
 
     def __reduce__(self) -> tuple[Any, ...]:
@@ -239,12 +253,15 @@ class RemoteBatch:
         """
         s = None if seeds is None else np.asarray(seeds, dtype=np.uint64).reshape(self.num_envs)
         k = None if mask is None else np.asarray(mask, dtype=np.bool_).reshape(self.num_envs)
-        return self.transport.reset(self.session_id, s, k)
+        t = self.transport.reset(self.session_id, s, k)
+        return unpack_views(t) if self._unpack else t
 
     def step(self, actions: npt.ArrayLike) -> StepResult:
         """Steps every env with ``[M, N, 2]`` velocity commands."""
         a = np.asarray(actions, dtype=np.float32).reshape(self.num_envs, self.n_robots, 2)
         t = self.transport.step(self.session_id, a)
+        if self._unpack:
+            t = unpack_views(t)
         final_mask = t["final_mask"].astype(bool)
         episodes: list[EpisodeInfo | None] = [None] * self.num_envs
         for e in np.flatnonzero(final_mask):

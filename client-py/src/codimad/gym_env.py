@@ -48,6 +48,7 @@ def _open(
     seed: int | None,
     autoreset: str,
     task_config: dict[str, Any],
+    obs_encoding: str = "f32",
 ) -> tuple[RemoteBatch, Transport, bool]:
     if view not in POLICY_VIEWS:
         raise ValueError(f"view must be 'student' or 'oracle', got {view!r}")
@@ -64,6 +65,7 @@ def _open(
             views=(*POLICY_VIEWS[view], "state"),
             autoreset=autoreset,
             config=build_config(t, name, task_config),
+            obs_encoding=obs_encoding,
         )
     except BaseException:
         if owns:
@@ -103,6 +105,8 @@ class CodimadTeamEnv(gym.Env[npt.NDArray[np.float32], npt.NDArray[np.float32]]):
         unit_actions: Actions in ``[-1, 1]``, scaled by the task's
             ``max_speed`` before sending (default: arena units,
             ``[-max_speed, max_speed]``).
+        obs_encoding: ``f32`` (default) or ``packed``: the views travel
+            exactly and about 40x smaller, and arrive as the same float32.
         **task_config: Config overrides by name (``horizon=300``, ``capture_radius=8``).
     """
 
@@ -119,6 +123,7 @@ class CodimadTeamEnv(gym.Env[npt.NDArray[np.float32], npt.NDArray[np.float32]]):
         token: str | None = None,
         render_mode: str | None = None,
         unit_actions: bool = False,
+        obs_encoding: str = "f32",
         **task_config: Any,
     ) -> None:
         if render_mode is not None:
@@ -131,6 +136,7 @@ class CodimadTeamEnv(gym.Env[npt.NDArray[np.float32], npt.NDArray[np.float32]]):
             "view": view,
             "n_robots": n_robots,
             "unit_actions": self.unit_actions,
+            "obs_encoding": obs_encoding,
             **task_config,
         }
         self._batch, self._transport, self._owns_transport = _open(
@@ -144,6 +150,7 @@ class CodimadTeamEnv(gym.Env[npt.NDArray[np.float32], npt.NDArray[np.float32]]):
             seed=None,
             autoreset="disabled",
             task_config=task_config,
+            obs_encoding=obs_encoding,
         )
         n = self._batch.n_robots
         # Box is a Space of float32 arrays; gymnasium's stubs type Box's
@@ -247,6 +254,8 @@ class CodimadVectorEnv(VectorEnv[npt.NDArray[np.float32], npt.NDArray[np.float32
         token: Bearer token of the server.
         unit_actions: Actions in ``[-1, 1]``, scaled by the task's ``max_speed``
             before sending (default: arena units).
+        obs_encoding: ``f32`` (default) or ``packed``: the views travel
+            exactly and about 40x smaller, and arrive as the same float32.
         **task_config: Config overrides by name.
     """
 
@@ -263,6 +272,7 @@ class CodimadVectorEnv(VectorEnv[npt.NDArray[np.float32], npt.NDArray[np.float32
         transport: Transport | None = None,
         token: str | None = None,
         unit_actions: bool = False,
+        obs_encoding: str = "f32",
         **task_config: Any,
     ) -> None:
         mode = _MODES[autoreset_mode] if isinstance(autoreset_mode, str) else autoreset_mode
@@ -278,6 +288,7 @@ class CodimadVectorEnv(VectorEnv[npt.NDArray[np.float32], npt.NDArray[np.float32
             "autoreset_mode": _WIRE_MODE[mode],
             "seed": seed,
             "unit_actions": self.unit_actions,
+            "obs_encoding": obs_encoding,
             **task_config,
         }
         self._batch, self._transport, self._owns_transport = _open(
@@ -291,6 +302,7 @@ class CodimadVectorEnv(VectorEnv[npt.NDArray[np.float32], npt.NDArray[np.float32
             seed=seed,
             autoreset=_WIRE_MODE[mode],
             task_config=task_config,
+            obs_encoding=obs_encoding,
         )
         self.num_envs = self._batch.num_envs
         n = self._batch.n_robots

@@ -32,7 +32,8 @@ class CodimadParallelEnv(ParallelEnv[AgentID, npt.NDArray[np.float32], npt.NDArr
     Actions are ``(vx, vy)`` in arena units, in ``[-max_speed, max_speed]``,
     or in ``[-1, 1]`` with ``unit_actions=True`` (scaled by ``max_speed``
     before sending). Either way the server clips each command's norm to
-    ``max_speed``.
+    ``max_speed``. ``obs_encoding="packed"`` makes the views travel exactly
+    and about 40x smaller; they arrive as the same float32 arrays.
 
     The env pickles and copies (``pickle``, ``copy.deepcopy``, SuperSuit's
     vector constructors): a copy connects to the same server with the same
@@ -60,6 +61,7 @@ class CodimadParallelEnv(ParallelEnv[AgentID, npt.NDArray[np.float32], npt.NDArr
         transport: Transport | None = None,
         token: str | None = None,
         unit_actions: bool = False,
+        obs_encoding: str = "f32",
         **task_config: Any,
     ) -> None:
         if view not in POLICY_VIEWS:
@@ -74,6 +76,7 @@ class CodimadParallelEnv(ParallelEnv[AgentID, npt.NDArray[np.float32], npt.NDArr
             "n_agents": n_agents,
             "seed": seed,
             "unit_actions": self.unit_actions,
+            "obs_encoding": obs_encoding,
             **task_config,
         }
         self._transport = (
@@ -90,6 +93,7 @@ class CodimadParallelEnv(ParallelEnv[AgentID, npt.NDArray[np.float32], npt.NDArr
             views=(*POLICY_VIEWS[view], "state"),
             autoreset="disabled",
             config=build_config(self._transport, self.task, task_config),
+            obs_encoding=obs_encoding,
         )
         n = self._batch.n_robots
         self.possible_agents: list[AgentID] = [f"robot_{i}" for i in range(n)]

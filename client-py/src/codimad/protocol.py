@@ -75,6 +75,8 @@ ViewName = Literal["oracle_local", "oracle_global", "student", "state"]
 
 #: What happens when an episode of a batch ends (see docs/protocol.md, "Autoreset").
 AutoresetMode = Literal["next_step", "same_step", "disabled"]
+#: How a session's grid views travel in safetensors bodies.
+ObsEncoding = Literal["f32", "packed"]
 
 #: The element type of every observation and action: always ``f32``.
 DType = Literal["f32"]
@@ -258,6 +260,7 @@ class CreateBatch(_CreateBatchRequired, total=False):
     seed: int
     views: list[ViewName]
     autoreset: AutoresetMode
+    obs_encoding: ObsEncoding
 
 
 class BatchInfo(TypedDict):
@@ -274,6 +277,7 @@ class BatchInfo(TypedDict):
     views: list[ViewSpec]
     config: EnvConfig
     seed: int
+    obs_encoding: ObsEncoding
 
 
 # ---------------------------------------------------------------- JSON bodies

@@ -191,16 +191,18 @@ impl Service {
                 }
                 SessionOp::Reset => {
                     let req = codec::decode_reset_request(req_fmt, call.body)?;
+                    let enc = self.obs_encoding(id)?;
                     let body = self.reset(id, &req, |env| {
-                        codec::encode_reset_response_in(env, resp_fmt, alloc)
+                        codec::encode_reset_response_in(env, resp_fmt, enc, alloc)
                     })?;
                     Ok(Answer::ok(resp_fmt, body))
                 }
                 SessionOp::Step => {
                     let (m, n) = self.dims(id)?;
+                    let enc = self.obs_encoding(id)?;
                     let actions = codec::decode_step_request(req_fmt, call.body, m, n)?;
                     let body = self.step(id, &actions, |env| {
-                        codec::encode_step_response_in(env, resp_fmt, alloc)
+                        codec::encode_step_response_in(env, resp_fmt, enc, alloc)
                     })?;
                     Ok(Answer::ok(resp_fmt, body))
                 }

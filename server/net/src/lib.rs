@@ -46,6 +46,6 @@ pub use handler::{Answer, Call, Status};
 pub use op::{Op, SessionOp};
 pub use service::{Limits, Service};
 pub use wire::{
-    BatchInfo, BoxSpace, CreateBatch, LimitsInfo, Observation, ResetRequest, ServerInfo,
-    StepOutput, TaskInfo, Tensor, ViewSpec, PROTOCOL_VERSION,
+    BatchInfo, BoxSpace, CreateBatch, LimitsInfo, ObsEncoding, Observation, ResetRequest,
+    ServerInfo, StepOutput, TaskInfo, Tensor, ViewSpec, PROTOCOL_VERSION,
 };

@@ -16,8 +16,8 @@ use codimad_sim::{EnvConfig, TaskKind, VecEnv, View};
 use crate::error::{ApiError, ApiResult, ErrorCode};
 use crate::metrics::Metrics;
 use crate::wire::{
-    BatchInfo, BoxSpace, CreateBatch, LimitsInfo, ResetRequest, ServerInfo, TaskInfo, ViewSpec,
-    PROTOCOL_VERSION,
+    BatchInfo, BoxSpace, CreateBatch, LimitsInfo, ObsEncoding, ResetRequest, ServerInfo, TaskInfo,
+    ViewSpec, PROTOCOL_VERSION,
 };
 
 /// Server limits; every one is checked before any work is done.
@@ -262,7 +262,8 @@ impl Service {
         let env = VecEnv::new(batch_cfg)?;
         let c = self.inner.counter.fetch_add(1, Ordering::Relaxed);
         let id = format!("{:016x}{:04x}", random_u64(c), c & 0xffff);
-        let info = BatchInfo::of(id.clone(), &env);
+        let mut info = BatchInfo::of(id.clone(), &env);
+        info.obs_encoding = req.obs_encoding;
         let mut sessions = self.write_sessions();
         // Checked again under the write lock: two creates may race.
         if sessions.len() >= limits.max_sessions {
@@ -378,6 +379,11 @@ impl Service {
     /// `(M, N)` of a session, to check an action array's shape while decoding.
     pub fn dims(&self, id: &str) -> ApiResult<(usize, usize)> {
         self.with_session(id, |s| Ok((s.info.num_envs, s.info.n_robots)))
+    }
+
+    /// How session `id`'s grid views travel in safetensors bodies.
+    pub fn obs_encoding(&self, id: &str) -> ApiResult<ObsEncoding> {
+        self.with_session(id, |s| Ok(s.info.obs_encoding))
     }
 
     /// Whether a step or reset of session `id` is cheap enough to run on a

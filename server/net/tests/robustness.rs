@@ -6,7 +6,7 @@ use axum::body::Body;
 use axum::http::Request;
 use codimad_server::codec::{self, Format};
 use codimad_server::http::{app, AppState};
-use codimad_server::{ErrorCode, Limits, Observation, Service, StepOutput, Tensor};
+use codimad_server::{ErrorCode, Limits, ObsEncoding, Observation, Service, StepOutput, Tensor};
 use codimad_sim::{EpisodeInfo, View};
 use http_body_util::BodyExt;
 use proptest::prelude::*;
@@ -203,12 +203,14 @@ proptest! {
     /// Every f32 bit pattern (finite) survives both encodings exactly.
     #[test]
     fn step_output_round_trips_bitwise(o in step_output(), fmt in formats()) {
-        let bytes = codec::encode_step_output(&o, fmt).unwrap();
-        let back = codec::decode_step_response(fmt, &bytes).unwrap();
-        prop_assert_eq!(bits(&back), bits(&o));
-        prop_assert_eq!(&back, &o);
-        let bytes = codec::encode_observation(&o.obs, fmt).unwrap();
-        prop_assert_eq!(codec::decode_reset_response(fmt, &bytes).unwrap(), o.obs);
+        for enc in [ObsEncoding::F32, ObsEncoding::Packed] {
+            let bytes = codec::encode_step_output(&o, fmt, enc).unwrap();
+            let back = codec::decode_step_response(fmt, &bytes).unwrap();
+            prop_assert_eq!(bits(&back), bits(&o));
+            prop_assert_eq!(&back, &o);
+            let bytes = codec::encode_observation(&o.obs, fmt, enc).unwrap();
+            prop_assert_eq!(&codec::decode_reset_response(fmt, &bytes).unwrap(), &o.obs);
+        }
     }
 }
 

@@ -1,0 +1,459 @@
+//! The `packed` observation encoding: exact, compact grid planes.
+//!
+//! A grid view `[M, N, C, 32, 32]` is cut into its `M·N·C` planes of
+//! 32 × 32 cells. Each plane is sent in the smallest of five forms that
+//! gives back its `f32` bits exactly (the encoder checks every form against
+//! the plane before choosing it, so decoding is bitwise by construction):
+//!
+//! | code | form | bytes | when |
+//! |---|---|---|---|
+//! | 0 | [`PlaneCode::Zero`] | 0 | every cell is `+0.0` |
+//! | 1 | [`PlaneCode::Bits`] | 128 | every cell is `0.0` or `1.0` (cell k: bit k % 8 of byte k / 8) |
+//! | 2 | [`PlaneCode::Ternary`] | 256 | every cell is `0.0`, `0.5` or `1.0` (cell k: bits 2 (k % 4) of byte k / 4, values 0 / 1 / 2) |
+//! | 3 | [`PlaneCode::Linear`] | 8 | the plane is the ego-velocity field `a·u + b·w` of two `f32`s (a, b) |
+//! | 4 | [`PlaneCode::Raw`] | 4096 | anything else, as little-endian `f32` |
+//!
+//! Cells are row-major (row 0 first). The linear field is computed in `f32`
+//! exactly as the simulation renders it: `u = (col + 0.5 − 16) / 16`,
+//! `w = (16 − row − 0.5) / 16` (both exact), value `a·u + b·w` with two
+//! rounded products and one rounded sum (no fused multiply-add).
+//!
+//! On the wire a packed view `V` is two `u8` tensors: `V.codes`, shape
+//! `[M, N, C]`, one code per plane, and `V.packed`, the planes' bytes back
+//! to back in plane order (docs/protocol.md, "Observation encodings").
+//!
+//! # Layout
+//! - [`PlaneCode`]: the five forms.
+//! - [`pack`] / [`unpack`]: a whole view's planes (the encoder takes the
+//!   renderer's velocity parameters as hints, see [`pack`]).
+//! - [`linear_plane`]: the field both sides compute.
+
+use codimad_sim::{VecEnv, CELLS, GRID};
+
+use crate::error::{ApiError, ApiResult, ErrorCode};
+
+/// How one plane is sent.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[repr(u8)]
+pub enum PlaneCode {
+    /// All cells `+0.0`: no bytes.
+    Zero = 0,
+    /// Cells in {0, 1}: one bit each.
+    Bits = 1,
+    /// Cells in {0, 0.5, 1}: two bits each.
+    Ternary = 2,
+    /// The linear field of two `f32`s.
+    Linear = 3,
+    /// `f32` cells.
+    Raw = 4,
+}
+
+impl PlaneCode {
+    /// The code of a byte on the wire.
+    pub fn from_u8(b: u8) -> Option<Self> {
+        Some(match b {
+            0 => PlaneCode::Zero,
+            1 => PlaneCode::Bits,
+            2 => PlaneCode::Ternary,
+            3 => PlaneCode::Linear,
+            4 => PlaneCode::Raw,
+            _ => return None,
+        })
+    }
+
+    /// Bytes of one plane in this form.
+    pub fn bytes(self) -> usize {
+        match self {
+            PlaneCode::Zero => 0,
+            PlaneCode::Bits => CELLS / 8,
+            PlaneCode::Ternary => CELLS / 4,
+            PlaneCode::Linear => 8,
+            PlaneCode::Raw => CELLS * 4,
+        }
+    }
+}
+
+const ONE: u32 = 0x3f80_0000;
+const HALF: u32 = 0x3f00_0000;
+
+/// The normalised cell-centre offsets: `u` of each column, `w` of each row.
+fn offsets() -> ([f32; GRID], [f32; GRID]) {
+    let half = GRID as f32 / 2.0;
+    let mut u = [0.0f32; GRID];
+    let mut w = [0.0f32; GRID];
+    for i in 0..GRID {
+        u[i] = (i as f32 + 0.5 - half) / half;
+        w[i] = (half - i as f32 - 0.5) / half;
+    }
+    (u, w)
+}
+
+/// Writes the linear field `a·u + b·w` into `out` (one plane), as the
+/// simulation's ego-velocity channel computes it.
+pub fn linear_plane(a: f32, b: f32, out: &mut [f32]) {
+    let (u, w) = offsets();
+    for (row, cells) in out.chunks_exact_mut(GRID).enumerate() {
+        let bw = b * w[row];
+        for (cell, &uc) in cells.iter_mut().zip(&u) {
+            *cell = a * uc + bw;
+        }
+    }
+}
+
+/// Whether `plane` is bit for bit the linear field of (a, b).
+fn is_linear(plane: &[f32], a: f32, b: f32, u: &[f32; GRID], w: &[f32; GRID]) -> bool {
+    plane.chunks_exact(GRID).enumerate().all(|(row, cells)| {
+        let bw = b * w[row];
+        cells
+            .iter()
+            .zip(u)
+            .all(|(c, &uc)| c.to_bits() == (a * uc + bw).to_bits())
+    })
+}
+
+/// The (a, b) whose field is `plane` bit for bit, if there is one near the
+/// least-squares fit (the fit, then its neighbours up to 2 ulps).
+fn linear_fit(plane: &[f32]) -> Option<(f32, f32)> {
+    let (u, w) = offsets();
+    let (mut su, mut sw, mut uu) = (0.0f64, 0.0f64, 0.0f64);
+    for (row, cells) in plane.chunks_exact(GRID).enumerate() {
+        let wr = w[row] as f64;
+        for (c, &uc) in cells.iter().zip(&u) {
+            let f = *c as f64;
+            if !f.is_finite() {
+                return None;
+            }
+            su += f * uc as f64;
+            sw += f * wr;
+            uu += (uc as f64) * (uc as f64);
+        }
+    }
+    // The u and w bases are orthogonal with equal norms.
+    let (a0, b0) = ((su / uu) as f32, (sw / uu) as f32);
+    const STEPS: [i32; 5] = [0, 1, -1, 2, -2];
+    for da in STEPS {
+        for db in STEPS {
+            let (a, b) = (ulp_step(a0, da), ulp_step(b0, db));
+            if is_linear(plane, a, b, &u, &w) {
+                return Some((a, b));
+            }
+        }
+    }
+    None
+}
+
+/// `x` moved by `k` representable values (towards +inf for k > 0).
+fn ulp_step(x: f32, k: i32) -> f32 {
+    let mut y = x;
+    for _ in 0..k.unsigned_abs() {
+        y = if k > 0 { next_up(y) } else { -next_up(-y) };
+    }
+    y
+}
+
+fn next_up(x: f32) -> f32 {
+    if x.is_nan() || x == f32::INFINITY {
+        return x;
+    }
+    if x == 0.0 {
+        return f32::from_bits(1);
+    }
+    let b = x.to_bits();
+    f32::from_bits(if x > 0.0 { b + 1 } else { b - 1 })
+}
+
+/// The ego-velocity parameters `v / max_speed` of every robot of `env`
+/// now, `[M * N]`, computed as the renderer computes them: the hints of
+/// [`pack`] for the observations rendered from this state.
+pub fn velocity_hints(env: &VecEnv) -> Vec<[f32; 2]> {
+    let s = env.config().env.common.max_speed;
+    env.envs()
+        .iter()
+        .flat_map(|e| e.robot_velocities().iter().map(move |v| [v.x / s, v.y / s]))
+        .collect()
+}
+
+/// The form of one plane and its bytes appended to `out`; `hint` is a
+/// first guess at its linear field's (a, b).
+fn pack_plane(plane: &[f32], hint: Option<[f32; 2]>, out: &mut Vec<u8>) -> PlaneCode {
+    let (mut any, mut bits, mut ternary) = (false, true, true);
+    for c in plane {
+        let b = c.to_bits();
+        let (z, o, h) = (b == 0, b == ONE, b == HALF);
+        any |= !z;
+        bits &= z | o;
+        ternary &= z | o | h;
+    }
+    if !any {
+        return PlaneCode::Zero;
+    }
+    if bits {
+        for chunk in plane.chunks_exact(8) {
+            let byte = chunk
+                .iter()
+                .enumerate()
+                .fold(0u8, |acc, (k, c)| acc | (u8::from(c.to_bits() == ONE) << k));
+            out.push(byte);
+        }
+        return PlaneCode::Bits;
+    }
+    if ternary {
+        for chunk in plane.chunks_exact(4) {
+            let byte = chunk.iter().enumerate().fold(0u8, |acc, (k, c)| {
+                let v = match c.to_bits() {
+                    ONE => 2u8,
+                    HALF => 1,
+                    _ => 0,
+                };
+                acc | (v << (2 * k))
+            });
+            out.push(byte);
+        }
+        return PlaneCode::Ternary;
+    }
+    let (u, w) = offsets();
+    let hinted = hint
+        .map(|[a, b]| (a, b))
+        .filter(|&(a, b)| is_linear(plane, a, b, &u, &w));
+    if let Some((a, b)) = hinted.or_else(|| linear_fit(plane)) {
+        out.extend_from_slice(&a.to_le_bytes());
+        out.extend_from_slice(&b.to_le_bytes());
+        return PlaneCode::Linear;
+    }
+    for c in plane {
+        out.extend_from_slice(&c.to_le_bytes());
+    }
+    PlaneCode::Raw
+}
+
+/// Packs the planes of a grid view of `channels` channels (`data.len()` a
+/// multiple of 1024): one code per plane and the planes' bytes. `hints`,
+/// one (a, b) per robot (`[M * N]`), are tried first on the planes that
+/// are neither zero, bits nor ternary: the renderer's own velocity
+/// parameters, which a least-squares fit cannot always recover to the bit
+/// (a slow axis next to a fast one). Without a hint, or when it does not
+/// reproduce the plane, the fit is tried, then the plane goes raw.
+pub fn pack(data: &[f32], channels: usize, hints: Option<&[[f32; 2]]>) -> (Vec<u8>, Vec<u8>) {
+    let planes = data.len() / CELLS;
+    let mut codes = Vec::with_capacity(planes);
+    let mut bytes = Vec::with_capacity(planes * CELLS / 8);
+    for (p, plane) in data.chunks_exact(CELLS).enumerate() {
+        let hint = hints.and_then(|h| h.get(p / channels.max(1)).copied());
+        codes.push(pack_plane(plane, hint, &mut bytes) as u8);
+    }
+    (codes, bytes)
+}
+
+fn bad(msg: String) -> ApiError {
+    ApiError::new(ErrorCode::BadRequest, msg)
+}
+
+/// Unpacks `codes` and `bytes` (as [`pack`] wrote them) into `f32` planes.
+pub fn unpack(codes: &[u8], bytes: &[u8]) -> ApiResult<Vec<f32>> {
+    let mut out = vec![0.0f32; codes.len() * CELLS];
+    let mut at = 0usize;
+    for (i, (&c, plane)) in codes.iter().zip(out.chunks_exact_mut(CELLS)).enumerate() {
+        let code = PlaneCode::from_u8(c)
+            .ok_or_else(|| bad(format!("packed plane {i}: unknown code {c} (0..=4)")))?;
+        let n = code.bytes();
+        let src = bytes.get(at..at + n).ok_or_else(|| {
+            bad(format!(
+                "packed planes need more than the {} bytes sent (plane {i})",
+                bytes.len()
+            ))
+        })?;
+        at += n;
+        unpack_plane(code, src, plane);
+    }
+    if at != bytes.len() {
+        return Err(bad(format!(
+            "packed planes take {at} bytes, {} were sent",
+            bytes.len()
+        )));
+    }
+    Ok(out)
+}
+
+fn unpack_plane(code: PlaneCode, src: &[u8], plane: &mut [f32]) {
+    match code {
+        PlaneCode::Zero => {}
+        PlaneCode::Bits => {
+            for (cells, byte) in plane.chunks_exact_mut(8).zip(src) {
+                for (k, c) in cells.iter_mut().enumerate() {
+                    *c = f32::from((byte >> k) & 1);
+                }
+            }
+        }
+        PlaneCode::Ternary => {
+            const VALUES: [f32; 4] = [0.0, 0.5, 1.0, 0.0];
+            for (cells, byte) in plane.chunks_exact_mut(4).zip(src) {
+                for (k, c) in cells.iter_mut().enumerate() {
+                    *c = VALUES[((byte >> (2 * k)) & 3) as usize];
+                }
+            }
+        }
+        PlaneCode::Linear => {
+            let a = f32::from_le_bytes([src[0], src[1], src[2], src[3]]);
+            let b = f32::from_le_bytes([src[4], src[5], src[6], src[7]]);
+            linear_plane(a, b, plane);
+        }
+        PlaneCode::Raw => {
+            for (c, b) in plane.iter_mut().zip(src.chunks_exact(4)) {
+                *c = f32::from_le_bytes([b[0], b[1], b[2], b[3]]);
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn bits_eq(a: &[f32], b: &[f32]) -> bool {
+        a.len() == b.len() && a.iter().zip(b).all(|(x, y)| x.to_bits() == y.to_bits())
+    }
+
+    #[test]
+    fn every_form_round_trips_bit_for_bit() {
+        let mut data = vec![0.0f32; 6 * CELLS];
+        // plane 0 zero; 1 bits; 2 ternary; 3 linear; 4 raw; 5 negative zeros
+        for k in 0..CELLS {
+            data[CELLS + k] = (k % 3 == 0) as u8 as f32;
+            data[2 * CELLS + k] = [0.0, 0.5, 1.0][k % 3];
+            data[4 * CELLS + k] = (k as f32).sin();
+            data[5 * CELLS + k] = -0.0;
+        }
+        linear_plane(0.3712, -0.9001, &mut data[3 * CELLS..4 * CELLS]);
+        let (codes, bytes) = pack(&data, 1, None);
+        assert_eq!(codes, vec![0, 1, 2, 3, 4, 4]);
+        assert_eq!(bytes.len(), 128 + 256 + 8 + 2 * 4096);
+        assert!(bits_eq(&unpack(&codes, &bytes).unwrap(), &data));
+    }
+
+    #[test]
+    fn the_simulations_velocity_fields_pack_as_two_numbers() {
+        // The sim's own renderer (through read_velocity's inverse): a = v / max_speed.
+        for (vx, vy) in [(0.0f32, 0.0f32), (3.7, -1.25), (-15.0, 15.0), (0.001, 29.9)] {
+            let (a, b) = (vx / 15.0, vy / 15.0);
+            let mut plane = vec![0.0f32; CELLS];
+            let half = GRID as f32 / 2.0;
+            for row in 0..GRID {
+                let w = (half - row as f32 - 0.5) / half;
+                for col in 0..GRID {
+                    let u = (col as f32 + 0.5 - half) / half;
+                    plane[row * GRID + col] = a * u + b * w;
+                }
+            }
+            // (v = 0 gives -0.0 in some cells: linear, not zero.)
+            let (codes, bytes) = pack(&plane, 1, Some(&[[a, b]]));
+            assert_eq!(codes, vec![PlaneCode::Linear as u8], "v = ({vx}, {vy})");
+            assert!(bits_eq(&unpack(&codes, &bytes).unwrap(), &plane));
+            // Without the hint: the fit, or raw; exact either way.
+            let (codes, bytes) = pack(&plane, 1, None);
+            assert!(bits_eq(&unpack(&codes, &bytes).unwrap(), &plane));
+        }
+    }
+
+    /// Planes of random forms, raw ones of any bit pattern (NaN, infinities,
+    /// subnormals, -0.0): every one comes back bit for bit.
+    #[test]
+    fn random_planes_round_trip_bit_for_bit() {
+        let mut x = 0x9e37_79b9_7f4a_7c15u64;
+        let mut next = move || {
+            x ^= x << 13;
+            x ^= x >> 7;
+            x ^= x << 17;
+            x
+        };
+        let mut data = vec![0.0f32; 200 * CELLS];
+        for plane in data.chunks_exact_mut(CELLS) {
+            let form = next() % 5;
+            let (a, b) = (
+                f32::from_bits(next() as u32 & 0x3fff_ffff),
+                -f32::from_bits(next() as u32 & 0x3fff_ffff),
+            );
+            if form == 3 {
+                linear_plane(a, b, plane);
+                continue;
+            }
+            for c in plane.iter_mut() {
+                let r = next();
+                *c = match form {
+                    0 => 0.0,
+                    1 => (r & 1) as f32,
+                    2 => [0.0, 0.5, 1.0][(r % 3) as usize],
+                    _ => f32::from_bits(r as u32),
+                };
+            }
+        }
+        let (codes, bytes) = pack(&data, 1, None);
+        assert!(bits_eq(&unpack(&codes, &bytes).unwrap(), &data));
+        for form in [
+            PlaneCode::Bits,
+            PlaneCode::Ternary,
+            PlaneCode::Linear,
+            PlaneCode::Raw,
+        ] {
+            assert!(
+                codes.contains(&(form as u8)),
+                "{form:?} never chosen: {codes:?}"
+            );
+        }
+    }
+
+    /// What the simulation renders packs exactly, with no raw plane in the
+    /// student and oracle-local views and at least 10x smaller.
+    #[test]
+    fn rendered_views_of_every_task_pack_small_and_exact() {
+        use codimad_sim::{AutoresetMode, BatchConfig, EnvConfig, TaskKind, VecEnv, View, ViewSet};
+        for task in [TaskKind::Coverage, TaskKind::Pursuit, TaskKind::BoxPushing] {
+            let mut env = VecEnv::new(BatchConfig {
+                env: EnvConfig::new(task),
+                num_envs: 4,
+                seed: 3,
+                views: ViewSet::of(&[View::Student, View::OracleLocal]),
+                autoreset: AutoresetMode::NextStep,
+            })
+            .unwrap();
+            let n = env.config().env.common.n_robots;
+            for t in 0..30 {
+                let actions: Vec<f32> = (0..4 * n * 2)
+                    .map(|i| (((i * 5 + t * 3) % 13) as f32 - 6.0) * 4.0)
+                    .collect();
+                env.step(&actions).unwrap();
+            }
+            for v in [View::Student, View::OracleLocal] {
+                let data = env.buffers().view(v);
+                let (codes, bytes) = pack(data, v.channels(), Some(&velocity_hints(&env)));
+                assert!(
+                    codes.iter().all(|&c| c != PlaneCode::Raw as u8),
+                    "{task:?} {v:?}: {codes:?}"
+                );
+                let packed = codes.len() + bytes.len();
+                assert!(
+                    data.len() * 4 >= 10 * packed,
+                    "{task:?} {v:?}: {packed} bytes"
+                );
+                assert!(bits_eq(&unpack(&codes, &bytes).unwrap(), data));
+            }
+        }
+    }
+
+    #[test]
+    fn bad_packed_data_is_refused_with_a_reason() {
+        let e = unpack(&[9], &[]).unwrap_err();
+        assert!(e.message.contains("unknown code 9"), "{}", e.message);
+        let e = unpack(&[1], &[0; 10]).unwrap_err();
+        assert!(
+            e.message.contains("more than the 10 bytes"),
+            "{}",
+            e.message
+        );
+        let e = unpack(&[0], &[0; 3]).unwrap_err();
+        assert!(
+            e.message.contains("take 0 bytes, 3 were sent"),
+            "{}",
+            e.message
+        );
+    }
+}

@@ -103,6 +103,7 @@ def test_transport_answers_match_the_protocol_types(transport: Transport) -> Non
             "seed": 3,
             "views": list(get_args(ViewName)),
             "autoreset": "same_step",
+            "obs_encoding": "packed",
             "config": {"common": {"horizon": 7}},
         }
         assert set(request) == _all_keys(CreateBatch)

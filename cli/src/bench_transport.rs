@@ -228,8 +228,9 @@ impl Run {
 fn answer_bytes(req: &CreateBatch, enc: ObsEncoding) -> Result<usize> {
     let mut b = LocalBatch::new(req.clone())?;
     let actions = bench_actions(&b);
-    let out = b.step(&actions)?;
-    Ok(codimad_server::codec::encode_step_output(&out, Format::Safetensors, enc)?.len())
+    b.step(&actions)?;
+    // As the server encodes it: from the simulation (velocity hints included).
+    Ok(codimad_server::codec::encode_step_response(b.vec_env(), Format::Safetensors, enc)?.len())
 }
 
 /// The clients of the embedded server, through the shaped link when one

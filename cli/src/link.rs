@@ -53,10 +53,11 @@ fn parse_rate(s: &str) -> Result<f64> {
         .trim()
         .parse()
         .with_context(|| format!("link rate `{s}`: write e.g. 1gbit or 100mbit"))?;
-    if !(v.is_finite() && v > 0.0) {
-        bail!("link rate `{s}` must be positive");
+    let bps = v * mult;
+    if !(bps.is_finite() && (1e3..=1e12).contains(&bps)) {
+        bail!("link rate `{s}` must be in [1 kbit/s, 1 Tbit/s]");
     }
-    Ok(v * mult)
+    Ok(bps)
 }
 
 /// `0.25ms`, `1ms`, `250us`, `0` (no delay).
@@ -186,7 +187,17 @@ mod tests {
         let l: LinkSpec = "100mbit,1ms".parse().unwrap();
         assert_eq!((l.rate_bps, l.delay), (1e8, Duration::from_millis(1)));
         assert_eq!("5e6".parse::<LinkSpec>().unwrap().delay, Duration::ZERO);
-        for bad in ["", "fast", "-1gbit", "1gbit,soon", "1gbit,-1ms", "0mbit"] {
+        assert_eq!("5e6".parse::<LinkSpec>().unwrap().rate_bps, 5e6);
+        for bad in [
+            "",
+            "fast",
+            "-1gbit",
+            "1gbit,soon",
+            "1gbit,-1ms",
+            "0mbit",
+            "1e-20bit",
+            "9e99",
+        ] {
             assert!(bad.parse::<LinkSpec>().is_err(), "{bad}");
         }
     }

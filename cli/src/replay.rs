@@ -299,7 +299,8 @@ impl EnvBatch for RecordingBatch<'_> {
         // No env is done here: ended ones were reset at the end of the last step.
         self.batch.step(actions)?;
         let mut out = codec::step_output(&self.batch);
-        self.capture(&out)?;
+        // A failed save is reported after the reset, so the batch stays usable.
+        let saved = self.capture(&out);
         let ended: Vec<bool> = out.final_info.iter().map(Option::is_some).collect();
         if ended.contains(&true) {
             // Same-step autoreset: keep the final observations, then reset
@@ -308,7 +309,7 @@ impl EnvBatch for RecordingBatch<'_> {
             self.batch.reset(None, Some(&ended))?;
             out.obs = codec::observation(&self.batch);
         }
-        Ok(out)
+        saved.map(|()| out)
     }
 }
 

@@ -90,12 +90,21 @@ def test_every_plane_form_decodes() -> None:
 
 
 def test_bad_packed_data_is_refused() -> None:
-    with pytest.raises(ValueError, match="unknown plane code 7"):
-        unpack(np.array([7], np.uint8), np.zeros(0, np.uint8))
-    with pytest.raises(ValueError, match="take 128 bytes, 3 were sent"):
-        unpack(np.array([1], np.uint8), np.zeros(3, np.uint8))
+    with pytest.raises(ValueError, match="plane 0 has unknown code 7"):
+        unpack(np.array([[[7]]], np.uint8), np.zeros(0, np.uint8))
+    with pytest.raises(ValueError, match="need 128 bytes, 3 were sent"):
+        unpack(np.array([[[1]]], np.uint8), np.zeros(3, np.uint8))
     with pytest.raises(ValueError, match=r"student\.packed is missing"):
         unpack_views({"student.codes": np.zeros((1, 1, 4), np.uint8)})
+    with pytest.raises(ValueError, match=r"final_student\.codes is missing"):
+        unpack_views({"final_student.packed": np.zeros(0, np.uint8)})
+    with pytest.raises(ValueError, match="ternary cell holds 3"):
+        unpack(np.array([[[2]]], np.uint8), np.full(256, 0xFF, np.uint8))
+    with pytest.raises(ValueError, match="must be"):
+        unpack(np.array([1], np.uint8), np.zeros(128, np.uint8))
+    # Names that only look packed pass through.
+    other = {"notes.codes": np.zeros(2, np.uint8), "reward": np.zeros(2, np.float32)}
+    assert unpack_views(other).keys() == other.keys()
 
 
 def test_gymnasium_turns_it_on_with_one_keyword(server_url: str) -> None:

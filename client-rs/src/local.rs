@@ -12,10 +12,13 @@ pub struct LocalBatch {
 }
 
 impl LocalBatch {
-    /// Builds a batch from the same request a server takes.
+    /// Builds a batch from the same request a server takes. Its spec
+    /// reports the requested `obs_encoding`, which changes nothing here:
+    /// nothing is encoded in process.
     pub fn new(req: CreateBatch) -> ClientResult<Self> {
         let env = VecEnv::new(req.batch_config()?)?;
-        let info = BatchInfo::of("local".into(), &env);
+        let mut info = BatchInfo::of("local".into(), &env);
+        info.obs_encoding = req.obs_encoding;
         Ok(Self { env, info })
     }
 

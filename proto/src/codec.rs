@@ -783,7 +783,7 @@ fn push_views<'a>(
         let g = codimad_sim::GRID;
         let grid = shape.len() == 5 && shape[3] == g && shape[4] == g && d.len() % (g * g) == 0;
         if enc == ObsEncoding::Packed && *v != View::State && grid {
-            let (codes, bytes) = pack::pack(d, v.channels(), hints);
+            let (codes, bytes) = pack::pack(d, shape[2], hints);
             let name = format!("{prefix}{}", v.name());
             let n = bytes.len();
             t.push((
@@ -957,6 +957,11 @@ fn read_packed(st: &SafeTensors<'_>, name: &str, v: View) -> ApiResult<Option<Te
     let codes_name = format!("{name}{CODES_SUFFIX}");
     let packed_name = format!("{name}{PACKED_SUFFIX}");
     let Some((shape, codes)) = u8_data(st, &codes_name)? else {
+        if st.tensor(&packed_name).is_ok() {
+            return Err(ApiError::bad_request(format!(
+                "`{packed_name}` came without `{codes_name}`"
+            )));
+        }
         return Ok(None);
     };
     let (_, bytes) = require(u8_data(st, &packed_name)?, &packed_name)?;
@@ -969,7 +974,8 @@ fn read_packed(st: &SafeTensors<'_>, name: &str, v: View) -> ApiResult<Option<Te
             ),
         ));
     }
-    let data = pack::unpack(codes, bytes)?;
+    let data = pack::unpack(codes, bytes)
+        .map_err(|e| ApiError::new(e.code, format!("`{packed_name}`: {}", e.message)))?;
     let g = codimad_sim::GRID;
     Ok(Some(Tensor {
         shape: vec![shape[0], shape[1], shape[2], g, g],

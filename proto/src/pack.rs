@@ -130,16 +130,19 @@ fn linear_fit(plane: &[f32]) -> Option<(f32, f32)> {
     }
     // The u and w bases are orthogonal with equal norms.
     let (a0, b0) = ((su / uu) as f32, (sw / uu) as f32);
-    const STEPS: [i32; 5] = [0, 1, -1, 2, -2];
-    for da in STEPS {
-        for db in STEPS {
-            let (a, b) = (ulp_step(a0, da), ulp_step(b0, db));
-            if is_linear(plane, a, b, &u, &w) {
-                return Some((a, b));
-            }
+    // The fit and its neighbours; -0.0 too where the fit is a zero (its
+    // ulp neighbours never reach it, and v = -0.0 renders other bits).
+    let near = |x: f32| {
+        let mut c: Vec<f32> = [0, 1, -1, 2, -2].map(|k| ulp_step(x, k)).to_vec();
+        if x == 0.0 {
+            c.push(-x);
         }
-    }
-    None
+        c
+    };
+    let (ca, cb) = (near(a0), near(b0));
+    ca.iter()
+        .flat_map(|&a| cb.iter().map(move |&b| (a, b)))
+        .find(|&(a, b)| is_linear(plane, a, b, &u, &w))
 }
 
 /// `x` moved by `k` representable values (towards +inf for k > 0).
@@ -248,33 +251,49 @@ fn bad(msg: String) -> ApiError {
     ApiError::new(ErrorCode::BadRequest, msg)
 }
 
+/// Most planes one packed view may hold: 4096 envs × 8 robots × 4 channels
+/// (512 MiB decoded), so that a few bytes of codes cannot ask for more.
+pub const MAX_PLANES: usize = 4096 * 8 * 4;
+
 /// Unpacks `codes` and `bytes` (as [`pack`] wrote them) into `f32` planes.
+/// Unknown codes, a byte count that does not match the codes, a ternary
+/// cell of value 3 and more than [`MAX_PLANES`] planes are refused.
 pub fn unpack(codes: &[u8], bytes: &[u8]) -> ApiResult<Vec<f32>> {
-    let mut out = vec![0.0f32; codes.len() * CELLS];
-    let mut at = 0usize;
-    for (i, (&c, plane)) in codes.iter().zip(out.chunks_exact_mut(CELLS)).enumerate() {
+    if codes.len() > MAX_PLANES {
+        return Err(bad(format!(
+            "{} packed planes; at most {MAX_PLANES} are accepted",
+            codes.len()
+        )));
+    }
+    let mut need = 0usize;
+    let mut forms = Vec::with_capacity(codes.len());
+    for (i, &c) in codes.iter().enumerate() {
         let code = PlaneCode::from_u8(c)
             .ok_or_else(|| bad(format!("packed plane {i}: unknown code {c} (0..=4)")))?;
-        let n = code.bytes();
-        let src = bytes.get(at..at + n).ok_or_else(|| {
-            bad(format!(
-                "packed planes need more than the {} bytes sent (plane {i})",
-                bytes.len()
-            ))
-        })?;
-        at += n;
-        unpack_plane(code, src, plane);
+        need += code.bytes();
+        forms.push(code);
     }
-    if at != bytes.len() {
+    if need != bytes.len() {
         return Err(bad(format!(
-            "packed planes take {at} bytes, {} were sent",
+            "the plane codes need {need} packed bytes, {} were sent",
             bytes.len()
         )));
+    }
+    let mut out = vec![0.0f32; codes.len() * CELLS];
+    let mut at = 0usize;
+    for (i, (code, plane)) in forms
+        .into_iter()
+        .zip(out.chunks_exact_mut(CELLS))
+        .enumerate()
+    {
+        let src = &bytes[at..at + code.bytes()];
+        at += code.bytes();
+        unpack_plane(code, src, plane).map_err(|e| bad(format!("packed plane {i}: {e}")))?;
     }
     Ok(out)
 }
 
-fn unpack_plane(code: PlaneCode, src: &[u8], plane: &mut [f32]) {
+fn unpack_plane(code: PlaneCode, src: &[u8], plane: &mut [f32]) -> Result<(), String> {
     match code {
         PlaneCode::Zero => {}
         PlaneCode::Bits => {
@@ -285,10 +304,13 @@ fn unpack_plane(code: PlaneCode, src: &[u8], plane: &mut [f32]) {
             }
         }
         PlaneCode::Ternary => {
-            const VALUES: [f32; 4] = [0.0, 0.5, 1.0, 0.0];
+            const VALUES: [f32; 3] = [0.0, 0.5, 1.0];
             for (cells, byte) in plane.chunks_exact_mut(4).zip(src) {
                 for (k, c) in cells.iter_mut().enumerate() {
-                    *c = VALUES[((byte >> (2 * k)) & 3) as usize];
+                    let v = ((byte >> (2 * k)) & 3) as usize;
+                    *c = *VALUES
+                        .get(v)
+                        .ok_or_else(|| "a ternary cell holds 3 (0, 1 or 2 allowed)".to_string())?;
                 }
             }
         }
@@ -303,6 +325,7 @@ fn unpack_plane(code: PlaneCode, src: &[u8], plane: &mut [f32]) {
             }
         }
     }
+    Ok(())
 }
 
 #[cfg(test)]
@@ -441,19 +464,14 @@ mod tests {
 
     #[test]
     fn bad_packed_data_is_refused_with_a_reason() {
-        let e = unpack(&[9], &[]).unwrap_err();
-        assert!(e.message.contains("unknown code 9"), "{}", e.message);
-        let e = unpack(&[1], &[0; 10]).unwrap_err();
-        assert!(
-            e.message.contains("more than the 10 bytes"),
-            "{}",
-            e.message
-        );
-        let e = unpack(&[0], &[0; 3]).unwrap_err();
-        assert!(
-            e.message.contains("take 0 bytes, 3 were sent"),
-            "{}",
-            e.message
-        );
+        let refused = |codes: &[u8], bytes: &[u8], why: &str| {
+            let e = unpack(codes, bytes).unwrap_err();
+            assert!(e.message.contains(why), "{}", e.message);
+        };
+        refused(&[9], &[], "unknown code 9");
+        refused(&[1], &[0; 10], "need 128 packed bytes, 10 were sent");
+        refused(&[0], &[0; 3], "need 0 packed bytes, 3 were sent");
+        refused(&[2], &[0xff; 256], "ternary cell holds 3");
+        refused(&vec![0; MAX_PLANES + 1], &[], "at most");
     }
 }

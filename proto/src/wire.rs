@@ -38,8 +38,10 @@ pub struct CreateBatch {
     /// Autoreset mode (default `next_step`).
     #[serde(default)]
     pub autoreset: AutoresetMode,
-    /// How the grid views travel in safetensors bodies (default `f32`).
-    #[serde(default)]
+    /// How the grid views travel in safetensors bodies (default `f32`; left
+    /// out of the JSON when `f32`, so that servers older than the field
+    /// still take the request).
+    #[serde(default, skip_serializing_if = "ObsEncoding::is_f32")]
     pub obs_encoding: ObsEncoding,
 }
 
@@ -59,6 +61,11 @@ pub enum ObsEncoding {
 }
 
 impl ObsEncoding {
+    /// Whether this is the default, `f32`.
+    pub fn is_f32(&self) -> bool {
+        *self == ObsEncoding::F32
+    }
+
     /// The wire name.
     pub fn name(self) -> &'static str {
         match self {

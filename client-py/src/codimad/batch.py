@@ -199,8 +199,10 @@ class RemoteBatch:
             "seed": int(seed),
             "views": cast(list[ViewName], list(views)),
             "autoreset": cast(AutoresetMode, autoreset),
-            "obs_encoding": cast(ObsEncoding, obs_encoding),
         }
+        # Left out when f32 (the default), so older servers take the request.
+        if obs_encoding != "f32":
+            request["obs_encoding"] = cast(ObsEncoding, obs_encoding)
         if n_robots is not None:
             request["n_robots"] = int(n_robots)
         if config:

@@ -52,14 +52,18 @@ def unpack(codes: npt.ArrayLike, packed: npt.ArrayLike) -> npt.NDArray[np.float3
         ValueError: Unknown codes, or bytes that do not match the codes.
     """
     c = np.asarray(codes, dtype=np.uint8)
+    if c.ndim != 3:
+        raise ValueError(f"packed view: codes must be [M, N, C], got shape {c.shape}")
     data = np.asarray(packed, dtype=np.uint8).reshape(-1)
     flat = c.reshape(-1).astype(np.int64)
-    if flat.size and int(flat.max()) > 4:
-        raise ValueError(f"packed view: unknown plane code {int(flat.max())} (0..=4)")
+    bad = np.flatnonzero(flat > 4)
+    if bad.size:
+        i = int(bad[0])
+        raise ValueError(f"packed view: plane {i} has unknown code {int(flat[i])} (0..=4)")
     sizes = PLANE_BYTES[flat]
     need = int(sizes.sum())
     if need != data.size:
-        raise ValueError(f"packed view: the codes take {need} bytes, {data.size} were sent")
+        raise ValueError(f"packed view: the codes need {need} bytes, {data.size} were sent")
     starts = np.concatenate(([0], np.cumsum(sizes)[:-1])).astype(np.int64)
     out = np.zeros((flat.size, CELLS), dtype=np.float32)
     sel = flat == 1
@@ -70,6 +74,8 @@ def unpack(codes: npt.ArrayLike, packed: npt.ArrayLike) -> npt.NDArray[np.float3
     if sel.any():
         b = _gather(data, starts[sel], CELLS // 4)
         twobit = (b[:, :, None] >> np.array([0, 2, 4, 6], dtype=np.uint8)) & 3
+        if (twobit == 3).any():
+            raise ValueError("packed view: a ternary cell holds 3 (0, 1 or 2 allowed)")
         out[sel] = _TERNARY[twobit.reshape(-1, CELLS)]
     sel = flat == 3
     if sel.any():
@@ -83,18 +89,30 @@ def unpack(codes: npt.ArrayLike, packed: npt.ArrayLike) -> npt.NDArray[np.float3
     return out.reshape(*c.shape, GRID, GRID)
 
 
+#: The views that can come packed, with and without the ``final_`` prefix.
+GRID_VIEWS = ("oracle_local", "oracle_global", "student")
+_PACKABLE = {p + v for v in GRID_VIEWS for p in ("", "final_")}
+
+
 def unpack_views(t: Tensors) -> Tensors:
-    """``t`` with every packed view (``V.codes`` + ``V.packed``) decoded to ``V``."""
+    """``t`` with every packed view (``V.codes`` + ``V.packed``) decoded to ``V``.
+
+    Only the grid views (and their ``final_`` forms) are packed; other names
+    pass through unchanged.
+
+    Raises:
+        ValueError: Half of a pair is missing, or the packed data is bad.
+    """
     out: Tensors = {}
     for name, arr in t.items():
-        if name.endswith(PACKED_SUFFIX):
-            continue
-        if name.endswith(CODES_SUFFIX):
-            view = name[: -len(CODES_SUFFIX)]
-            packed = t.get(view + PACKED_SUFFIX)
-            if packed is None:
-                raise ValueError(f"packed view {view!r}: {view}{PACKED_SUFFIX} is missing")
-            out[view] = unpack(arr, packed)
+        for suffix, other in ((CODES_SUFFIX, PACKED_SUFFIX), (PACKED_SUFFIX, CODES_SUFFIX)):
+            view = name[: -len(suffix)]
+            if name.endswith(suffix) and view in _PACKABLE:
+                if view + other not in t:
+                    raise ValueError(f"packed view {view!r}: {view}{other} is missing")
+                if suffix == CODES_SUFFIX:
+                    out[view] = unpack(arr, t[view + PACKED_SUFFIX])
+                break
         else:
             out[name] = arr
     return out

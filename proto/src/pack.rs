@@ -76,37 +76,44 @@ impl PlaneCode {
 const ONE: u32 = 0x3f80_0000;
 const HALF: u32 = 0x3f00_0000;
 
-/// The normalised cell-centre offsets: `u` of each column, `w` of each row.
-fn offsets() -> ([f32; GRID], [f32; GRID]) {
+/// The normalised cell-centre offsets: `u` of each column, `w` of each row
+/// (exact in `f32`), computed once at compile time.
+const U: [f32; GRID] = offsets(false);
+const W: [f32; GRID] = offsets(true);
+
+const fn offsets(rows: bool) -> [f32; GRID] {
     let half = GRID as f32 / 2.0;
-    let mut u = [0.0f32; GRID];
-    let mut w = [0.0f32; GRID];
-    for i in 0..GRID {
-        u[i] = (i as f32 + 0.5 - half) / half;
-        w[i] = (half - i as f32 - 0.5) / half;
+    let mut out = [0.0f32; GRID];
+    let mut i = 0;
+    while i < GRID {
+        out[i] = if rows {
+            (half - i as f32 - 0.5) / half
+        } else {
+            (i as f32 + 0.5 - half) / half
+        };
+        i += 1;
     }
-    (u, w)
+    out
 }
 
 /// Writes the linear field `a·u + b·w` into `out` (one plane), as the
 /// simulation's ego-velocity channel computes it.
 pub fn linear_plane(a: f32, b: f32, out: &mut [f32]) {
-    let (u, w) = offsets();
     for (row, cells) in out.chunks_exact_mut(GRID).enumerate() {
-        let bw = b * w[row];
-        for (cell, &uc) in cells.iter_mut().zip(&u) {
+        let bw = b * W[row];
+        for (cell, &uc) in cells.iter_mut().zip(&U) {
             *cell = a * uc + bw;
         }
     }
 }
 
 /// Whether `plane` is bit for bit the linear field of (a, b).
-fn is_linear(plane: &[f32], a: f32, b: f32, u: &[f32; GRID], w: &[f32; GRID]) -> bool {
+fn is_linear(plane: &[f32], a: f32, b: f32) -> bool {
     plane.chunks_exact(GRID).enumerate().all(|(row, cells)| {
-        let bw = b * w[row];
+        let bw = b * W[row];
         cells
             .iter()
-            .zip(u)
+            .zip(&U)
             .all(|(c, &uc)| c.to_bits() == (a * uc + bw).to_bits())
     })
 }
@@ -114,11 +121,10 @@ fn is_linear(plane: &[f32], a: f32, b: f32, u: &[f32; GRID], w: &[f32; GRID]) ->
 /// The (a, b) whose field is `plane` bit for bit, if there is one near the
 /// least-squares fit (the fit, then its neighbours up to 2 ulps).
 fn linear_fit(plane: &[f32]) -> Option<(f32, f32)> {
-    let (u, w) = offsets();
     let (mut su, mut sw, mut uu) = (0.0f64, 0.0f64, 0.0f64);
     for (row, cells) in plane.chunks_exact(GRID).enumerate() {
-        let wr = w[row] as f64;
-        for (c, &uc) in cells.iter().zip(&u) {
+        let wr = W[row] as f64;
+        for (c, &uc) in cells.iter().zip(&U) {
             let f = *c as f64;
             if !f.is_finite() {
                 return None;
@@ -142,7 +148,7 @@ fn linear_fit(plane: &[f32]) -> Option<(f32, f32)> {
     let (ca, cb) = (near(a0), near(b0));
     ca.iter()
         .flat_map(|&a| cb.iter().map(move |&b| (a, b)))
-        .find(|&(a, b)| is_linear(plane, a, b, &u, &w))
+        .find(|&(a, b)| is_linear(plane, a, b))
 }
 
 /// `x` moved by `k` representable values (towards +inf for k > 0).
@@ -214,10 +220,9 @@ fn pack_plane(plane: &[f32], hint: Option<[f32; 2]>, out: &mut Vec<u8>) -> Plane
         }
         return PlaneCode::Ternary;
     }
-    let (u, w) = offsets();
     let hinted = hint
         .map(|[a, b]| (a, b))
-        .filter(|&(a, b)| is_linear(plane, a, b, &u, &w));
+        .filter(|&(a, b)| is_linear(plane, a, b));
     if let Some((a, b)) = hinted.or_else(|| linear_fit(plane)) {
         out.extend_from_slice(&a.to_le_bytes());
         out.extend_from_slice(&b.to_le_bytes());

@@ -49,6 +49,20 @@ make_venv() {
         }
     fi
 }
+trainers_stage() {
+    # The Python trainers' adapters (codimad.sb3, codimad.torchrl) need torch,
+    # stable-baselines3 and torchrl: about 4 GB, 1.5 min to install from PyPI
+    # here. Set CODIMAD_SKIP_TRAINERS=1 to leave them out; their tests are
+    # then reported as skipped.
+    step "python trainers (torch, stable-baselines3, torchrl)"
+    if [[ "${CODIMAD_SKIP_TRAINERS:-0}" == 1 ]]; then
+        echo "skipped (CODIMAD_SKIP_TRAINERS=1)"
+        return
+    fi
+    local start=$SECONDS
+    "$1/bin/python" -m pip install --quiet --disable-pip-version-check -e 'client-py[test,trainers]'
+    echo "installed in $((SECONDS - start)) s"
+}
 python_stage() {
     # Set CODIMAD_SKIP_PYTHON=1 to run the Rust checks only.
     if [[ "${CODIMAD_SKIP_PYTHON:-0}" == 1 ]]; then
@@ -59,6 +73,7 @@ python_stage() {
     local venv=client-py/.venv
     make_venv "$venv"
     "$venv/bin/python" -m pip install --quiet --disable-pip-version-check -e 'client-py[test]'
+    trainers_stage "$venv"
     "$venv/bin/ruff" check client-py
     "$venv/bin/ruff" format --check client-py
     (cd client-py && .venv/bin/mypy)

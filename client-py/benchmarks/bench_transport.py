@@ -32,6 +32,8 @@ import socket
 import subprocess
 import sys
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -116,6 +118,46 @@ def rust_baseline(binary: Path, task: str) -> list[dict[str, Any]]:
     return list(json.loads(p.stdout.strip().splitlines()[-1])["results"])
 
 
+def binary() -> Path:
+    """The server binary: ``$CODIMAD_BIN``, else ``target/release/codimad``."""
+    return Path(os.environ.get("CODIMAD_BIN", REPO / "target" / "release" / "codimad"))
+
+
+@contextmanager
+def served(url: str | None, zenoh: str | None) -> Iterator[dict[str, str | None]]:
+    """The addresses by transport: the ones given, else those of a server started here.
+
+    Without ``url`` and ``zenoh`` it starts ``codimad serve`` on two free
+    loopback ports and stops it on exit.
+    """
+    if url is not None or zenoh is not None:
+        yield {"http": url, "zenoh": zenoh}
+        return
+    port, zport = _free_port(), _free_port()
+    addr = {"http": f"http://127.0.0.1:{port}", "zenoh": f"zenoh:tcp/127.0.0.1:{zport}"}
+    server = subprocess.Popen(
+        [
+            str(binary()),
+            "serve",
+            "--http",
+            f"127.0.0.1:{port}",
+            "--zenoh",
+            f"tcp/127.0.0.1:{zport}",
+        ],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    try:
+        t = HttpTransport(addr["http"])
+        while not t.health():
+            time.sleep(0.05)
+        t.close()
+        yield dict(addr)
+    finally:
+        server.terminate()
+        server.wait()
+
+
 def _free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -135,23 +177,7 @@ def main() -> None:
     kinds = [k for k in a.transports.split(",") if k]
     if not set(kinds) <= {"http", "zenoh"}:
         sys.exit(f"--transports: expected http and/or zenoh, got {a.transports!r}")
-    binary = Path(os.environ.get("CODIMAD_BIN", REPO / "target" / "release" / "codimad"))
-
-    server = None
-    addr = {"http": a.url, "zenoh": a.zenoh}
-    if a.url is None and a.zenoh is None:
-        port, zport = _free_port(), _free_port()
-        addr = {"http": f"http://127.0.0.1:{port}", "zenoh": f"zenoh:tcp/127.0.0.1:{zport}"}
-        server = subprocess.Popen(
-            [str(binary), "serve", "--http", f"127.0.0.1:{port}", "--zenoh", addr["zenoh"][6:]],
-            stdout=subprocess.DEVNULL,
-            stderr=subprocess.DEVNULL,
-        )
-        t = HttpTransport(addr["http"])
-        while not t.health():
-            time.sleep(0.05)
-        t.close()
-    try:
+    with served(a.url, a.zenoh) as addr:
         results = []
         for kind in kinds:
             if addr[kind] is None:
@@ -160,7 +186,7 @@ def main() -> None:
                 results += bench(kind, addr[kind], a.task, m, a.steps or (3000 if m == 1 else 200))
         summary: dict[str, Any] = {"task": a.task, "python": results}
         if a.rust:
-            rust = rust_baseline(binary, a.task)
+            rust = rust_baseline(binary(), a.task)
             summary["rust"] = rust
             for kind in kinds:
                 for m in (1, 64):
@@ -176,10 +202,6 @@ def main() -> None:
                     print(f"{kind} M={m}: Python VectorEnv / Rust {RUST_NAME[kind]} = {ratio:.0%}")
         if a.json:
             print(json.dumps(summary))
-    finally:
-        if server is not None:
-            server.terminate()
-            server.wait()
 
 
 if __name__ == "__main__":

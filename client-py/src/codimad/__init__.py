@@ -1,4 +1,4 @@
-"""CoDiMAD: Gymnasium, PettingZoo and TorchRL access to the CoDiMAD environment server.
+"""CoDiMAD: Gymnasium, PettingZoo, Stable-Baselines3 and TorchRL access to the env server.
 
 Over HTTP or zenoh: ``url="http://127.0.0.1:8765"`` or ``url="zenoh:tcp/127.0.0.1:7447"``.
 
@@ -27,6 +27,10 @@ Layout:
       ``codimad/BoxPushing-v0``.
     - :mod:`codimad.errors`: :class:`ServerError` (server's code and message),
       :class:`TransportError`.
+    - :mod:`codimad.sb3`: Stable-Baselines3's ``VecEnv`` over one batch, robots as
+      slots, and a CNN for the views (extra ``sb3``; imported on demand).
+    - :mod:`codimad.torchrl`: a native TorchRL ``EnvBase`` over one batch (extra
+      ``torchrl``; imported on demand).
 """
 
 from __future__ import annotations

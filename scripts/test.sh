@@ -63,6 +63,23 @@ trainers_stage() {
     "$1/bin/python" -m pip install --quiet --disable-pip-version-check -e 'client-py[test,trainers]'
     echo "installed in $((SECONDS - start)) s"
 }
+rllib_stage() {
+    # RLlib pins its own Gymnasium (ray 2.61: gymnasium==1.2.2), so it gets a
+    # venv of its own, with torch again (from pip's cache after the trainers
+    # stage). Its tests start a local Ray cluster on 127.0.0.1. Skipped with
+    # CODIMAD_SKIP_TRAINERS=1.
+    step "python trainers: RLlib on a local Ray cluster (own venv)"
+    if [[ "${CODIMAD_SKIP_TRAINERS:-0}" == 1 ]]; then
+        echo "skipped (CODIMAD_SKIP_TRAINERS=1)"
+        return
+    fi
+    local venv=client-py/.venv-rllib start=$SECONDS
+    make_venv "$venv"
+    "$venv/bin/python" -m pip install --quiet --disable-pip-version-check -e 'client-py[test,rllib]'
+    echo "installed in $((SECONDS - start)) s"
+    (cd client-py && CODIMAD_URL="$1" CODIMAD_ZENOH="$2" CODIMAD_BIN="$3" \
+        .venv-rllib/bin/python -m pytest -q tests/test_rllib.py)
+}
 python_stage() {
     # Set CODIMAD_SKIP_PYTHON=1 to run the Rust checks only.
     if [[ "${CODIMAD_SKIP_PYTHON:-0}" == 1 ]]; then
@@ -106,6 +123,7 @@ PY
     # (the zenoh transport waits for the server's zenoh route by itself)
     (cd client-py && CODIMAD_URL="$url" CODIMAD_ZENOH="$zenoh" CODIMAD_BIN="$bin" \
         .venv/bin/python -m pytest -q)
+    rllib_stage "$url" "$zenoh" "$bin"
     kill "$server"
     wait "$server" 2>/dev/null || true
     trap - EXIT

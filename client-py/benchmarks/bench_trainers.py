@@ -7,10 +7,12 @@ Needs the ``trainers`` extra (torch, stable-baselines3, torchrl). Without
 ``--url`` it starts ``codimad serve`` on free loopback ports (the binary
 ``$CODIMAD_BIN``, else ``target/release/codimad``) and stops it. One server
 batch of M envs, N = 3, student view, the learner's update never inside the
-timing. Rows, per transport:
+timing. Every row runs ``--repeats`` times, the rows interleaved; a row's
+share of ``raw`` is the median of its ratios to the ``raw`` of the same
+round (the machine's speed drifts between rounds). Rows, per transport:
 
 - ``raw``: :class:`codimad.RemoteBatch` stepping fixed actions (same_step
-  autoreset): the ceiling;
+  autoreset, the student view and the state, as the adapters ask): the ceiling;
 - ``sb3-vecenv``: :class:`codimad.sb3.CodimadSB3VecEnv` ``step`` with fixed actions;
 - ``sb3-rollout``: SB3 PPO's ``collect_rollouts`` with the example's CNN
   policy (policy inference and the rollout buffer included, update excluded);
@@ -53,39 +55,38 @@ def _rate(fn: Any, steps: int, warmup: int = 20) -> float:
     return steps / (time.perf_counter() - t0)
 
 
-def bench(kind: str, url: str, task: str, m: int, steps: int) -> list[dict[str, Any]]:
+def bench(kind: str, url: str, task: str, m: int, steps: int, repeats: int) -> list[dict[str, Any]]:
+    """Every row ``repeats`` times, interleaved; the medians of the rates and of the shares."""
     from stable_baselines3 import PPO
+    from stable_baselines3.common.callbacks import CallbackList
     from torchrl.collectors import Collector
     from torchrl_mappo import make_actor
 
     rng = np.random.default_rng(0)
     actions = rng.uniform(-1, 1, (m, 3, 2)).astype(np.float32)
-    rows: dict[str, float] = {}
+    chunk = max(32, steps // 4)  # env-steps per rollout / collection
 
-    with RemoteBatch(task, m, url=url, autoreset="same_step") as b:
-        scaled = actions * b.max_speed
-        rows["raw"] = m * _rate(lambda: b.step(scaled), steps)
-
+    raw = RemoteBatch(task, m, url=url, autoreset="same_step", views=("student", "state"))
+    scaled = actions * raw.max_speed
     venv = CodimadSB3VecEnv(task, m, url=url, seed=0)
     venv.reset()
     flat = actions.reshape(m * 3, 2)
-    rows["sb3-vecenv"] = m * _rate(lambda: venv.step(flat), steps)
-    n_steps = max(32, steps // 4)
-    model = PPO("CnnPolicy", venv, n_steps=n_steps, policy_kwargs=cnn_policy_kwargs(), device="cpu")
-    model._setup_learn(10**9, None)
-    from stable_baselines3.common.callbacks import CallbackList
-
+    model = PPO("CnnPolicy", venv, n_steps=chunk, policy_kwargs=cnn_policy_kwargs(), device="cpu")
+    model._setup_learn(10**12, None)
     callback = CallbackList([])
     callback.init_callback(model)
-    model.collect_rollouts(venv, callback, model.rollout_buffer, n_steps)  # warm-up
-    t0 = time.perf_counter()
-    model.collect_rollouts(venv, callback, model.rollout_buffer, n_steps)
-    rows["sb3-rollout"] = m * n_steps / (time.perf_counter() - t0)
-    venv.close()
-
     env = CodimadTorchRLEnv(task, m, url=url, seed=0)
     td = env.reset()
     td["robots", "action"] = torch.from_numpy(actions)
+    collector = Collector(
+        env,
+        make_actor(env),
+        frames_per_batch=m * chunk,
+        total_frames=-1,
+        device="cpu",
+        auto_register_policy_transforms=False,
+    )
+    batches = iter(collector)
 
     def trl_step() -> None:
         nonlocal td
@@ -93,30 +94,53 @@ def bench(kind: str, url: str, task: str, m: int, steps: int) -> list[dict[str, 
         nxt["robots", "action"] = td["robots", "action"]
         td = nxt
 
-    rows["torchrl-env"] = m * _rate(trl_step, steps)
-    frames = m * max(32, steps // 4)
-    collector = Collector(
-        env,
-        make_actor(env),
-        frames_per_batch=frames,
-        total_frames=3 * frames,
-        device="cpu",
-        auto_register_policy_transforms=False,
-    )
-    it = iter(collector)
-    next(it)  # warm-up
-    t0 = time.perf_counter()
-    next(it)
-    rows["torchrl-collector"] = frames / (time.perf_counter() - t0)
-    collector.shutdown()
-    env.close()
+    def rollout() -> float:
+        t0 = time.perf_counter()
+        model.collect_rollouts(venv, callback, model.rollout_buffer, chunk)
+        return m * chunk / (time.perf_counter() - t0)
+
+    def collect() -> float:
+        t0 = time.perf_counter()
+        next(batches)
+        return m * chunk / (time.perf_counter() - t0)
+
+    measures = {
+        "raw": lambda: m * _rate(lambda: raw.step(scaled), steps),
+        "sb3-vecenv": lambda: m * _rate(lambda: venv.step(flat), steps),
+        "sb3-rollout": rollout,
+        "torchrl-env": lambda: m * _rate(trl_step, steps),
+        "torchrl-collector": collect,
+    }
+    rollout()  # warm-up
+    collect()
+    rates: dict[str, list[float]] = {name: [] for name in measures}
+    try:
+        for _ in range(repeats):
+            for name, measure in measures.items():
+                rates[name].append(measure())
+    finally:
+        collector.shutdown()
+        env.close()
+        venv.close()
+        raw.close()
 
     out = []
-    for name, rate in rows.items():
-        share = rate / rows["raw"]
-        print(f"{kind:<6} {name:<18} M={m:<3} {rate:>8.0f} env-steps/s  {share:6.1%} of raw")
-        out.append({"transport": kind, "adapter": name, "envs": m, "steps_per_s": rate})
-        out[-1]["share_of_raw"] = share
+    for name, rs in rates.items():
+        rate = float(np.median(rs))
+        share = float(np.median([r / b for r, b in zip(rs, rates["raw"], strict=True)]))
+        print(
+            f"{kind:<6} {name:<18} M={m:<3} {rate:>8.0f} env-steps/s  {share:6.1%} of raw  "
+            f"(median of {repeats}: {min(rs):.0f} to {max(rs):.0f})"
+        )
+        out.append(
+            {
+                "transport": kind,
+                "adapter": name,
+                "envs": m,
+                "steps_per_s": rate,
+                "share_of_raw": share,
+            }
+        )
     return out
 
 
@@ -127,7 +151,8 @@ def main() -> None:
     ap.add_argument("--transports", default="http,zenoh")
     ap.add_argument("--task", default="coverage")
     ap.add_argument("--envs", type=int, default=8)
-    ap.add_argument("--steps", type=int, default=600)
+    ap.add_argument("--steps", type=int, default=600, help="timed steps per row and round")
+    ap.add_argument("--repeats", type=int, default=5, help="rounds over every row")
     ap.add_argument("--threads", type=int, default=1, help="torch threads")
     ap.add_argument("--json", action="store_true", help="print one JSON object as the last line")
     a = ap.parse_args()
@@ -140,7 +165,7 @@ def main() -> None:
         for kind in kinds:
             if addr[kind] is None:
                 sys.exit(f"no {kind} address: pass --{'url' if kind == 'http' else 'zenoh'}")
-            results += bench(kind, str(addr[kind]), a.task, a.envs, a.steps)
+            results += bench(kind, str(addr[kind]), a.task, a.envs, a.steps, a.repeats)
         if a.json:
             print(json.dumps({"task": a.task, "envs": a.envs, "results": results}))
 

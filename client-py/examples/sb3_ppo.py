@@ -9,7 +9,7 @@ random team each play one episode on every held-out seed, and the result
 
     pip install 'codimad[sb3]'
     codimad serve &
-    python examples/sb3_ppo.py --timesteps 1500000 --out sb3.json --save sb3_ppo.zip
+    python examples/sb3_ppo.py --minutes 28 --threads 2 --out sb3.json --save sb3_ppo.zip
 
 The hyperparameters, and what they reach, are in docs/python-trainers.md.
 """
@@ -32,9 +32,10 @@ from codimad.sb3 import CodimadSB3VecEnv, cnn_policy_kwargs, evaluate
 class Progress(BaseCallback):
     """One line per rollout: agent-steps, speed, and the episodes that ended in it."""
 
-    def __init__(self, total: int) -> None:
+    def __init__(self, total: int, minutes: float | None) -> None:
         super().__init__()
         self.total = total
+        self.deadline = None if minutes is None else 60.0 * minutes
         self.rows: list[dict[str, Any]] = []
         self._metrics: list[float] = []
         self._returns: list[float] = []
@@ -45,7 +46,8 @@ class Progress(BaseCallback):
             if "task_episode" in info:
                 self._metrics.append(info["task_episode"]["metric"])
                 self._returns.append(info["task_episode"]["episode_return"])
-        return True
+        # Past the time budget, stop (SB3 ends learn() when this returns False).
+        return self.deadline is None or time.perf_counter() - self._t0 < self.deadline
 
     def _on_rollout_end(self) -> None:
         wall = time.perf_counter() - self._t0
@@ -98,7 +100,8 @@ def main() -> None:
     p.add_argument("--url", default=None, help="server address (default $CODIMAD_URL)")
     p.add_argument("--task", default="coverage")
     p.add_argument("--envs", type=int, default=8, help="envs in the server batch (x3 slots)")
-    p.add_argument("--timesteps", type=int, default=1_500_000, help="agent-steps to train")
+    p.add_argument("--timesteps", type=int, default=1_800_000, help="agent-steps to train")
+    p.add_argument("--minutes", type=float, default=None, help="stop training after this long")
     p.add_argument("--n-steps", type=int, default=128, help="PPO rollout length per slot")
     p.add_argument("--batch-size", type=int, default=256)
     p.add_argument("--epochs", type=int, default=4)
@@ -125,7 +128,7 @@ def main() -> None:
         seed=args.seed,
         device="cpu",
     )
-    progress = Progress(args.timesteps)
+    progress = Progress(args.timesteps, args.minutes)
     t0 = time.perf_counter()
     try:
         model.learn(args.timesteps, callback=progress)

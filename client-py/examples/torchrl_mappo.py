@@ -11,7 +11,7 @@ one episode on every held-out seed, and the result goes to ``--out``.
 
     pip install 'codimad[torchrl]'
     codimad serve &
-    python examples/torchrl_mappo.py --frames 300000 --out torchrl.json
+    python examples/torchrl_mappo.py --minutes 28 --threads 2 --out torchrl.json
 
 Figures in docs/python-trainers.md.
 """
@@ -114,7 +114,8 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--url", default=None, help="server address (default $CODIMAD_URL)")
     p.add_argument("--envs", type=int, default=8)
-    p.add_argument("--frames", type=int, default=300_000, help="env-steps to collect (x3 robots)")
+    p.add_argument("--frames", type=int, default=2_000_000, help="env-steps to collect (x3 robots)")
+    p.add_argument("--minutes", type=float, default=None, help="stop training after this long")
     p.add_argument("--frames-per-batch", type=int, default=1024, help="env-steps per collection")
     p.add_argument("--epochs", type=int, default=4)
     p.add_argument("--minibatch", type=int, default=256, help="env-steps per minibatch")
@@ -197,6 +198,8 @@ def main() -> None:
             f"episodes {row['episodes']:>3}  metric {metric}",
             flush=True,
         )
+        if args.minutes is not None and wall > 60 * args.minutes:
+            break
     collector.shutdown()
     train_s = time.perf_counter() - t0
     env.close()

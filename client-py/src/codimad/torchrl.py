@@ -48,12 +48,19 @@ from codimad.transport import Transport
 
 __all__ = ["CodimadTorchRLEnv"]
 
-_EPISODE = ("metric", "success", "collisions", "length")
+#: The ``episode`` entries and their dtypes.
+_EPISODE = {
+    "metric": torch.float32,
+    "success": torch.bool,
+    "collisions": torch.int64,
+    "length": torch.int64,
+}
 
 
-def _tensor(a: npt.NDArray[Any], dtype: torch.dtype = torch.float32) -> torch.Tensor:
-    # A copy: the wire buffers are read-only, and torch wants writable memory.
-    return torch.tensor(np.asarray(a), dtype=dtype)
+def _tensor(a: npt.NDArray[Any], dtype: type[np.generic] = np.float32) -> torch.Tensor:
+    # A copy: the wire buffers are read-only, and torch wants writable memory
+    # (numpy's copy and from_numpy take a third of torch.tensor's time).
+    return torch.from_numpy(np.array(a, dtype=dtype))
 
 
 class CodimadTorchRLEnv(EnvBase):
@@ -128,10 +135,10 @@ class CodimadTorchRLEnv(EnvBase):
             return Categorical(n=2, shape=torch.Size(shape), dtype=torch.bool)
 
         episode = Composite(
-            metric=Unbounded(shape=(m, 1), dtype=torch.float32),
-            success=flag(m, 1),
-            collisions=Unbounded(shape=(m, 1), dtype=torch.int64),
-            length=Unbounded(shape=(m, 1), dtype=torch.int64),
+            {
+                k: flag(m, 1) if t == torch.bool else Unbounded(shape=(m, 1), dtype=t)
+                for k, t in _EPISODE.items()
+            },
             shape=(m,),
         )
         self.observation_spec = Composite(
@@ -198,32 +205,28 @@ class CodimadTorchRLEnv(EnvBase):
         tensors: dict[str, npt.NDArray[Any]],
         terminated: torch.Tensor,
         truncated: torch.Tensor,
+        **per_robot: torch.Tensor,
     ) -> dict[str, Any]:
-        """The observations and the done flags, at the root and per robot."""
+        """The observations, the done flags (at the root and per robot) and ``per_robot``."""
         n = self.n_robots
         root = {"terminated": terminated, "truncated": truncated, "done": terminated | truncated}
         robots = {k: v.unsqueeze(1).expand(-1, n, -1).clone() for k, v in root.items()}
         robots["observation"] = _tensor(compose(tensors, self.view))
+        robots.update(per_robot)
         group = TensorDict(robots, batch_size=[self.batch.num_envs, n])
         return {**root, self.group: group, "state": _tensor(tensors["state"])}
 
-    def _episode(self, tensors: dict[str, npt.NDArray[Any]] | None) -> TensorDict:
+    def _episode(self, tensors: dict[str, npt.NDArray[Any]] | None) -> TensorDictBase:
+        """The ``episode`` entries: the figures of the episodes that ended, zeros elsewhere."""
         m = self.batch.num_envs
-        if tensors is None:
-            ep = {
-                "metric": torch.zeros(m, 1),
-                "success": torch.zeros(m, 1, dtype=torch.bool),
-                "collisions": torch.zeros(m, 1, dtype=torch.int64),
-                "length": torch.zeros(m, 1, dtype=torch.int64),
-            }
-            return TensorDict(ep, batch_size=[m])
-        mask = torch.as_tensor(tensors["final_mask"].astype(bool)).reshape(m, 1)
-        types = (torch.float32, torch.bool, torch.int64, torch.int64)
+        if tensors is None or not tensors["final_mask"].any():
+            zeros = {k: torch.zeros(m, 1, dtype=t) for k, t in _EPISODE.items()}
+            return TensorDict(zeros, batch_size=[m])
+        ended = torch.from_numpy(tensors["final_mask"].astype(bool)).reshape(m, 1)
         ep = {
-            k: _tensor(tensors["final_" + k].reshape(m, 1), dtype) * mask
-            for k, dtype in zip(_EPISODE, types, strict=True)
+            k: torch.where(ended, _tensor(tensors["final_" + k]).reshape(m, 1).to(t), 0).to(t)
+            for k, t in _EPISODE.items()
         }
-        ep["success"] = ep["success"].bool()
         return TensorDict(ep, batch_size=[m])
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
@@ -235,10 +238,9 @@ class CodimadTorchRLEnv(EnvBase):
         reward = _tensor(out.reward).reshape(m, 1, 1).expand(m, n, 1).clone()
         terminated = torch.as_tensor(out.terminated).reshape(m, 1)
         truncated = torch.as_tensor(out.truncated).reshape(m, 1)
-        td = self._outputs(out.tensors, terminated, truncated)
-        td[self.group]["reward"] = reward
+        td = self._outputs(out.tensors, terminated, truncated, reward=reward)
         td["episode"] = self._episode(out.tensors)
-        td["collisions"] = _tensor(out.collisions, torch.int64).reshape(m, 1)
+        td["collisions"] = _tensor(out.collisions, np.int64).reshape(m, 1)
         return TensorDict(td, batch_size=self.batch_size)
 
     def close(self, *, raise_if_closed: bool = True) -> None:

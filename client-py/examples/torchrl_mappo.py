@@ -98,12 +98,13 @@ class StateCritic(nn.Module):
 def evaluate(
     actor: Any, seeds: list[int], url: str | None, random: bool, **cfg: Any
 ) -> list[float]:
-    """Metric of one episode per seed (all envs end at the horizon together)."""
+    """Metric of the first episode of each seed (every episode ends by the horizon)."""
     env = CodimadTorchRLEnv("coverage", len(seeds), url=url, **cfg)
     try:
         env.set_env_seeds(seeds)
+        policy = None if random else actor
         with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
-            td = env.rollout(10_000, policy=None if random else actor, break_when_any_done=True)
+            td = env.rollout(env.batch.horizon, policy=policy, break_when_any_done=False)
         done = td["next", "done"][..., 0]
         return [float(td["next", "episode", "metric"][e][done[e]][0]) for e in range(len(seeds))]
     finally:
@@ -120,11 +121,14 @@ def main() -> None:
     p.add_argument("--epochs", type=int, default=4)
     p.add_argument("--minibatch", type=int, default=256, help="env-steps per minibatch")
     p.add_argument("--lr", type=float, default=3e-4)
+    p.add_argument("--entropy", type=float, default=0.0, help="entropy bonus coefficient")
+    p.add_argument("--raw-advantage", action="store_true", help="do not normalise advantages")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--eval-seeds", type=int, default=20)
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--horizon", type=int, default=None)
-    p.add_argument("--out", default=None)
+    p.add_argument("--out", default=None, help="write the result as JSON here")
+    p.add_argument("--save", default=None, help="save the actor's state_dict here (torch.save)")
     args = p.parse_args()
 
     torch.set_num_threads(args.threads)
@@ -150,7 +154,14 @@ def main() -> None:
         sampler=SamplerWithoutReplacement(),
         batch_size=args.minibatch,
     )
-    loss = ClipPPOLoss(actor_network=actor, critic_network=critic, entropy_coeff=0.0)
+    # Advantages normalised per minibatch, as SB3's PPO does by default (without
+    # it the first run here peaked at 70 % and fell back to 45 %: docs).
+    loss = ClipPPOLoss(
+        actor_network=actor,
+        critic_network=critic,
+        entropy_coeff=args.entropy,
+        normalize_advantage=not args.raw_advantage,
+    )
     loss.set_keys(
         reward=(G, "reward"),
         action=(G, "action"),
@@ -202,6 +213,8 @@ def main() -> None:
             break
     collector.shutdown()
     train_s = time.perf_counter() - t0
+    if args.save:
+        torch.save(actor.state_dict(), args.save)
     env.close()
 
     seeds = list(range(10_000, 10_000 + args.eval_seeds))

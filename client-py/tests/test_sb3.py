@@ -191,3 +191,27 @@ def test_supersuit_route_with_the_sb3_base_class(server_url: str) -> None:
     finally:
         venv.close()
         base.close()
+
+
+def test_bench_trainers_reports_every_adapter(server_url: str) -> None:
+    pytest.importorskip("torchrl")
+    args = ["--url", server_url, "--transports", "http", "--envs", "2", "--steps", "20"]
+    p = subprocess.run(
+        [
+            sys.executable,
+            str(EXAMPLES.parent / "benchmarks" / "bench_trainers.py"),
+            *args,
+            "--repeats",
+            "2",
+            "--json",
+        ],
+        check=True,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    rows = json.loads(p.stdout.strip().splitlines()[-1])["results"]
+    names = ["raw", "sb3-vecenv", "sb3-rollout", "torchrl-env", "torchrl-collector"]
+    assert [r["adapter"] for r in rows] == names
+    assert rows[0]["share_of_raw"] == 1.0
+    assert all(r["steps_per_s"] > 0 for r in rows)

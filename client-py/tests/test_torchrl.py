@@ -7,6 +7,11 @@ are missing every test here is reported as skipped. Install them with
 
 from __future__ import annotations
 
+import json
+import subprocess
+import sys
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -163,3 +168,24 @@ def test_native_env_seeds_and_partial_resets(server_url: str) -> None:
     finally:
         env.close()  # type: ignore[attr-defined]
         ref.close()
+
+
+def test_mappo_example_runs_and_writes_its_result(server_url: str, tmp_path: Path) -> None:
+    out = tmp_path / "torchrl.json"
+    args = ["--envs", "2", "--frames", "512", "--frames-per-batch", "256", "--minibatch", "64"]
+    args += ["--eval-seeds", "2", "--horizon", "20", "--out", str(out)]
+    args += ["--save", str(tmp_path / "actor.pt")]
+    script = Path(__file__).resolve().parents[1] / "examples" / "torchrl_mappo.py"
+    p = subprocess.run(
+        [sys.executable, str(script), "--url", server_url, *args],
+        check=True,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert "held-out seeds (2)" in p.stdout, p.stdout
+    result = json.loads(out.read_text())
+    assert [r["frames"] for r in result["progress"]] == [256, 512]
+    assert len(result["trained"]) == len(result["random"]) == 2
+    assert all(0 < m <= 100 for m in result["trained"] + result["random"])
+    assert (tmp_path / "actor.pt").stat().st_size > 0

@@ -1,7 +1,8 @@
 """Env-steps per second each trainer's adapter gets, next to raw stepping on the same transport.
 
     python benchmarks/bench_trainers.py [--url URL] [--zenoh ADDR] [--transports http,zenoh]
-                                        [--task coverage] [--envs 8] [--steps 600] [--json]
+                                        [--task coverage] [--envs 8] [--steps 600] [--repeats 5]
+                                        [--adapters sb3-torchrl|rllib] [--json]
 
 Needs the ``trainers`` extra (torch, stable-baselines3, torchrl). Without
 ``--url`` it starts ``codimad serve`` on free loopback ports (the binary
@@ -19,7 +20,10 @@ round (the machine's speed drifts between rounds). Rows, per transport:
 - ``torchrl-env``: :class:`codimad.torchrl.CodimadTorchRLEnv`
   ``step_and_maybe_reset`` with a fixed action tensordict (what a collector
   calls);
-- ``torchrl-collector``: TorchRL's ``Collector`` with the MAPPO example's actor.
+- ``torchrl-collector``: TorchRL's ``Collector`` with the MAPPO example's actor;
+- with ``--adapters rllib`` (run it with the ``rllib`` extra's venv), at
+  M = 1 as each RLlib env runner holds one env: ``raw`` and ``rllib-env``,
+  :class:`codimad.rllib.CodimadMultiAgentEnv` ``step`` with fixed actions.
 
 Each row gives env-steps/s (one env-step moves N robots) and its share of ``raw``.
 """
@@ -30,6 +34,8 @@ import argparse
 import json
 import sys
 import time
+from collections.abc import Callable
+from contextlib import ExitStack
 from pathlib import Path
 from typing import Any
 
@@ -42,8 +48,6 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "examples"))
 from bench_transport import served
 
 from codimad import RemoteBatch
-from codimad.sb3 import CodimadSB3VecEnv, cnn_policy_kwargs
-from codimad.torchrl import CodimadTorchRLEnv
 
 
 def _rate(fn: Any, steps: int, warmup: int = 20) -> float:
@@ -55,20 +59,27 @@ def _rate(fn: Any, steps: int, warmup: int = 20) -> float:
     return steps / (time.perf_counter() - t0)
 
 
-def bench(kind: str, url: str, task: str, m: int, steps: int, repeats: int) -> list[dict[str, Any]]:
-    """Every row ``repeats`` times, interleaved; the medians of the rates and of the shares."""
+Measures = dict[str, Callable[[], float]]
+
+
+def sb3_torchrl_rows(url: str, task: str, m: int, steps: int, stack: ExitStack) -> Measures:
+    """The rows of the ``trainers`` extra; what they open is closed by ``stack``."""
     from stable_baselines3 import PPO
     from stable_baselines3.common.callbacks import CallbackList
     from torchrl.collectors import Collector
     from torchrl_mappo import make_actor
 
-    rng = np.random.default_rng(0)
-    actions = rng.uniform(-1, 1, (m, 3, 2)).astype(np.float32)
-    chunk = max(32, steps // 4)  # env-steps per rollout / collection
+    from codimad.sb3 import CodimadSB3VecEnv, cnn_policy_kwargs
+    from codimad.torchrl import CodimadTorchRLEnv
 
-    raw = RemoteBatch(task, m, url=url, autoreset="same_step", views=("student", "state"))
+    actions = np.random.default_rng(0).uniform(-1, 1, (m, 3, 2)).astype(np.float32)
+    chunk = max(32, steps // 4)  # env-steps per rollout / collection
+    raw = stack.enter_context(
+        RemoteBatch(task, m, url=url, autoreset="same_step", views=("student", "state"))
+    )
     scaled = actions * raw.max_speed
     venv = CodimadSB3VecEnv(task, m, url=url, seed=0)
+    stack.callback(venv.close)
     venv.reset()
     flat = actions.reshape(m * 3, 2)
     model = PPO("CnnPolicy", venv, n_steps=chunk, policy_kwargs=cnn_policy_kwargs(), device="cpu")
@@ -76,6 +87,7 @@ def bench(kind: str, url: str, task: str, m: int, steps: int, repeats: int) -> l
     callback = CallbackList([])
     callback.init_callback(model)
     env = CodimadTorchRLEnv(task, m, url=url, seed=0)
+    stack.callback(env.close)
     td = env.reset()
     td["robots", "action"] = torch.from_numpy(actions)
     collector = Collector(
@@ -86,6 +98,7 @@ def bench(kind: str, url: str, task: str, m: int, steps: int, repeats: int) -> l
         device="cpu",
         auto_register_policy_transforms=False,
     )
+    stack.callback(collector.shutdown)
     batches = iter(collector)
 
     def trl_step() -> None:
@@ -104,26 +117,48 @@ def bench(kind: str, url: str, task: str, m: int, steps: int, repeats: int) -> l
         next(batches)
         return m * chunk / (time.perf_counter() - t0)
 
-    measures = {
+    rollout()  # warm-up
+    collect()
+    return {
         "raw": lambda: m * _rate(lambda: raw.step(scaled), steps),
         "sb3-vecenv": lambda: m * _rate(lambda: venv.step(flat), steps),
         "sb3-rollout": rollout,
         "torchrl-env": lambda: m * _rate(trl_step, steps),
         "torchrl-collector": collect,
     }
-    rollout()  # warm-up
-    collect()
-    rates: dict[str, list[float]] = {name: [] for name in measures}
-    try:
-        for _ in range(repeats):
-            for name, measure in measures.items():
-                rates[name].append(measure())
-    finally:
-        collector.shutdown()
-        env.close()
-        venv.close()
-        raw.close()
 
+
+def rllib_rows(url: str, task: str, steps: int, stack: ExitStack) -> Measures:
+    """The ``rllib`` extra's rows: one env (M = 1), as each RLlib env runner holds."""
+    from codimad.rllib import CodimadMultiAgentEnv
+
+    actions = np.random.default_rng(0).uniform(-1, 1, (1, 3, 2)).astype(np.float32)
+    raw = stack.enter_context(
+        RemoteBatch(task, 1, url=url, autoreset="next_step", views=("student", "state"))
+    )
+    scaled = actions * raw.max_speed
+    env = CodimadMultiAgentEnv({"task": task, "url": url, "seed": 0})
+    stack.callback(env.close)
+    env.reset()
+    acts = {a: actions[0, i] for i, a in enumerate(env.possible_agents)}
+
+    def step() -> None:
+        _, _, terms, truncs, _ = env.step(acts)
+        if terms["__all__"] or truncs["__all__"]:
+            env.reset()
+
+    return {
+        "raw": lambda: _rate(lambda: raw.step(scaled), steps),
+        "rllib-env": lambda: _rate(step, steps),
+    }
+
+
+def bench(rows: Measures, kind: str, m: int, repeats: int) -> list[dict[str, Any]]:
+    """Every row ``repeats`` times, interleaved; the medians of the rates and of the shares."""
+    rates: dict[str, list[float]] = {name: [] for name in rows}
+    for _ in range(repeats):
+        for name, measure in rows.items():
+            rates[name].append(measure())
     out = []
     for name, rs in rates.items():
         rate = float(np.median(rs))
@@ -154,6 +189,12 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=600, help="timed steps per row and round")
     ap.add_argument("--repeats", type=int, default=5, help="rounds over every row")
     ap.add_argument("--threads", type=int, default=1, help="torch threads")
+    ap.add_argument(
+        "--adapters",
+        choices=["sb3-torchrl", "rllib"],
+        default="sb3-torchrl",
+        help="which rows (rllib: in the venv of the rllib extra)",
+    )
     ap.add_argument("--json", action="store_true", help="print one JSON object as the last line")
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
@@ -165,7 +206,13 @@ def main() -> None:
         for kind in kinds:
             if addr[kind] is None:
                 sys.exit(f"no {kind} address: pass --{'url' if kind == 'http' else 'zenoh'}")
-            results += bench(kind, str(addr[kind]), a.task, a.envs, a.steps, a.repeats)
+            with ExitStack() as stack:
+                if a.adapters == "rllib":
+                    rows, m = rllib_rows(str(addr[kind]), a.task, a.steps, stack), 1
+                else:
+                    rows = sb3_torchrl_rows(str(addr[kind]), a.task, a.envs, a.steps, stack)
+                    m = a.envs
+                results += bench(rows, kind, m, a.repeats)
         if a.json:
             print(json.dumps({"task": a.task, "envs": a.envs, "results": results}))
 

@@ -165,3 +165,18 @@ def test_example_trains_on_a_loopback_ray_cluster(server_url: str, tmp_path: Pat
     assert [r["iteration"] for r in result["progress"]] == [1, 2]
     assert len(result["trained"]) == len(result["random"]) == 2
     assert "held-out seeds (2)" in log
+
+
+def test_bench_trainers_rllib_rows(server_url: str) -> None:
+    bench = Path(__file__).resolve().parents[1] / "benchmarks" / "bench_trainers.py"
+    args = ["--url", server_url, "--transports", "http", "--adapters", "rllib", "--steps", "20"]
+    p = subprocess.run(
+        [sys.executable, str(bench), *args, "--repeats", "2", "--json"],
+        check=True,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    rows = json.loads(p.stdout.strip().splitlines()[-1])["results"]
+    assert [(r["adapter"], r["envs"]) for r in rows] == [("raw", 1), ("rllib-env", 1)]
+    assert all(r["steps_per_s"] > 0 for r in rows)

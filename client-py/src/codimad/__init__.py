@@ -31,6 +31,8 @@ Layout:
       slots, and a CNN for the views (extra ``sb3``; imported on demand).
     - :mod:`codimad.torchrl`: a native TorchRL ``EnvBase`` over one batch (extra
       ``torchrl``; imported on demand).
+    - :mod:`codimad.rllib`: RLlib's ``MultiAgentEnv``, one session per env runner
+      (extra ``rllib``; imported on demand).
 """
 
 from __future__ import annotations

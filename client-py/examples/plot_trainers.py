@@ -59,7 +59,7 @@ def main() -> None:
     ax.set_ylabel("coverage at episode end (%)")
     ax.set_ylim(0, 100)
     ax.grid(alpha=0.3)
-    ax.legend(loc="lower right", fontsize=8)
+    ax.legend(loc="lower left", fontsize=8)
     ax.set_title("Coverage, N = 3, student view: Python trainers against codimad serve")
     fig.tight_layout()
     fig.savefig(args.out)

@@ -215,3 +215,24 @@ def test_bench_trainers_reports_every_adapter(server_url: str) -> None:
     assert [r["adapter"] for r in rows] == names
     assert rows[0]["share_of_raw"] == 1.0
     assert all(r["steps_per_s"] > 0 for r in rows)
+
+
+def test_plot_trainers_draws_the_shipped_runs(tmp_path: Path) -> None:
+    pytest.importorskip("matplotlib")
+    runs = EXAMPLES.parents[1] / "checkpoints" / "python"
+    files = [runs / "coverage-sb3-ppo.json", runs / "coverage-rllib-ppo.json"]
+    out = tmp_path / "trainers.png"
+    subprocess.run(
+        [sys.executable, str(EXAMPLES / "plot_trainers.py"), *map(str, files), "--out", str(out)],
+        check=True,
+        capture_output=True,
+        timeout=120,
+    )
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    bad = subprocess.run(
+        [sys.executable, str(EXAMPLES / "plot_trainers.py"), str(files[0]), "--labels", "a,b"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert bad.returncode == 2 and "2 labels for 1 results" in bad.stderr

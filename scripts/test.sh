@@ -49,16 +49,20 @@ make_venv() {
         }
     fi
 }
+# True unless CODIMAD_SKIP_TRAINERS=1 (which both trainers' stages honour).
+trainers_wanted() {
+    if [[ "${CODIMAD_SKIP_TRAINERS:-0}" == 1 ]]; then
+        echo "skipped (CODIMAD_SKIP_TRAINERS=1)"
+        return 1
+    fi
+}
 trainers_stage() {
     # The Python trainers' adapters (codimad.sb3, codimad.torchrl) need torch,
     # stable-baselines3 and torchrl: about 4 GB, 1.5 min to install from PyPI
     # here. Set CODIMAD_SKIP_TRAINERS=1 to leave them out; their tests are
     # then reported as skipped.
     step "python trainers (torch, stable-baselines3, torchrl)"
-    if [[ "${CODIMAD_SKIP_TRAINERS:-0}" == 1 ]]; then
-        echo "skipped (CODIMAD_SKIP_TRAINERS=1)"
-        return
-    fi
+    trainers_wanted || return 0
     local start=$SECONDS
     "$1/bin/python" -m pip install --quiet --disable-pip-version-check -e 'client-py[test,trainers]'
     echo "installed in $((SECONDS - start)) s"
@@ -69,10 +73,7 @@ rllib_stage() {
     # stage). Its tests start a local Ray cluster on 127.0.0.1. Skipped with
     # CODIMAD_SKIP_TRAINERS=1.
     step "python trainers: RLlib on a local Ray cluster (own venv)"
-    if [[ "${CODIMAD_SKIP_TRAINERS:-0}" == 1 ]]; then
-        echo "skipped (CODIMAD_SKIP_TRAINERS=1)"
-        return
-    fi
+    trainers_wanted || return 0
     local venv=client-py/.venv-rllib start=$SECONDS
     make_venv "$venv"
     "$venv/bin/python" -m pip install --quiet --disable-pip-version-check -e 'client-py[test,rllib]'

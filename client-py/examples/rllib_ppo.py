@@ -97,9 +97,9 @@ def evaluate(
     """Metric of one episode per held-out seed: the module's mean action, or uniform actions."""
     rng = np.random.default_rng(0)
     out = []
-    for s in seeds:
-        env = CodimadMultiAgentEnv(env_config)
-        try:
+    env = CodimadMultiAgentEnv(env_config)  # one session; each episode starts from its seed
+    try:
+        for s in seeds:
             obs, _ = env.reset(seed=s)
             while True:
                 if random:
@@ -114,8 +114,8 @@ def evaluate(
                 if terms["__all__"] or truncs["__all__"]:
                     out.append(float(next(iter(infos.values()))["task_episode"]["metric"]))
                     break
-        finally:
-            env.close()
+    finally:
+        env.close()
     return out
 
 

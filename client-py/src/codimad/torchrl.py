@@ -224,7 +224,7 @@ class CodimadTorchRLEnv(EnvBase):
             return TensorDict(zeros, batch_size=[m])
         ended = torch.from_numpy(tensors["final_mask"].astype(bool)).reshape(m, 1)
         ep = {
-            k: torch.where(ended, _tensor(tensors["final_" + k]).reshape(m, 1).to(t), 0).to(t)
+            k: torch.where(ended, _tensor(tensors["final_" + k]).reshape(m, 1), 0).to(t)
             for k, t in _EPISODE.items()
         }
         return TensorDict(ep, batch_size=[m])

@@ -32,6 +32,12 @@ pub struct EvalArgs {
     /// Print one JSON object as the last line.
     #[arg(long)]
     json: bool,
+    /// Run a student on the fused inference path (`codimad agent`'s) rather
+    /// than candle's: the same actions up to float rounding
+    /// (docs/student.md), and bit for bit those of `codimad deploy --clock
+    /// lockstep` with the same seed and `--envs 1`.
+    #[arg(long)]
+    fused: bool,
     /// Where the envs run: in-process (default), embedded, http://HOST:PORT
     /// or zenoh:tcp/HOST:PORT[?server=ID]. Same seeds, same figures on each.
     #[arg(long, default_value = "in-process")]
@@ -43,7 +49,9 @@ pub struct EvalArgs {
     save: crate::replay::SaveArgs,
 }
 
-fn seed_base(s: usize) -> u64 {
+/// The first episode seed of evaluation seed `s` (episode e of a round of
+/// one env: `seed_base(s) + e`).
+pub fn seed_base(s: usize) -> u64 {
     3_000_000 + 100_000 * s as u64
 }
 
@@ -63,7 +71,12 @@ pub fn run(a: EvalArgs) -> Result<()> {
     let backend = Backend::new(&a.server, a.server_token.clone())?;
     let mut per_seed: Vec<RolloutSummary> = Vec::new();
     for s in 0..a.seeds {
-        let infos = match (&spec, spec.load(a.task, s as u64)?) {
+        let loaded = if a.fused {
+            spec.load_fused(a.task, s as u64)?
+        } else {
+            spec.load(a.task, s as u64)?
+        };
+        let infos = match (&spec, loaded) {
             (PolicySpec::Team(team), _) => {
                 anyhow::ensure!(
                     a.server.is_in_process(),
@@ -96,16 +109,25 @@ pub fn run(a: EvalArgs) -> Result<()> {
     if let (Some(sv), Some(dir)) = (&saver, &a.save.save_episodes) {
         println!("saved {} episodes to {}", sv.saved().len(), dir.display());
     }
-    report(&a, &per_seed)
+    let json = report(a.task, &a.policy, &per_seed, a.episodes);
+    if a.json {
+        println!("{json}");
+    }
+    Ok(())
 }
 
-/// Prints each seed's figures, the mean ± std line and, with `--json`, the
-/// JSON object.
-fn report(a: &EvalArgs, per_seed: &[RolloutSummary]) -> Result<()> {
+/// Prints each seed's figures and the mean ± std line (as `codimad eval`
+/// does); returns the JSON object `--json` prints.
+pub fn report(
+    task: TaskKind,
+    policy: &str,
+    per_seed: &[RolloutSummary],
+    episodes: usize,
+) -> serde_json::Value {
     for (s, r) in per_seed.iter().enumerate() {
         println!(
             "seed {s}: {} {:.1} %, success {:.1} %, collisions/episode {:.2} ({} episodes)",
-            a.task.metric_name(),
+            task.metric_name(),
             r.metric_mean,
             r.success_rate,
             r.collisions_mean,
@@ -114,35 +136,26 @@ fn report(a: &EvalArgs, per_seed: &[RolloutSummary]) -> Result<()> {
     }
     let e = crate::pipeline::MethodEval::of(per_seed.to_vec());
     println!(
-        "{} {}: {} {:.1} ± {:.1}, collisions {:.2} ± {:.2} over {} seeds × {} episodes",
-        a.task,
-        a.policy,
-        a.task.metric_name(),
+        "{task} {policy}: {} {:.1} ± {:.1}, collisions {:.2} ± {:.2} over {} seeds × {episodes} episodes",
+        task.metric_name(),
         e.metric_mean,
         e.metric_std,
         e.collisions_mean,
         e.collisions_std,
-        a.seeds,
-        a.episodes
+        per_seed.len(),
     );
-    if a.json {
-        println!(
-            "{}",
-            serde_json::json!({
-                "task": a.task.name(),
-                "policy": a.policy,
-                "metric": a.task.metric_name(),
-                "metric_mean": e.metric_mean,
-                "metric_std": e.metric_std,
-                "collisions_mean": e.collisions_mean,
-                "collisions_std": e.collisions_std,
-                "episodes": a.episodes,
-                "seeds": a.seeds,
-                "per_seed": per_seed,
-            })
-        );
-    }
-    Ok(())
+    serde_json::json!({
+        "task": task.name(),
+        "policy": policy,
+        "metric": task.metric_name(),
+        "metric_mean": e.metric_mean,
+        "metric_std": e.metric_std,
+        "collisions_mean": e.collisions_mean,
+        "collisions_std": e.collisions_std,
+        "episodes": episodes,
+        "seeds": per_seed.len(),
+        "per_seed": per_seed,
+    })
 }
 
 fn run_ctrl(

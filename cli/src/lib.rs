@@ -7,14 +7,18 @@
 //! - [`pipeline`]: the whole paper flow (stages, budgets, typed results).
 //! - [`train`], [`record`], [`train_student`], [`eval`]: one stage each.
 //! - [`serve`], [`watch`], [`rollout`], [`golden`]: the server and its uses.
+//! - [`agent`], [`deploy`]: one process per robot over zenoh (robot-I/O
+//!   sessions), and the launcher of a whole deployment.
 //! - [`bench`](mod@bench): the benchmarks, with [`link`], the shaped loopback link of
 //!   `bench transport --link`; [`plot`], [`figures`], [`images`]: figures.
 //! - [`backend`]: `--server`, parsed once. Private: `policy` (`--policy`), the plotting
 //!   helpers and the transport benchmark.
 
+pub mod agent;
 pub mod backend;
 pub mod bench;
 mod bench_transport;
+pub mod deploy;
 pub mod eval;
 pub mod figures;
 mod font;

@@ -6,8 +6,8 @@
 
 use anyhow::Result;
 use codimad::{
-    bench, eval, figures, golden, images, pipeline, plot, record, rollout, serve, train,
-    train_student, watch,
+    agent, bench, deploy, eval, figures, golden, images, pipeline, plot, record, rollout, serve,
+    train, train_student, watch,
 };
 
 /// mimalloc rather than the system allocator: a step at M = 64 moves
@@ -66,6 +66,12 @@ enum Command {
     /// Run a policy on the embedded server and watch it live in the browser
     /// (the viewer, docs/viewer.md) until Ctrl-C.
     Watch(watch::WatchArgs),
+    /// One robot's agent of a robot-I/O session: its own observation in,
+    /// its own command out, over zenoh (docs/deploy.md).
+    Agent(agent::AgentArgs),
+    /// A robot-I/O session with one agent process per robot, under zenoh
+    /// access control: run episodes and print the metrics (docs/deploy.md).
+    Deploy(deploy::DeployArgs),
 }
 
 fn main() -> Result<()> {
@@ -92,5 +98,7 @@ fn main() -> Result<()> {
         Command::Golden(a) => golden::run(a),
         Command::Pipeline(a) => pipeline::run(a),
         Command::Watch(a) => watch::run(a),
+        Command::Agent(a) => agent::run(a),
+        Command::Deploy(a) => deploy::run(a),
     }
 }

@@ -5,7 +5,7 @@ use std::path::PathBuf;
 
 use anyhow::{bail, Context, Result};
 use codimad_policies::eval::{Controller, MappoController, StudentController};
-use codimad_policies::student::{StudentKind, StudentPolicy};
+use codimad_policies::student::{FusedStudent, StudentKind, StudentPolicy};
 use codimad_sim::{EnvConfig, TaskKind, TeamKind};
 
 /// The kinds `--policy` takes, for help and errors.
@@ -65,6 +65,16 @@ impl PolicySpec {
     /// Loads a learned policy, checking that it was trained on `task`;
     /// `seed` seeds a student's sampling noise. `None` for a team.
     pub fn load(&self, task: TaskKind, seed: u64) -> Result<Option<Loaded>> {
+        self.load_as(task, seed, false)
+    }
+
+    /// [`PolicySpec::load`], with a student on the fused inference path
+    /// ([`FusedStudent`]: what `codimad agent` runs) instead of candle's.
+    pub fn load_fused(&self, task: TaskKind, seed: u64) -> Result<Option<Loaded>> {
+        self.load_as(task, seed, true)
+    }
+
+    fn load_as(&self, task: TaskKind, seed: u64, fused: bool) -> Result<Option<Loaded>> {
         let loaded = match self {
             PolicySpec::Team(_) => return Ok(None),
             PolicySpec::Mappo(p) => {
@@ -75,16 +85,20 @@ impl PolicySpec {
                     env,
                 }
             }
+            PolicySpec::Student(kind, p) if fused => {
+                let pol = FusedStudent::load(p, seed)
+                    .with_context(|| format!("loading {}", p.display()))?;
+                check_kind(p, pol.kind(), *kind)?;
+                let env = pol.meta().env.clone();
+                Loaded {
+                    controller: Box::new(pol),
+                    env,
+                }
+            }
             PolicySpec::Student(kind, p) => {
                 let pol = StudentPolicy::load(p, seed)
                     .with_context(|| format!("loading {}", p.display()))?;
-                anyhow::ensure!(
-                    pol.meta().kind == *kind,
-                    "{} holds a {} student, not {}",
-                    p.display(),
-                    pol.meta().kind.name(),
-                    kind.name()
-                );
+                check_kind(p, pol.meta().kind, *kind)?;
                 let env = pol.meta().env.clone();
                 Loaded {
                     controller: Box::new(StudentController(pol)),
@@ -99,6 +113,18 @@ impl PolicySpec {
         );
         Ok(Some(loaded))
     }
+}
+
+/// That the student in `dir` is of the kind `--policy` named.
+fn check_kind(dir: &std::path::Path, found: StudentKind, named: StudentKind) -> Result<()> {
+    anyhow::ensure!(
+        found == named,
+        "{} holds a {} student, not {}",
+        dir.display(),
+        found.name(),
+        named.name()
+    );
+    Ok(())
 }
 
 #[cfg(test)]

@@ -131,7 +131,7 @@ pub fn run(a: ServeArgs) -> Result<()> {
         connect: a.zenoh_connect.clone(),
         multicast_scouting: false,
         allow_remote: a.allow_remote,
-        shared_memory: true,
+        ..NetConfig::default()
     });
     if let Some(net) = &zenoh_net {
         // Fail before binding anything.

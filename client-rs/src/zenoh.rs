@@ -11,6 +11,7 @@ use std::time::{Duration, Instant};
 
 use codimad_proto::net::{encoding_of, NetConfig};
 use codimad_proto::op::{check_server_id, Op, QueryOptions, SessionOp, DISCOVERY_KEY};
+use codimad_proto::robot_io::{RobotIoInfo, RobotIoRequest};
 use codimad_proto::{
     codec, BatchInfo, CreateBatch, Format, Observation, ResetRequest, ServerInfo, StepOutput,
     TaskInfo,
@@ -194,6 +195,11 @@ impl ZenohClient {
         &self.server_id
     }
 
+    /// The zenoh session this client queries through.
+    pub fn session(&self) -> &Session {
+        &self.session
+    }
+
     /// Batches made after this poll for a reply for up to `max` (default
     /// [`DEFAULT_SPIN`]) before they sleep, while their round trips stay
     /// under `max`: on one host, polling saves the wake-up of the client
@@ -242,6 +248,13 @@ impl ZenohClient {
             tasks: Vec<TaskInfo>,
         }
         Ok(self.query_json::<Tasks>(&Op::Tasks, None)?.tasks)
+    }
+
+    /// Starts a robot-I/O session (`robot_io`): the server then drives it on
+    /// per-robot keys, for one agent process per robot.
+    pub fn start_robot_io(&self, req: &RobotIoRequest) -> ClientResult<RobotIoInfo> {
+        let body = serde_json::to_vec(req).map_err(protocol)?;
+        self.query_json(&Op::RobotIo, Some(body))
     }
 
     /// Creates a session; reset and step bodies then use `format`.

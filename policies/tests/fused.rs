@@ -182,3 +182,46 @@ fn fused_takes_the_batchs_array_view() {
     let state_like = codimad_sim::ndarray::ArrayD::<f32>::zeros(vec![4, 21]);
     assert!(by_view.act_view(state_like.view(), &reset[..4]).is_err());
 }
+
+/// One student per robot (`set_team_slot`, as `codimad agent` runs it)
+/// gives the team-wide student's actions bit for bit, over episodes with
+/// resets, for every kind: the rows are computed alone and the noise is the
+/// team's draws.
+#[test]
+fn one_student_per_robot_equals_the_team_student() {
+    for name in ["codimad-s0", "bc-rnn-s0", "codimad-no-rnn-s0"] {
+        let dir = checkpoint(name);
+        let mut team = FusedStudent::load(&dir, 4).expect("fused student");
+        let mut env = local_env(team.meta().env.clone(), 1, 40, ViewSet::student()).expect("env");
+        env.reset(40).expect("reset");
+        let n = env.n_robots();
+        let mut robots: Vec<FusedStudent> = (0..n)
+            .map(|i| {
+                let mut s = FusedStudent::load(&dir, 4).expect("fused student");
+                s.set_team_slot(i, n).expect("slot");
+                s
+            })
+            .collect();
+        let mut reset = vec![true; n];
+        let mut resets = 0;
+        for _ in 0..260 {
+            let obs = env.view(View::Student).to_vec();
+            let want = team.act(&obs, &reset).unwrap();
+            let per = obs.len() / n;
+            for (i, r) in robots.iter_mut().enumerate() {
+                let got = r.act(&obs[i * per..(i + 1) * per], &reset[i..=i]).unwrap();
+                assert_eq!(got, want[2 * i..2 * i + 2], "{name}, robot {i}");
+            }
+            env.step(&want).expect("step");
+            let ended = env.terminated()[0] || env.truncated()[0];
+            resets += usize::from(ended);
+            reset.iter_mut().for_each(|r| *r = ended);
+        }
+        assert!(resets >= 1, "{name}: no episode ended");
+        // A slot student refuses a batch, and a slot outside the team.
+        assert!(robots[0]
+            .act(&vec![0.0; 2 * 4 * 32 * 32], &[false, false])
+            .is_err());
+        assert!(robots[0].set_team_slot(3, 3).is_err());
+    }
+}

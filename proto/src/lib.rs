@@ -22,6 +22,8 @@
 //!   a code a client may not know yet.
 //! - [`op`]: [`Op`], the operations every transport carries, and the zenoh
 //!   key layout.
+//! - [`robot_io`]: the robot-I/O session mode (one process per robot):
+//!   its request, frames, reports and keys.
 //! - [`net`] (feature `zenoh`): the loopback-safe zenoh config and the zenoh
 //!   encodings of the body formats.
 
@@ -31,6 +33,7 @@ pub mod error;
 pub mod net;
 pub mod op;
 pub mod pack;
+pub mod robot_io;
 pub mod wire;
 
 pub use codec::Format;

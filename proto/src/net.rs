@@ -79,6 +79,33 @@ pub struct NetConfig {
     /// host (on by default; off, every byte crosses the socket, as between
     /// hosts).
     pub shared_memory: bool,
+    /// zenoh's access control, the `access_control` section of its config
+    /// (for robot-I/O deployments: [`crate::robot_io::access_control`]).
+    /// It tells sessions apart by the user name they authenticated with.
+    pub access_control: Option<serde_json::Value>,
+    /// A `user:password` file (one per line): sessions connecting to this
+    /// one must authenticate as one of them.
+    pub users_file: Option<std::path::PathBuf>,
+    /// The user name and password this session authenticates with.
+    pub credentials: Option<Credentials>,
+}
+
+/// A zenoh user name and password (user-password authentication).
+#[derive(Clone, PartialEq, Eq)]
+pub struct Credentials {
+    /// The user name (access control's subjects match it).
+    pub user: String,
+    /// The password.
+    pub password: String,
+}
+
+impl std::fmt::Debug for Credentials {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Credentials")
+            .field("user", &self.user)
+            .field("password", &"<hidden>")
+            .finish()
+    }
 }
 
 impl Default for NetConfig {
@@ -90,6 +117,9 @@ impl Default for NetConfig {
             multicast_scouting: false,
             allow_remote: false,
             shared_memory: true,
+            access_control: None,
+            users_file: None,
+            credentials: None,
         }
     }
 }
@@ -176,6 +206,7 @@ impl NetConfig {
         if !self.shared_memory {
             set(&mut c, "transport/shared_memory/enabled", "false".into())?;
         }
+        self.set_auth(&mut c)?;
         // Expert tuning: `CODIMAD_ZENOH_CONFIG="key=json5;key=json5"` sets
         // any other zenoh config key (docs/protocol.md). Endpoints and
         // scouting stay as checked above.
@@ -195,6 +226,34 @@ impl NetConfig {
             }
         }
         Ok(c)
+    }
+}
+
+impl NetConfig {
+    /// Access control and user-password authentication, where set.
+    fn set_auth(&self, c: &mut ::zenoh::Config) -> Result<(), NetError> {
+        let set = |c: &mut ::zenoh::Config, k: &str, v: String| {
+            c.insert_json5(k, &v)
+                .map_err(|e| NetError(format!("zenoh config `{k}`: {e}")))
+        };
+        if let Some(cr) = &self.credentials {
+            let v = serde_json::json!({"user": cr.user, "password": cr.password});
+            set(c, "transport/auth/usrpwd", v.to_string())?;
+        }
+        if let Some(f) = &self.users_file {
+            if !f.is_file() {
+                return Err(NetError(format!(
+                    "the zenoh users file {} does not exist",
+                    f.display()
+                )));
+            }
+            let v = serde_json::Value::String(f.display().to_string());
+            set(c, "transport/auth/usrpwd/dictionary_file", v.to_string())?;
+        }
+        if let Some(acl) = &self.access_control {
+            set(c, "access_control", acl.to_string())?;
+        }
+        Ok(())
     }
 }
 

@@ -66,6 +66,9 @@ pub enum Op {
     Tasks,
     /// A new session (body: a [`crate::CreateBatch`]).
     Create,
+    /// A new robot-I/O session, driven by the server over zenoh (body: a
+    /// [`crate::robot_io::RobotIoRequest`]).
+    RobotIo,
     /// An operation on session `id`.
     Session {
         /// The session id.
@@ -88,6 +91,7 @@ impl Op {
             Op::Info => "info",
             Op::Tasks => "tasks",
             Op::Create => "create",
+            Op::RobotIo => "robot_io",
             Op::Session { op, .. } => match op {
                 SessionOp::Info => "sessions/{id}/info",
                 SessionOp::Reset => "sessions/{id}/reset",
@@ -136,6 +140,7 @@ impl Op {
             ["info"] => Ok(Op::Info),
             ["tasks"] => Ok(Op::Tasks),
             ["create"] => Ok(Op::Create),
+            ["robot_io"] => Ok(Op::RobotIo),
             ["sessions", sid, op] if !sid.contains('*') => SessionOp::parse(op)
                 .map(|op| Op::session(*sid, op))
                 .ok_or_else(|| not_found(": a session answers info, reset, step, close")),

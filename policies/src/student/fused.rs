@@ -261,6 +261,9 @@ pub struct FusedStudent {
     head: Head,
     /// `[B, H]` hidden state of the last call.
     h: Vec<f32>,
+    /// `(robot, team size)`: this student acts for one robot of a team
+    /// ([`FusedStudent::set_team_slot`]).
+    slot: Option<(usize, usize)>,
     buf: Buffers,
 }
 
@@ -372,6 +375,7 @@ impl FusedStudent {
             gru,
             head,
             h: Vec::new(),
+            slot: None,
             buf: Buffers::default(),
             meta,
         })
@@ -430,6 +434,22 @@ impl FusedStudent {
         })
     }
 
+    /// Makes this student act for robot `robot` of a team of `team` alone,
+    /// one robot per call (one agent process per robot): each call draws
+    /// the noise of the whole team, `2 team` values in the order
+    /// [`Self::act`] over the team would, and keeps robot `robot`'s pair. Its
+    /// actions are then those of a team-wide student for that robot, bit for
+    /// bit (each robot's row is computed alone in either case).
+    pub fn set_team_slot(&mut self, robot: usize, team: usize) -> PolicyResult<()> {
+        if robot >= team {
+            return Err(PolicyError::Config(format!(
+                "robot {robot} is not one of a team of {team}"
+            )));
+        }
+        self.slot = Some((robot, team));
+        Ok(())
+    }
+
     /// The metadata of the checkpoint.
     pub fn meta(&self) -> &StudentMeta {
         &self.meta
@@ -452,6 +472,11 @@ impl FusedStudent {
                 student_view.len()
             )));
         }
+        if self.slot.is_some() && b != 1 {
+            return Err(PolicyError::Config(format!(
+                "a student for one robot of a team acts for one robot per call, got {b}"
+            )));
+        }
         let hd = self.hidden;
         if self.h.len() != b * hd {
             self.h.clear();
@@ -464,7 +489,10 @@ impl FusedStudent {
         let c = if self.gru.is_some() { &self.h } else { &e };
         let buf = &mut self.buf;
         let a = match &self.head {
-            Head::Diffusion(d) => sample(d, &self.sched, c, b, hd, &mut self.rng, buf),
+            Head::Diffusion(d) => {
+                let noise = draw_noise(&mut self.rng, b, self.slot);
+                sample(d, &self.sched, c, b, hd, noise, buf)
+            }
             Head::Bc(layers) => {
                 buf.s.clear();
                 buf.s.extend_from_slice(c);
@@ -570,15 +598,27 @@ impl FusedStudent {
     }
 }
 
-/// DDIM (η = 0) from seeded noise with the fused noise predictor; the
-/// normalised actions `[B, 2]`.
+/// The initial DDIM noise `[B, 2]`: the same draws in the same order as
+/// `sample_actions`; for one robot of a team, the team's draws and its pair.
+fn draw_noise(rng: &mut SimRng, b: usize, slot: Option<(usize, usize)>) -> Vec<f32> {
+    match slot {
+        None => (0..2 * b).map(|_| rng.normal_f32()).collect(),
+        Some((robot, team)) => {
+            let all: Vec<f32> = (0..2 * team).map(|_| rng.normal_f32()).collect();
+            all[2 * robot..2 * robot + 2].to_vec()
+        }
+    }
+}
+
+/// DDIM (η = 0) from the initial noise `a` with the fused noise predictor;
+/// the normalised actions `[B, 2]`.
 fn sample(
     d: &Diffusion,
     sched: &Schedule,
     c: &[f32],
     b: usize,
     hd: usize,
-    rng: &mut SimRng,
+    mut a: Vec<f32>,
     buf: &mut Buffers,
 ) -> Vec<f32> {
     // `U c` once per control step for every block (`[blocks, B, H]`).
@@ -587,8 +627,6 @@ fn sample(
     for (blk, uc) in d.blocks.iter().zip(buf.uc.chunks_exact_mut(b * hd)) {
         blk.cond.forward(c, uc, &mut buf.xt);
     }
-    // The same draws in the same order as `sample_actions`.
-    let mut a: Vec<f32> = (0..2 * b).map(|_| rng.normal_f32()).collect();
     for v in [&mut buf.hh, &mut buf.s, &mut buf.z, &mut buf.tmp] {
         v.resize(b * hd, 0.0);
     }

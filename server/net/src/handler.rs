@@ -21,6 +21,7 @@ use std::time::Instant;
 
 pub use codimad_proto::codec::no_buffer;
 use codimad_proto::codec::{self, Body, Format};
+use codimad_proto::robot_io::RobotIoRequest;
 use codimad_proto::{ApiError, ApiResult, CreateBatch, ErrorCode, Op, SessionOp};
 
 use crate::service::Service;
@@ -145,7 +146,7 @@ impl Service {
     pub fn runs_inline(&self, op: &Op, max_agents: usize) -> bool {
         match op {
             Op::Info | Op::Tasks => true,
-            Op::Create => false,
+            Op::Create | Op::RobotIo => false,
             Op::Session { id, op } => match op {
                 SessionOp::Step | SessionOp::Reset => self.cheap_call(id, max_agents),
                 // `info` reads under the session's lock: never wait for a
@@ -182,6 +183,7 @@ impl Service {
             Op::Info => Answer::json(Status::Ok, &self.info()),
             Op::Tasks => Answer::json(Status::Ok, &serde_json::json!({ "tasks": self.tasks() })),
             Op::Create => self.handle_create(call, req_fmt),
+            Op::RobotIo => self.handle_robot_io(call, req_fmt),
             Op::Session { id, op } => match op {
                 SessionOp::Info => Answer::json(Status::Ok, &self.batch_info(id)?),
                 SessionOp::Close => {
@@ -223,6 +225,21 @@ impl Service {
         let info = self.create(req)?;
         tracing::info!(session = %info.session_id, task = %info.task, envs = info.num_envs, "session created");
         Answer::json(Status::Created, &info)
+    }
+}
+
+impl Service {
+    /// `robot_io`: a JSON [`RobotIoRequest`] body.
+    fn handle_robot_io<B>(&self, call: Call<'_>, req_fmt: Format) -> ApiResult<Answer<B>> {
+        if call.content_type.is_some() && req_fmt != Format::Json {
+            return Err(ApiError::new(
+                ErrorCode::UnsupportedMediaType,
+                "robot_io takes a JSON body (application/json)",
+            ));
+        }
+        let req: RobotIoRequest = serde_json::from_slice(call.body)
+            .map_err(|e| ApiError::bad_request(format!("malformed robot_io request: {e}")))?;
+        Answer::json(Status::Created, &self.start_robot_io(req)?)
     }
 }
 

@@ -28,6 +28,8 @@
 //!   the viewer.
 //! - [`zenoh`] (feature `zenoh`): the zenoh adapter (one queryable under
 //!   `codimad/<server-id>/...`).
+//! - [`robot_io`] (feature `zenoh`): robot-I/O sessions, driven by the
+//!   server, one set of keys per robot.
 
 pub use codimad_proto as proto;
 pub use codimad_proto::{codec, error, op, wire};
@@ -36,6 +38,8 @@ pub mod handler;
 #[cfg(feature = "http")]
 pub mod http;
 pub mod metrics;
+#[cfg(feature = "zenoh")]
+pub mod robot_io;
 pub mod service;
 #[cfg(feature = "zenoh")]
 pub mod zenoh;
@@ -44,7 +48,7 @@ pub use codec::Format;
 pub use error::{ApiError, ApiResult, ErrorCode};
 pub use handler::{Answer, Call, Status};
 pub use op::{Op, SessionOp};
-pub use service::{Limits, Service};
+pub use service::{Limits, RobotIoHost, Service};
 pub use wire::{
     BatchInfo, BoxSpace, CreateBatch, LimitsInfo, ObsEncoding, Observation, ResetRequest,
     ServerInfo, StepOutput, TaskInfo, Tensor, ViewSpec, PROTOCOL_VERSION,

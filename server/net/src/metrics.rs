@@ -15,6 +15,48 @@ pub const STEP_BUCKETS: [f64; 14] = [
     5.0,
 ];
 
+/// A latency histogram over [`STEP_BUCKETS`].
+#[derive(Default)]
+struct Histogram {
+    buckets: [AtomicU64; STEP_BUCKETS.len()],
+    count: AtomicU64,
+    sum_ns: AtomicU64,
+}
+
+impl Histogram {
+    fn record(&self, d: Duration) {
+        let s = d.as_secs_f64();
+        for (b, le) in self.buckets.iter().zip(STEP_BUCKETS) {
+            if s <= le {
+                b.fetch_add(1, Ordering::Relaxed);
+            }
+        }
+        self.count.fetch_add(1, Ordering::Relaxed);
+        self.sum_ns.fetch_add(
+            u64::try_from(d.as_nanos()).unwrap_or(u64::MAX),
+            Ordering::Relaxed,
+        );
+    }
+
+    /// The series of `name` (its HELP line says `help`).
+    fn render(&self, o: &mut String, name: &str, help: &str) {
+        let _ = writeln!(o, "# HELP {name} {help}");
+        let _ = writeln!(o, "# TYPE {name} histogram");
+        for (b, le) in self.buckets.iter().zip(STEP_BUCKETS) {
+            let _ = writeln!(
+                o,
+                "{name}_bucket{{le=\"{le}\"}} {}",
+                b.load(Ordering::Relaxed)
+            );
+        }
+        let count = self.count.load(Ordering::Relaxed);
+        let _ = writeln!(o, "{name}_bucket{{le=\"+Inf\"}} {count}");
+        let sum = self.sum_ns.load(Ordering::Relaxed) as f64 * 1e-9;
+        let _ = writeln!(o, "{name}_sum {sum}");
+        let _ = writeln!(o, "{name}_count {count}");
+    }
+}
+
 /// The counters of one server, over every transport.
 #[derive(Default)]
 pub struct Metrics {
@@ -22,9 +64,10 @@ pub struct Metrics {
     requests: Mutex<BTreeMap<(String, String, u16), u64>>,
     /// error code -> count.
     errors: Mutex<BTreeMap<&'static str, u64>>,
-    step_buckets: [AtomicU64; STEP_BUCKETS.len()],
-    step_count: AtomicU64,
-    step_sum_ns: AtomicU64,
+    steps: Histogram,
+    /// Robot-I/O: observation publish to command receipt.
+    robot_latency: Histogram,
+    robot_missed: AtomicU64,
 }
 
 impl Metrics {
@@ -43,15 +86,18 @@ impl Metrics {
 
     /// Records the service time of one successful step.
     pub fn step_latency(&self, d: Duration) {
-        let s = d.as_secs_f64();
-        for (b, le) in self.step_buckets.iter().zip(STEP_BUCKETS) {
-            if s <= le {
-                b.fetch_add(1, Ordering::Relaxed);
-            }
-        }
-        self.step_count.fetch_add(1, Ordering::Relaxed);
-        self.step_sum_ns
-            .fetch_add(d.as_nanos() as u64, Ordering::Relaxed);
+        self.steps.record(d);
+    }
+
+    /// Records a robot-I/O command that arrived for its step, `d` after its
+    /// observation was published.
+    pub fn robot_command(&self, d: Duration) {
+        self.robot_latency.record(d);
+    }
+
+    /// Counts a robot-I/O step at which a robot's command was missing.
+    pub fn robot_miss(&self) {
+        self.robot_missed.fetch_add(1, Ordering::Relaxed);
     }
 
     /// The Prometheus text exposition (version 0.0.4).
@@ -75,26 +121,23 @@ impl Metrics {
         for (code, n) in self.errors.lock().unwrap_or_else(|p| p.into_inner()).iter() {
             let _ = writeln!(o, "codimad_errors_total{{code=\"{code}\"}} {n}");
         }
-        o.push_str("# HELP codimad_step_latency_seconds Server time of successful steps (decode, step, encode).\n");
-        o.push_str("# TYPE codimad_step_latency_seconds histogram\n");
-        for (b, le) in self.step_buckets.iter().zip(STEP_BUCKETS) {
-            let _ = writeln!(
-                o,
-                "codimad_step_latency_seconds_bucket{{le=\"{le}\"}} {}",
-                b.load(Ordering::Relaxed)
-            );
-        }
-        let count = self.step_count.load(Ordering::Relaxed);
+        self.steps.render(
+            &mut o,
+            "codimad_step_latency_seconds",
+            "Server time of successful steps (decode, step, encode).",
+        );
+        self.robot_latency.render(
+            &mut o,
+            "codimad_robot_io_latency_seconds",
+            "Robot-I/O sessions: observation published to command received, per command on time.",
+        );
+        o.push_str("# HELP codimad_robot_io_missed_commands_total Robot-I/O steps at which a robot's command was missing (it kept its previous one).\n");
+        o.push_str("# TYPE codimad_robot_io_missed_commands_total counter\n");
         let _ = writeln!(
             o,
-            "codimad_step_latency_seconds_bucket{{le=\"+Inf\"}} {count}"
+            "codimad_robot_io_missed_commands_total {}",
+            self.robot_missed.load(Ordering::Relaxed)
         );
-        let _ = writeln!(
-            o,
-            "codimad_step_latency_seconds_sum {}",
-            self.step_sum_ns.load(Ordering::Relaxed) as f64 * 1e-9
-        );
-        let _ = writeln!(o, "codimad_step_latency_seconds_count {count}");
         o.push_str("# HELP codimad_sessions Live sessions.\n");
         o.push_str("# TYPE codimad_sessions gauge\n");
         let _ = writeln!(o, "codimad_sessions {sessions}");
@@ -119,5 +162,12 @@ mod tests {
         assert!(t.contains("codimad_step_latency_seconds_count 2\n"));
         assert!(t.contains("codimad_errors_total{code=\"shape_mismatch\"} 1\n"));
         assert!(t.contains("codimad_sessions 2\n"));
+        assert!(t.contains("codimad_robot_io_latency_seconds_count 0\n"));
+        m.robot_command(Duration::from_micros(800));
+        m.robot_miss();
+        let t = m.render(0);
+        assert!(t.contains("codimad_robot_io_latency_seconds_bucket{le=\"0.001\"} 1\n"));
+        assert!(t.contains("codimad_robot_io_missed_commands_total 1\n"));
+        assert!(t.contains("codimad_step_latency_seconds_count 2\n"));
     }
 }

@@ -15,6 +15,8 @@ use codimad_sim::{EnvConfig, TaskKind, VecEnv, View};
 
 use crate::error::{ApiError, ApiResult, ErrorCode};
 use crate::metrics::Metrics;
+use codimad_proto::robot_io::{RobotIoInfo, RobotIoRequest};
+
 use crate::wire::{
     BatchInfo, BoxSpace, CreateBatch, LimitsInfo, ObsEncoding, ResetRequest, ServerInfo, TaskInfo,
     ViewSpec, PROTOCOL_VERSION,
@@ -68,8 +70,17 @@ struct Closed {
     why: HashMap<String, &'static str>,
 }
 
+/// Starts robot-I/O sessions ([`crate::Op::RobotIo`]): the transport whose
+/// pub/sub carries their frames installs one ([`Service::set_robot_io_host`];
+/// zenoh's is `crate::robot_io::ZenohRobotIo`).
+pub trait RobotIoHost: Send + Sync {
+    /// Creates the session on `svc` and starts driving it.
+    fn start(&self, svc: &Service, req: RobotIoRequest) -> ApiResult<RobotIoInfo>;
+}
+
 struct Inner {
     limits: Limits,
+    robot_io: RwLock<Option<Arc<dyn RobotIoHost>>>,
     metrics: Metrics,
     server_id: String,
     started: Instant,
@@ -121,6 +132,7 @@ impl Service {
             token: None,
             inner: Arc::new(Inner {
                 limits,
+                robot_io: RwLock::new(None),
                 metrics: Metrics::default(),
                 server_id,
                 started: Instant::now(),
@@ -144,6 +156,32 @@ impl Service {
     /// The token requests must carry, if one is set.
     pub fn token(&self) -> Option<&str> {
         self.token.as_deref()
+    }
+
+    /// Installs (or, with `None`, removes) the host of robot-I/O sessions.
+    pub fn set_robot_io_host(&self, host: Option<Arc<dyn RobotIoHost>>) {
+        *self
+            .inner
+            .robot_io
+            .write()
+            .unwrap_or_else(|p| p.into_inner()) = host;
+    }
+
+    /// Starts a robot-I/O session on the installed host.
+    pub fn start_robot_io(&self, req: RobotIoRequest) -> ApiResult<RobotIoInfo> {
+        let host = self
+            .inner
+            .robot_io
+            .read()
+            .unwrap_or_else(|p| p.into_inner())
+            .clone();
+        match host {
+            Some(h) => h.start(self, req),
+            None => Err(ApiError::new(
+                ErrorCode::NotFound,
+                "robot-I/O sessions need the server's zenoh transport (their frames are zenoh publications): serve with --zenoh",
+            )),
+        }
     }
 
     /// The request counters of every transport (`/metrics`).

@@ -14,6 +14,10 @@
 //! | `sessions/<id>/reset`      | reset body (JSON or st)    | observation body   |
 //! | `sessions/<id>/step`       | step body (JSON or st)     | step body          |
 //! | `sessions/<id>/close`      | none                       | `{}`               |
+//! | `robot_io`                 | `RobotIoRequest` JSON      | `RobotIoInfo` JSON |
+//!
+//! A `robot_io` session is then driven by the server on per-robot keys
+//! (publications, not queries: [`crate::robot_io`]).
 //!
 //! A query on `codimad/*/info` reaches every server on the network: that is
 //! how a client discovers them. The query's encoding is the body's media
@@ -310,6 +314,8 @@ pub async fn serve(
         );
     }
     drop(from_zenoh);
+    let host = crate::robot_io::ZenohRobotIo::new(session.clone(), stop.clone());
+    state.service.set_robot_io_host(Some(Arc::new(host)));
     let (st, zs) = (state.clone(), session.clone());
     let queryable = session
         .declare_queryable(&key)
@@ -321,7 +327,9 @@ pub async fn serve(
     evictor.abort();
     // No new queries after this; the workers drain the queue, then stop.
     let undeclared = queryable.undeclare().await;
+    // Robot-I/O drivers stop at their next step and tell their agents.
     stop.store(true, Ordering::Relaxed);
+    state.service.set_robot_io_host(None);
     let joined = tokio::task::spawn_blocking(move || {
         for w in workers {
             if w.join().is_err() {

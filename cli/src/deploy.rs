@@ -1,0 +1,477 @@
+//! `codimad deploy`: a robot-I/O session and one `codimad agent` process
+//! per robot, on an embedded loopback server with zenoh's access control
+//! holding each agent to its own robot's keys; it runs the episodes and
+//! prints the metrics as `codimad eval` does (docs/deploy.md).
+//!
+//! The launcher is the deployment's operator: it authenticates as user
+//! `operator`, the agents as `robot<i>`, with passwords drawn for this run
+//! and written to a users file only this user can read.
+//!
+//! # Layout
+//! - [`DeployArgs`] and [`run`]: the command.
+//! - [`Deployment`]: the server, the operator's session and the agents.
+//! - [`DeployOutcome`]: what a finished deployment measured.
+
+use std::io::Write as _;
+use std::path::PathBuf;
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use anyhow::{bail, Context, Result};
+use clap::{Args, ValueEnum};
+use codimad_client::zenoh::ZenohClient;
+use codimad_proto::net::{Credentials, NetConfig};
+use codimad_proto::robot_io::{
+    access_control, robot_user, Clock, EpisodeReport, RobotIoInfo, RobotIoKeys, RobotIoRequest,
+    RunState, StatusReport, OPERATOR_USER,
+};
+use codimad_proto::CreateBatch;
+use codimad_server::http::{BackgroundOptions, BackgroundServer, ViewerOptions};
+use codimad_sim::{EnvConfig, RolloutSummary, TaskKind};
+use zenoh::handlers::FifoChannelHandler;
+use zenoh::pubsub::Subscriber;
+use zenoh::sample::Sample;
+use zenoh::Wait;
+
+use crate::agent::{AgentReport, PASSWORD_ENV};
+use crate::policy::PolicySpec;
+
+/// How the server steps the session.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+pub enum ClockKind {
+    /// Every step waits for all N commands (deterministic: evaluation).
+    Lockstep,
+    /// Steps every 1 / --hz seconds with each robot's latest command.
+    RealTime,
+}
+
+/// Arguments of `codimad deploy`.
+#[derive(Args, Debug)]
+pub struct DeployArgs {
+    /// coverage, pursuit or box.
+    #[arg(long)]
+    task: TaskKind,
+    /// codimad:PATH, bc-rnn:PATH, codimad-no-rnn:PATH or scripted.
+    #[arg(long)]
+    policy: String,
+    /// Episodes to run.
+    #[arg(long, default_value_t = 10)]
+    episodes: u64,
+    /// lockstep or real-time.
+    #[arg(long, value_enum, default_value = "lockstep")]
+    clock: ClockKind,
+    /// Control rate of the real-time clock (default: the task's 1 / dt).
+    #[arg(long)]
+    hz: Option<f64>,
+    /// Lockstep: the longest wait for one step's commands (ms).
+    #[arg(long, default_value_t = 10_000)]
+    deadline_ms: u64,
+    /// Evaluation seed index, as `codimad eval`'s: episode e has seed
+    /// 3,000,000 + 100,000 s + e, and the agents' noise seed is s.
+    #[arg(long, default_value_t = 0)]
+    seed: usize,
+    /// How long the server waits for the agents to join (seconds).
+    #[arg(long, default_value_t = 60)]
+    join_timeout_s: u64,
+    /// End after this many steps in all, even mid-episode (a time-boxed
+    /// run; the unfinished episode is not counted).
+    #[arg(long)]
+    max_steps: Option<u64>,
+    /// Print the viewer's address of the live session (the server's HTTP
+    /// viewer, on --port).
+    #[arg(long)]
+    watch: bool,
+    /// Loopback port of the embedded server's HTTP side and viewer (0: any).
+    #[arg(long, default_value_t = 0)]
+    port: u16,
+    /// Print one JSON object as the last line (eval's, with the deployment's
+    /// latency, misses and agents).
+    #[arg(long)]
+    json: bool,
+}
+
+/// What a finished deployment measured.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct DeployOutcome {
+    /// Every episode, in order.
+    pub episodes: Vec<EpisodeReport>,
+    /// The session's final status.
+    pub status: StatusReport,
+    /// Each agent's own report (robot order); `None` where it printed none.
+    pub agents: Vec<Option<AgentReport>>,
+}
+
+/// A random 128-bit hex secret from the standard library's keyed hasher.
+fn secret(salt: u64) -> String {
+    use std::hash::{BuildHasher, Hasher};
+    let word = |s: u64| {
+        let mut h = std::collections::hash_map::RandomState::new().build_hasher();
+        h.write_u64(s);
+        h.finish()
+    };
+    format!("{:016x}{:016x}", word(salt), word(salt ^ 0x5eed))
+}
+
+/// The users file of one deployment (removed when dropped).
+struct Secrets {
+    dir: PathBuf,
+    passwords: Vec<(String, String)>,
+}
+
+impl Secrets {
+    /// `operator` and `robot0..robotN-1`, each with a fresh password.
+    fn new(n: usize) -> Result<Self> {
+        let dir = std::env::temp_dir().join(format!(
+            "codimad-deploy-{}-{}",
+            std::process::id(),
+            &secret(1)[..8]
+        ));
+        std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
+        let users: Vec<String> = std::iter::once(OPERATOR_USER.to_string())
+            .chain((0..n).map(robot_user))
+            .collect();
+        let passwords: Vec<(String, String)> = users
+            .into_iter()
+            .enumerate()
+            .map(|(i, u)| (u, secret(100 + i as u64)))
+            .collect();
+        let s = Self { dir, passwords };
+        let mut f = private_file(&s.users_file())?;
+        for (u, p) in &s.passwords {
+            writeln!(f, "{u}:{p}")?;
+        }
+        Ok(s)
+    }
+
+    fn users_file(&self) -> PathBuf {
+        self.dir.join("users.txt")
+    }
+
+    fn credentials(&self, user: &str) -> Result<Credentials> {
+        let (u, p) = self
+            .passwords
+            .iter()
+            .find(|(u, _)| u == user)
+            .with_context(|| format!("no password for user {user}"))?;
+        Ok(Credentials {
+            user: u.clone(),
+            password: p.clone(),
+        })
+    }
+}
+
+impl Drop for Secrets {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_dir_all(&self.dir);
+    }
+}
+
+/// A new file only this user may read.
+fn private_file(path: &std::path::Path) -> Result<std::fs::File> {
+    let mut o = std::fs::OpenOptions::new();
+    o.write(true).create_new(true);
+    #[cfg(unix)]
+    std::os::unix::fs::OpenOptionsExt::mode(&mut o, 0o600);
+    o.open(path)
+        .with_context(|| format!("creating {}", path.display()))
+}
+
+/// The server, the operator's session and the agents of one deployment.
+pub struct Deployment {
+    /// The embedded server.
+    pub server: BackgroundServer,
+    /// Its zenoh endpoint.
+    pub endpoint: String,
+    /// The operator's client of it.
+    pub client: ZenohClient,
+    secrets: Secrets,
+}
+
+impl Deployment {
+    /// An embedded server for `n` robots with access control on, viewer on
+    /// loopback `port`.
+    pub fn start(n: usize, port: u16) -> Result<Self> {
+        let secrets = Secrets::new(n)?;
+        let net = NetConfig {
+            access_control: Some(access_control(n)),
+            users_file: Some(secrets.users_file()),
+            ..NetConfig::peer(&["tcp/127.0.0.1:0"], &[])
+        };
+        let server = BackgroundServer::spawn_with_viewer(
+            BackgroundOptions {
+                zenoh: Some(net),
+                ..BackgroundOptions::default()
+            },
+            ViewerOptions {
+                port,
+                replays: None,
+            },
+        )
+        .context("cannot start the embedded server")?;
+        let endpoint = server
+            .zenoh_endpoint
+            .clone()
+            .context("the embedded server has no zenoh endpoint")?;
+        let op = NetConfig {
+            credentials: Some(secrets.credentials(OPERATOR_USER)?),
+            ..NetConfig::client(&[&endpoint])
+        };
+        let session =
+            codimad_client::open_session(&op).context("opening the operator's session")?;
+        let client = ZenohClient::connect(
+            session,
+            server.service.server_id(),
+            None,
+            Duration::from_secs(30),
+        )
+        .context("the operator cannot reach the server")?;
+        Ok(Self {
+            server,
+            endpoint,
+            client,
+            secrets,
+        })
+    }
+
+    /// The command line of robot `robot`'s agent (its password in the
+    /// environment).
+    pub fn agent_command(
+        &self,
+        info: &RobotIoInfo,
+        robot: usize,
+        policy: &str,
+        seed: u64,
+    ) -> Result<Command> {
+        let exe = std::env::current_exe().context("locating the codimad binary")?;
+        let mut c = Command::new(exe);
+        c.args(["agent", "--json", "--zenoh", &self.endpoint])
+            .args([
+                "--server-id",
+                &info.server_id,
+                "--session",
+                &info.session_id,
+            ])
+            .args(["--robot", &robot.to_string(), "--policy", policy])
+            .args(["--seed", &seed.to_string()])
+            .env(
+                PASSWORD_ENV,
+                self.secrets.credentials(&robot_user(robot))?.password,
+            );
+        Ok(c)
+    }
+
+    /// The password of `user` (tests use it to connect as a robot).
+    pub fn password(&self, user: &str) -> Result<String> {
+        Ok(self.secrets.credentials(user)?.password)
+    }
+}
+
+/// The session's `episodes` and `status` subscriptions.
+pub struct Reports {
+    episodes: Subscriber<FifoChannelHandler<Sample>>,
+    status: Subscriber<FifoChannelHandler<Sample>>,
+}
+
+impl Reports {
+    /// Subscribes to the reports of `info`'s session on `client`'s session.
+    pub fn subscribe(client: &ZenohClient, info: &RobotIoInfo) -> Result<Self> {
+        let keys = RobotIoKeys::new(&info.server_id, &info.session_id);
+        let sub = |k: String| {
+            client
+                .session()
+                .declare_subscriber(k)
+                .wait()
+                .map_err(|e| anyhow::anyhow!("zenoh subscriber: {e}"))
+        };
+        Ok(Self {
+            episodes: sub(keys.episodes())?,
+            status: sub(keys.status())?,
+        })
+    }
+
+    /// Collects episode reports until the session ends or fails (`on_episode`
+    /// after each); the final status.
+    pub fn wait(
+        &self,
+        mut on_episode: impl FnMut(&EpisodeReport),
+        out: &mut Vec<EpisodeReport>,
+    ) -> Result<StatusReport> {
+        loop {
+            while let Ok(Some(s)) = self.episodes.try_recv() {
+                let r: EpisodeReport = serde_json::from_slice(&s.payload().to_bytes())?;
+                on_episode(&r);
+                out.push(r);
+            }
+            if let Some(s) = self
+                .status
+                .recv_timeout(Duration::from_millis(20))
+                .map_err(|e| anyhow::anyhow!("status subscriber: {e}"))?
+            {
+                let st: StatusReport = serde_json::from_slice(&s.payload().to_bytes())?;
+                if matches!(st.state, RunState::Ended | RunState::Failed) {
+                    // Reports published before the status are already queued.
+                    while let Ok(Some(s)) = self.episodes.try_recv() {
+                        out.push(serde_json::from_slice(&s.payload().to_bytes())?);
+                    }
+                    return Ok(st);
+                }
+            }
+        }
+    }
+}
+
+/// The task config a policy runs on (a student's own, with its sensing
+/// radius; the task's default for `scripted`).
+fn policy_env(policy: &str, task: TaskKind) -> Result<EnvConfig> {
+    if policy == "scripted" {
+        return Ok(EnvConfig::new(task));
+    }
+    match policy.parse::<PolicySpec>()? {
+        spec @ PolicySpec::Student(..) => Ok(spec
+            .load_fused(task, 0)?
+            .context("no student loaded")?
+            .env),
+        _ => bail!("deploy runs codimad:PATH, bc-rnn:PATH, codimad-no-rnn:PATH or scripted, not `{policy}`"),
+    }
+}
+
+/// The robot-I/O request of `a` on `env`.
+fn request(a: &DeployArgs, env: &EnvConfig) -> Result<RobotIoRequest> {
+    let clock = match a.clock {
+        ClockKind::Lockstep => Clock::Lockstep {
+            deadline_ms: a.deadline_ms,
+        },
+        ClockKind::RealTime => {
+            let hz = a.hz.unwrap_or(1.0 / f64::from(env.common.dt));
+            anyhow::ensure!(hz.is_finite() && hz > 0.0, "--hz must be positive");
+            Clock::RealTime {
+                dt_ms: (1e3 / hz).round().max(1.0) as u64,
+            }
+        }
+    };
+    Ok(RobotIoRequest {
+        batch: CreateBatch {
+            config: serde_json::to_value(env)?,
+            seed: crate::eval::seed_base(a.seed),
+            ..CreateBatch::new(a.task, 1)
+        },
+        clock,
+        episodes: a.episodes,
+        join_timeout_ms: a.join_timeout_s * 1000,
+        max_steps: a.max_steps,
+    })
+}
+
+/// Waits for the agents (they stop at the session's end frame), killing
+/// any still running after `grace`; their reports in robot order.
+fn collect_agents(children: Vec<Child>, grace: Duration) -> Vec<Option<AgentReport>> {
+    let until = Instant::now() + grace;
+    children
+        .into_iter()
+        .map(|mut c| {
+            while Instant::now() < until && matches!(c.try_wait(), Ok(None)) {
+                std::thread::sleep(Duration::from_millis(20));
+            }
+            if matches!(c.try_wait(), Ok(None)) {
+                let _ = c.kill();
+            }
+            let out = c.wait_with_output().ok()?;
+            let text = String::from_utf8_lossy(&out.stdout);
+            text.lines()
+                .rev()
+                .find_map(|l| serde_json::from_str(l).ok())
+        })
+        .collect()
+}
+
+/// Runs one deployment of `a` to its end.
+pub fn deploy(a: &DeployArgs) -> Result<DeployOutcome> {
+    let env = policy_env(&a.policy, a.task)?;
+    let n = env.common.n_robots;
+    let d = Deployment::start(n, a.port)?;
+    let info = d
+        .client
+        .start_robot_io(&request(a, &env)?)
+        .context("starting the robot-I/O session")?;
+    let reports = Reports::subscribe(&d.client, &info)?;
+    if a.watch {
+        println!("viewer: {}/#/live/{}/0", d.server.url(), info.session_id);
+    }
+    let mut children = Vec::with_capacity(n);
+    for i in 0..n {
+        let mut c = d.agent_command(&info, i, &a.policy, a.seed as u64)?;
+        let child = c
+            .stdout(Stdio::piped())
+            .stderr(Stdio::inherit())
+            .spawn()
+            .with_context(|| format!("starting robot {i}'s agent"))?;
+        children.push(child);
+    }
+    let bar = indicatif::ProgressBar::new(a.episodes);
+    bar.set_style(indicatif::ProgressStyle::with_template(
+        "{msg} [{bar:30}] {pos}/{len} episodes, eta {eta}",
+    )?);
+    bar.set_message(format!("deploy {} {}", a.task, a.policy));
+    let mut episodes = Vec::new();
+    let status = reports.wait(|_| bar.inc(1), &mut episodes);
+    bar.finish_and_clear();
+    let agents = collect_agents(children, Duration::from_secs(10));
+    let status = status?;
+    if status.state == RunState::Failed {
+        let why = status
+            .error
+            .as_ref()
+            .map_or("no reason given".into(), |e| e.to_string());
+        bail!(
+            "the robot-I/O session failed after {} episodes: {why}",
+            status.episodes_done
+        );
+    }
+    Ok(DeployOutcome {
+        episodes,
+        status,
+        agents,
+    })
+}
+
+/// Runs `codimad deploy`.
+pub fn run(a: DeployArgs) -> Result<()> {
+    let out = deploy(&a)?;
+    let infos: Vec<_> = out.episodes.iter().map(|r| r.info).collect();
+    let summary = RolloutSummary::from_infos(&infos);
+    let mut json = crate::eval::report(a.task, &a.policy, &[summary], out.episodes.len());
+    let l = out.status.latency;
+    println!(
+        "deploy: {:?} clock, {} robots; observation to command p50 {:.3} ms, p99 {:.3} ms, max {:.3} ms over {} commands; missed commands per robot {:?}",
+        a.clock,
+        out.status.missed.len(),
+        l.p50_ms,
+        l.p99_ms,
+        l.max_ms,
+        l.count,
+        out.status.missed
+    );
+    for (i, r) in out.agents.iter().enumerate() {
+        match r {
+            Some(r) => println!(
+                "  agent {i}: compute p50 {:.3} ms, p99 {:.3} ms; CPU {}",
+                r.compute.p50_ms,
+                r.compute.p99_ms,
+                r.cpu_share
+                    .map_or("n/a".into(), |c| format!("{:.1} % of a core", 100.0 * c))
+            ),
+            None => println!("  agent {i}: no report"),
+        }
+    }
+    if a.json {
+        json["deploy"] = serde_json::json!({
+            "clock": format!("{:?}", a.clock),
+            "latency": l,
+            "missed": out.status.missed,
+            "episodes": out.episodes,
+            "agents": out.agents,
+        });
+        println!("{json}");
+    }
+    Ok(())
+}

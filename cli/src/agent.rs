@@ -90,7 +90,7 @@ pub struct AgentReport {
     /// Time from an observation's arrival to its command's publication.
     pub compute: Latency,
     /// CPU time of the process over its wall time (1.0: one core), where
-    /// the kernel tells (`/proc/self/schedstat`).
+    /// the kernel tells (`/proc/self/stat`).
     pub cpu_share: Option<f64>,
     /// Seconds from start to exit.
     pub wall_s: f64,
@@ -192,12 +192,16 @@ fn scripted(obs: &[f32], robot: usize, n: usize, speed: f32) -> [f32; 2] {
     [0.8 * speed * dx / d, 0.8 * speed * dy / d]
 }
 
-/// CPU seconds this process has run (the first field of
-/// `/proc/self/schedstat`, nanoseconds on the CPU).
+/// CPU seconds this process has run, all threads (user + system time of
+/// `/proc/self/stat`, in Linux's fixed 100 ticks per second).
 pub fn cpu_seconds() -> Option<f64> {
-    let s = std::fs::read_to_string("/proc/self/schedstat").ok()?;
-    let ns: f64 = s.split_whitespace().next()?.parse().ok()?;
-    Some(ns * 1e-9)
+    let s = std::fs::read_to_string("/proc/self/stat").ok()?;
+    // Fields after the command name (which may hold spaces): state is
+    // field 3, utime 14, stime 15.
+    let rest = s.rsplit_once(')')?.1;
+    let f: Vec<&str> = rest.split_whitespace().collect();
+    let ticks = |i: usize| f.get(i)?.parse::<f64>().ok();
+    Some((ticks(11)? + ticks(12)?) / 100.0)
 }
 
 fn credentials(a: &AgentArgs) -> Option<Credentials> {

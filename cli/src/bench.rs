@@ -1,4 +1,4 @@
-//! `codimad bench env|mappo|transport|student`: throughput and latency benchmarks.
+//! `codimad bench env|mappo|transport|student|deploy`: throughput and latency benchmarks.
 
 use std::time::Instant;
 
@@ -22,6 +22,9 @@ pub enum BenchCmd {
     /// latency of the candle and the fused path at a few robots, and
     /// robots/s of both at a large batch.
     Student(StudentBenchArgs),
+    /// Three agent processes in real time (10 Hz) for a while: observation
+    /// to command latency p50/p99, deadline misses, CPU per agent.
+    Deploy(crate::deploy::DeployBenchArgs),
 }
 
 /// Arguments of `codimad bench student`.
@@ -92,6 +95,7 @@ pub fn run(cmd: BenchCmd) -> Result<()> {
         BenchCmd::Mappo(a) => mappo_bench(a),
         BenchCmd::Transport(a) => crate::bench_transport::run(a),
         BenchCmd::Student(a) => student_bench(a),
+        BenchCmd::Deploy(a) => crate::deploy::bench(a),
     }
 }
 

@@ -180,6 +180,8 @@ fn private_file(path: &std::path::Path) -> Result<std::fs::File> {
 pub struct Deployment {
     /// The embedded server.
     pub server: BackgroundServer,
+    /// The `codimad` binary the agents run (this one by default).
+    pub agent_exe: PathBuf,
     /// Its zenoh endpoint.
     pub endpoint: String,
     /// The operator's client of it.
@@ -226,6 +228,7 @@ impl Deployment {
         )
         .context("the operator cannot reach the server")?;
         Ok(Self {
+            agent_exe: std::env::current_exe().context("locating the codimad binary")?,
             server,
             endpoint,
             client,
@@ -242,8 +245,7 @@ impl Deployment {
         policy: &str,
         seed: u64,
     ) -> Result<Command> {
-        let exe = std::env::current_exe().context("locating the codimad binary")?;
-        let mut c = Command::new(exe);
+        let mut c = Command::new(&self.agent_exe);
         c.args(["agent", "--json", "--zenoh", &self.endpoint])
             .args([
                 "--server-id",
@@ -290,13 +292,17 @@ impl Reports {
     }
 
     /// Collects episode reports until the session ends or fails (`on_episode`
-    /// after each); the final status.
+    /// after each); the final status. Gives up at `until`, if given.
     pub fn wait(
         &self,
+        until: Option<Instant>,
         mut on_episode: impl FnMut(&EpisodeReport),
         out: &mut Vec<EpisodeReport>,
     ) -> Result<StatusReport> {
         loop {
+            if until.is_some_and(|u| Instant::now() > u) {
+                bail!("the robot-I/O session did not end in time");
+            }
             while let Ok(Some(s)) = self.episodes.try_recv() {
                 let r: EpisodeReport = serde_json::from_slice(&s.payload().to_bytes())?;
                 on_episode(&r);
@@ -364,7 +370,7 @@ fn request(a: &DeployArgs, env: &EnvConfig) -> Result<RobotIoRequest> {
 
 /// Waits for the agents (they stop at the session's end frame), killing
 /// any still running after `grace`; their reports in robot order.
-fn collect_agents(children: Vec<Child>, grace: Duration) -> Vec<Option<AgentReport>> {
+pub fn collect_agents(children: Vec<Child>, grace: Duration) -> Vec<Option<AgentReport>> {
     let until = Instant::now() + grace;
     children
         .into_iter()
@@ -413,7 +419,7 @@ pub fn deploy(a: &DeployArgs) -> Result<DeployOutcome> {
     )?);
     bar.set_message(format!("deploy {} {}", a.task, a.policy));
     let mut episodes = Vec::new();
-    let status = reports.wait(|_| bar.inc(1), &mut episodes);
+    let status = reports.wait(None, |_| bar.inc(1), &mut episodes);
     bar.finish_and_clear();
     let agents = collect_agents(children, Duration::from_secs(10));
     let status = status?;
@@ -472,6 +478,85 @@ pub fn run(a: DeployArgs) -> Result<()> {
             "agents": out.agents,
         });
         println!("{json}");
+    }
+    Ok(())
+}
+
+/// Arguments of `codimad bench deploy`.
+#[derive(Args, Debug)]
+pub struct DeployBenchArgs {
+    /// coverage, pursuit or box.
+    #[arg(long, default_value = "pursuit")]
+    task: TaskKind,
+    /// The agents' policy.
+    #[arg(long, default_value = "codimad:checkpoints/pursuit/codimad-s0")]
+    policy: String,
+    /// Seconds of real time to run.
+    #[arg(long, default_value_t = 120.0)]
+    seconds: f64,
+    /// Control rate.
+    #[arg(long, default_value_t = 10.0)]
+    hz: f64,
+    /// Print one JSON object as the last line.
+    #[arg(long)]
+    json: bool,
+}
+
+/// Runs `codimad bench deploy`: a real-time deployment for `seconds`.
+pub fn bench(b: DeployBenchArgs) -> Result<()> {
+    anyhow::ensure!(
+        b.seconds.is_finite() && b.seconds > 0.0 && b.hz.is_finite() && b.hz > 0.0,
+        "--seconds and --hz must be positive"
+    );
+    let steps = (b.seconds * b.hz).ceil() as u64;
+    let a = DeployArgs {
+        task: b.task,
+        policy: b.policy.clone(),
+        episodes: steps,
+        clock: ClockKind::RealTime,
+        hz: Some(b.hz),
+        deadline_ms: 10_000,
+        seed: 0,
+        join_timeout_s: 60,
+        max_steps: Some(steps),
+        watch: false,
+        port: 0,
+        json: false,
+    };
+    let cpu0 = crate::agent::cpu_seconds();
+    let t0 = Instant::now();
+    let out = deploy(&a)?;
+    let wall = t0.elapsed().as_secs_f64();
+    let server_cpu = cpu0
+        .zip(crate::agent::cpu_seconds())
+        .map(|(c0, c1)| (c1 - c0) / wall);
+    let l = out.status.latency;
+    let missed: u64 = out.status.missed.iter().sum();
+    let share = |c: Option<f64>| c.map_or("n/a".into(), |c| format!("{:.1} %", 100.0 * c));
+    println!(
+        "deploy {} {}, {} robots at {} Hz for {:.0} s ({} steps, {} episodes done): observation to command p50 {:.3} ms, p99 {:.3} ms, max {:.3} ms over {} commands; deadline misses {} ({:?} per robot); server + launcher CPU {} of a core",
+        b.task, b.policy, out.status.missed.len(), b.hz, wall, steps, out.status.episodes_done,
+        l.p50_ms, l.p99_ms, l.max_ms, l.count, missed, out.status.missed, share(server_cpu)
+    );
+    for (i, r) in out.agents.iter().enumerate() {
+        match r {
+            Some(r) => println!(
+                "  agent {i}: {} commands, compute p50 {:.3} ms, p99 {:.3} ms, {} skipped, CPU {} of a core",
+                r.commands, r.compute.p50_ms, r.compute.p99_ms, r.skipped, share(r.cpu_share)
+            ),
+            None => println!("  agent {i}: no report"),
+        }
+    }
+    if b.json {
+        println!(
+            "{}",
+            serde_json::json!({
+                "task": b.task.name(), "policy": b.policy, "hz": b.hz, "wall_s": wall,
+                "steps": steps, "episodes_done": out.status.episodes_done,
+                "latency": l, "missed": out.status.missed, "missed_total": missed,
+                "server_cpu_share": server_cpu, "agents": out.agents,
+            })
+        );
     }
     Ok(())
 }

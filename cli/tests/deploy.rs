@@ -1,0 +1,282 @@
+//! Robot-I/O deployments (issue 17): one `codimad agent` process per robot
+//! on an embedded loopback server with zenoh access control.
+//!
+//! - a lockstep deployment gives exactly the episodes of `codimad eval
+//!   --fused --envs 1` (every field of every episode, the return's f32 bits
+//!   included);
+//! - an agent holding robot 1's credentials gets none of robot 0's
+//!   observations (not even through a subscription to every key) and
+//!   cannot query the server;
+//! - real time: a killed agent's robot keeps its last command (counted as
+//!   misses), the agent restarts and rejoins, the server goes on;
+//! - lockstep: a killed agent fails the session at once with an error that
+//!   names the robot (not at the deadline), the other agents stop, the
+//!   server takes a new session; a silent agent fails it at the deadline.
+
+use std::path::PathBuf;
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use codimad::deploy::{collect_agents, Deployment, Reports};
+use codimad_policies::eval::evaluate_controller;
+use codimad_policies::student::FusedStudent;
+use codimad_proto::net::{Credentials, NetConfig};
+use codimad_proto::robot_io::{
+    robot_user, Clock, RobotIoInfo, RobotIoKeys, RobotIoRequest, RunState, StatusReport,
+};
+use codimad_proto::CreateBatch;
+use codimad_sim::{EpisodeInfo, TaskKind};
+use zenoh::Wait;
+
+fn bin() -> PathBuf {
+    PathBuf::from(env!("CARGO_BIN_EXE_codimad"))
+}
+
+fn checkpoint(task: &str, name: &str) -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .join("../checkpoints")
+        .join(task)
+        .join(name)
+}
+
+#[test]
+fn lockstep_deployment_equals_the_fused_evaluation() {
+    for (task, kind, name) in [
+        (TaskKind::Pursuit, "codimad", "codimad-s0"),
+        (TaskKind::BoxPushing, "bc-rnn", "bc-rnn-s0"),
+        (TaskKind::Coverage, "codimad-no-rnn", "codimad-no-rnn-s0"),
+    ] {
+        let dir = checkpoint(task.name(), name);
+        let policy = format!("{kind}:{}", dir.display());
+        let out = Command::new(bin())
+            .args(["deploy", "--task", task.name(), "--policy", &policy])
+            .args(["--episodes", "3", "--json"])
+            .output()
+            .expect("codimad deploy runs");
+        let text = String::from_utf8_lossy(&out.stdout);
+        assert!(
+            out.status.success(),
+            "{task} deploy failed: {text}\n{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        let json: serde_json::Value =
+            serde_json::from_str(text.lines().last().expect("a JSON line")).expect("JSON");
+        let deployed: Vec<EpisodeInfo> = json["deploy"]["episodes"]
+            .as_array()
+            .expect("episodes")
+            .iter()
+            .map(|r| serde_json::from_value(r["info"].clone()).expect("an episode info"))
+            .collect();
+        // The same seeds as `codimad eval --seeds 1 --envs 1 --fused`.
+        let mut fused = FusedStudent::load(&dir, 0).expect("student");
+        let env = fused.meta().env.clone();
+        let want = evaluate_controller(&mut fused, &env, 3, 1, codimad::eval::seed_base(0), &mut |_| {})
+            .expect("evaluation");
+        assert_eq!(deployed, want, "{task} {kind}");
+        assert_eq!(json["deploy"]["missed"], serde_json::json!([0, 0, 0]));
+        let agents = json["deploy"]["agents"].as_array().expect("agents");
+        assert_eq!(agents.len(), 3);
+        let steps: u64 = want.iter().map(|i| u64::from(i.length)).sum();
+        for a in agents {
+            assert_eq!(a["commands"].as_u64(), Some(steps), "{task}: {a}");
+        }
+    }
+}
+
+fn request(task: TaskKind, clock: Clock, episodes: u64, max_steps: Option<u64>) -> RobotIoRequest {
+    RobotIoRequest {
+        batch: CreateBatch {
+            seed: 77,
+            ..CreateBatch::new(task, 1)
+        },
+        clock,
+        episodes,
+        join_timeout_ms: 30_000,
+        max_steps,
+    }
+}
+
+fn spawn_agent(d: &Deployment, info: &RobotIoInfo, robot: usize) -> Child {
+    d.agent_command(info, robot, "scripted", 0)
+        .expect("agent command")
+        .stdout(Stdio::piped())
+        .spawn()
+        .expect("agent starts")
+}
+
+/// A zenoh session of robot `robot`'s user on the deployment.
+fn robot_session(d: &Deployment, robot: usize) -> zenoh::Session {
+    let user = robot_user(robot);
+    let net = NetConfig {
+        credentials: Some(Credentials {
+            password: d.password(&user).expect("password"),
+            user,
+        }),
+        ..NetConfig::client(&[&d.endpoint])
+    };
+    codimad_client::open_session(&net).expect("robot session")
+}
+
+fn wait_end(reports: &Reports, secs: u64) -> StatusReport {
+    let mut eps = Vec::new();
+    reports
+        .wait(Some(Instant::now() + Duration::from_secs(secs)), |_| {}, &mut eps)
+        .expect("the session ends")
+}
+
+#[test]
+fn an_agent_reads_only_its_own_robot() {
+    let mut d = Deployment::start(3, 0).expect("deployment");
+    d.agent_exe = bin();
+    let clock = Clock::RealTime { dt_ms: 50 };
+    let info = d
+        .client
+        .start_robot_io(&request(TaskKind::Coverage, clock, 1, Some(40)))
+        .expect("session");
+    let reports = Reports::subscribe(&d.client, &info).expect("reports");
+    // This test is robot 1, as user robot1: it listens to robot 0's
+    // observations as well as its own, and sends no command.
+    let s1 = robot_session(&d, 1);
+    let keys = RobotIoKeys::new(&info.server_id, &info.session_id);
+    let theirs = s1.declare_subscriber(keys.obs(0)).wait().expect("subscriber");
+    let mine = s1.declare_subscriber(keys.obs(1)).wait().expect("subscriber");
+    let every = s1
+        .declare_subscriber(format!("codimad/{}/**", info.server_id))
+        .wait()
+        .expect("subscriber");
+    let token = s1.liveliness().declare_token(keys.alive(1)).wait().expect("token");
+    let agents: Vec<Child> = [0, 2].iter().map(|&r| spawn_agent(&d, &info, r)).collect();
+    let status = wait_end(&reports, 60);
+    assert_eq!(status.state, RunState::Ended, "{status:?}");
+    type Sub = zenoh::pubsub::Subscriber<zenoh::handlers::FifoChannelHandler<zenoh::sample::Sample>>;
+    let count = |s: &Sub| std::iter::from_fn(|| s.try_recv().ok().flatten()).count();
+    let (n_mine, n_theirs, n_every) = (count(&mine), count(&theirs), count(&every));
+    // 40 steps and the end frame.
+    assert!(n_mine >= 40, "robot 1 got {n_mine} of its own observations");
+    assert_eq!(n_theirs, 0, "robot 1 read robot 0's observations");
+    // A subscription to the server's whole key space gets its own frames
+    // and nothing else: what reaches it is filtered key by key.
+    assert_eq!(n_every, n_mine, "robot 1 read other keys");
+    // Its queries are refused: no reply from the server.
+    let replies = s1
+        .get(format!("codimad/{}/info", info.server_id))
+        .timeout(Duration::from_secs(2))
+        .wait()
+        .expect("get");
+    assert!(replies.recv().is_err(), "robot 1 could query the server");
+    // It never answered: every step missed (its command held at zero).
+    assert_eq!(status.missed[1], 40, "{status:?}");
+    drop(token);
+    let reports = collect_agents(agents, Duration::from_secs(10));
+    assert!(reports.iter().all(Option::is_some), "the agents stopped at the end frame");
+    // The operator can query as before.
+    assert!(d.client.info().is_ok());
+}
+
+#[test]
+fn real_time_holds_a_dead_agents_command_and_takes_it_back() {
+    let mut d = Deployment::start(3, 0).expect("deployment");
+    d.agent_exe = bin();
+    let clock = Clock::RealTime { dt_ms: 40 };
+    let info = d
+        .client
+        .start_robot_io(&request(TaskKind::Coverage, clock, 1, Some(150)))
+        .expect("session");
+    let reports = Reports::subscribe(&d.client, &info).expect("reports");
+    let mut agents: Vec<Child> = (0..3).map(|r| spawn_agent(&d, &info, r)).collect();
+    std::thread::sleep(Duration::from_millis(1500));
+    agents[1].kill().expect("kill robot 1's agent");
+    agents[1].wait().expect("reaped");
+    std::thread::sleep(Duration::from_millis(1500));
+    agents[1] = spawn_agent(&d, &info, 1);
+    let status = wait_end(&reports, 60);
+    assert_eq!(status.state, RunState::Ended, "{status:?}");
+    let m = &status.missed;
+    // About 1.5 s at 25 Hz without robot 1 (plus its restart).
+    assert!(m[1] >= 20, "robot 1 missed only {} steps: {m:?}", m[1]);
+    assert!(m[1] <= 120, "robot 1 never came back: {m:?}");
+    assert!(m[0] + m[2] < m[1], "{m:?}");
+    let back = collect_agents(agents, Duration::from_secs(10));
+    let again = back[1].as_ref().expect("the restarted agent's report");
+    assert!(again.commands >= 20, "{again:?}");
+    let metrics = d.server.service.metrics().render(0);
+    assert!(
+        metrics.contains(&format!("codimad_robot_io_missed_commands_total {}", m.iter().sum::<u64>())),
+        "{metrics}"
+    );
+    assert!(d.client.info().is_ok(), "the server is up");
+}
+
+#[test]
+fn lockstep_fails_at_once_when_an_agent_dies() {
+    let mut d = Deployment::start(3, 0).expect("deployment");
+    d.agent_exe = bin();
+    // A deadline far longer than the test waits: the failure must come
+    // from the agent leaving, not from the deadline.
+    let clock = Clock::Lockstep { deadline_ms: 60_000 };
+    let info = d
+        .client
+        .start_robot_io(&request(TaskKind::Coverage, clock, 1000, None))
+        .expect("session");
+    let reports = Reports::subscribe(&d.client, &info).expect("reports");
+    let mut agents: Vec<Child> = (0..3).map(|r| spawn_agent(&d, &info, r)).collect();
+    std::thread::sleep(Duration::from_millis(1000));
+    agents[1].kill().expect("kill robot 1's agent");
+    let t0 = Instant::now();
+    let status = wait_end(&reports, 20);
+    assert!(t0.elapsed() < Duration::from_secs(10), "{:?}", t0.elapsed());
+    assert_eq!(status.state, RunState::Failed, "{status:?}");
+    let e = status.error.expect("an error");
+    assert!(e.message.contains("robot 1's agent left"), "{e}");
+    // The others stop at the session's end frame, without being killed.
+    let until = Instant::now() + Duration::from_secs(10);
+    for (i, a) in agents.iter_mut().enumerate().filter(|(i, _)| *i != 1) {
+        while Instant::now() < until && matches!(a.try_wait(), Ok(None)) {
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        let st = a.try_wait().expect("try_wait");
+        assert!(st.is_some_and(|s| s.success()), "agent {i}: {st:?}");
+    }
+    collect_agents(agents, Duration::from_secs(1));
+    // The server takes a new session, and a silent agent fails it at the
+    // deadline with the robot named.
+    let clock = Clock::Lockstep { deadline_ms: 500 };
+    let info = d
+        .client
+        .start_robot_io(&request(TaskKind::Pursuit, clock, 1, None))
+        .expect("a new session");
+    let reports = Reports::subscribe(&d.client, &info).expect("reports");
+    let s2 = robot_session(&d, 2);
+    let keys = RobotIoKeys::new(&info.server_id, &info.session_id);
+    let _token = s2.liveliness().declare_token(keys.alive(2)).wait().expect("token");
+    let agents: Vec<Child> = [0, 1].iter().map(|&r| spawn_agent(&d, &info, r)).collect();
+    let status = wait_end(&reports, 20);
+    assert_eq!(status.state, RunState::Failed, "{status:?}");
+    let e = status.error.expect("an error");
+    assert!(
+        e.message.contains("robots [2] sent no command for step 0 of episode 0 within the lockstep deadline of 500 ms"),
+        "{e}"
+    );
+    collect_agents(agents, Duration::from_secs(10));
+}
+
+#[test]
+fn bad_requests_are_refused_with_clear_errors() {
+    let d = Deployment::start(3, 0).expect("deployment");
+    let mut r = request(TaskKind::Coverage, Clock::TEN_HZ, 1, None);
+    r.batch.num_envs = 4;
+    let e = d.client.start_robot_io(&r).unwrap_err().to_string();
+    assert!(e.contains("one env"), "{e}");
+    let mut r = request(TaskKind::Coverage, Clock::RealTime { dt_ms: 0 }, 1, None);
+    let e = d.client.start_robot_io(&r).unwrap_err().to_string();
+    assert!(e.contains("dt_ms"), "{e}");
+    r.clock = Clock::TEN_HZ;
+    r.join_timeout_ms = 300;
+    // Nobody joins: the session fails with the robots named.
+    let info = d.client.start_robot_io(&r).expect("session");
+    let reports = Reports::subscribe(&d.client, &info).expect("reports");
+    let status = wait_end(&reports, 20);
+    assert_eq!(status.state, RunState::Failed);
+    let e = status.error.expect("an error");
+    assert!(e.message.contains("robots [0, 1, 2] did not join within 300 ms"), "{e}");
+}

@@ -184,8 +184,19 @@ fn zenoh_client(
     server_id: Option<&str>,
     token: Option<String>,
 ) -> Result<ZenohClient> {
-    let net = NetConfig::client(&[endpoint]);
-    let session = codimad_client::open_session(&net)
+    zenoh_client_on(&NetConfig::client(&[endpoint]), endpoint, server_id, token)
+}
+
+/// A client of server `server_id` (discovered when there is one) on a
+/// session opened with `net` (credentials, allow-remote), joined at
+/// `endpoint`.
+pub fn zenoh_client_on(
+    net: &NetConfig,
+    endpoint: &str,
+    server_id: Option<&str>,
+    token: Option<String>,
+) -> Result<ZenohClient> {
+    let session = codimad_client::open_session(net)
         .with_context(|| format!("cannot join the zenoh network at {endpoint}"))?;
     let id = match server_id {
         Some(id) => id.to_string(),

@@ -45,6 +45,15 @@ pub enum ClockKind {
     RealTime,
 }
 
+/// Who starts the agents.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+pub enum AgentsMode {
+    /// `codimad deploy` starts one agent process per robot here.
+    Spawn,
+    /// None: the robots run their own (`codimad deploy` prints the commands).
+    None,
+}
+
 /// Arguments of `codimad deploy`.
 #[derive(Args, Debug)]
 pub struct DeployArgs {
@@ -88,6 +97,21 @@ pub struct DeployArgs {
     /// latency, misses and agents).
     #[arg(long)]
     json: bool,
+    /// A running server, `zenoh:tcp/HOST:PORT[?server=ID]`, served with
+    /// --zenoh-users and --zenoh-access-control (docs/deploy.md), instead
+    /// of an embedded one.
+    #[arg(long, requires = "zenoh_users")]
+    server: Option<crate::backend::ServerSpec>,
+    /// The users file of that server: the operator's password and the
+    /// agents' come from it.
+    #[arg(long, value_name = "FILE")]
+    zenoh_users: Option<PathBuf>,
+    /// spawn (default): start the agents here; none: the robots run them.
+    #[arg(long, value_enum, default_value = "spawn")]
+    agents: AgentsMode,
+    /// Accept a --server endpoint that is not a loopback address.
+    #[arg(long)]
+    allow_remote: bool,
 }
 
 /// What a finished deployment measured.
@@ -112,9 +136,12 @@ fn secret(salt: u64) -> String {
     format!("{:016x}{:016x}", word(salt), word(salt ^ 0x5eed))
 }
 
-/// The users file of one deployment (removed when dropped).
+/// The users and passwords of one deployment: drawn for it (in a folder
+/// removed when dropped), or read from the server's users file.
 struct Secrets {
-    dir: PathBuf,
+    /// The folder this run made, if it made one.
+    dir: Option<PathBuf>,
+    file: PathBuf,
     passwords: Vec<(String, String)>,
 }
 
@@ -135,7 +162,11 @@ impl Secrets {
             .enumerate()
             .map(|(i, u)| (u, secret(100 + i as u64)))
             .collect();
-        let s = Self { dir, passwords };
+        let s = Self {
+            file: dir.join("users.txt"),
+            dir: Some(dir),
+            passwords,
+        };
         let mut f = private_file(&s.users_file())?;
         for (u, p) in &s.passwords {
             writeln!(f, "{u}:{p}")?;
@@ -143,8 +174,29 @@ impl Secrets {
         Ok(s)
     }
 
+    /// The `user:password` lines of a server's users file.
+    fn read(file: &std::path::Path) -> Result<Self> {
+        let text = std::fs::read_to_string(file)
+            .with_context(|| format!("reading the users file {}", file.display()))?;
+        let passwords = text
+            .lines()
+            .map(str::trim)
+            .filter(|l| !l.is_empty())
+            .map(|l| {
+                l.split_once(':')
+                    .map(|(u, p)| (u.trim().to_string(), p.trim().to_string()))
+                    .with_context(|| format!("{}: `{l}` is not user:password", file.display()))
+            })
+            .collect::<Result<_>>()?;
+        Ok(Self {
+            dir: None,
+            file: file.to_path_buf(),
+            passwords,
+        })
+    }
+
     fn users_file(&self) -> PathBuf {
-        self.dir.join("users.txt")
+        self.file.clone()
     }
 
     fn credentials(&self, user: &str) -> Result<Credentials> {
@@ -162,7 +214,9 @@ impl Secrets {
 
 impl Drop for Secrets {
     fn drop(&mut self) {
-        let _ = std::fs::remove_dir_all(&self.dir);
+        if let Some(d) = &self.dir {
+            let _ = std::fs::remove_dir_all(d);
+        }
     }
 }
 
@@ -178,12 +232,14 @@ fn private_file(path: &std::path::Path) -> Result<std::fs::File> {
 
 /// The server, the operator's session and the agents of one deployment.
 pub struct Deployment {
-    /// The embedded server.
-    pub server: BackgroundServer,
+    /// The embedded server (none when the deployment uses a running one).
+    pub server: Option<BackgroundServer>,
     /// The `codimad` binary the agents run (this one by default).
     pub agent_exe: PathBuf,
-    /// Its zenoh endpoint.
+    /// The server's zenoh endpoint, as the agents connect to it.
     pub endpoint: String,
+    /// Whether that endpoint may be off loopback.
+    pub allow_remote: bool,
     /// The operator's client of it.
     pub client: ZenohClient,
     secrets: Secrets,
@@ -229,8 +285,34 @@ impl Deployment {
         .context("the operator cannot reach the server")?;
         Ok(Self {
             agent_exe: std::env::current_exe().context("locating the codimad binary")?,
-            server,
+            server: Some(server),
             endpoint,
+            allow_remote: false,
+            client,
+            secrets,
+        })
+    }
+
+    /// A running server at `endpoint` (`server_id`, or the one there), as
+    /// the operator of its users file.
+    pub fn connect(
+        endpoint: &str,
+        server_id: Option<&str>,
+        users: &std::path::Path,
+        allow_remote: bool,
+    ) -> Result<Self> {
+        let secrets = Secrets::read(users)?;
+        let net = NetConfig {
+            credentials: Some(secrets.credentials(OPERATOR_USER)?),
+            allow_remote,
+            ..NetConfig::client(&[endpoint])
+        };
+        let client = crate::backend::zenoh_client_on(&net, endpoint, server_id, None)?;
+        Ok(Self {
+            agent_exe: std::env::current_exe().context("locating the codimad binary")?,
+            server: None,
+            endpoint: endpoint.to_string(),
+            allow_remote,
             client,
             secrets,
         })
@@ -390,22 +472,39 @@ pub fn collect_agents(children: Vec<Child>, grace: Duration) -> Vec<Option<Agent
         .collect()
 }
 
-/// Runs one deployment of `a` to its end.
-pub fn deploy(a: &DeployArgs) -> Result<DeployOutcome> {
-    let env = policy_env(&a.policy, a.task)?;
-    let n = env.common.n_robots;
-    let d = Deployment::start(n, a.port)?;
-    let info = d
-        .client
-        .start_robot_io(&request(a, &env)?)
-        .context("starting the robot-I/O session")?;
-    let reports = Reports::subscribe(&d.client, &info)?;
-    if a.watch {
-        println!("viewer: {}/#/live/{}/0", d.server.url(), info.session_id);
+/// The deployment `a` asks for: an embedded server, or a running one.
+fn deployment(a: &DeployArgs, n: usize) -> Result<Deployment> {
+    use crate::backend::ServerSpec;
+    match (&a.server, &a.zenoh_users) {
+        (None, _) => Deployment::start(n, a.port),
+        (Some(ServerSpec::Zenoh { endpoint, server_id }), Some(users)) => {
+            Deployment::connect(endpoint, server_id.as_deref(), users, a.allow_remote)
+        }
+        (Some(ServerSpec::Zenoh { .. }), None) => {
+            bail!("--server needs --zenoh-users (the server's users file)")
+        }
+        (Some(other), _) => bail!(
+            "robot-I/O sessions run over zenoh: --server zenoh:tcp/HOST:PORT[?server=ID], not {other:?}"
+        ),
     }
-    let mut children = Vec::with_capacity(n);
-    for i in 0..n {
-        let mut c = d.agent_command(&info, i, &a.policy, a.seed as u64)?;
+}
+
+/// Starts the agents (or, with `--agents none`, prints their commands).
+fn start_agents(a: &DeployArgs, d: &Deployment, info: &RobotIoInfo) -> Result<Vec<Child>> {
+    let mut children = Vec::with_capacity(info.n_robots);
+    for i in 0..info.n_robots {
+        let mut c = d.agent_command(info, i, &a.policy, a.seed as u64)?;
+        if a.agents == AgentsMode::None {
+            let args: Vec<String> = c
+                .get_args()
+                .map(|s| s.to_string_lossy().into_owned())
+                .collect();
+            println!(
+                "robot {i}: {PASSWORD_ENV}=<robot{i}'s password> codimad {}",
+                args.join(" ")
+            );
+            continue;
+        }
         let child = c
             .stdout(Stdio::piped())
             .stderr(Stdio::inherit())
@@ -413,6 +512,32 @@ pub fn deploy(a: &DeployArgs) -> Result<DeployOutcome> {
             .with_context(|| format!("starting robot {i}'s agent"))?;
         children.push(child);
     }
+    Ok(children)
+}
+
+/// Runs one deployment of `a` to its end.
+pub fn deploy(a: &DeployArgs) -> Result<DeployOutcome> {
+    let env = policy_env(&a.policy, a.task)?;
+    let d = deployment(a, env.common.n_robots)?;
+    let info = d
+        .client
+        .start_robot_io(&request(a, &env)?)
+        .context("starting the robot-I/O session")?;
+    let reports = Reports::subscribe(&d.client, &info)?;
+    if a.watch {
+        match &d.server {
+            Some(s) => println!("viewer: {}/#/live/{}/0", s.url(), info.session_id),
+            None => println!(
+                "viewer: the server's own HTTP viewer, at #/live/{}/0",
+                info.session_id
+            ),
+        }
+    }
+    println!(
+        "robot-I/O session {} on server {}",
+        info.session_id, info.server_id
+    );
+    let children = start_agents(a, &d, &info)?;
     let bar = indicatif::ProgressBar::new(a.episodes);
     bar.set_style(indicatif::ProgressStyle::with_template(
         "{msg} [{bar:30}] {pos}/{len} episodes, eta {eta}",
@@ -522,6 +647,10 @@ pub fn bench(b: DeployBenchArgs) -> Result<()> {
         watch: false,
         port: 0,
         json: false,
+        server: None,
+        zenoh_users: None,
+        agents: AgentsMode::Spawn,
+        allow_remote: false,
     };
     let cpu0 = crate::agent::cpu_seconds();
     let t0 = Instant::now();

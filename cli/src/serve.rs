@@ -52,6 +52,15 @@ pub struct ServeArgs {
     /// Accept zenoh endpoints that are not loopback addresses.
     #[arg(long)]
     allow_remote: bool,
+    /// zenoh access control: a JSON file of zenoh's `access_control`
+    /// section (docs/deploy/access-control.json holds each robot-I/O agent
+    /// to its own robot's keys). Needs --zenoh-users.
+    #[arg(long, value_name = "FILE", requires = "zenoh_users")]
+    zenoh_access_control: Option<std::path::PathBuf>,
+    /// A `user:password` file (one per line): every zenoh session that
+    /// connects must authenticate as one of them (docs/deploy.md).
+    #[arg(long, value_name = "FILE")]
+    zenoh_users: Option<std::path::PathBuf>,
     /// Folder of replay files (`--save-episodes` of eval and record) that
     /// the viewer at `/` lists and plays (docs/viewer.md).
     #[arg(long, value_name = "DIR")]
@@ -107,6 +116,20 @@ fn service(a: &ServeArgs) -> Result<Service> {
     Ok(service.with_token(a.token.clone()))
 }
 
+/// The `access_control` section in `path` (JSON; zenoh checks its rules).
+fn read_access_control(path: &std::path::Path) -> Result<serde_json::Value> {
+    let text = std::fs::read_to_string(path)
+        .with_context(|| format!("reading --zenoh-access-control {}", path.display()))?;
+    let v: serde_json::Value =
+        serde_json::from_str(&text).with_context(|| format!("{} is not JSON", path.display()))?;
+    anyhow::ensure!(
+        v.is_object() && v.get("rules").is_some(),
+        "{} is not an access_control section (an object with `rules`, `subjects`, `policies`)",
+        path.display()
+    );
+    Ok(v)
+}
+
 /// Runs `codimad serve` until Ctrl-C.
 pub fn run(a: ServeArgs) -> Result<()> {
     tracing_subscriber::fmt()
@@ -131,8 +154,21 @@ pub fn run(a: ServeArgs) -> Result<()> {
         connect: a.zenoh_connect.clone(),
         multicast_scouting: false,
         allow_remote: a.allow_remote,
+        users_file: a.zenoh_users.clone(),
         ..NetConfig::default()
     });
+    anyhow::ensure!(
+        a.zenoh_users.is_none() || zenoh_net.is_some(),
+        "--zenoh-users needs --zenoh or --zenoh-connect"
+    );
+    let zenoh_net = match (zenoh_net, &a.zenoh_access_control) {
+        (Some(mut net), Some(path)) => {
+            net.access_control = Some(read_access_control(path)?);
+            Some(net)
+        }
+        (None, Some(_)) => anyhow::bail!("--zenoh-access-control needs --zenoh or --zenoh-connect"),
+        (net, None) => net,
+    };
     if let Some(net) = &zenoh_net {
         // Fail before binding anything.
         net.to_zenoh().map_err(anyhow::Error::msg)?;

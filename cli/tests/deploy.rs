@@ -70,8 +70,15 @@ fn lockstep_deployment_equals_the_fused_evaluation() {
         // The same seeds as `codimad eval --seeds 1 --envs 1 --fused`.
         let mut fused = FusedStudent::load(&dir, 0).expect("student");
         let env = fused.meta().env.clone();
-        let want = evaluate_controller(&mut fused, &env, 3, 1, codimad::eval::seed_base(0), &mut |_| {})
-            .expect("evaluation");
+        let want = evaluate_controller(
+            &mut fused,
+            &env,
+            3,
+            1,
+            codimad::eval::seed_base(0),
+            &mut |_| {},
+        )
+        .expect("evaluation");
         assert_eq!(deployed, want, "{task} {kind}");
         assert_eq!(json["deploy"]["missed"], serde_json::json!([0, 0, 0]));
         let agents = json["deploy"]["agents"].as_array().expect("agents");
@@ -120,7 +127,11 @@ fn robot_session(d: &Deployment, robot: usize) -> zenoh::Session {
 fn wait_end(reports: &Reports, secs: u64) -> StatusReport {
     let mut eps = Vec::new();
     reports
-        .wait(Some(Instant::now() + Duration::from_secs(secs)), |_| {}, &mut eps)
+        .wait(
+            Some(Instant::now() + Duration::from_secs(secs)),
+            |_| {},
+            &mut eps,
+        )
         .expect("the session ends")
 }
 
@@ -138,17 +149,28 @@ fn an_agent_reads_only_its_own_robot() {
     // observations as well as its own, and sends no command.
     let s1 = robot_session(&d, 1);
     let keys = RobotIoKeys::new(&info.server_id, &info.session_id);
-    let theirs = s1.declare_subscriber(keys.obs(0)).wait().expect("subscriber");
-    let mine = s1.declare_subscriber(keys.obs(1)).wait().expect("subscriber");
+    let theirs = s1
+        .declare_subscriber(keys.obs(0))
+        .wait()
+        .expect("subscriber");
+    let mine = s1
+        .declare_subscriber(keys.obs(1))
+        .wait()
+        .expect("subscriber");
     let every = s1
         .declare_subscriber(format!("codimad/{}/**", info.server_id))
         .wait()
         .expect("subscriber");
-    let token = s1.liveliness().declare_token(keys.alive(1)).wait().expect("token");
+    let token = s1
+        .liveliness()
+        .declare_token(keys.alive(1))
+        .wait()
+        .expect("token");
     let agents: Vec<Child> = [0, 2].iter().map(|&r| spawn_agent(&d, &info, r)).collect();
     let status = wait_end(&reports, 60);
     assert_eq!(status.state, RunState::Ended, "{status:?}");
-    type Sub = zenoh::pubsub::Subscriber<zenoh::handlers::FifoChannelHandler<zenoh::sample::Sample>>;
+    type Sub =
+        zenoh::pubsub::Subscriber<zenoh::handlers::FifoChannelHandler<zenoh::sample::Sample>>;
     let count = |s: &Sub| std::iter::from_fn(|| s.try_recv().ok().flatten()).count();
     let (n_mine, n_theirs, n_every) = (count(&mine), count(&theirs), count(&every));
     // 40 steps and the end frame.
@@ -168,7 +190,10 @@ fn an_agent_reads_only_its_own_robot() {
     assert_eq!(status.missed[1], 40, "{status:?}");
     drop(token);
     let reports = collect_agents(agents, Duration::from_secs(10));
-    assert!(reports.iter().all(Option::is_some), "the agents stopped at the end frame");
+    assert!(
+        reports.iter().all(Option::is_some),
+        "the agents stopped at the end frame"
+    );
     // The operator can query as before.
     assert!(d.client.info().is_ok());
 }
@@ -199,9 +224,18 @@ fn real_time_holds_a_dead_agents_command_and_takes_it_back() {
     let back = collect_agents(agents, Duration::from_secs(10));
     let again = back[1].as_ref().expect("the restarted agent's report");
     assert!(again.commands >= 20, "{again:?}");
-    let metrics = d.server.service.metrics().render(0);
+    let metrics = d
+        .server
+        .as_ref()
+        .expect("embedded")
+        .service
+        .metrics()
+        .render(0);
     assert!(
-        metrics.contains(&format!("codimad_robot_io_missed_commands_total {}", m.iter().sum::<u64>())),
+        metrics.contains(&format!(
+            "codimad_robot_io_missed_commands_total {}",
+            m.iter().sum::<u64>()
+        )),
         "{metrics}"
     );
     assert!(d.client.info().is_ok(), "the server is up");
@@ -213,7 +247,9 @@ fn lockstep_fails_at_once_when_an_agent_dies() {
     d.agent_exe = bin();
     // A deadline far longer than the test waits: the failure must come
     // from the agent leaving, not from the deadline.
-    let clock = Clock::Lockstep { deadline_ms: 60_000 };
+    let clock = Clock::Lockstep {
+        deadline_ms: 60_000,
+    };
     let info = d
         .client
         .start_robot_io(&request(TaskKind::Coverage, clock, 1000, None))
@@ -248,7 +284,11 @@ fn lockstep_fails_at_once_when_an_agent_dies() {
     let reports = Reports::subscribe(&d.client, &info).expect("reports");
     let s2 = robot_session(&d, 2);
     let keys = RobotIoKeys::new(&info.server_id, &info.session_id);
-    let _token = s2.liveliness().declare_token(keys.alive(2)).wait().expect("token");
+    let _token = s2
+        .liveliness()
+        .declare_token(keys.alive(2))
+        .wait()
+        .expect("token");
     let agents: Vec<Child> = [0, 1].iter().map(|&r| spawn_agent(&d, &info, r)).collect();
     let status = wait_end(&reports, 20);
     assert_eq!(status.state, RunState::Failed, "{status:?}");
@@ -278,5 +318,145 @@ fn bad_requests_are_refused_with_clear_errors() {
     let status = wait_end(&reports, 20);
     assert_eq!(status.state, RunState::Failed);
     let e = status.error.expect("an error");
-    assert!(e.message.contains("robots [0, 1, 2] did not join within 300 ms"), "{e}");
+    assert!(
+        e.message
+            .contains("robots [0, 1, 2] did not join within 300 ms"),
+        "{e}"
+    );
+}
+
+/// docs/deploy/access-control.json, the file `codimad serve
+/// --zenoh-access-control` takes for three robots, is what the deployment
+/// itself uses (`CODIMAD_WRITE_ACCESS_CONTROL=1` rewrites it).
+#[test]
+fn the_shipped_access_control_file_is_the_deployments() {
+    let path = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../docs/deploy/access-control.json");
+    let want = codimad_proto::robot_io::access_control(3);
+    if std::env::var_os("CODIMAD_WRITE_ACCESS_CONTROL").is_some() {
+        let text = serde_json::to_string_pretty(&want).expect("JSON") + "\n";
+        std::fs::write(&path, text).expect("write the file");
+    }
+    let text = std::fs::read_to_string(&path).expect("the shipped file");
+    let got: serde_json::Value = serde_json::from_str(&text).expect("JSON");
+    assert_eq!(got, want, "regenerate with CODIMAD_WRITE_ACCESS_CONTROL=1");
+}
+
+/// Reads `child`'s stdout lines until one starts with `prefix`.
+fn line_with(out: &mut impl std::io::BufRead, prefix: &str) -> String {
+    let mut line = String::new();
+    loop {
+        line.clear();
+        let n = out.read_line(&mut line).expect("read stdout");
+        assert!(n > 0, "no line starting with `{prefix}`");
+        if line.starts_with(prefix) {
+            return line.trim().to_string();
+        }
+    }
+}
+
+/// One HTTP/1.1 GET on loopback; the status line.
+fn http_status(addr: &str, path: &str) -> String {
+    use std::io::{Read, Write};
+    let mut s = std::net::TcpStream::connect(addr).expect("connect");
+    write!(
+        s,
+        "GET {path} HTTP/1.1\r\nHost: {addr}\r\nConnection: close\r\n\r\n"
+    )
+    .expect("send");
+    let mut text = String::new();
+    let _ = s.read_to_string(&mut text);
+    text.lines().next().unwrap_or_default().to_string()
+}
+
+#[test]
+fn deploy_watch_shows_the_live_session_in_the_viewer() {
+    let mut child = Command::new(bin())
+        .args([
+            "deploy", "--task", "coverage", "--policy", "scripted", "--watch",
+        ])
+        .args(["--clock", "real-time", "--hz", "20", "--max-steps", "100"])
+        .stdout(Stdio::piped())
+        .spawn()
+        .expect("deploy starts");
+    let mut out = std::io::BufReader::new(child.stdout.take().expect("stdout"));
+    let url = line_with(&mut out, "viewer: ");
+    // viewer: http://127.0.0.1:PORT/#/live/<id>/0
+    let rest = url.trim_start_matches("viewer: http://");
+    let (addr, frag) = rest.split_once('/').expect("an address");
+    let id = frag.trim_start_matches("#/live/").trim_end_matches("/0");
+    let status = http_status(addr, &format!("/v1/sessions/{id}/envs/0/frame"));
+    assert!(status.contains("200"), "{status}");
+    assert!(child.wait().expect("deploy ends").success());
+}
+
+#[test]
+fn deploy_runs_on_a_served_deployment_with_its_access_control() {
+    let dir = std::env::temp_dir().join(format!("codimad-deploy-test-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).expect("temp dir");
+    let users = dir.join("users.txt");
+    let lines: Vec<String> = ["operator", "robot0", "robot1", "robot2"]
+        .iter()
+        .map(|u| format!("{u}:pw-of-{u}"))
+        .collect();
+    std::fs::write(&users, lines.join("\n")).expect("users file");
+    let acl = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../docs/deploy/access-control.json");
+    let mut serve = Command::new(bin())
+        .args([
+            "serve",
+            "--http",
+            "127.0.0.1:0",
+            "--zenoh",
+            "tcp/127.0.0.1:0",
+        ])
+        .args(["--server-id", "base", "--zenoh-users"])
+        .arg(&users)
+        .arg("--zenoh-access-control")
+        .arg(&acl)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::null())
+        .spawn()
+        .expect("serve starts");
+    let mut out = std::io::BufReader::new(serve.stdout.take().expect("stdout"));
+    let line = line_with(&mut out, "zenoh server base on ");
+    let endpoint = line.trim_start_matches("zenoh server base on ").to_string();
+    let run = Command::new(bin())
+        .args([
+            "deploy",
+            "--task",
+            "pursuit",
+            "--policy",
+            "scripted",
+            "--episodes",
+            "2",
+        ])
+        .args([
+            "--server",
+            &format!("zenoh:{endpoint}?server=base"),
+            "--zenoh-users",
+        ])
+        .arg(&users)
+        .arg("--json")
+        .output()
+        .expect("deploy runs");
+    // SIGTERM: the server shuts down cleanly (its zenoh shared memory too).
+    let _ = Command::new("kill")
+        .args(["-TERM", &serve.id().to_string()])
+        .status();
+    let until = Instant::now() + Duration::from_secs(10);
+    while Instant::now() < until && matches!(serve.try_wait(), Ok(None)) {
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    let _ = serve.kill();
+    let _ = serve.wait();
+    let _ = std::fs::remove_dir_all(&dir);
+    let text = String::from_utf8_lossy(&run.stdout);
+    assert!(
+        run.status.success(),
+        "{text}\n{}",
+        String::from_utf8_lossy(&run.stderr)
+    );
+    let json: serde_json::Value =
+        serde_json::from_str(text.lines().last().expect("a JSON line")).expect("JSON");
+    assert_eq!(json["episodes"], 2, "{json}");
+    assert_eq!(json["deploy"]["agents"].as_array().map(Vec::len), Some(3));
 }

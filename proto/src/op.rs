@@ -211,6 +211,7 @@ mod tests {
         assert_eq!(k("codimad/*/info").unwrap(), Op::Info);
         assert_eq!(k("codimad/s1/tasks").unwrap(), Op::Tasks);
         assert_eq!(k("codimad/s1/create").unwrap(), Op::Create);
+        assert_eq!(k("codimad/s1/robot_io").unwrap(), Op::RobotIo);
         assert_eq!(
             k("codimad/s1/sessions/abc/step").unwrap(),
             Op::session("abc", SessionOp::Step)
@@ -230,7 +231,7 @@ mod tests {
 
     #[test]
     fn every_op_key_parses_back() {
-        let mut ops = vec![Op::Info, Op::Tasks, Op::Create];
+        let mut ops = vec![Op::Info, Op::Tasks, Op::Create, Op::RobotIo];
         ops.extend(SessionOp::ALL.map(|op| Op::session("0123abcd", op)));
         for op in ops {
             assert_eq!(Op::from_key("lab-1", &op.key("lab-1")).unwrap(), op);

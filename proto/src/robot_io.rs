@@ -118,6 +118,15 @@ impl RobotIoRequest {
                 ),
             ));
         }
+        if !(1..=3_600_000).contains(&self.join_timeout_ms) {
+            return Err(ApiError::new(
+                ErrorCode::InvalidConfig,
+                format!(
+                    "join_timeout_ms must be in 1..=3600000, got {}",
+                    self.join_timeout_ms
+                ),
+            ));
+        }
         if self.episodes == 0 {
             return Err(ApiError::new(
                 ErrorCode::InvalidConfig,
@@ -233,7 +242,7 @@ impl ObsFrame {
     /// The frame's bytes.
     pub fn encode(&self) -> Vec<u8> {
         let mut b = Vec::with_capacity(OBS_HEADER + 4 * self.obs.len());
-        let flags = u16::from(self.start) * FLAG_START | u16::from(self.end) * FLAG_END;
+        let flags = (u16::from(self.start) * FLAG_START) | (u16::from(self.end) * FLAG_END);
         b.extend_from_slice(&OBS_MAGIC);
         for v in [FRAME_VERSION, flags, self.robot, self.n_robots] {
             b.extend_from_slice(&v.to_le_bytes());
@@ -250,7 +259,7 @@ impl ObsFrame {
     pub fn decode(b: &[u8]) -> Result<Self, FrameError> {
         check_head(b, "observation", OBS_MAGIC, OBS_HEADER)?;
         let body = &b[OBS_HEADER..];
-        if body.len() % 4 != 0 {
+        if !body.len().is_multiple_of(4) {
             return Err(FrameError {
                 what: "observation",
                 why: format!(
@@ -616,6 +625,16 @@ mod tests {
         r.batch.num_envs = 1;
         r.clock = Clock::Lockstep { deadline_ms: 0 };
         assert!(r.check().unwrap_err().message.contains("deadline_ms"));
+        r.clock = Clock::TEN_HZ;
+        r.join_timeout_ms = 0;
+        assert!(r.check().unwrap_err().message.contains("join_timeout_ms"));
+        r.join_timeout_ms = 1000;
+        r.episodes = 0;
+        assert!(r
+            .check()
+            .unwrap_err()
+            .message
+            .contains("at least one episode"));
         let json = r#"{"batch": {"task": "pursuit", "num_envs": 1}, "clock": {"kind": "real_time", "dt_ms": 100}, "episodes": 2}"#;
         let parsed: RobotIoRequest = serde_json::from_str(json).unwrap();
         assert_eq!(parsed.clock, Clock::TEN_HZ);

@@ -19,7 +19,9 @@ use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context, Result};
 use clap::Args;
-use codimad_policies::student::FusedStudent;
+use std::path::PathBuf;
+
+use codimad_policies::student::{FusedStudent, StudentKind};
 use codimad_proto::net::{Credentials, NetConfig, ZenohMode};
 use codimad_proto::robot_io::{robot_user, CmdFrame, Latency, ObsFrame, RobotIoKeys};
 use codimad_sim::{EnvConfig, TaskKind, GRID};
@@ -67,7 +69,9 @@ pub struct AgentArgs {
     /// Accept an endpoint that is not a loopback address.
     #[arg(long)]
     allow_remote: bool,
-    /// Exit with an error after this long without an observation (seconds).
+    /// Exit with an error after this long without an observation (seconds;
+    /// counted from the start too, so give a robot that may boot before its
+    /// base station a long one).
     #[arg(long, default_value_t = 60)]
     idle_exit_s: u64,
     /// Print the exit report as one JSON line.
@@ -94,6 +98,55 @@ pub struct AgentReport {
     pub cpu_share: Option<f64>,
     /// Seconds from start to exit.
     pub wall_s: f64,
+    /// Digest of every command sent, in order ([`ActionDigest`], hex): two
+    /// runs that send the same commands have the same digest.
+    pub actions_digest: String,
+}
+
+/// FNV-1a (64-bit) over the f32 bits of a sequence of commands.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct ActionDigest(u64);
+
+impl Default for ActionDigest {
+    fn default() -> Self {
+        Self(0xcbf2_9ce4_8422_2325)
+    }
+}
+
+impl ActionDigest {
+    /// Takes one command.
+    pub fn push(&mut self, a: [f32; 2]) {
+        for b in a.iter().flat_map(|v| v.to_bits().to_le_bytes()) {
+            self.0 ^= u64::from(b);
+            self.0 = self.0.wrapping_mul(0x0100_0000_01b3);
+        }
+    }
+
+    /// As hex.
+    pub fn hex(&self) -> String {
+        format!("{:016x}", self.0)
+    }
+}
+
+/// A CPU share as people read it.
+pub fn cpu_text(share: Option<f64>) -> String {
+    share.map_or("n/a".into(), |c| format!("{:.1} % of a core", 100.0 * c))
+}
+
+/// Logs to stderr (`RUST_LOG`, default `warn`). zenoh is held at `warn`
+/// whatever `RUST_LOG` says: at `debug` it prints its whole config, the
+/// user-password section included.
+pub fn init_logs() {
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn"));
+    let filter = match "zenoh=warn".parse() {
+        Ok(d) => filter.add_directive(d),
+        Err(_) => filter,
+    };
+    let _ = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr)
+        .try_init();
 }
 
 /// A policy for one robot.
@@ -102,29 +155,30 @@ enum RobotPolicy {
     Scripted { robot: usize, speed: f32 },
 }
 
+/// What an agent (and so a deployment) runs: a student folder of a kind,
+/// or `None` for `scripted`; anything else is refused.
+pub fn agent_policy(spec: &str) -> Result<Option<(StudentKind, PathBuf)>> {
+    if spec == "scripted" {
+        return Ok(None);
+    }
+    match spec.parse::<PolicySpec>()? {
+        PolicySpec::Student(kind, dir) => Ok(Some((kind, dir))),
+        _ => bail!(
+            "an agent runs codimad:PATH, bc-rnn:PATH, codimad-no-rnn:PATH or scripted, not `{spec}`"
+        ),
+    }
+}
+
 impl RobotPolicy {
     fn load(spec: &str, robot: usize, seed: u64) -> Result<Self> {
-        if spec == "scripted" {
+        let Some((kind, dir)) = agent_policy(spec)? else {
             let speed = EnvConfig::new(TaskKind::Coverage).common.max_speed;
             return Ok(RobotPolicy::Scripted { robot, speed });
-        }
-        match spec.parse::<PolicySpec>()? {
-            PolicySpec::Student(kind, dir) => {
-                let s = FusedStudent::load(&dir, seed)
-                    .with_context(|| format!("loading {}", dir.display()))?;
-                anyhow::ensure!(
-                    s.kind() == kind,
-                    "{} holds a {} student, not {}",
-                    dir.display(),
-                    s.kind().name(),
-                    kind.name()
-                );
-                Ok(RobotPolicy::Student(Box::new(s)))
-            }
-            _ => bail!(
-                "an agent runs codimad:PATH, bc-rnn:PATH, codimad-no-rnn:PATH or scripted, not `{spec}`"
-            ),
-        }
+        };
+        let s =
+            FusedStudent::load(&dir, seed).with_context(|| format!("loading {}", dir.display()))?;
+        crate::policy::check_kind(&dir, s.kind(), kind)?;
+        Ok(RobotPolicy::Student(Box::new(s)))
     }
 
     /// The command for one observation; `reset`: a new episode.
@@ -245,6 +299,7 @@ fn next_frame(
 
 /// Runs `codimad agent` until its session ends.
 pub fn run(a: AgentArgs) -> Result<()> {
+    init_logs();
     let t_start = Instant::now();
     let cpu0 = cpu_seconds();
     let mut policy = RobotPolicy::load(&a.policy, a.robot, a.seed)?;
@@ -276,6 +331,7 @@ pub fn run(a: AgentArgs) -> Result<()> {
         .wait()
         .map_err(|e| zerr("liveliness token", e))?;
     let (mut compute_ms, mut episodes, mut skipped) = (Vec::new(), 0u64, 0u64);
+    let mut digest = ActionDigest::default();
     let mut last_episode = None;
     let idle = Duration::from_secs(a.idle_exit_s.max(1));
     loop {
@@ -303,6 +359,7 @@ pub fn run(a: AgentArgs) -> Result<()> {
             .wait()
             .map_err(|e| zerr("command put", e))?;
         compute_ms.push(t0.elapsed().as_secs_f64() * 1e3);
+        digest.push(action);
     }
     drop(token);
     let wall_s = t_start.elapsed().as_secs_f64();
@@ -316,6 +373,7 @@ pub fn run(a: AgentArgs) -> Result<()> {
             .zip(cpu_seconds())
             .map(|(c0, c1)| (c1 - c0) / wall_s.max(1e-9)),
         wall_s,
+        actions_digest: digest.hex(),
     };
     let _ = session.close().wait();
     print_report(&report, a.json)
@@ -334,8 +392,7 @@ fn print_report(r: &AgentReport, json: bool) -> Result<()> {
             r.compute.p99_ms,
             r.compute.max_ms,
             r.skipped,
-            r.cpu_share
-                .map_or("n/a".into(), |c| format!("{:.1} % of a core", 100.0 * c))
+            cpu_text(r.cpu_share)
         );
     }
     Ok(())

@@ -33,7 +33,7 @@ use zenoh::pubsub::Subscriber;
 use zenoh::sample::Sample;
 use zenoh::Wait;
 
-use crate::agent::{AgentReport, PASSWORD_ENV};
+use crate::agent::{cpu_text, AgentReport, PASSWORD_ENV};
 use crate::policy::PolicySpec;
 
 /// How the server steps the session.
@@ -112,6 +112,9 @@ pub struct DeployArgs {
     /// Accept a --server endpoint that is not a loopback address.
     #[arg(long)]
     allow_remote: bool,
+    /// Bearer token of the server named by --server.
+    #[arg(long)]
+    server_token: Option<String>,
 }
 
 /// What a finished deployment measured.
@@ -125,15 +128,23 @@ pub struct DeployOutcome {
     pub agents: Vec<Option<AgentReport>>,
 }
 
-/// A random 128-bit hex secret from the standard library's keyed hasher.
-fn secret(salt: u64) -> String {
-    use std::hash::{BuildHasher, Hasher};
-    let word = |s: u64| {
-        let mut h = std::collections::hash_map::RandomState::new().build_hasher();
-        h.write_u64(s);
-        h.finish()
-    };
-    format!("{:016x}{:016x}", word(salt), word(salt ^ 0x5eed))
+/// A random 128-bit hex secret from the kernel (`/dev/urandom`).
+fn secret() -> Result<String> {
+    use std::io::Read;
+    let mut b = [0u8; 16];
+    std::fs::File::open("/dev/urandom")
+        .and_then(|mut f| f.read_exact(&mut b))
+        .context("reading /dev/urandom for a password")?;
+    Ok(b.iter().map(|x| format!("{x:02x}")).collect())
+}
+
+/// A new folder only this user may enter.
+fn private_dir(path: &std::path::Path) -> Result<()> {
+    let mut b = std::fs::DirBuilder::new();
+    #[cfg(unix)]
+    std::os::unix::fs::DirBuilderExt::mode(&mut b, 0o700);
+    b.create(path)
+        .with_context(|| format!("creating {}", path.display()))
 }
 
 /// The users and passwords of one deployment: drawn for it (in a folder
@@ -148,20 +159,20 @@ struct Secrets {
 impl Secrets {
     /// `operator` and `robot0..robotN-1`, each with a fresh password.
     fn new(n: usize) -> Result<Self> {
+        let tag = secret()?;
         let dir = std::env::temp_dir().join(format!(
             "codimad-deploy-{}-{}",
             std::process::id(),
-            &secret(1)[..8]
+            tag.get(..8).unwrap_or_default()
         ));
-        std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
+        private_dir(&dir)?;
         let users: Vec<String> = std::iter::once(OPERATOR_USER.to_string())
             .chain((0..n).map(robot_user))
             .collect();
-        let passwords: Vec<(String, String)> = users
+        let passwords = users
             .into_iter()
-            .enumerate()
-            .map(|(i, u)| (u, secret(100 + i as u64)))
-            .collect();
+            .map(|u| Ok((u, secret()?)))
+            .collect::<Result<Vec<_>>>()?;
         let s = Self {
             file: dir.join("users.txt"),
             dir: Some(dir),
@@ -300,6 +311,7 @@ impl Deployment {
         server_id: Option<&str>,
         users: &std::path::Path,
         allow_remote: bool,
+        token: Option<String>,
     ) -> Result<Self> {
         let secrets = Secrets::read(users)?;
         let net = NetConfig {
@@ -307,7 +319,7 @@ impl Deployment {
             allow_remote,
             ..NetConfig::client(&[endpoint])
         };
-        let client = crate::backend::zenoh_client_on(&net, endpoint, server_id, None)?;
+        let client = crate::backend::zenoh_client_on(&net, endpoint, server_id, token)?;
         Ok(Self {
             agent_exe: std::env::current_exe().context("locating the codimad binary")?,
             server: None,
@@ -350,16 +362,26 @@ impl Deployment {
     }
 }
 
-/// The session's `episodes` and `status` subscriptions.
+/// The `episodes` and `status` reports of a server's robot-I/O sessions,
+/// subscribed to before a session starts (so that none is missed).
 pub struct Reports {
     episodes: Subscriber<FifoChannelHandler<Sample>>,
     status: Subscriber<FifoChannelHandler<Sample>>,
 }
 
+/// The JSON report in `s` if it is session `sid`'s.
+fn report_of<T: serde::de::DeserializeOwned>(s: &Sample, sid: &str) -> Result<Option<T>> {
+    if !s.key_expr().as_str().contains(&format!("/sessions/{sid}/")) {
+        return Ok(None);
+    }
+    Ok(Some(serde_json::from_slice(&s.payload().to_bytes())?))
+}
+
 impl Reports {
-    /// Subscribes to the reports of `info`'s session on `client`'s session.
-    pub fn subscribe(client: &ZenohClient, info: &RobotIoInfo) -> Result<Self> {
-        let keys = RobotIoKeys::new(&info.server_id, &info.session_id);
+    /// Subscribes to the reports of every robot-I/O session of `client`'s
+    /// server.
+    pub fn subscribe(client: &ZenohClient) -> Result<Self> {
+        let any = RobotIoKeys::new(client.server_id(), "*");
         let sub = |k: String| {
             client
                 .session()
@@ -368,42 +390,110 @@ impl Reports {
                 .map_err(|e| anyhow::anyhow!("zenoh subscriber: {e}"))
         };
         Ok(Self {
-            episodes: sub(keys.episodes())?,
-            status: sub(keys.status())?,
+            episodes: sub(any.episodes())?,
+            status: sub(any.status())?,
         })
     }
 
-    /// Collects episode reports until the session ends or fails (`on_episode`
-    /// after each); the final status. Gives up at `until`, if given.
+    fn drain_episodes(
+        &self,
+        sid: &str,
+        on: &mut impl FnMut(&EpisodeReport),
+        out: &mut Vec<EpisodeReport>,
+    ) -> Result<()> {
+        while let Ok(Some(s)) = self.episodes.try_recv() {
+            if let Some(r) = report_of::<EpisodeReport>(&s, sid)? {
+                on(&r);
+                out.push(r);
+            }
+        }
+        Ok(())
+    }
+
+    /// Collects session `info`'s episode reports until it ends or fails
+    /// (`on_episode` after each); the final status. Gives up at `until`, if
+    /// given, and when the session is gone from the server without a final
+    /// status.
     pub fn wait(
         &self,
+        client: &ZenohClient,
+        info: &RobotIoInfo,
         until: Option<Instant>,
         mut on_episode: impl FnMut(&EpisodeReport),
         out: &mut Vec<EpisodeReport>,
     ) -> Result<StatusReport> {
+        let sid = info.session_id.as_str();
+        let (mut checked, mut gone) = (Instant::now(), None::<Instant>);
         loop {
             if until.is_some_and(|u| Instant::now() > u) {
                 bail!("the robot-I/O session did not end in time");
             }
-            while let Ok(Some(s)) = self.episodes.try_recv() {
-                let r: EpisodeReport = serde_json::from_slice(&s.payload().to_bytes())?;
-                on_episode(&r);
-                out.push(r);
-            }
-            if let Some(s) = self
+            self.drain_episodes(sid, &mut on_episode, out)?;
+            let got = self
                 .status
                 .recv_timeout(Duration::from_millis(20))
-                .map_err(|e| anyhow::anyhow!("status subscriber: {e}"))?
+                .map_err(|e| anyhow::anyhow!("status subscriber: {e}"))?;
+            if let Some(st) = got
+                .map(|s| report_of::<StatusReport>(&s, sid))
+                .transpose()?
+                .flatten()
             {
-                let st: StatusReport = serde_json::from_slice(&s.payload().to_bytes())?;
                 if matches!(st.state, RunState::Ended | RunState::Failed) {
                     // Reports published before the status are already queued.
-                    while let Ok(Some(s)) = self.episodes.try_recv() {
-                        out.push(serde_json::from_slice(&s.payload().to_bytes())?);
-                    }
+                    self.drain_episodes(sid, &mut on_episode, out)?;
                     return Ok(st);
                 }
             }
+            // The server still holds the session (it closes it after the
+            // final status); a session gone for 3 s has lost its status.
+            if checked.elapsed() > Duration::from_secs(2) {
+                checked = Instant::now();
+                if client.session_info(sid).is_err() {
+                    let since = *gone.get_or_insert_with(Instant::now);
+                    if since.elapsed() > Duration::from_secs(3) {
+                        bail!("robot-I/O session {sid} is gone from the server without a final status");
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// The agent processes of a deployment: any still running when this is
+/// dropped are killed (a deployment that fails part-way leaves none).
+pub struct Agents(pub Vec<Child>);
+
+impl Agents {
+    /// Waits for the agents (they stop at the session's end frame), killing
+    /// any still running after `grace`; their reports in robot order.
+    pub fn collect(mut self, grace: Duration) -> Vec<Option<AgentReport>> {
+        let until = Instant::now() + grace;
+        std::mem::take(&mut self.0)
+            .into_iter()
+            .map(|mut c| {
+                while Instant::now() < until && matches!(c.try_wait(), Ok(None)) {
+                    std::thread::sleep(Duration::from_millis(20));
+                }
+                if matches!(c.try_wait(), Ok(None)) {
+                    let _ = c.kill();
+                }
+                let out = c.wait_with_output().ok()?;
+                let text = String::from_utf8_lossy(&out.stdout);
+                text.lines()
+                    .rev()
+                    .find_map(|l| serde_json::from_str(l).ok())
+            })
+            .collect()
+    }
+}
+
+impl Drop for Agents {
+    fn drop(&mut self) {
+        for c in &mut self.0 {
+            if matches!(c.try_wait(), Ok(None)) {
+                let _ = c.kill();
+            }
+            let _ = c.wait();
         }
     }
 }
@@ -411,15 +501,29 @@ impl Reports {
 /// The task config a policy runs on (a student's own, with its sensing
 /// radius; the task's default for `scripted`).
 fn policy_env(policy: &str, task: TaskKind) -> Result<EnvConfig> {
-    if policy == "scripted" {
+    let Some((kind, dir)) = crate::agent::agent_policy(policy)? else {
         return Ok(EnvConfig::new(task));
-    }
-    match policy.parse::<PolicySpec>()? {
-        spec @ PolicySpec::Student(..) => Ok(spec
-            .load_fused(task, 0)?
-            .context("no student loaded")?
-            .env),
-        _ => bail!("deploy runs codimad:PATH, bc-rnn:PATH, codimad-no-rnn:PATH or scripted, not `{policy}`"),
+    };
+    Ok(PolicySpec::Student(kind, dir)
+        .load_fused(task, 0)?
+        .context("no student loaded")?
+        .env)
+}
+
+/// One line per agent: its compute time and CPU.
+fn print_agents(agents: &[Option<AgentReport>]) {
+    for (i, r) in agents.iter().enumerate() {
+        match r {
+            Some(r) => println!(
+                "  agent {i}: {} commands, compute p50 {:.3} ms, p99 {:.3} ms, {} skipped, CPU {}",
+                r.commands,
+                r.compute.p50_ms,
+                r.compute.p99_ms,
+                r.skipped,
+                cpu_text(r.cpu_share)
+            ),
+            None => println!("  agent {i}: no report"),
+        }
     }
 }
 
@@ -445,31 +549,9 @@ fn request(a: &DeployArgs, env: &EnvConfig) -> Result<RobotIoRequest> {
         },
         clock,
         episodes: a.episodes,
-        join_timeout_ms: a.join_timeout_s * 1000,
+        join_timeout_ms: a.join_timeout_s.saturating_mul(1000),
         max_steps: a.max_steps,
     })
-}
-
-/// Waits for the agents (they stop at the session's end frame), killing
-/// any still running after `grace`; their reports in robot order.
-pub fn collect_agents(children: Vec<Child>, grace: Duration) -> Vec<Option<AgentReport>> {
-    let until = Instant::now() + grace;
-    children
-        .into_iter()
-        .map(|mut c| {
-            while Instant::now() < until && matches!(c.try_wait(), Ok(None)) {
-                std::thread::sleep(Duration::from_millis(20));
-            }
-            if matches!(c.try_wait(), Ok(None)) {
-                let _ = c.kill();
-            }
-            let out = c.wait_with_output().ok()?;
-            let text = String::from_utf8_lossy(&out.stdout);
-            text.lines()
-                .rev()
-                .find_map(|l| serde_json::from_str(l).ok())
-        })
-        .collect()
 }
 
 /// The deployment `a` asks for: an embedded server, or a running one.
@@ -478,7 +560,8 @@ fn deployment(a: &DeployArgs, n: usize) -> Result<Deployment> {
     match (&a.server, &a.zenoh_users) {
         (None, _) => Deployment::start(n, a.port),
         (Some(ServerSpec::Zenoh { endpoint, server_id }), Some(users)) => {
-            Deployment::connect(endpoint, server_id.as_deref(), users, a.allow_remote)
+            let token = a.server_token.clone();
+            Deployment::connect(endpoint, server_id.as_deref(), users, a.allow_remote, token)
         }
         (Some(ServerSpec::Zenoh { .. }), None) => {
             bail!("--server needs --zenoh-users (the server's users file)")
@@ -490,8 +573,8 @@ fn deployment(a: &DeployArgs, n: usize) -> Result<Deployment> {
 }
 
 /// Starts the agents (or, with `--agents none`, prints their commands).
-fn start_agents(a: &DeployArgs, d: &Deployment, info: &RobotIoInfo) -> Result<Vec<Child>> {
-    let mut children = Vec::with_capacity(info.n_robots);
+fn start_agents(a: &DeployArgs, d: &Deployment, info: &RobotIoInfo) -> Result<Agents> {
+    let mut children = Agents(Vec::with_capacity(info.n_robots));
     for i in 0..info.n_robots {
         let mut c = d.agent_command(info, i, &a.policy, a.seed as u64)?;
         if a.agents == AgentsMode::None {
@@ -510,7 +593,7 @@ fn start_agents(a: &DeployArgs, d: &Deployment, info: &RobotIoInfo) -> Result<Ve
             .stderr(Stdio::inherit())
             .spawn()
             .with_context(|| format!("starting robot {i}'s agent"))?;
-        children.push(child);
+        children.0.push(child);
     }
     Ok(children)
 }
@@ -519,11 +602,11 @@ fn start_agents(a: &DeployArgs, d: &Deployment, info: &RobotIoInfo) -> Result<Ve
 pub fn deploy(a: &DeployArgs) -> Result<DeployOutcome> {
     let env = policy_env(&a.policy, a.task)?;
     let d = deployment(a, env.common.n_robots)?;
+    let reports = Reports::subscribe(&d.client)?;
     let info = d
         .client
         .start_robot_io(&request(a, &env)?)
         .context("starting the robot-I/O session")?;
-    let reports = Reports::subscribe(&d.client, &info)?;
     if a.watch {
         match &d.server {
             Some(s) => println!("viewer: {}/#/live/{}/0", s.url(), info.session_id),
@@ -544,9 +627,9 @@ pub fn deploy(a: &DeployArgs) -> Result<DeployOutcome> {
     )?);
     bar.set_message(format!("deploy {} {}", a.task, a.policy));
     let mut episodes = Vec::new();
-    let status = reports.wait(None, |_| bar.inc(1), &mut episodes);
+    let status = reports.wait(&d.client, &info, None, |_| bar.inc(1), &mut episodes);
     bar.finish_and_clear();
-    let agents = collect_agents(children, Duration::from_secs(10));
+    let agents = children.collect(Duration::from_secs(10));
     let status = status?;
     if status.state == RunState::Failed {
         let why = status
@@ -567,10 +650,14 @@ pub fn deploy(a: &DeployArgs) -> Result<DeployOutcome> {
 
 /// Runs `codimad deploy`.
 pub fn run(a: DeployArgs) -> Result<()> {
+    crate::agent::init_logs();
     let out = deploy(&a)?;
     let infos: Vec<_> = out.episodes.iter().map(|r| r.info).collect();
     let summary = RolloutSummary::from_infos(&infos);
-    let mut json = crate::eval::report(a.task, &a.policy, &[summary], out.episodes.len());
+    if out.episodes.is_empty() {
+        eprintln!("warning: no episode finished (--max-steps ended the session first): the metrics below are empty");
+    }
+    let mut json = crate::eval::report(a.task, &a.policy, &[summary], out.episodes.len(), a.seed);
     let l = out.status.latency;
     println!(
         "deploy: {:?} clock, {} robots; observation to command p50 {:.3} ms, p99 {:.3} ms, max {:.3} ms over {} commands; missed commands per robot {:?}",
@@ -582,18 +669,7 @@ pub fn run(a: DeployArgs) -> Result<()> {
         l.count,
         out.status.missed
     );
-    for (i, r) in out.agents.iter().enumerate() {
-        match r {
-            Some(r) => println!(
-                "  agent {i}: compute p50 {:.3} ms, p99 {:.3} ms; CPU {}",
-                r.compute.p50_ms,
-                r.compute.p99_ms,
-                r.cpu_share
-                    .map_or("n/a".into(), |c| format!("{:.1} % of a core", 100.0 * c))
-            ),
-            None => println!("  agent {i}: no report"),
-        }
-    }
+    print_agents(&out.agents);
     if a.json {
         json["deploy"] = serde_json::json!({
             "clock": format!("{:?}", a.clock),
@@ -629,6 +705,7 @@ pub struct DeployBenchArgs {
 
 /// Runs `codimad bench deploy`: a real-time deployment for `seconds`.
 pub fn bench(b: DeployBenchArgs) -> Result<()> {
+    crate::agent::init_logs();
     anyhow::ensure!(
         b.seconds.is_finite() && b.seconds > 0.0 && b.hz.is_finite() && b.hz > 0.0,
         "--seconds and --hz must be positive"
@@ -651,6 +728,7 @@ pub fn bench(b: DeployBenchArgs) -> Result<()> {
         zenoh_users: None,
         agents: AgentsMode::Spawn,
         allow_remote: false,
+        server_token: None,
     };
     let cpu0 = crate::agent::cpu_seconds();
     let t0 = Instant::now();
@@ -661,21 +739,13 @@ pub fn bench(b: DeployBenchArgs) -> Result<()> {
         .map(|(c0, c1)| (c1 - c0) / wall);
     let l = out.status.latency;
     let missed: u64 = out.status.missed.iter().sum();
-    let share = |c: Option<f64>| c.map_or("n/a".into(), |c| format!("{:.1} %", 100.0 * c));
+
     println!(
-        "deploy {} {}, {} robots at {} Hz for {:.0} s ({} steps, {} episodes done): observation to command p50 {:.3} ms, p99 {:.3} ms, max {:.3} ms over {} commands; deadline misses {} ({:?} per robot); server + launcher CPU {} of a core",
+        "deploy {} {}, {} robots at {} Hz for {:.0} s ({} steps, {} episodes done): observation to command p50 {:.3} ms, p99 {:.3} ms, max {:.3} ms over {} commands; deadline misses {} ({:?} per robot); server + launcher CPU {}",
         b.task, b.policy, out.status.missed.len(), b.hz, wall, steps, out.status.episodes_done,
-        l.p50_ms, l.p99_ms, l.max_ms, l.count, missed, out.status.missed, share(server_cpu)
+        l.p50_ms, l.p99_ms, l.max_ms, l.count, missed, out.status.missed, cpu_text(server_cpu)
     );
-    for (i, r) in out.agents.iter().enumerate() {
-        match r {
-            Some(r) => println!(
-                "  agent {i}: {} commands, compute p50 {:.3} ms, p99 {:.3} ms, {} skipped, CPU {} of a core",
-                r.commands, r.compute.p50_ms, r.compute.p99_ms, r.skipped, share(r.cpu_share)
-            ),
-            None => println!("  agent {i}: no report"),
-        }
-    }
+    print_agents(&out.agents);
     if b.json {
         println!(
             "{}",

@@ -52,7 +52,8 @@ pub struct EvalArgs {
 /// The first episode seed of evaluation seed `s` (episode e of a round of
 /// one env: `seed_base(s) + e`).
 pub fn seed_base(s: usize) -> u64 {
-    3_000_000 + 100_000 * s as u64
+    // Wrapping: any index is a seed (an index past 1.8e14 wraps around).
+    (s as u64).wrapping_mul(100_000).wrapping_add(3_000_000)
 }
 
 /// Runs `codimad eval`.
@@ -109,22 +110,25 @@ pub fn run(a: EvalArgs) -> Result<()> {
     if let (Some(sv), Some(dir)) = (&saver, &a.save.save_episodes) {
         println!("saved {} episodes to {}", sv.saved().len(), dir.display());
     }
-    let json = report(a.task, &a.policy, &per_seed, a.episodes);
+    let json = report(a.task, &a.policy, &per_seed, a.episodes, 0);
     if a.json {
         println!("{json}");
     }
     Ok(())
 }
 
-/// Prints each seed's figures and the mean ± std line (as `codimad eval`
-/// does); returns the JSON object `--json` prints.
+/// Prints each seed's figures (evaluation seeds `first_seed`, ...) and the
+/// mean ± std line (as `codimad eval` does); returns the JSON object
+/// `--json` prints.
 pub fn report(
     task: TaskKind,
     policy: &str,
     per_seed: &[RolloutSummary],
     episodes: usize,
+    first_seed: usize,
 ) -> serde_json::Value {
-    for (s, r) in per_seed.iter().enumerate() {
+    for (i, r) in per_seed.iter().enumerate() {
+        let s = first_seed + i;
         println!(
             "seed {s}: {} {:.1} %, success {:.1} %, collisions/episode {:.2} ({} episodes)",
             task.metric_name(),

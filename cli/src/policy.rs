@@ -116,7 +116,11 @@ impl PolicySpec {
 }
 
 /// That the student in `dir` is of the kind `--policy` named.
-fn check_kind(dir: &std::path::Path, found: StudentKind, named: StudentKind) -> Result<()> {
+pub(crate) fn check_kind(
+    dir: &std::path::Path,
+    found: StudentKind,
+    named: StudentKind,
+) -> Result<()> {
     anyhow::ensure!(
         found == named,
         "{} holds a {} student, not {}",

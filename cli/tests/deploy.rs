@@ -3,7 +3,7 @@
 //!
 //! - a lockstep deployment gives exactly the episodes of `codimad eval
 //!   --fused --envs 1` (every field of every episode, the return's f32 bits
-//!   included);
+//!   included) and the same commands (a digest of each robot's bits);
 //! - an agent holding robot 1's credentials gets none of robot 0's
 //!   observations (not even through a subscription to every key) and
 //!   cannot query the server;
@@ -17,8 +17,11 @@ use std::path::PathBuf;
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
-use codimad::deploy::{collect_agents, Deployment, Reports};
+use codimad::agent::ActionDigest;
+use codimad::deploy::{Agents, Deployment, Reports};
+use codimad_policies::envs::WorkerEnv;
 use codimad_policies::eval::evaluate_controller;
+use codimad_policies::eval::Controller;
 use codimad_policies::student::FusedStudent;
 use codimad_proto::net::{Credentials, NetConfig};
 use codimad_proto::robot_io::{
@@ -67,26 +70,54 @@ fn lockstep_deployment_equals_the_fused_evaluation() {
             .iter()
             .map(|r| serde_json::from_value(r["info"].clone()).expect("an episode info"))
             .collect();
-        // The same seeds as `codimad eval --seeds 1 --envs 1 --fused`.
-        let mut fused = FusedStudent::load(&dir, 0).expect("student");
+        // The same seeds as `codimad eval --seeds 1 --envs 1 --fused`, with
+        // a digest of each robot's commands.
+        let fused = FusedStudent::load(&dir, 0).expect("student");
         let env = fused.meta().env.clone();
-        let want = evaluate_controller(
-            &mut fused,
-            &env,
-            3,
-            1,
-            codimad::eval::seed_base(0),
-            &mut |_| {},
-        )
-        .expect("evaluation");
+        let mut ctrl = Digesting {
+            inner: fused,
+            digests: vec![ActionDigest::default(); 3],
+        };
+        let seed = codimad::eval::seed_base(0);
+        let want =
+            evaluate_controller(&mut ctrl, &env, 3, 1, seed, &mut |_| {}).expect("evaluation");
         assert_eq!(deployed, want, "{task} {kind}");
         assert_eq!(json["deploy"]["missed"], serde_json::json!([0, 0, 0]));
         let agents = json["deploy"]["agents"].as_array().expect("agents");
         assert_eq!(agents.len(), 3);
         let steps: u64 = want.iter().map(|i| u64::from(i.length)).sum();
-        for a in agents {
+        for (a, d) in agents.iter().zip(&ctrl.digests) {
             assert_eq!(a["commands"].as_u64(), Some(steps), "{task}: {a}");
+            // Every command, bit for bit.
+            assert_eq!(
+                a["actions_digest"].as_str(),
+                Some(d.hex().as_str()),
+                "{task}: {a}"
+            );
         }
+    }
+}
+
+/// A controller that digests each robot's commands as it gives them.
+struct Digesting {
+    inner: FusedStudent,
+    digests: Vec<ActionDigest>,
+}
+
+impl Controller for Digesting {
+    fn views(&self) -> codimad_sim::ViewSet {
+        Controller::views(&self.inner)
+    }
+    fn act(
+        &mut self,
+        env: &WorkerEnv<'_>,
+        reset: &[bool],
+    ) -> codimad_policies::PolicyResult<Vec<f32>> {
+        let a = Controller::act(&mut self.inner, env, reset)?;
+        for (d, pair) in self.digests.iter_mut().zip(a.chunks_exact(2)) {
+            d.push([pair[0], pair[1]]);
+        }
+        Ok(a)
     }
 }
 
@@ -124,14 +155,11 @@ fn robot_session(d: &Deployment, robot: usize) -> zenoh::Session {
     codimad_client::open_session(&net).expect("robot session")
 }
 
-fn wait_end(reports: &Reports, secs: u64) -> StatusReport {
+fn wait_end(d: &Deployment, reports: &Reports, info: &RobotIoInfo, secs: u64) -> StatusReport {
     let mut eps = Vec::new();
+    let until = Some(Instant::now() + Duration::from_secs(secs));
     reports
-        .wait(
-            Some(Instant::now() + Duration::from_secs(secs)),
-            |_| {},
-            &mut eps,
-        )
+        .wait(&d.client, info, until, |_| {}, &mut eps)
         .expect("the session ends")
 }
 
@@ -140,11 +168,11 @@ fn an_agent_reads_only_its_own_robot() {
     let mut d = Deployment::start(3, 0).expect("deployment");
     d.agent_exe = bin();
     let clock = Clock::RealTime { dt_ms: 50 };
+    let reports = Reports::subscribe(&d.client).expect("reports");
     let info = d
         .client
         .start_robot_io(&request(TaskKind::Coverage, clock, 1, Some(40)))
         .expect("session");
-    let reports = Reports::subscribe(&d.client, &info).expect("reports");
     // This test is robot 1, as user robot1: it listens to robot 0's
     // observations as well as its own, and sends no command.
     let s1 = robot_session(&d, 1);
@@ -167,7 +195,7 @@ fn an_agent_reads_only_its_own_robot() {
         .wait()
         .expect("token");
     let agents: Vec<Child> = [0, 2].iter().map(|&r| spawn_agent(&d, &info, r)).collect();
-    let status = wait_end(&reports, 60);
+    let status = wait_end(&d, &reports, &info, 60);
     assert_eq!(status.state, RunState::Ended, "{status:?}");
     type Sub =
         zenoh::pubsub::Subscriber<zenoh::handlers::FifoChannelHandler<zenoh::sample::Sample>>;
@@ -189,7 +217,7 @@ fn an_agent_reads_only_its_own_robot() {
     // It never answered: every step missed (its command held at zero).
     assert_eq!(status.missed[1], 40, "{status:?}");
     drop(token);
-    let reports = collect_agents(agents, Duration::from_secs(10));
+    let reports = Agents(agents).collect(Duration::from_secs(10));
     assert!(
         reports.iter().all(Option::is_some),
         "the agents stopped at the end frame"
@@ -203,25 +231,25 @@ fn real_time_holds_a_dead_agents_command_and_takes_it_back() {
     let mut d = Deployment::start(3, 0).expect("deployment");
     d.agent_exe = bin();
     let clock = Clock::RealTime { dt_ms: 40 };
+    let reports = Reports::subscribe(&d.client).expect("reports");
     let info = d
         .client
         .start_robot_io(&request(TaskKind::Coverage, clock, 1, Some(150)))
         .expect("session");
-    let reports = Reports::subscribe(&d.client, &info).expect("reports");
     let mut agents: Vec<Child> = (0..3).map(|r| spawn_agent(&d, &info, r)).collect();
     std::thread::sleep(Duration::from_millis(1500));
     agents[1].kill().expect("kill robot 1's agent");
     agents[1].wait().expect("reaped");
     std::thread::sleep(Duration::from_millis(1500));
     agents[1] = spawn_agent(&d, &info, 1);
-    let status = wait_end(&reports, 60);
+    let status = wait_end(&d, &reports, &info, 60);
     assert_eq!(status.state, RunState::Ended, "{status:?}");
     let m = &status.missed;
     // About 1.5 s at 25 Hz without robot 1 (plus its restart).
     assert!(m[1] >= 20, "robot 1 missed only {} steps: {m:?}", m[1]);
     assert!(m[1] <= 120, "robot 1 never came back: {m:?}");
     assert!(m[0] + m[2] < m[1], "{m:?}");
-    let back = collect_agents(agents, Duration::from_secs(10));
+    let back = Agents(agents).collect(Duration::from_secs(10));
     let again = back[1].as_ref().expect("the restarted agent's report");
     assert!(again.commands >= 20, "{again:?}");
     let metrics = d
@@ -250,16 +278,16 @@ fn lockstep_fails_at_once_when_an_agent_dies() {
     let clock = Clock::Lockstep {
         deadline_ms: 60_000,
     };
+    let reports = Reports::subscribe(&d.client).expect("reports");
     let info = d
         .client
         .start_robot_io(&request(TaskKind::Coverage, clock, 1000, None))
         .expect("session");
-    let reports = Reports::subscribe(&d.client, &info).expect("reports");
     let mut agents: Vec<Child> = (0..3).map(|r| spawn_agent(&d, &info, r)).collect();
     std::thread::sleep(Duration::from_millis(1000));
     agents[1].kill().expect("kill robot 1's agent");
     let t0 = Instant::now();
-    let status = wait_end(&reports, 20);
+    let status = wait_end(&d, &reports, &info, 20);
     assert!(t0.elapsed() < Duration::from_secs(10), "{:?}", t0.elapsed());
     assert_eq!(status.state, RunState::Failed, "{status:?}");
     let e = status.error.expect("an error");
@@ -273,15 +301,15 @@ fn lockstep_fails_at_once_when_an_agent_dies() {
         let st = a.try_wait().expect("try_wait");
         assert!(st.is_some_and(|s| s.success()), "agent {i}: {st:?}");
     }
-    collect_agents(agents, Duration::from_secs(1));
+    Agents(agents).collect(Duration::from_secs(1));
     // The server takes a new session, and a silent agent fails it at the
     // deadline with the robot named.
     let clock = Clock::Lockstep { deadline_ms: 500 };
+    let reports = Reports::subscribe(&d.client).expect("reports");
     let info = d
         .client
         .start_robot_io(&request(TaskKind::Pursuit, clock, 1, None))
         .expect("a new session");
-    let reports = Reports::subscribe(&d.client, &info).expect("reports");
     let s2 = robot_session(&d, 2);
     let keys = RobotIoKeys::new(&info.server_id, &info.session_id);
     let _token = s2
@@ -290,14 +318,14 @@ fn lockstep_fails_at_once_when_an_agent_dies() {
         .wait()
         .expect("token");
     let agents: Vec<Child> = [0, 1].iter().map(|&r| spawn_agent(&d, &info, r)).collect();
-    let status = wait_end(&reports, 20);
+    let status = wait_end(&d, &reports, &info, 20);
     assert_eq!(status.state, RunState::Failed, "{status:?}");
     let e = status.error.expect("an error");
     assert!(
         e.message.contains("robots [2] sent no command for step 0 of episode 0 within the lockstep deadline of 500 ms"),
         "{e}"
     );
-    collect_agents(agents, Duration::from_secs(10));
+    Agents(agents).collect(Duration::from_secs(10));
 }
 
 #[test]
@@ -311,11 +339,16 @@ fn bad_requests_are_refused_with_clear_errors() {
     let e = d.client.start_robot_io(&r).unwrap_err().to_string();
     assert!(e.contains("dt_ms"), "{e}");
     r.clock = Clock::TEN_HZ;
+    r.max_steps = Some(0);
+    let e = d.client.start_robot_io(&r).unwrap_err().to_string();
+    assert!(e.contains("max_steps"), "{e}");
+    r.max_steps = None;
+    r.clock = Clock::TEN_HZ;
     r.join_timeout_ms = 300;
     // Nobody joins: the session fails with the robots named.
+    let reports = Reports::subscribe(&d.client).expect("reports");
     let info = d.client.start_robot_io(&r).expect("session");
-    let reports = Reports::subscribe(&d.client, &info).expect("reports");
-    let status = wait_end(&reports, 20);
+    let status = wait_end(&d, &reports, &info, 20);
     assert_eq!(status.state, RunState::Failed);
     let e = status.error.expect("an error");
     assert!(
@@ -459,4 +492,31 @@ fn deploy_runs_on_a_served_deployment_with_its_access_control() {
         serde_json::from_str(text.lines().last().expect("a JSON line")).expect("JSON");
     assert_eq!(json["episodes"], 2, "{json}");
     assert_eq!(json["deploy"]["agents"].as_array().map(Vec::len), Some(3));
+}
+
+#[test]
+fn a_server_that_stops_ends_its_agents() {
+    let mut d = Deployment::start(3, 0).expect("deployment");
+    d.agent_exe = bin();
+    let clock = Clock::Lockstep {
+        deadline_ms: 60_000,
+    };
+    let info = d
+        .client
+        .start_robot_io(&request(TaskKind::Coverage, clock, 1000, None))
+        .expect("session");
+    let mut agents: Vec<Child> = (0..3).map(|r| spawn_agent(&d, &info, r)).collect();
+    std::thread::sleep(Duration::from_millis(1000));
+    // The server shuts down: its driver sends every agent the end frame
+    // before the zenoh session closes, and the agents exit cleanly.
+    drop(d.server.take());
+    let until = Instant::now() + Duration::from_secs(10);
+    for (i, a) in agents.iter_mut().enumerate() {
+        while Instant::now() < until && matches!(a.try_wait(), Ok(None)) {
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        let st = a.try_wait().expect("try_wait");
+        assert!(st.is_some_and(|s| s.success()), "agent {i}: {st:?}");
+    }
+    Agents(agents).collect(Duration::from_secs(1));
 }

@@ -257,6 +257,12 @@ impl ZenohClient {
         self.query_json(&Op::RobotIo, Some(body))
     }
 
+    /// A session's description (`sessions/<id>/info`); an error once it is
+    /// closed.
+    pub fn session_info(&self, session_id: &str) -> ClientResult<BatchInfo> {
+        self.query_json(&Op::session(session_id, SessionOp::Info), None)
+    }
+
     /// Creates a session; reset and step bodies then use `format`.
     pub fn create(&self, req: &CreateBatch, format: Format) -> ClientResult<ZenohBatch> {
         let body = serde_json::to_vec(req).map_err(protocol)?;

@@ -16,7 +16,7 @@
 //! | `robot/<i>/cmd`   | agent i    | [`CmdFrame`]: robot i's velocity command   |
 //! | `robot/<i>/alive` | agent i    | a liveliness token while the agent runs    |
 //! | `episodes`        | server     | one [`EpisodeReport`] (JSON) per episode   |
-//! | `status`          | server     | [`StatusReport`] (JSON) at start and end   |
+//! | `status`          | server     | [`StatusReport`] (JSON) at each change     |
 //!
 //! The frames are small fixed binary layouts (little-endian), not JSON: an
 //! observation is 4 × 32 × 32 floats and travels ten times a second per
@@ -125,6 +125,18 @@ impl RobotIoRequest {
                     "join_timeout_ms must be in 1..=3600000, got {}",
                     self.join_timeout_ms
                 ),
+            ));
+        }
+        if self.max_steps == Some(0) {
+            return Err(ApiError::new(
+                ErrorCode::InvalidConfig,
+                "max_steps must be at least 1 (or left out)",
+            ));
+        }
+        if self.episodes > u64::from(u32::MAX) {
+            return Err(ApiError::new(
+                ErrorCode::InvalidConfig,
+                format!("at most {} episodes, got {}", u32::MAX, self.episodes),
             ));
         }
         if self.episodes == 0 {
@@ -384,7 +396,8 @@ pub struct EpisodeReport {
     /// Per robot: steps of this episode at which its command was missing
     /// (real time: it kept its previous command; lockstep: always 0).
     pub missed: Vec<u64>,
-    /// Observation-to-command latency over this episode.
+    /// Observation-to-command latency over this episode (commands that
+    /// arrived for their step).
     pub latency: Latency,
 }
 
@@ -411,8 +424,12 @@ pub struct StatusReport {
     pub episodes_done: u64,
     /// Per robot: missed commands over the session.
     pub missed: Vec<u64>,
-    /// Latency over the session.
+    /// Latency over the session (commands that arrived for their step).
     pub latency: Latency,
+    /// Real time: steps that overran their period, after which the clock
+    /// slipped by one period rather than run the late ticks back to back.
+    #[serde(default)]
+    pub clock_slips: u64,
     /// Why the session failed.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub error: Option<ApiError>,

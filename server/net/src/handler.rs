@@ -214,14 +214,7 @@ impl Service {
 
     /// `create`: a JSON body (a body named safetensors is refused).
     fn handle_create<B>(&self, call: Call<'_>, req_fmt: Format) -> ApiResult<Answer<B>> {
-        if call.content_type.is_some() && req_fmt != Format::Json {
-            return Err(ApiError::new(
-                ErrorCode::UnsupportedMediaType,
-                "create takes a JSON body (application/json)",
-            ));
-        }
-        let req: CreateBatch = serde_json::from_slice(call.body)
-            .map_err(|e| ApiError::bad_request(format!("malformed create request: {e}")))?;
+        let req: CreateBatch = json_body(&call, req_fmt, "create")?;
         let info = self.create(req)?;
         tracing::info!(session = %info.session_id, task = %info.task, envs = info.num_envs, "session created");
         Answer::json(Status::Created, &info)
@@ -231,16 +224,25 @@ impl Service {
 impl Service {
     /// `robot_io`: a JSON [`RobotIoRequest`] body.
     fn handle_robot_io<B>(&self, call: Call<'_>, req_fmt: Format) -> ApiResult<Answer<B>> {
-        if call.content_type.is_some() && req_fmt != Format::Json {
-            return Err(ApiError::new(
-                ErrorCode::UnsupportedMediaType,
-                "robot_io takes a JSON body (application/json)",
-            ));
-        }
-        let req: RobotIoRequest = serde_json::from_slice(call.body)
-            .map_err(|e| ApiError::bad_request(format!("malformed robot_io request: {e}")))?;
+        let req: RobotIoRequest = json_body(&call, req_fmt, "robot_io")?;
         Answer::json(Status::Created, &self.start_robot_io(req)?)
     }
+}
+
+/// The JSON body of operation `what` (a body named otherwise is refused).
+fn json_body<T: serde::de::DeserializeOwned>(
+    call: &Call<'_>,
+    req_fmt: Format,
+    what: &str,
+) -> ApiResult<T> {
+    if call.content_type.is_some() && req_fmt != Format::Json {
+        return Err(ApiError::new(
+            ErrorCode::UnsupportedMediaType,
+            format!("{what} takes a JSON body (application/json)"),
+        ));
+    }
+    serde_json::from_slice(call.body)
+        .map_err(|e| ApiError::bad_request(format!("malformed {what} request: {e}")))
 }
 
 /// Compares a given secret with the expected one in time independent of

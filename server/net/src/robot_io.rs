@@ -54,12 +54,33 @@ use crate::service::{RobotIoHost, Service};
 pub struct ZenohRobotIo {
     session: Session,
     stop: Arc<AtomicBool>,
+    drivers: std::sync::Mutex<Vec<std::thread::JoinHandle<()>>>,
 }
 
 impl ZenohRobotIo {
     /// A host publishing on `session`; drivers stop when `stop` is set.
     pub fn new(session: Session, stop: Arc<AtomicBool>) -> Self {
-        Self { session, stop }
+        Self {
+            session,
+            stop,
+            drivers: std::sync::Mutex::new(Vec::new()),
+        }
+    }
+
+    /// Waits (at most `wait`) for every driver to stop after `stop` was
+    /// set: each then has sent its agents the end frame. Call it before
+    /// closing the zenoh session.
+    pub fn join_drivers(&self, wait: Duration) {
+        let handles = std::mem::take(&mut *self.drivers.lock().unwrap_or_else(|p| p.into_inner()));
+        let until = Instant::now() + wait;
+        for h in handles {
+            while !h.is_finished() && Instant::now() < until {
+                std::thread::sleep(Duration::from_millis(10));
+            }
+            if h.is_finished() && h.join().is_err() {
+                tracing::error!("a robot-I/O driver panicked");
+            }
+        }
     }
 }
 
@@ -105,12 +126,19 @@ impl RobotIoHost for ZenohRobotIo {
         let spawned = std::thread::Builder::new()
             .name(format!("codimad-robot-io-{}", info.session_id))
             .spawn(move || driver.run());
-        if let Err(e) = spawned {
-            let _ = svc.close(&info.session_id);
-            return Err(ApiError::new(
-                ErrorCode::Internal,
-                format!("cannot start the robot-I/O thread: {e}"),
-            ));
+        match spawned {
+            Ok(h) => {
+                let mut all = self.drivers.lock().unwrap_or_else(|p| p.into_inner());
+                all.retain(|h| !h.is_finished());
+                all.push(h);
+            }
+            Err(e) => {
+                let _ = svc.close(&info.session_id);
+                return Err(ApiError::new(
+                    ErrorCode::Internal,
+                    format!("cannot start the robot-I/O thread: {e}"),
+                ));
+            }
         }
         tracing::info!(session = %out.session_id, robots = out.n_robots, clock = ?out.clock, "robot-I/O session started");
         Ok(out)
@@ -128,6 +156,7 @@ enum Event {
 /// One robot-I/O session's loop.
 pub struct Driver {
     svc: Service,
+    zs: Session,
     sid: String,
     keys: RobotIoKeys,
     n: usize,
@@ -144,6 +173,7 @@ pub struct Driver {
     alive: Vec<bool>,
     missed: Vec<u64>,
     latency_ms: Vec<f64>,
+    slips: u64,
     done: u64,
     // Kept alive for the session's life (dropping undeclares them).
     _subs: Vec<::zenoh::pubsub::Subscriber<()>>,
@@ -210,19 +240,30 @@ impl Driver {
             .wait()
             .map_err(|e| zenoh_error("liveliness subscriber", e))?;
         subs.push(alive);
-        let publisher = |key: String| {
+        let publisher = |key: String, cc: CongestionControl| {
             zs.declare_publisher(key)
-                .congestion_control(CongestionControl::Block)
+                .congestion_control(cc)
                 .express(true)
                 .wait()
                 .map_err(|e| zenoh_error("publisher", e))
         };
+        // Real time: a robot whose link is congested loses that frame rather
+        // than stall the clock for every robot; lockstep waits anyway.
+        let obs_cc = match req.clock {
+            Clock::RealTime { .. } => CongestionControl::Drop,
+            Clock::Lockstep { .. } => CongestionControl::Block,
+        };
         let obs_pubs = (0..n)
-            .map(|i| publisher(keys.obs(i)))
+            .map(|i| publisher(keys.obs(i), obs_cc))
             .collect::<ApiResult<_>>()?;
-        let out_pub = (publisher(keys.episodes())?, publisher(keys.status())?);
+        let block = CongestionControl::Block;
+        let out_pub = (
+            publisher(keys.episodes(), block)?,
+            publisher(keys.status(), block)?,
+        );
         Ok(Self {
             svc,
+            zs: zs.clone(),
             sid: info.session_id.clone(),
             n,
             clock: req.clock,
@@ -238,6 +279,7 @@ impl Driver {
             alive: vec![false; n],
             missed: vec![0; n],
             latency_ms: Vec::new(),
+            slips: 0,
             done: 0,
             keys,
             _subs: subs,
@@ -264,9 +306,13 @@ impl Driver {
                 self.status(RunState::Failed, Some(e));
             }
         }
-        for (i, p) in self.obs_pubs.iter().enumerate() {
+        for i in 0..self.n {
             let end = ObsFrame::end(i as u16, self.n as u16, self.done as u32, 0);
-            let _ = p.put(end.encode()).wait();
+            let _ = self
+                .zs
+                .put(self.keys.obs(i), end.encode())
+                .congestion_control(CongestionControl::Block)
+                .wait();
         }
         let _ = self.svc.close(&self.sid);
         tracing::info!(session = %self.sid, episodes = self.done, "robot-I/O session over");
@@ -299,6 +345,7 @@ impl Driver {
             episodes_done: self.done,
             missed: self.missed.clone(),
             latency: Latency::of(&self.latency_ms),
+            clock_slips: self.slips,
             error,
         };
         self.publish_json(&self.out_pub.1, &r);
@@ -320,6 +367,7 @@ impl Driver {
         let until = Instant::now() + self.join_timeout;
         while !self.alive.iter().all(|&a| a) {
             self.stopped()?;
+            self.keep_alive()?;
             match self
                 .events
                 .recv_deadline(until.min(Instant::now() + Duration::from_millis(200)))
@@ -345,9 +393,17 @@ impl Driver {
         Ok(())
     }
 
-    /// Publishes every robot's observation of step `t` of episode `e`.
-    fn publish_obs(&self, views: &[f32], e: u64, t: u32) -> ApiResult<Instant> {
+    /// Touches the service session (so that a long wait does not let it
+    /// be evicted as idle); fails once it was closed.
+    fn keep_alive(&self) -> ApiResult<()> {
+        self.svc.batch_info(&self.sid).map(|_| ())
+    }
+
+    /// Publishes every robot's observation of step `t` of episode `e`; when
+    /// each went out.
+    fn publish_obs(&self, views: &[f32], e: u64, t: u32) -> ApiResult<Vec<Instant>> {
         let per = views.len() / self.n.max(1);
+        let mut sent = Vec::with_capacity(self.n);
         for (i, p) in self.obs_pubs.iter().enumerate() {
             let f = ObsFrame {
                 robot: i as u16,
@@ -361,8 +417,9 @@ impl Driver {
             p.put(f.encode())
                 .wait()
                 .map_err(|err| zenoh_error("observation put", err))?;
+            sent.push(Instant::now());
         }
-        Ok(Instant::now())
+        Ok(sent)
     }
 
     /// One episode: reset with `seed + e`, step until it ends, report it.
@@ -388,11 +445,18 @@ impl Driver {
             let sent = self.publish_obs(&views, e, t)?;
             match self.clock {
                 Clock::Lockstep { deadline_ms } => {
-                    self.lockstep(e, t, sent, Duration::from_millis(deadline_ms), &mut held)?
+                    self.lockstep(e, t, &sent, Duration::from_millis(deadline_ms), &mut held)?
                 }
                 Clock::RealTime { dt_ms } => {
-                    tick += Duration::from_millis(dt_ms);
-                    self.real_time(e, t, sent, tick, &mut held);
+                    let dt = Duration::from_millis(dt_ms);
+                    tick += dt;
+                    // A step that overran its period: the clock slips by a
+                    // period instead of firing the late ticks back to back.
+                    if tick <= Instant::now() {
+                        tick = Instant::now() + dt;
+                        self.slips += 1;
+                    }
+                    self.real_time(e, t, &sent, tick, &mut held);
                 }
             }
             let actions: Vec<f32> = held.iter().flatten().copied().collect();
@@ -431,9 +495,9 @@ impl Driver {
     }
 
     /// Records a command; whether it answers step `t` of episode `e`.
-    fn take_cmd(&mut self, f: &CmdFrame, at: Instant, e: u64, t: u32, sent: Instant) -> bool {
+    fn take_cmd(&mut self, f: &CmdFrame, at: Instant, e: u64, t: u32, sent: &[Instant]) -> bool {
         let current = u64::from(f.episode) == e && f.step == t;
-        if current {
+        if let (true, Some(&sent)) = (current, sent.get(usize::from(f.robot))) {
             let ms = at.saturating_duration_since(sent).as_secs_f64() * 1e3;
             self.latency_ms.push(ms);
             self.svc
@@ -443,19 +507,32 @@ impl Driver {
         current
     }
 
-    /// Lockstep: waits for all N commands of step `t`.
+    /// Lockstep: waits for all N commands of step `t` (polling the stop
+    /// flag and the session every 200 ms).
     fn lockstep(
         &mut self,
         e: u64,
         t: u32,
-        sent: Instant,
+        sent: &[Instant],
         deadline: Duration,
         held: &mut [[f32; 2]],
     ) -> ApiResult<()> {
-        let until = sent + deadline;
+        let left = |r: usize| {
+            ApiError::new(
+                ErrorCode::Timeout,
+                format!("robot {r}'s agent left (its liveliness token is gone) at step {t} of episode {e}: a lockstep session needs all N agents"),
+            )
+        };
+        // One that left after answering the last step.
+        if let Some(r) = self.alive.iter().position(|&a| !a) {
+            return Err(left(r));
+        }
+        let until = sent.first().copied().unwrap_or_else(Instant::now) + deadline;
         let mut got = vec![false; self.n];
         while !got.iter().all(|&g| g) {
-            match self.events.recv_deadline(until) {
+            self.stopped()?;
+            let slice = until.min(Instant::now() + Duration::from_millis(200));
+            match self.events.recv_deadline(slice) {
                 Ok(Event::Cmd(r, f, at)) => {
                     if self.take_cmd(&f, at, e, t, sent) && r < self.n {
                         held[r] = f.action;
@@ -464,11 +541,11 @@ impl Driver {
                 }
                 Ok(Event::Alive(r, a)) => {
                     if !self.set_alive(r, a) && r < self.n && !got[r] {
-                        return Err(ApiError::new(
-                            ErrorCode::Timeout,
-                            format!("robot {r}'s agent left (its liveliness token is gone) at step {t} of episode {e}: a lockstep session needs all {} agents", self.n),
-                        ));
+                        return Err(left(r));
                     }
+                }
+                Err(flume::RecvTimeoutError::Timeout) if Instant::now() < until => {
+                    self.keep_alive()?;
                 }
                 Err(_) => {
                     let missing: Vec<usize> = (0..self.n).filter(|&i| !got[i]).collect();
@@ -487,7 +564,14 @@ impl Driver {
 
     /// Real time: takes the commands that arrive until `tick`; a robot with
     /// none for step `t` keeps its held command and a miss is counted.
-    fn real_time(&mut self, e: u64, t: u32, sent: Instant, tick: Instant, held: &mut [[f32; 2]]) {
+    fn real_time(
+        &mut self,
+        e: u64,
+        t: u32,
+        sent: &[Instant],
+        tick: Instant,
+        held: &mut [[f32; 2]],
+    ) {
         let mut got = vec![false; self.n];
         loop {
             match self.events.recv_deadline(tick) {

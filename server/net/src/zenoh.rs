@@ -314,8 +314,11 @@ pub async fn serve(
         );
     }
     drop(from_zenoh);
-    let host = crate::robot_io::ZenohRobotIo::new(session.clone(), stop.clone());
-    state.service.set_robot_io_host(Some(Arc::new(host)));
+    let host = Arc::new(crate::robot_io::ZenohRobotIo::new(
+        session.clone(),
+        stop.clone(),
+    ));
+    state.service.set_robot_io_host(Some(host.clone()));
     let (st, zs) = (state.clone(), session.clone());
     let queryable = session
         .declare_queryable(&key)
@@ -330,6 +333,10 @@ pub async fn serve(
     // Robot-I/O drivers stop at their next step and tell their agents.
     stop.store(true, Ordering::Relaxed);
     state.service.set_robot_io_host(None);
+    // Each driver stops within a period (real time) or 200 ms (lockstep)
+    // and sends its agents the end frame while the session is still open.
+    let drivers = host.clone();
+    let _ = tokio::task::spawn_blocking(move || drivers.join_drivers(Duration::from_secs(5))).await;
     let joined = tokio::task::spawn_blocking(move || {
         for w in workers {
             if w.join().is_err() {

@@ -134,6 +134,16 @@ fn request(task: TaskKind, clock: Clock, episodes: u64, max_steps: Option<u64>) 
     }
 }
 
+/// A deployment of 3 robots (agents run by the test's `codimad`), its
+/// reports, and a session started with `req`.
+fn started(req: &RobotIoRequest) -> (Deployment, Reports, RobotIoInfo) {
+    let mut d = Deployment::start(3, 0).expect("deployment");
+    d.agent_exe = bin();
+    let reports = Reports::subscribe(&d.client).expect("reports");
+    let info = d.client.start_robot_io(req).expect("session");
+    (d, reports, info)
+}
+
 fn spawn_agent(d: &Deployment, info: &RobotIoInfo, robot: usize) -> Child {
     d.agent_command(info, robot, "scripted", 0)
         .expect("agent command")
@@ -165,14 +175,8 @@ fn wait_end(d: &Deployment, reports: &Reports, info: &RobotIoInfo, secs: u64) ->
 
 #[test]
 fn an_agent_reads_only_its_own_robot() {
-    let mut d = Deployment::start(3, 0).expect("deployment");
-    d.agent_exe = bin();
     let clock = Clock::RealTime { dt_ms: 50 };
-    let reports = Reports::subscribe(&d.client).expect("reports");
-    let info = d
-        .client
-        .start_robot_io(&request(TaskKind::Coverage, clock, 1, Some(40)))
-        .expect("session");
+    let (d, reports, info) = started(&request(TaskKind::Coverage, clock, 1, Some(40)));
     // This test is robot 1, as user robot1: it listens to robot 0's
     // observations as well as its own, and sends no command.
     let s1 = robot_session(&d, 1);
@@ -228,14 +232,8 @@ fn an_agent_reads_only_its_own_robot() {
 
 #[test]
 fn real_time_holds_a_dead_agents_command_and_takes_it_back() {
-    let mut d = Deployment::start(3, 0).expect("deployment");
-    d.agent_exe = bin();
     let clock = Clock::RealTime { dt_ms: 40 };
-    let reports = Reports::subscribe(&d.client).expect("reports");
-    let info = d
-        .client
-        .start_robot_io(&request(TaskKind::Coverage, clock, 1, Some(150)))
-        .expect("session");
+    let (d, reports, info) = started(&request(TaskKind::Coverage, clock, 1, Some(150)));
     let mut agents: Vec<Child> = (0..3).map(|r| spawn_agent(&d, &info, r)).collect();
     std::thread::sleep(Duration::from_millis(1500));
     agents[1].kill().expect("kill robot 1's agent");
@@ -271,18 +269,12 @@ fn real_time_holds_a_dead_agents_command_and_takes_it_back() {
 
 #[test]
 fn lockstep_fails_at_once_when_an_agent_dies() {
-    let mut d = Deployment::start(3, 0).expect("deployment");
-    d.agent_exe = bin();
     // A deadline far longer than the test waits: the failure must come
     // from the agent leaving, not from the deadline.
     let clock = Clock::Lockstep {
         deadline_ms: 60_000,
     };
-    let reports = Reports::subscribe(&d.client).expect("reports");
-    let info = d
-        .client
-        .start_robot_io(&request(TaskKind::Coverage, clock, 1000, None))
-        .expect("session");
+    let (d, reports, info) = started(&request(TaskKind::Coverage, clock, 1000, None));
     let mut agents: Vec<Child> = (0..3).map(|r| spawn_agent(&d, &info, r)).collect();
     std::thread::sleep(Duration::from_millis(1000));
     agents[1].kill().expect("kill robot 1's agent");
@@ -496,15 +488,10 @@ fn deploy_runs_on_a_served_deployment_with_its_access_control() {
 
 #[test]
 fn a_server_that_stops_ends_its_agents() {
-    let mut d = Deployment::start(3, 0).expect("deployment");
-    d.agent_exe = bin();
     let clock = Clock::Lockstep {
         deadline_ms: 60_000,
     };
-    let info = d
-        .client
-        .start_robot_io(&request(TaskKind::Coverage, clock, 1000, None))
-        .expect("session");
+    let (mut d, _reports, info) = started(&request(TaskKind::Coverage, clock, 1000, None));
     let mut agents: Vec<Child> = (0..3).map(|r| spawn_agent(&d, &info, r)).collect();
     std::thread::sleep(Duration::from_millis(1000));
     // The server shuts down: its driver sends every agent the end frame

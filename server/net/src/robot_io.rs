@@ -13,7 +13,8 @@
 //!    publishes each robot's observation, gathers the commands on its
 //!    [`Clock`], and steps;
 //! 3. it publishes an [`EpisodeReport`] per episode and a [`StatusReport`]
-//!    when its state changes, and an end frame to every robot when it stops.
+//!    when its state changes; when it stops, an end frame to every robot,
+//!    then the final status.
 //!
 //! The two clocks:
 //! - **real time**: ticks every `dt`; a robot whose command for the step
@@ -299,13 +300,8 @@ impl Driver {
             }
             Ok(())
         });
-        match result {
-            Ok(()) => self.status(RunState::Ended, None),
-            Err(e) => {
-                tracing::warn!(session = %self.sid, "robot-I/O session failed: {e}");
-                self.status(RunState::Failed, Some(e));
-            }
-        }
+        // The agents are told first: whoever sees the final status knows
+        // every agent has its end frame.
         for i in 0..self.n {
             let end = ObsFrame::end(i as u16, self.n as u16, self.done as u32, 0);
             let _ = self
@@ -313,6 +309,13 @@ impl Driver {
                 .put(self.keys.obs(i), end.encode())
                 .congestion_control(CongestionControl::Block)
                 .wait();
+        }
+        match result {
+            Ok(()) => self.status(RunState::Ended, None),
+            Err(e) => {
+                tracing::warn!(session = %self.sid, "robot-I/O session failed: {e}");
+                self.status(RunState::Failed, Some(e));
+            }
         }
         let _ = self.svc.close(&self.sid);
         tracing::info!(session = %self.sid, episodes = self.done, "robot-I/O session over");

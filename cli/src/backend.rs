@@ -184,17 +184,19 @@ fn zenoh_client(
     server_id: Option<&str>,
     token: Option<String>,
 ) -> Result<ZenohClient> {
-    zenoh_client_on(&NetConfig::client(&[endpoint]), endpoint, server_id, token)
+    let net = NetConfig::client(&[endpoint]);
+    zenoh_client_on(&net, endpoint, server_id, token, Duration::from_secs(10))
 }
 
 /// A client of server `server_id` (discovered when there is one) on a
 /// session opened with `net` (credentials, allow-remote), joined at
-/// `endpoint`.
+/// `endpoint`, waiting up to `wait` for the server's route.
 pub fn zenoh_client_on(
     net: &NetConfig,
     endpoint: &str,
     server_id: Option<&str>,
     token: Option<String>,
+    wait: Duration,
 ) -> Result<ZenohClient> {
     let session = codimad_client::open_session(net)
         .with_context(|| format!("cannot join the zenoh network at {endpoint}"))?;
@@ -225,12 +227,7 @@ pub fn zenoh_client_on(
             }
         }
     };
-    Ok(ZenohClient::connect(
-        session,
-        &id,
-        token,
-        Duration::from_secs(10),
-    )?)
+    Ok(ZenohClient::connect(session, &id, token, wait)?)
 }
 
 #[cfg(test)]

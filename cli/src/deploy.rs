@@ -241,6 +241,16 @@ fn private_file(path: &std::path::Path) -> Result<std::fs::File> {
         .with_context(|| format!("creating {}", path.display()))
 }
 
+/// How long the operator waits for the embedded server's route.
+const CONNECT_WAIT: Duration = Duration::from_secs(30);
+
+/// Waits until `c` has exited or `until` has passed (it may still run).
+pub fn wait_exit(c: &mut Child, until: Instant) {
+    while Instant::now() < until && matches!(c.try_wait(), Ok(None)) {
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
 /// The server, the operator's session and the agents of one deployment.
 pub struct Deployment {
     /// The embedded server (none when the deployment uses a running one).
@@ -285,15 +295,9 @@ impl Deployment {
             credentials: Some(secrets.credentials(OPERATOR_USER)?),
             ..NetConfig::client(&[&endpoint])
         };
-        let session =
-            codimad_client::open_session(&op).context("opening the operator's session")?;
-        let client = ZenohClient::connect(
-            session,
-            server.service.server_id(),
-            None,
-            Duration::from_secs(30),
-        )
-        .context("the operator cannot reach the server")?;
+        let id = Some(server.service.server_id());
+        let client = crate::backend::zenoh_client_on(&op, &endpoint, id, None, CONNECT_WAIT)
+            .context("the operator cannot reach the server")?;
         Ok(Self {
             agent_exe: std::env::current_exe().context("locating the codimad binary")?,
             server: Some(server),
@@ -319,7 +323,13 @@ impl Deployment {
             allow_remote,
             ..NetConfig::client(&[endpoint])
         };
-        let client = crate::backend::zenoh_client_on(&net, endpoint, server_id, token)?;
+        let client = crate::backend::zenoh_client_on(
+            &net,
+            endpoint,
+            server_id,
+            token,
+            Duration::from_secs(10),
+        )?;
         Ok(Self {
             agent_exe: std::env::current_exe().context("locating the codimad binary")?,
             server: None,
@@ -471,9 +481,7 @@ impl Agents {
         std::mem::take(&mut self.0)
             .into_iter()
             .map(|mut c| {
-                while Instant::now() < until && matches!(c.try_wait(), Ok(None)) {
-                    std::thread::sleep(Duration::from_millis(20));
-                }
+                wait_exit(&mut c, until);
                 if matches!(c.try_wait(), Ok(None)) {
                     let _ = c.kill();
                 }

@@ -18,7 +18,7 @@ use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
 use codimad::agent::ActionDigest;
-use codimad::deploy::{Agents, Deployment, Reports};
+use codimad::deploy::{wait_exit, Agents, Deployment, Reports};
 use codimad_policies::envs::WorkerEnv;
 use codimad_policies::eval::evaluate_controller;
 use codimad_policies::eval::Controller;
@@ -33,6 +33,18 @@ use zenoh::Wait;
 
 fn bin() -> PathBuf {
     PathBuf::from(env!("CARGO_BIN_EXE_codimad"))
+}
+
+/// The JSON object on the last line of a `codimad ... --json` run that
+/// succeeded (`what` names it in failures).
+fn last_json(out: &std::process::Output, what: &str) -> serde_json::Value {
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "{what} failed: {text}\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    serde_json::from_str(text.lines().last().expect("a JSON line")).expect("JSON")
 }
 
 fn checkpoint(task: &str, name: &str) -> PathBuf {
@@ -56,14 +68,7 @@ fn lockstep_deployment_equals_the_fused_evaluation() {
             .args(["--episodes", "3", "--json"])
             .output()
             .expect("codimad deploy runs");
-        let text = String::from_utf8_lossy(&out.stdout);
-        assert!(
-            out.status.success(),
-            "{task} deploy failed: {text}\n{}",
-            String::from_utf8_lossy(&out.stderr)
-        );
-        let json: serde_json::Value =
-            serde_json::from_str(text.lines().last().expect("a JSON line")).expect("JSON");
+        let json = last_json(&out, &format!("{task} deploy"));
         let deployed: Vec<EpisodeInfo> = json["deploy"]["episodes"]
             .as_array()
             .expect("episodes")
@@ -287,9 +292,7 @@ fn lockstep_fails_at_once_when_an_agent_dies() {
     // The others stop at the session's end frame, without being killed.
     let until = Instant::now() + Duration::from_secs(10);
     for (i, a) in agents.iter_mut().enumerate().filter(|(i, _)| *i != 1) {
-        while Instant::now() < until && matches!(a.try_wait(), Ok(None)) {
-            std::thread::sleep(Duration::from_millis(20));
-        }
+        wait_exit(a, until);
         let st = a.try_wait().expect("try_wait");
         assert!(st.is_some_and(|s| s.success()), "agent {i}: {st:?}");
     }
@@ -468,20 +471,11 @@ fn deploy_runs_on_a_served_deployment_with_its_access_control() {
         .args(["-TERM", &serve.id().to_string()])
         .status();
     let until = Instant::now() + Duration::from_secs(10);
-    while Instant::now() < until && matches!(serve.try_wait(), Ok(None)) {
-        std::thread::sleep(Duration::from_millis(50));
-    }
+    wait_exit(&mut serve, until);
     let _ = serve.kill();
     let _ = serve.wait();
     let _ = std::fs::remove_dir_all(&dir);
-    let text = String::from_utf8_lossy(&run.stdout);
-    assert!(
-        run.status.success(),
-        "{text}\n{}",
-        String::from_utf8_lossy(&run.stderr)
-    );
-    let json: serde_json::Value =
-        serde_json::from_str(text.lines().last().expect("a JSON line")).expect("JSON");
+    let json = last_json(&run, "deploy --server");
     assert_eq!(json["episodes"], 2, "{json}");
     assert_eq!(json["deploy"]["agents"].as_array().map(Vec::len), Some(3));
 }
@@ -499,9 +493,7 @@ fn a_server_that_stops_ends_its_agents() {
     drop(d.server.take());
     let until = Instant::now() + Duration::from_secs(10);
     for (i, a) in agents.iter_mut().enumerate() {
-        while Instant::now() < until && matches!(a.try_wait(), Ok(None)) {
-            std::thread::sleep(Duration::from_millis(20));
-        }
+        wait_exit(a, until);
         let st = a.try_wait().expect("try_wait");
         assert!(st.is_some_and(|s| s.success()), "agent {i}: {st:?}");
     }

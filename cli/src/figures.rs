@@ -9,8 +9,8 @@ use codimad_policies::student::dataset::Dataset;
 use codimad_policies::student::StudentPolicy;
 use codimad_sim::{View, ViewSet, CELLS};
 
-use crate::font::{draw_text, text_width};
-use crate::images::{draw_arena, Image};
+use crate::chart::{self, ArenaFigure, ArenaPanel, Layer, ScatterFigure, ScatterPanel};
+use crate::images::arena_shapes;
 
 /// Student observations pooled to 4 x 8 x 8 (mean of 4 x 4 cells): the
 /// space the nearest-neighbour search runs in.
@@ -85,63 +85,6 @@ fn bimodality(p: &[[f32; 2]]) -> (f32, f32, Vec<usize>, [[f32; 2]; 2]) {
     (d, share, lab, c)
 }
 
-/// A scatter panel of actions in `[-vmax, vmax]^2`.
-struct Scatter {
-    img: Image,
-    ox: usize,
-    size: usize,
-    vmax: f32,
-}
-
-impl Scatter {
-    /// A point; actions outside the square (an untrained student's) are
-    /// drawn on its border.
-    fn point(&mut self, a: [f32; 2], r: f32, c: [u8; 3]) {
-        let a = [
-            a[0].clamp(-self.vmax, self.vmax),
-            a[1].clamp(-self.vmax, self.vmax),
-        ];
-        let s = self.size as f32 / (2.0 * self.vmax);
-        let x = self.ox as f32 + 20.0 + (a[0] + self.vmax) * s;
-        let y = 40.0 + (self.vmax - a[1]) * s;
-        self.img.disc(x, y, r, c, false);
-    }
-
-    fn frame(&mut self, title: &str) {
-        let (x0, y0, sz) = (self.ox + 20, 40, self.size);
-        for k in 0..=sz {
-            for (x, y) in [
-                (x0 + k, y0),
-                (x0 + k, y0 + sz),
-                (x0, y0 + k),
-                (x0 + sz, y0 + k),
-            ] {
-                self.img.set(x, y, [0, 0, 0]);
-            }
-            self.img.set(x0 + sz / 2, y0 + k, [210, 210, 210]);
-            self.img.set(x0 + k, y0 + sz / 2, [210, 210, 210]);
-        }
-        let w = text_width(title, 2);
-        draw_text(
-            &mut self.img,
-            self.ox + 20 + sz.saturating_sub(w) / 2,
-            12,
-            title,
-            2,
-            [0, 0, 0],
-        );
-        let lab = format!("vx, vy in [-{0:.0}, {0:.0}]", self.vmax);
-        draw_text(
-            &mut self.img,
-            self.ox + 20,
-            y0 + sz + 8,
-            &lab,
-            1,
-            [80, 80, 80],
-        );
-    }
-}
-
 /// Runs `pol` over the first `upto + 1` rows of a sequence with `copies`
 /// copies in a batch; the actions of the last step.
 fn act_after_history(
@@ -195,33 +138,71 @@ pub fn fig4(data: &Dataset, codimad: &Path, bc: &Path, out: &Path) -> Result<Str
         usize::from(d(1) < d(0))
     };
     let in1 = samples.iter().filter(|a| nearest(a) == 1).count();
-    let vmax = data.manifest.env.common.max_speed;
-    let size = 300;
-    let mut sc = Scatter {
-        img: Image::new(3 * (size + 40), size + 70, [255, 255, 255]),
-        ox: 0,
-        size,
-        vmax,
+    let vmax = f64::from(data.manifest.env.common.max_speed);
+    let pts = |v: &[[f32; 2]]| -> Vec<(f64, f64)> {
+        v.iter()
+            .map(|a| (f64::from(a[0]), f64::from(a[1])))
+            .collect()
     };
-    let cols = [[31, 119, 180], [255, 127, 14]];
-    let faint = [[170, 200, 225], [250, 205, 160]];
-    for (title, panel) in [
-        ("(a) oracle: 200 neighbours", 0),
-        ("(b) CoDiMAD: 200 samples", 1),
-        ("(c) BC-RNN output", 2),
-    ] {
-        sc.ox = panel * (size + 40);
-        sc.frame(title);
-        for (a, &l) in oracle.iter().zip(&lab) {
-            sc.point(*a, 2.5, if panel == 0 { cols[l] } else { faint[l] });
-        }
-        match panel {
-            1 => samples.iter().for_each(|a| sc.point(*a, 2.0, [40, 40, 40])),
-            2 => sc.point(bc_out, 6.0, [214, 39, 40]),
-            _ => {}
-        }
-    }
-    sc.img.save(out)?;
+    let cluster = |l: usize| -> Vec<[f32; 2]> {
+        oracle
+            .iter()
+            .zip(&lab)
+            .filter(|x| *x.1 == l)
+            .map(|x| *x.0)
+            .collect()
+    };
+    let (c0, c1) = (cluster(0), cluster(1));
+    let faint = |a: &[[f32; 2]], color| Layer {
+        name: None,
+        points: pts(a),
+        color,
+        radius: 2,
+    };
+    let background = || vec![faint(&c0, [170, 200, 225]), faint(&c1, [250, 205, 160])];
+    let oracle_panel = ScatterPanel {
+        title: format!("(a) oracle: {k} neighbours"),
+        layers: [(&c0, 0), (&c1, 1)]
+            .into_iter()
+            .map(|(c, l)| Layer {
+                name: Some(format!("cluster {}: {} actions", l + 1, c.len())),
+                points: pts(c),
+                color: chart::palette(l),
+                radius: 3,
+            })
+            .collect(),
+    };
+    let mut codimad_layers = background();
+    codimad_layers.push(Layer {
+        name: Some(format!("{} CoDiMAD samples", samples.len())),
+        points: pts(&samples),
+        color: [40, 40, 40],
+        radius: 2,
+    });
+    let mut bc_layers = background();
+    bc_layers.push(Layer {
+        name: Some("BC-RNN output".into()),
+        points: pts(&[bc_out]),
+        color: [214, 39, 40],
+        radius: 6,
+    });
+    let fig = ScatterFigure {
+        panels: vec![
+            oracle_panel,
+            ScatterPanel {
+                title: "(b) CoDiMAD: 200 samples".into(),
+                layers: codimad_layers,
+            },
+            ScatterPanel {
+                title: "(c) BC-RNN output".into(),
+                layers: bc_layers,
+            },
+        ],
+        range: vmax,
+        x_label: "action vx (units / s)".into(),
+        y_label: "action vy (units / s)".into(),
+    };
+    chart::save(&fig, out)?;
     let note = serde_json::json!({
         "row": row, "neighbours": k, "ashman_d": score, "minor_cluster_share": share,
         "cluster_centres": centres, "codimad_samples": samples.len(),
@@ -288,53 +269,44 @@ pub fn fig5(codimad: &Path, bc: &Path, out: &Path) -> Result<()> {
         let env_cfg = StudentPolicy::load(dir, 0)?.meta().env.clone();
         let mut start = local_env(env_cfg.clone(), 1, 4_000_000, ViewSet::of(&[View::Student]))?;
         start.reset(4_000_000)?;
-        let mut img = draw_arena(&start.batch().vec_env().envs()[0], None);
-        let s = 3.0;
-        let side = env_cfg.common.arena_size;
-        let colors = [
-            [31, 119, 180],
-            [255, 127, 14],
-            [44, 160, 44],
-            [148, 103, 189],
-            [140, 86, 75],
-        ];
-        let mut metrics = Vec::new();
+        let shapes = arena_shapes(&start.batch().vec_env().envs()[0], None);
+        let mut tracks = Vec::new();
         for k in 0..5u64 {
             let mut pol = StudentPolicy::load(dir, k)?;
             let mut env = local_env(env_cfg.clone(), 1, 4_000_000, ViewSet::of(&[View::Student]))?;
             env.reset(4_000_000)?;
             let n = env.n_robots();
             let mut reset = vec![true; n];
-            loop {
+            let mut points = Vec::new();
+            let metric = loop {
                 let a = pol.act(env.view(View::Student), &reset)?;
                 env.step(&a)?;
                 reset = vec![false; n];
                 if let Some(info) = env.final_info()[0] {
-                    metrics.push(info.metric);
-                    break;
+                    break info.metric;
                 }
-                for p in env.batch().vec_env().envs()[0].robot_positions() {
-                    img.disc(p.x * s, (side - p.y) * s, 1.2, colors[k as usize], false);
-                }
-            }
+                points.extend(
+                    env.batch().vec_env().envs()[0]
+                        .robot_positions()
+                        .iter()
+                        .map(|p| (f64::from(p.x), f64::from(p.y))),
+                );
+            };
+            tracks.push(Layer {
+                name: Some(format!("sampling seed {k}: metric {metric:.0}")),
+                points,
+                color: chart::palette(k as usize),
+                radius: 1,
+            });
         }
-        let label = format!(
-            "{name}: 5 rollouts, metric {}",
-            metrics
-                .iter()
-                .map(|m| format!("{m:.0}"))
-                .collect::<Vec<_>>()
-                .join(" ")
-        );
-        draw_text(&mut img, 6, 6, &label, 2, [0, 0, 0]);
-        panels.push(img);
+        panels.push(ArenaPanel {
+            title: format!("{name}: 5 rollouts from one initial state"),
+            side: f64::from(env_cfg.common.arena_size),
+            shapes,
+            tracks,
+        });
     }
-    let (w, h) = (panels[0].width(), panels[0].height());
-    let mut all = Image::new(2 * w + 10, h, [255, 255, 255]);
-    for (i, p) in panels.iter().enumerate() {
-        all.blit(p, i * (w + 10), 0);
-    }
-    all.save(out)
+    chart::save(&ArenaFigure { panels }, out)
 }
 
 /// Arguments of `codimad figures`.
@@ -349,9 +321,12 @@ pub struct FiguresArgs {
     /// A BC-RNN student folder.
     #[arg(long)]
     bc_rnn: std::path::PathBuf,
-    /// Output folder: fig4_modes.png/json and fig5_rollouts.png.
+    /// Output folder: fig4_modes.png (and .json) and fig5_rollouts.png.
     #[arg(long)]
     out: std::path::PathBuf,
+    /// File format of the two figures.
+    #[arg(long, value_enum, default_value_t = chart::Format::Png)]
+    format: chart::Format,
 }
 
 /// `codimad figures`: Fig. 4 and Fig. 5 of two trained students, outside
@@ -360,9 +335,16 @@ pub fn run(a: FiguresArgs) -> Result<()> {
     std::fs::create_dir_all(&a.out)?;
     let data =
         Dataset::load(&a.dataset).with_context(|| format!("loading {}", a.dataset.display()))?;
-    let note = fig4(&data, &a.codimad, &a.bc_rnn, &a.out.join("fig4_modes.png"))?;
+    let ext = a.format.extension();
+    let note = fig4(
+        &data,
+        &a.codimad,
+        &a.bc_rnn,
+        &a.out.join(format!("fig4_modes.{ext}")),
+    )?;
     println!("fig 4: {note}");
-    fig5(&a.codimad, &a.bc_rnn, &a.out.join("fig5_rollouts.png"))?;
-    println!("fig 5: {}", a.out.join("fig5_rollouts.png").display());
+    let f5 = a.out.join(format!("fig5_rollouts.{ext}"));
+    fig5(&a.codimad, &a.bc_rnn, &f5)?;
+    println!("fig 5: {}", f5.display());
     Ok(())
 }

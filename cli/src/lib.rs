@@ -10,18 +10,19 @@
 //! - [`agent`], [`deploy`]: one process per robot over zenoh (robot-I/O
 //!   sessions), and the launcher of a whole deployment.
 //! - [`bench`](mod@bench): the benchmarks, with [`link`], the shaped loopback link of
-//!   `bench transport --link`; [`plot`], [`figures`], [`images`]: figures.
-//! - [`backend`]: `--server`, parsed once. Private: `policy` (`--policy`), the plotting
-//!   helpers and the transport benchmark.
+//!   `bench transport --link`; [`plot`], [`figures`], [`images`]: figures,
+//!   all drawn by [`chart`] (plotters, PNG or SVG).
+//! - [`backend`]: `--server`, parsed once. Private: `policy` (`--policy`) and the transport
+//!   benchmark.
 
 pub mod agent;
 pub mod backend;
 pub mod bench;
 mod bench_transport;
+pub mod chart;
 pub mod deploy;
 pub mod eval;
 pub mod figures;
-mod font;
 pub mod golden;
 pub mod images;
 pub mod link;

@@ -1,12 +1,19 @@
-//! `codimad plot-training RUN_DIR`: learning curves of a MAPPO run as PNG.
+//! The learning-curve and sensitivity figures, as PNG or SVG (by the
+//! output's extension), drawn by [`crate::chart`].
+//!
+//! # Layout
+//! - `codimad plot-training RUN_DIR...`: a MAPPO run's curves
+//!   ([`training_figure`], also the pipeline's `training.png`).
+//! - `codimad plot-students DIR...`: train-student loss curves per epoch.
+//! - `codimad plot-sensitivity EVAL...`: student metric and collisions
+//!   against the sensing radius.
 
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result};
 use clap::Args;
 
-use crate::font::{draw_text, text_width};
-use crate::images::Image;
+use crate::chart::{self, LineFigure, LinePanel, Series};
 
 /// Arguments of `codimad plot-training`.
 #[derive(Args)]
@@ -14,209 +21,9 @@ pub struct PlotArgs {
     /// Run folders holding `metrics.jsonl`; several runs share each panel.
     #[arg(required = true)]
     runs: Vec<PathBuf>,
-    /// Output PNG (default: RUN_DIR/training.png of the first run).
+    /// Output PNG or SVG (default: RUN_DIR/training.png of the first run).
     #[arg(long)]
     out: Option<PathBuf>,
-}
-
-const COLORS: [[u8; 3]; 6] = [
-    [31, 119, 180],
-    [255, 127, 14],
-    [44, 160, 44],
-    [214, 39, 40],
-    [148, 103, 189],
-    [140, 86, 75],
-];
-
-/// One panel: several (x, y) series with a title.
-pub struct Panel<'a> {
-    /// The figure's title.
-    pub title: &'a str,
-    /// The curves: a legend name and its (x, y) points.
-    pub series: Vec<(String, Vec<(f64, f64)>)>,
-}
-
-/// Draws panels in a grid of `cols` columns with axes, ticks and legends.
-pub fn draw_panels(panels: &[Panel<'_>], cols: usize, xlabel: &str) -> Image {
-    let (pw, ph) = (460usize, 300usize);
-    let rows = panels.len().div_ceil(cols);
-    let mut img = Image::new(cols * pw, rows * ph, [255, 255, 255]);
-    for (k, p) in panels.iter().enumerate() {
-        let (ox, oy) = ((k % cols) * pw, (k / cols) * ph);
-        draw_panel(&mut img, p, (ox, oy), (pw, ph), xlabel);
-    }
-    img
-}
-
-/// The plot area of a panel in pixels (left, right, top, bottom) and its
-/// data ranges (x0, x1, y0, y1).
-struct Frame {
-    px: (usize, usize, usize, usize),
-    data: (f64, f64, f64, f64),
-}
-
-impl Frame {
-    fn sx(&self, x: f64) -> f64 {
-        let (l, r, _, _) = self.px;
-        let (x0, x1, _, _) = self.data;
-        l as f64 + (x - x0) / (x1 - x0) * (r - l) as f64
-    }
-
-    fn sy(&self, y: f64) -> f64 {
-        let (_, _, t, b) = self.px;
-        let (_, _, y0, y1) = self.data;
-        b as f64 - (y - y0) / (y1 - y0) * (b - t) as f64
-    }
-}
-
-/// One panel at `(ox, oy)` of size `(pw, ph)`: title, axes, series, legend.
-fn draw_panel(
-    img: &mut Image,
-    p: &Panel<'_>,
-    (ox, oy): (usize, usize),
-    (pw, ph): (usize, usize),
-    xlabel: &str,
-) {
-    let (l, r, t, b) = (ox + 62, ox + pw - 16, oy + 30, oy + ph - 40);
-    draw_text(
-        img,
-        ox + (pw - text_width(p.title, 2)) / 2,
-        oy + 8,
-        p.title,
-        2,
-        [0, 0, 0],
-    );
-    let pts: Vec<(f64, f64)> = p
-        .series
-        .iter()
-        .flat_map(|s| s.1.iter().copied())
-        .filter(|(_, y)| y.is_finite())
-        .collect();
-    if pts.is_empty() {
-        draw_text(img, l + 20, (t + b) / 2, "no data", 2, [120, 120, 120]);
-        return;
-    }
-    let (mut x0, mut x1) = (f64::INFINITY, f64::NEG_INFINITY);
-    let (mut y0, mut y1) = (f64::INFINITY, f64::NEG_INFINITY);
-    for &(x, y) in &pts {
-        x0 = x0.min(x);
-        x1 = x1.max(x);
-        y0 = y0.min(y);
-        y1 = y1.max(y);
-    }
-    if x1 <= x0 {
-        x1 = x0 + 1.0;
-    }
-    if y1 <= y0 {
-        y1 = y0 + 1.0;
-    }
-    let pad = 0.05 * (y1 - y0);
-    let (y0, y1) = (y0 - pad, y1 + pad);
-    let f = Frame {
-        px: (l, r, t, b),
-        data: (x0, x1, y0, y1),
-    };
-    draw_axes(img, &f, xlabel);
-    for (si, (name, s)) in p.series.iter().enumerate() {
-        let c = COLORS[si % COLORS.len()];
-        let mut prev: Option<(f64, f64)> = None;
-        for &(x, y) in s.iter().filter(|(_, y)| y.is_finite()) {
-            let q = (f.sx(x), f.sy(y));
-            if let Some(pp) = prev {
-                line(img, pp, q, c);
-            }
-            img.disc(q.0 as f32, q.1 as f32, 1.5, c, false);
-            prev = Some(q);
-        }
-        if p.series.len() > 1 {
-            let ly = t + 4 + si * 12;
-            img.fill_rect(
-                (r - 110) as f32,
-                (ly + 2) as f32,
-                (r - 98) as f32,
-                (ly + 5) as f32,
-                c,
-            );
-            draw_text(img, r - 94, ly, name, 1, [0, 0, 0]);
-        }
-    }
-}
-
-/// The axes, grid lines, ticks with their labels, and the x label.
-fn draw_axes(img: &mut Image, f: &Frame, xlabel: &str) {
-    let (l, r, t, b) = f.px;
-    let (x0, x1, y0, y1) = f.data;
-    img.fill_rect(l as f32, t as f32, (l + 1) as f32, b as f32, [0, 0, 0]);
-    img.fill_rect(l as f32, b as f32, r as f32, (b + 1) as f32, [0, 0, 0]);
-    for i in 0..=4 {
-        let fy = y0 + (y1 - y0) * i as f64 / 4.0;
-        let py = f.sy(fy) as usize;
-        img.fill_rect(
-            (l + 1) as f32,
-            py as f32,
-            r as f32,
-            (py + 1) as f32,
-            [230, 230, 230],
-        );
-        let label = fmt_tick(fy, (y1 - y0) / 4.0);
-        draw_text(
-            img,
-            l.saturating_sub(text_width(&label, 1) + 4),
-            py.saturating_sub(3),
-            &label,
-            1,
-            [60, 60, 60],
-        );
-        let fx = x0 + (x1 - x0) * i as f64 / 4.0;
-        let px = f.sx(fx) as usize;
-        img.fill_rect(
-            px as f32,
-            b as f32,
-            (px + 1) as f32,
-            (b + 4) as f32,
-            [0, 0, 0],
-        );
-        let label = fmt_tick(fx, (x1 - x0) / 4.0);
-        draw_text(
-            img,
-            px.saturating_sub(text_width(&label, 1) / 2),
-            b + 7,
-            &label,
-            1,
-            [60, 60, 60],
-        );
-    }
-    draw_text(
-        img,
-        (l + r - text_width(xlabel, 1)) / 2,
-        b + 22,
-        xlabel,
-        1,
-        [0, 0, 0],
-    );
-}
-
-fn line(img: &mut Image, a: (f64, f64), b: (f64, f64), c: [u8; 3]) {
-    let n = ((b.0 - a.0).abs().max((b.1 - a.1).abs()).ceil() as usize).max(1);
-    for i in 0..=n {
-        let f = i as f64 / n as f64;
-        let x = a.0 + (b.0 - a.0) * f;
-        let y = a.1 + (b.1 - a.1) * f;
-        img.fill_rect(x as f32, y as f32, x as f32 + 2.0, y as f32 + 2.0, c);
-    }
-}
-
-/// A tick label with as many decimals as the tick spacing `step` needs.
-fn fmt_tick(v: f64, step: f64) -> String {
-    let a = v.abs().max(step.abs());
-    if a >= 1e6 {
-        format!("{:.1}M", v / 1e6)
-    } else if a >= 1e4 {
-        format!("{:.0}K", v / 1e3)
-    } else {
-        let decimals = (-(step.abs().max(1e-12)).log10()).ceil().clamp(0.0, 4.0) as usize;
-        format!("{v:.decimals$}")
-    }
 }
 
 /// Runs `codimad plot-training`.
@@ -230,7 +37,18 @@ pub fn run(a: PlotArgs) -> Result<()> {
     Ok(())
 }
 
-/// Each run folder's name and the rows of its `metrics.jsonl` (at least one).
+/// The last `parts` components of `dir`, joined by `/`.
+fn legend_name(dir: &Path, parts: usize) -> String {
+    let comps: Vec<String> = dir
+        .components()
+        .filter(|c| matches!(c, std::path::Component::Normal(_)))
+        .map(|c| c.as_os_str().to_string_lossy().into_owned())
+        .collect();
+    comps[comps.len().saturating_sub(parts)..].join("/")
+}
+
+/// Each run's legend name (its folder, or with its parent where two
+/// folders share a name) and the rows of its `metrics.jsonl` (at least one).
 fn load_runs(dirs: &[PathBuf]) -> Result<Vec<(String, Vec<serde_json::Value>)>> {
     let mut runs = Vec::new();
     for dir in dirs {
@@ -246,11 +64,15 @@ fn load_runs(dirs: &[PathBuf]) -> Result<Vec<(String, Vec<serde_json::Value>)>> 
             })
             .collect::<Result<_>>()?;
         anyhow::ensure!(!rows.is_empty(), "{} has no rows", p.display());
-        let name = dir
-            .file_name()
-            .map(|s| s.to_string_lossy().into_owned())
-            .unwrap_or_default();
-        runs.push((name, rows));
+        runs.push((legend_name(dir, 1), rows));
+    }
+    // Runs of the same folder name (`pursuit/oracle`, `box/oracle`) are
+    // told apart by their parent folders.
+    let names: Vec<&String> = runs.iter().map(|r| &r.0).collect();
+    if (1..names.len()).any(|i| names[..i].contains(&names[i])) {
+        for (run, dir) in runs.iter_mut().zip(dirs) {
+            run.0 = legend_name(dir, 2);
+        }
     }
     Ok(runs)
 }
@@ -291,27 +113,78 @@ pub fn training_figure(dirs: &[PathBuf], out: &Path) -> Result<()> {
             })
             .collect()
     };
-    let panel = |title: &'static str, key: &str, eval: bool, sm: bool| Panel {
-        title,
+    let panel = |title: &str, y_label: &str, key: &str, eval: bool, sm: bool| LinePanel {
+        title: title.into(),
+        y_label: y_label.into(),
         series: runs
             .iter()
             .map(|(n, rows)| {
                 let s = get(rows, key, eval);
-                (n.clone(), if sm { smooth(s) } else { s })
+                Series {
+                    name: n.clone(),
+                    points: if sm { smooth(s) } else { s },
+                }
             })
             .collect(),
     };
-    let panels = [
-        panel("mean return (train)", "mean_return", false, true),
-        panel("task metric (train)", "metric_mean", false, true),
-        panel("eval metric (deterministic)", "metric_mean", true, false),
-        panel("collisions / episode", "collisions_mean", false, true),
-        panel("value loss", "value_loss", false, true),
-        panel("entropy", "entropy", false, false),
-        panel("approx kl", "approx_kl", false, true),
-        panel("env steps / s", "steps_per_s", false, true),
+    let panels = vec![
+        panel(
+            "mean return (train, smoothed)",
+            "return / episode",
+            "mean_return",
+            false,
+            true,
+        ),
+        panel(
+            "task metric (train, smoothed)",
+            "task metric (%)",
+            "metric_mean",
+            false,
+            true,
+        ),
+        panel(
+            "task metric (deterministic eval)",
+            "task metric (%)",
+            "metric_mean",
+            true,
+            false,
+        ),
+        panel(
+            "collisions (train, smoothed)",
+            "collisions / episode",
+            "collisions_mean",
+            false,
+            true,
+        ),
+        panel(
+            "value loss (smoothed)",
+            "Huber loss, normalised returns",
+            "value_loss",
+            false,
+            true,
+        ),
+        panel("policy entropy", "entropy (nats)", "entropy", false, false),
+        panel(
+            "approximate KL (smoothed)",
+            "KL (nats)",
+            "approx_kl",
+            false,
+            true,
+        ),
+        panel(
+            "throughput (smoothed)",
+            "env steps / s",
+            "steps_per_s",
+            false,
+            true,
+        ),
     ];
-    draw_panels(&panels, 4, "env steps").save(out)
+    let fig = LineFigure {
+        panels,
+        cols: 4,
+        x_label: "env steps".into(),
+    };
+    chart::save(&fig, out)
 }
 
 /// Arguments of `codimad plot-students`.
@@ -320,7 +193,7 @@ pub struct StudentPlotArgs {
     /// train-student output folders (their metrics.jsonl); several share each panel.
     #[arg(required = true)]
     runs: Vec<PathBuf>,
-    /// Output PNG.
+    /// Output PNG or SVG.
     #[arg(long)]
     out: PathBuf,
 }
@@ -329,25 +202,33 @@ pub struct StudentPlotArgs {
 /// with the velocity channel blanked, per epoch.
 pub fn students(a: StudentPlotArgs) -> Result<()> {
     let runs = load_runs(&a.runs)?;
-    let panel = |title: &'static str, key: &'static str| Panel {
-        title,
+    let panel = |title: &str, key: &str| LinePanel {
+        title: title.into(),
+        y_label: "loss (mean squared error)".into(),
         series: runs
             .iter()
-            .map(|(n, rows)| {
-                let pts = rows
+            .map(|(n, rows)| Series {
+                name: n.clone(),
+                points: rows
                     .iter()
                     .filter_map(|r| Some((r["epoch"].as_f64()?, r.get(key)?.as_f64()?)))
-                    .collect();
-                (n.clone(), pts)
+                    .collect(),
             })
             .collect(),
     };
-    let panels = [
-        panel("training loss", "loss"),
-        panel("held-out loss", "heldout_loss"),
-        panel("held-out loss, velocity blanked", "heldout_loss_blank_vel"),
-    ];
-    draw_panels(&panels, 3, "epoch").save(&a.out)?;
+    let fig = LineFigure {
+        panels: vec![
+            panel("training loss", "loss"),
+            panel("held-out loss", "heldout_loss"),
+            panel(
+                "held-out loss, velocity channel blanked",
+                "heldout_loss_blank_vel",
+            ),
+        ],
+        cols: 3,
+        x_label: "epoch".into(),
+    };
+    chart::save(&fig, &a.out)?;
     println!("wrote {}", a.out.display());
     Ok(())
 }
@@ -359,7 +240,7 @@ pub struct SensitivityArgs {
     /// student; its `student.json` gives the task, the kind and the radius.
     #[arg(required = true)]
     evals: Vec<PathBuf>,
-    /// Output PNG.
+    /// Output PNG or SVG.
     #[arg(long)]
     out: PathBuf,
 }
@@ -402,40 +283,38 @@ pub fn sensitivity(a: SensitivityArgs) -> Result<()> {
     let mut kinds: Vec<String> = pts.iter().map(|p| p.1.clone()).collect();
     kinds.sort();
     kinds.dedup();
-    let titles: Vec<(String, String)> = tasks
-        .iter()
-        .map(|t| {
-            (
-                format!("{t}: task metric % vs radius"),
-                format!("{t}: collisions vs radius"),
-            )
-        })
-        .collect();
+    let series = |t: &str, col: usize| -> Vec<Series> {
+        kinds
+            .iter()
+            .map(|k| Series {
+                name: k.clone(),
+                points: pts
+                    .iter()
+                    .filter(|p| p.0 == t && &p.1 == k)
+                    .map(|p| (p.2, if col == 0 { p.3 } else { p.4 }))
+                    .collect(),
+            })
+            .collect()
+    };
     let mut panels = Vec::new();
-    for (t, (mt, ct)) in tasks.iter().zip(&titles) {
-        let series = |col: usize| -> Vec<(String, Vec<(f64, f64)>)> {
-            kinds
-                .iter()
-                .map(|k| {
-                    let s = pts
-                        .iter()
-                        .filter(|p| &p.0 == t && &p.1 == k)
-                        .map(|p| (p.2, if col == 0 { p.3 } else { p.4 }))
-                        .collect();
-                    (k.clone(), s)
-                })
-                .collect()
-        };
-        panels.push(Panel {
-            title: mt,
-            series: series(0),
+    for t in &tasks {
+        panels.push(LinePanel {
+            title: format!("{t}: task metric"),
+            y_label: "task metric (%)".into(),
+            series: series(t, 0),
         });
-        panels.push(Panel {
-            title: ct,
-            series: series(1),
+        panels.push(LinePanel {
+            title: format!("{t}: collisions"),
+            y_label: "collisions / episode".into(),
+            series: series(t, 1),
         });
     }
-    draw_panels(&panels, 2, "sensing radius").save(&a.out)?;
+    let fig = LineFigure {
+        panels,
+        cols: 2,
+        x_label: "sensing radius (arena units)".into(),
+    };
+    chart::save(&fig, &a.out)?;
     println!("wrote {}", a.out.display());
     Ok(())
 }

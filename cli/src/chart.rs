@@ -442,6 +442,8 @@ impl Figure for ScatterFigure {
                 .y_labels(5)
                 .x_desc(&self.x_label)
                 .y_desc(&self.y_label)
+                .x_label_formatter(&|v| fmt_tick(*v, r / 2.0))
+                .y_label_formatter(&|v| fmt_tick(*v, r / 2.0))
                 .label_style((FAMILY, 12))
                 .axis_desc_style((FAMILY, 13))
                 .light_line_style(RGBColor(242, 242, 242))
@@ -634,6 +636,17 @@ fn arena_panel<DB: DrawingBackend>(p: &ArenaPanel, area: &DrawingArea<DB, Shift>
         }
         .map_err(de)?;
     }
+    // The legend goes where the map is emptiest: away from tracks and shapes.
+    let occupied: Vec<(f64, f64)> = p
+        .tracks
+        .iter()
+        .flat_map(|l| l.points.iter().copied())
+        .chain(p.shapes.iter().map(|s| match *s {
+            Shape::Rect { min, max, .. } => ((min.0 + max.0) / 2.0, (min.1 + max.1) / 2.0),
+            Shape::Disc { centre, .. } => centre,
+            Shape::Segment { from, .. } => from,
+        }))
+        .collect();
     let mut named = false;
     for l in &p.tracks {
         let (color, radius) = (rgb(l.color), l.radius);
@@ -654,7 +667,7 @@ fn arena_panel<DB: DrawingBackend>(p: &ArenaPanel, area: &DrawingArea<DB, Shift>
     if named {
         chart
             .configure_series_labels()
-            .position(SeriesLabelPosition::UpperRight)
+            .position(emptiest_corner(&occupied, (0.0, p.side), (0.0, p.side)))
             .label_font((FAMILY, 12))
             .background_style(WHITE.mix(0.85))
             .border_style(RGBColor(180, 180, 180))

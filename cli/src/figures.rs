@@ -269,7 +269,8 @@ pub fn fig5(codimad: &Path, bc: &Path, out: &Path) -> Result<()> {
         let env_cfg = StudentPolicy::load(dir, 0)?.meta().env.clone();
         let mut start = local_env(env_cfg.clone(), 1, 4_000_000, ViewSet::of(&[View::Student]))?;
         start.reset(4_000_000)?;
-        let shapes = arena_shapes(&start.batch().vec_env().envs()[0], None);
+        // The robots' start in dark grey: the colours belong to the rollouts.
+        let shapes = arena_shapes(&start.batch().vec_env().envs()[0], None, |_| [60, 60, 60]);
         let mut tracks = Vec::new();
         for k in 0..5u64 {
             let mut pol = StudentPolicy::load(dir, k)?;

@@ -43,9 +43,14 @@ fn xy(v: codimad_sim::Vec2) -> (f64, f64) {
 
 /// The state of `env` as shapes in arena units: uncovered coverage cells
 /// (green), obstacles (grey), the evader (red, with its capture circle),
-/// the goal (green) and the box (brown), the robots with a 0.5 s velocity
-/// segment, and around robot `highlight` its LiDAR range.
-pub fn arena_shapes(env: &Env, highlight: Option<usize>) -> Vec<Shape> {
+/// the goal (green) and the box (brown), robot `i` in `robot_colour(i)`
+/// with a 0.5 s velocity segment, and around robot `highlight` its LiDAR
+/// range.
+pub fn arena_shapes(
+    env: &Env,
+    highlight: Option<usize>,
+    robot_colour: impl Fn(usize) -> [u8; 3],
+) -> Vec<Shape> {
     let c = &env.config().common;
     let rect = |centre: codimad_sim::Vec2, half: codimad_sim::Vec2, color| Shape::Rect {
         min: xy(centre - half),
@@ -91,7 +96,7 @@ pub fn arena_shapes(env: &Env, highlight: Option<usize>) -> Vec<Shape> {
         .zip(env.robot_velocities())
         .enumerate()
     {
-        let col = chart::palette(i);
+        let col = robot_colour(i);
         shapes.push(disc(*p, c.robot_radius, col, false));
         if highlight == Some(i) {
             shapes.push(disc(*p, c.lidar_range, col, true));
@@ -186,7 +191,7 @@ pub fn run(a: RenderObsArgs) -> Result<()> {
             panels: vec![ArenaPanel {
                 title: format!("{}: seed {}, robot {i} highlighted", task.name(), a.seed),
                 side: f64::from(env.config().common.arena_size),
-                shapes: arena_shapes(env, Some(i)),
+                shapes: arena_shapes(env, Some(i), chart::palette),
                 tracks: Vec::new(),
             }],
         };

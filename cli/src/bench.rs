@@ -74,9 +74,15 @@ pub struct EnvBenchArgs {
     /// M, envs in the batch.
     #[arg(long, default_value_t = 64)]
     envs: usize,
-    /// student, oracle (local + global + state), all, or none.
-    #[arg(long, default_value = "student")]
-    view: String,
+    /// The views rendered: the student's, the oracle's (local + global +
+    /// state), all, or none (physics alone).
+    #[arg(long, value_enum, default_value_t = BenchView::Student)]
+    view: BenchView,
+    /// `packed`: after every step, also encode the rendered views as a
+    /// server does for a session with `obs_encoding: packed` (one thread, as
+    /// the server's codec), and print the packed bytes per env-step.
+    #[arg(long, value_enum, default_value_t = BenchEncoding::F32)]
+    encoding: BenchEncoding,
     /// Timed batch steps (after 20 warm-up steps).
     #[arg(long, default_value_t = 400)]
     steps: usize,
@@ -86,6 +92,63 @@ pub struct EnvBenchArgs {
     /// Print one JSON object as the last line.
     #[arg(long)]
     json: bool,
+}
+
+/// The views `bench env` renders.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum BenchView {
+    /// The student's four channels.
+    Student,
+    /// The oracle's local and global streams and the state.
+    Oracle,
+    /// Every view.
+    All,
+    /// None: the physics and the task alone.
+    None,
+}
+
+impl BenchView {
+    fn views(self) -> ViewSet {
+        match self {
+            Self::Student => ViewSet::student(),
+            Self::Oracle => ViewSet::oracle(),
+            Self::All => ViewSet::all(),
+            Self::None => ViewSet::NONE,
+        }
+    }
+
+    fn name(self) -> &'static str {
+        match self {
+            Self::Student => "student",
+            Self::Oracle => "oracle",
+            Self::All => "all",
+            Self::None => "none",
+        }
+    }
+}
+
+/// The observation encoding `bench env` produces.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum BenchEncoding {
+    /// The rendered `f32` grids, as a session with `obs_encoding: f32` sends them.
+    F32,
+    /// The grids packed as for `obs_encoding: packed` (docs/protocol.md).
+    Packed,
+}
+
+/// Packs every grid view of `vec` as the server's codec does; returns the
+/// packed bytes (codes and planes).
+fn pack_views(vec: &VecEnv, views: ViewSet) -> usize {
+    let hints = codimad_proto::pack::velocity_hints(vec);
+    views
+        .iter()
+        .filter(|v| v.channels() > 0)
+        .map(|v| {
+            let (codes, bytes) =
+                codimad_proto::pack::pack(vec.buffers().view(v), v.channels(), Some(&hints));
+            codes.len() + bytes.len()
+        })
+        .sum()
 }
 
 /// Runs `codimad bench ...`.
@@ -161,13 +224,8 @@ fn mappo_bench(a: MappoBenchArgs) -> Result<()> {
 }
 
 fn env_bench(a: EnvBenchArgs) -> Result<()> {
-    let views = match a.view.as_str() {
-        "student" => ViewSet::student(),
-        "oracle" => ViewSet::oracle(),
-        "all" => ViewSet::all(),
-        "none" => ViewSet::NONE,
-        o => anyhow::bail!("unknown --view `{o}` (student, oracle, all, none)"),
-    };
+    let views = a.view.views();
+    let packed = a.encoding == BenchEncoding::Packed;
     let cfg = crate::env_config(a.task, a.n_robots, None)?;
     let mut vec = VecEnv::new(BatchConfig {
         env: cfg,
@@ -188,20 +246,30 @@ fn env_bench(a: EnvBenchArgs) -> Result<()> {
     for s in 0..20 {
         vec.step(&pool[(s % k) * per..(s % k + 1) * per])?;
     }
+    let mut packed_bytes = 0usize;
     let t0 = Instant::now();
     for s in 0..a.steps {
         vec.step(&pool[(s % k) * per..(s % k + 1) * per])?;
+        if packed {
+            packed_bytes += pack_views(&vec, views);
+        }
     }
     let secs = t0.elapsed().as_secs_f64();
+    let packed_per_env_step = packed_bytes as f64 / (a.steps * a.envs) as f64;
     let env_steps = (a.steps * a.envs) as f64 / secs;
     let threads = std::thread::available_parallelism()
         .map(|n| n.get())
         .unwrap_or(1);
+    let encoding = if packed {
+        format!("packed ({packed_per_env_step:.0} bytes per env-step)")
+    } else {
+        "f32".to_string()
+    };
     println!(
-        "task {} envs {} view {} robots {}: {:.0} env-steps/s, {:.0} agent-steps/s ({:.1} us per batch step, {} threads)",
+        "task {} envs {} view {} robots {} encoding {encoding}: {:.0} env-steps/s, {:.0} agent-steps/s ({:.1} us per batch step, {} threads)",
         a.task,
         a.envs,
-        a.view,
+        a.view.name(),
         n,
         env_steps,
         env_steps * n as f64,
@@ -214,7 +282,9 @@ fn env_bench(a: EnvBenchArgs) -> Result<()> {
             serde_json::json!({
                 "task": a.task.name(),
                 "envs": a.envs,
-                "view": a.view,
+                "view": a.view.name(),
+                "encoding": if packed { "packed" } else { "f32" },
+                "packed_bytes_per_env_step": packed.then_some(packed_per_env_step),
                 "n_robots": n,
                 "steps": a.steps,
                 "env_steps_per_s": env_steps,

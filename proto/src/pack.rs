@@ -28,6 +28,7 @@
 //!   renderer's velocity parameters as hints, see [`pack`]).
 //! - [`linear_plane`]: the field both sides compute.
 
+use codimad_sim::obs::{FIELD_U as U, FIELD_W as W};
 use codimad_sim::{VecEnv, CELLS, GRID};
 
 use crate::error::{ApiError, ApiResult, ErrorCode};
@@ -76,35 +77,11 @@ impl PlaneCode {
 const ONE: u32 = 0x3f80_0000;
 const HALF: u32 = 0x3f00_0000;
 
-/// The normalised cell-centre offsets: `u` of each column, `w` of each row
-/// (exact in `f32`), computed once at compile time.
-const U: [f32; GRID] = offsets(false);
-const W: [f32; GRID] = offsets(true);
-
-const fn offsets(rows: bool) -> [f32; GRID] {
-    let half = GRID as f32 / 2.0;
-    let mut out = [0.0f32; GRID];
-    let mut i = 0;
-    while i < GRID {
-        out[i] = if rows {
-            (half - i as f32 - 0.5) / half
-        } else {
-            (i as f32 + 0.5 - half) / half
-        };
-        i += 1;
-    }
-    out
-}
-
 /// Writes the linear field `a·u + b·w` into `out` (one plane), as the
-/// simulation's ego-velocity channel computes it.
+/// simulation's ego-velocity channel computes it: the simulation's own
+/// [`codimad_sim::obs::linear_field`].
 pub fn linear_plane(a: f32, b: f32, out: &mut [f32]) {
-    for (row, cells) in out.chunks_exact_mut(GRID).enumerate() {
-        let bw = b * W[row];
-        for (cell, &uc) in cells.iter_mut().zip(&U) {
-            *cell = a * uc + bw;
-        }
-    }
+    codimad_sim::obs::linear_field(a, b, out);
 }
 
 /// Whether `plane` is bit for bit the linear field of (a, b).
@@ -185,25 +162,31 @@ pub fn velocity_hints(env: &VecEnv) -> Vec<[f32; 2]> {
 /// The form of one plane and its bytes appended to `out`; `hint` is a
 /// first guess at its linear field's (a, b).
 fn pack_plane(plane: &[f32], hint: Option<[f32; 2]>, out: &mut Vec<u8>) -> PlaneCode {
+    // One pass classifies the plane and builds its bit form on the way; it
+    // stops at the first 8 cells that rule out both bits and ternary (a
+    // velocity plane at once), which then go to the linear test.
     let (mut any, mut bits, mut ternary) = (false, true, true);
-    for c in plane {
-        let b = c.to_bits();
-        let (z, o, h) = (b == 0, b == ONE, b == HALF);
-        any |= !z;
-        bits &= z | o;
-        ternary &= z | o | h;
+    let mut bit_bytes = [0u8; CELLS / 8];
+    for (byte, chunk) in bit_bytes.iter_mut().zip(plane.chunks_exact(8)) {
+        let mut b = 0u8;
+        for (k, c) in chunk.iter().enumerate() {
+            let x = c.to_bits();
+            let (z, o, h) = (x == 0, x == ONE, x == HALF);
+            any |= !z;
+            bits &= z | o;
+            ternary &= z | o | h;
+            b |= u8::from(o) << k;
+        }
+        *byte = b;
+        if !bits && !ternary {
+            break;
+        }
     }
     if !any {
         return PlaneCode::Zero;
     }
     if bits {
-        for chunk in plane.chunks_exact(8) {
-            let byte = chunk
-                .iter()
-                .enumerate()
-                .fold(0u8, |acc, (k, c)| acc | (u8::from(c.to_bits() == ONE) << k));
-            out.push(byte);
-        }
+        out.extend_from_slice(&bit_bytes);
         return PlaneCode::Bits;
     }
     if ternary {
@@ -241,12 +224,46 @@ fn pack_plane(plane: &[f32], hint: Option<[f32; 2]>, out: &mut Vec<u8>) -> Plane
 /// parameters, which a least-squares fit cannot always recover to the bit
 /// (a slow axis next to a fast one). Without a hint, or when it does not
 /// reproduce the plane, the fit is tried, then the plane goes raw.
+///
+/// A large view is packed in blocks of planes on rayon's pool (the
+/// simulation's), and the blocks joined in order: the same bytes as one
+/// pass, about `threads` times sooner.
 pub fn pack(data: &[f32], channels: usize, hints: Option<&[[f32; 2]]>) -> (Vec<u8>, Vec<u8>) {
+    use rayon::prelude::*;
+    let planes = data.len() / CELLS;
+    if planes <= PACK_BLOCK {
+        return pack_block(data, 0, channels, hints);
+    }
+    let blocks: Vec<(Vec<u8>, Vec<u8>)> = data
+        .par_chunks(PACK_BLOCK * CELLS)
+        .enumerate()
+        .map(|(i, block)| pack_block(block, i * PACK_BLOCK, channels, hints))
+        .collect();
+    let mut codes = Vec::with_capacity(planes);
+    let mut bytes = Vec::with_capacity(blocks.iter().map(|b| b.1.len()).sum());
+    for (c, b) in blocks {
+        codes.extend_from_slice(&c);
+        bytes.extend_from_slice(&b);
+    }
+    (codes, bytes)
+}
+
+/// Planes per block of a parallel [`pack`]: 16 robots of a student view.
+const PACK_BLOCK: usize = 64;
+
+/// [`pack`] of the planes in `data`, the first of which is plane `first`
+/// of the view (for its robot's hint).
+fn pack_block(
+    data: &[f32],
+    first: usize,
+    channels: usize,
+    hints: Option<&[[f32; 2]]>,
+) -> (Vec<u8>, Vec<u8>) {
     let planes = data.len() / CELLS;
     let mut codes = Vec::with_capacity(planes);
     let mut bytes = Vec::with_capacity(planes * CELLS / 8);
     for (p, plane) in data.chunks_exact(CELLS).enumerate() {
-        let hint = hints.and_then(|h| h.get(p / channels.max(1)).copied());
+        let hint = hints.and_then(|h| h.get((first + p) / channels.max(1)).copied());
         codes.push(pack_plane(plane, hint, &mut bytes) as u8);
     }
     (codes, bytes)
@@ -465,6 +482,37 @@ mod tests {
                 assert!(bits_eq(&unpack(&codes, &bytes).unwrap(), data));
             }
         }
+    }
+
+    /// A view large enough to be packed in parallel blocks gives the bytes
+    /// of one sequential pass, each robot's planes with its own hint.
+    #[test]
+    fn a_parallel_pack_equals_one_pass() {
+        use codimad_sim::{AutoresetMode, BatchConfig, EnvConfig, TaskKind, VecEnv, View, ViewSet};
+        let mut env = VecEnv::new(BatchConfig {
+            env: EnvConfig::new(TaskKind::Pursuit),
+            num_envs: 37,
+            seed: 11,
+            views: ViewSet::student(),
+            autoreset: AutoresetMode::NextStep,
+        })
+        .unwrap();
+        let actions: Vec<f32> = (0..37 * 3 * 2)
+            .map(|i| ((i % 9) as f32 - 4.0) * 7.0)
+            .collect();
+        for _ in 0..5 {
+            env.step(&actions).unwrap();
+        }
+        let data = env.buffers().view(View::Student);
+        let hints = velocity_hints(&env);
+        assert!(
+            data.len() / CELLS > 2 * PACK_BLOCK,
+            "the view must span several blocks"
+        );
+        let parallel = pack(data, 4, Some(&hints));
+        assert_eq!(parallel, pack_block(data, 0, 4, Some(&hints)));
+        // The hints reached every robot: no velocity plane went raw.
+        assert!(parallel.0.iter().all(|&c| c != PlaneCode::Raw as u8));
     }
 
     #[test]

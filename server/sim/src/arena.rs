@@ -98,8 +98,10 @@ pub struct Arena {
     pub size: f32,
     /// Rectangular obstacles of this episode.
     pub obstacles: Vec<Rect>,
-    /// One byte per unit cell, row-major from (0, 0); 1 = obstacle.
-    occupancy: Vec<u8>,
+    /// One bit per unit cell, row-major from (0, 0); 1 = obstacle. Bits,
+    /// not bytes: the LiDAR channel samples it at scattered cells, and a
+    /// batch's bitmaps (5 KB per env) then stay in the cache.
+    occupancy: Vec<u64>,
     width: usize,
 }
 
@@ -139,7 +141,7 @@ impl Arena {
             }
         }
         let width = size.ceil() as usize;
-        let mut occupancy = vec![0u8; width * width];
+        let mut occupancy = vec![0u64; (width * width).div_ceil(64)];
         for o in &obstacles {
             let x0 = (o.center.x - o.half.x).floor().max(0.0) as usize;
             let x1 = ((o.center.x + o.half.x).ceil() as usize).min(width);
@@ -148,7 +150,8 @@ impl Arena {
             for y in y0..y1 {
                 for x in x0..x1 {
                     if o.contains(Vec2::new(x as f32 + 0.5, y as f32 + 0.5)) {
-                        occupancy[y * width + x] = 1;
+                        let k = y * width + x;
+                        occupancy[k / 64] |= 1 << (k % 64);
                     }
                 }
             }
@@ -164,12 +167,28 @@ impl Arena {
     /// Whether a point is inside an obstacle or outside the walls.
     #[inline]
     pub fn occupied(&self, p: Vec2) -> bool {
-        if !(p.x >= 0.0 && p.y >= 0.0 && p.x < self.size && p.y < self.size) {
+        self.occupied_index(self.axis_index(p.x), self.axis_index(p.y))
+    }
+
+    /// The bitmap column (or row) of coordinate `v`, `None` outside the
+    /// walls (NaN included). Separable, so that a grid computes it once per
+    /// column and once per row.
+    #[inline]
+    pub(crate) fn axis_index(&self, v: f32) -> Option<usize> {
+        (v >= 0.0 && v < self.size).then(|| (v as usize).min(self.width - 1))
+    }
+
+    /// Whether the bitmap cell (x, y) is an obstacle; outside the walls
+    /// (either index `None`) is occupied.
+    #[inline]
+    pub(crate) fn occupied_index(&self, x: Option<usize>, y: Option<usize>) -> bool {
+        let (Some(x), Some(y)) = (x, y) else {
             return true;
-        }
-        let x = (p.x as usize).min(self.width - 1);
-        let y = (p.y as usize).min(self.width - 1);
-        self.occupancy[y * self.width + x] != 0
+        };
+        let k = y * self.width + x;
+        self.occupancy
+            .get(k / 64)
+            .is_some_and(|w| (w >> (k % 64)) & 1 != 0)
     }
 
     /// Whether a disc fits in the arena without touching any obstacle, with `gap` to spare.
@@ -197,6 +216,31 @@ mod tests {
         assert!((r.distance(Vec2::new(15.0, 10.0)) - 3.0).abs() < 1e-6);
         // Corner (12, 11) to (15, 15): 3-4-5 triangle.
         assert!((r.distance(Vec2::new(15.0, 15.0)) - 5.0).abs() < 1e-6);
+    }
+
+    /// The occupancy bits say, for every unit cell, whether an obstacle
+    /// holds the cell's centre; points outside the walls are occupied.
+    #[test]
+    fn the_occupancy_bits_match_the_obstacles() {
+        let cfg = CommonConfig::default();
+        for seed in 0..20 {
+            let a = Arena::generate(&cfg, &mut SimRng::new(seed), &[]);
+            let w = cfg.arena_size.ceil() as usize;
+            for y in 0..w {
+                for x in 0..w {
+                    let c = Vec2::new(x as f32 + 0.5, y as f32 + 0.5);
+                    let want = a.obstacles.iter().any(|o| o.contains(c));
+                    assert_eq!(a.occupied(c), want, "seed {seed} cell ({x}, {y})");
+                }
+            }
+            for p in [
+                Vec2::new(-0.1, 5.0),
+                Vec2::new(5.0, 200.0),
+                Vec2::new(f32::NAN, 1.0),
+            ] {
+                assert!(a.occupied(p), "{p:?}");
+            }
+        }
     }
 
     #[test]

@@ -402,11 +402,7 @@ impl Env {
         let (lidar, vel) = out.split_at_mut(CELLS);
         let rl = c.lidar_range;
         let map = GridMap::local(p, half);
-        let rl2 = rl * rl;
-        for (k, slot) in lidar.iter_mut().enumerate() {
-            let q = map.center(k / crate::obs::GRID, k % crate::obs::GRID);
-            *slot = ((q - p).length_squared() <= rl2 && self.arena.occupied(q)) as u8 as f32;
-        }
+        map.range_occupancy(lidar, p, rl, &self.arena);
         let clip = Some((p, rl));
         for (j, &q) in self.robot_pos.iter().enumerate() {
             if j != i {

@@ -8,6 +8,7 @@
 
 use serde::{Deserialize, Serialize};
 
+use crate::arena::Arena;
 use crate::arena::Rect;
 use crate::Vec2;
 
@@ -157,10 +158,24 @@ impl GridMap {
     /// Centre of cell (row, col).
     #[inline]
     pub(crate) fn center(&self, row: usize, col: usize) -> Vec2 {
-        Vec2::new(
-            self.top_left.x + (col as f32 + 0.5) * self.cell,
-            self.top_left.y - (row as f32 + 0.5) * self.cell,
-        )
+        Vec2::new(self.col_x(col), self.row_y(row))
+    }
+
+    /// The x of every column's cell centres (the x of [`Self::center`]).
+    #[inline]
+    pub(crate) fn col_x(&self, col: usize) -> f32 {
+        self.top_left.x + (col as f32 + 0.5) * self.cell
+    }
+
+    /// The y of every row's cell centres (the y of [`Self::center`]).
+    #[inline]
+    pub(crate) fn row_y(&self, row: usize) -> f32 {
+        self.top_left.y - (row as f32 + 0.5) * self.cell
+    }
+
+    /// [`Self::col_x`] of every column.
+    pub(crate) fn xs(&self) -> [f32; GRID] {
+        std::array::from_fn(|col| self.col_x(col))
     }
 
     /// Range of rows and columns whose cells may intersect the box `[lo, hi]`.
@@ -180,6 +195,39 @@ impl GridMap {
             c0.max(0.0) as usize,
             (c1.min(g - 1.0)) as usize,
         ))
+    }
+
+    /// Writes 1 where a cell's centre lies within `range` of `p` and the
+    /// arena is occupied there, 0 elsewhere (the LiDAR channel's static part).
+    ///
+    /// Only the cells that meet the range disc's bounding box, grown by one
+    /// cell so that rounding cannot leave one out, are tested; every other
+    /// cell is farther than `range` and stays 0. Centres, distances and
+    /// bitmap indices are separable (x by column, y by row), so each is
+    /// computed once per column or row, with the arithmetic of
+    /// [`Self::center`], `length_squared` and [`Arena::occupied`]. The result
+    /// is the per-cell test's, bit for bit
+    /// (`range_occupancy_equals_the_full_test`).
+    pub(crate) fn range_occupancy(&self, out: &mut [f32], p: Vec2, range: f32, arena: &Arena) {
+        out.fill(0.0);
+        let r2 = range * range;
+        let reach = Vec2::splat(range + self.cell);
+        let Some((r0, r1, c0, c1)) = self.span(p - reach, p + reach) else {
+            return;
+        };
+        let xs = self.xs();
+        let dx2: [f32; GRID] = std::array::from_fn(|c| (xs[c] - p.x) * (xs[c] - p.x));
+        let xi: [Option<usize>; GRID] = std::array::from_fn(|c| arena.axis_index(xs[c]));
+        for row in r0..=r1 {
+            let y = self.row_y(row);
+            let dy2 = (y - p.y) * (y - p.y);
+            let yi = arena.axis_index(y);
+            let cells = &mut out[row * GRID..(row + 1) * GRID];
+            for col in c0..=c1 {
+                let hit = dx2[col] + dy2 <= r2 && arena.occupied_index(xi[col], yi);
+                cells[col] = hit as u8 as f32;
+            }
+        }
     }
 
     /// Sets cells whose centre lies within `radius` of `c` (at least the cell
@@ -269,19 +317,46 @@ impl GridMap {
     }
 }
 
+/// The normalised cell-centre offsets of the ego-velocity field: `u` of
+/// each column (x right), exact in `f32` and computed at compile time.
+pub const FIELD_U: [f32; GRID] = offsets(false);
+/// The normalised cell-centre offsets of each row, `w` (y up).
+pub const FIELD_W: [f32; GRID] = offsets(true);
+
+const fn offsets(rows: bool) -> [f32; GRID] {
+    let half = GRID as f32 / 2.0;
+    let mut out = [0.0f32; GRID];
+    let mut i = 0;
+    while i < GRID {
+        out[i] = if rows {
+            (half - i as f32 - 0.5) / half
+        } else {
+            (i as f32 + 0.5 - half) / half
+        };
+        i += 1;
+    }
+    out
+}
+
+/// Writes the linear field `a·u + b·w` over the grid into `out` (one
+/// plane, row-major): the ego-velocity channel with `(a, b) = v / v_max`.
+/// The one definition of its arithmetic, which a client rebuilding a
+/// packed view must repeat bit for bit (docs/protocol.md).
+pub fn linear_field(a: f32, b: f32, out: &mut [f32]) {
+    for (cells, &w) in out.chunks_exact_mut(GRID).zip(&FIELD_W) {
+        let bw = b * w;
+        for (cell, &u) in cells.iter_mut().zip(&FIELD_U) {
+            *cell = a * u + bw;
+        }
+    }
+}
+
 /// Writes the ego-velocity field: `f(u, w) = (vx u + vy w) / v_max` with
 /// `u, w` the cell centre's normalised offsets in (-1, 1) (x right, y up).
 /// The velocity is read back exactly by least squares, see [`read_velocity`].
 pub(crate) fn velocity_field(out: &mut [f32], v: Vec2, max_speed: f32) {
     let a = v / max_speed;
-    let half = GRID as f32 / 2.0;
-    for row in 0..GRID {
-        let w = (half - row as f32 - 0.5) / half;
-        for col in 0..GRID {
-            let u = (col as f32 + 0.5 - half) / half;
-            out[row * GRID + col] = a.x * u + a.y * w;
-        }
-    }
+    linear_field(a.x, a.y, out);
 }
 
 /// Reads `[vx, vy]` back from an ego-velocity channel (least squares on the
@@ -304,4 +379,46 @@ pub fn read_velocity(channel: &[f32], max_speed: f32) -> [f32; 2] {
         (su / uu * max_speed as f64) as f32,
         (sw / uu * max_speed as f64) as f32,
     ]
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::rng::SimRng;
+
+    /// The bounded, separable loop of `range_occupancy` against the test
+    /// on every cell, on random arenas, for grids of several widths and
+    /// positions inside, at and beyond the walls.
+    #[test]
+    fn range_occupancy_equals_the_full_test() {
+        let cfg = crate::config::CommonConfig {
+            obstacles_min: 8,
+            obstacles_max: 12,
+            ..Default::default()
+        };
+        let mut rng = SimRng::new(7);
+        for k in 0..400 {
+            // A new arena every 40 positions.
+            let arena = Arena::generate(&cfg, &mut SimRng::new(k / 40), &[]);
+            let p = Vec2::new(rng.range_f32(-20.0, 220.0), rng.range_f32(-20.0, 220.0));
+            let half = rng.range_f32(20.0, 130.0);
+            let range = rng.range_f32(0.0, 1.5 * half);
+            let map = GridMap::local(p, half);
+            let mut got = vec![f32::NAN; CELLS];
+            map.range_occupancy(&mut got, p, range, &arena);
+            let want: Vec<f32> = (0..CELLS)
+                .map(|k| {
+                    let q = map.center(k / GRID, k % GRID);
+                    ((q - p).length_squared() <= range * range && arena.occupied(q)) as u8 as f32
+                })
+                .collect();
+            assert!(
+                got.iter()
+                    .zip(&want)
+                    .all(|(a, b)| a.to_bits() == b.to_bits()),
+                "p {p:?} half {half} range {range}"
+            );
+            assert!(got.contains(&1.0) || !want.contains(&1.0));
+        }
+    }
 }

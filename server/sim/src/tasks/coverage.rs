@@ -2,7 +2,7 @@
 
 use crate::arena::Arena;
 use crate::config::{CommonConfig, CoverageConfig};
-use crate::obs::GridMap;
+use crate::obs::{GridMap, GRID};
 use crate::tasks::{Ctx, TaskStep};
 use crate::Vec2;
 
@@ -106,16 +106,7 @@ impl Coverage {
     /// 1 where a free cell is still uncovered, 0 where covered, blocked or outside.
     #[inline]
     pub fn uncovered_at(&self, p: Vec2) -> f32 {
-        if p.x < 0.0 || p.y < 0.0 {
-            return 0.0;
-        }
-        let gx = (p.x / self.cfg.cell_size) as usize;
-        let gy = (p.y / self.cfg.cell_size) as usize;
-        if gx >= self.side || gy >= self.side {
-            return 0.0;
-        }
-        let i = gy * self.side + gx;
-        (self.free[i] && !self.covered[i]) as u8 as f32
+        self.uncovered_index(self.axis_cell(p.x), self.axis_cell(p.y))
     }
 
     /// Centres of the free cells still uncovered (for scripted teams and plots).
@@ -142,20 +133,53 @@ impl Coverage {
     /// its area, since sampling at its centres would never show two of every
     /// eight coverage columns and rows (36 % of the cells).
     pub(crate) fn render(&self, map: &GridMap, clip: Option<(Vec2, f32)>, out: &mut [f32]) {
-        let coarse = map.cell() > self.cfg.cell_size;
-        for (k, slot) in out.iter_mut().enumerate() {
-            let p = map.center(k / crate::obs::GRID, k % crate::obs::GRID);
-            if let Some((c, r)) = clip {
-                if (p - c).length_squared() > r * r {
-                    continue;
+        if map.cell() > self.cfg.cell_size {
+            for (k, slot) in out.iter_mut().enumerate() {
+                let p = map.center(k / GRID, k % GRID);
+                if clip.is_none_or(|(c, r)| (p - c).length_squared() <= r * r) {
+                    *slot = self.uncovered_share(p, map.cell());
                 }
             }
-            *slot = if coarse {
-                self.uncovered_share(p, map.cell())
-            } else {
-                self.uncovered_at(p)
-            };
+            return;
         }
+        // The fine map: centres, clip distances and coverage indices are
+        // separable (x by column, y by row), computed once per column and
+        // row with the arithmetic of `map.center`, `length_squared` and
+        // `uncovered_at`, so the channel is the per-cell one bit for bit.
+        let xs = map.xs();
+        let (cx, cy, r2) = clip.map_or((0.0, 0.0, f32::INFINITY), |(c, r)| (c.x, c.y, r * r));
+        let dx2: [f32; GRID] = std::array::from_fn(|c| (xs[c] - cx) * (xs[c] - cx));
+        let gx: [Option<usize>; GRID] = std::array::from_fn(|c| self.axis_cell(xs[c]));
+        for (row, cells) in out.chunks_exact_mut(GRID).enumerate() {
+            let y = map.row_y(row);
+            let dy2 = (y - cy) * (y - cy);
+            let gy = self.axis_cell(y);
+            for (col, slot) in cells.iter_mut().enumerate() {
+                if clip.is_none() || dx2[col] + dy2 <= r2 {
+                    *slot = self.uncovered_index(gx[col], gy);
+                }
+            }
+        }
+    }
+
+    /// The coverage column (or row) of coordinate `v`, `None` outside.
+    #[inline]
+    fn axis_cell(&self, v: f32) -> Option<usize> {
+        if v < 0.0 {
+            return None;
+        }
+        let g = (v / self.cfg.cell_size) as usize;
+        (g < self.side).then_some(g)
+    }
+
+    /// 1 where coverage cell (gx, gy) is free and uncovered, else 0.
+    #[inline]
+    fn uncovered_index(&self, gx: Option<usize>, gy: Option<usize>) -> f32 {
+        let (Some(gx), Some(gy)) = (gx, gy) else {
+            return 0.0;
+        };
+        let i = gy * self.side + gx;
+        (self.free[i] && !self.covered[i]) as u8 as f32
     }
 
     /// Share of the square of side `side` centred on `p` that is free and
@@ -251,6 +275,34 @@ mod tests {
                 out[row * crate::obs::GRID + col] > 0.0,
                 "cell at {q:?} not shown"
             );
+        }
+    }
+
+    /// The fine (student) map, rendered with separable columns and rows,
+    /// equals `uncovered_at` at every cell centre inside the clip disc, bit
+    /// for bit, for windows inside and beyond the walls.
+    #[test]
+    fn the_fine_map_equals_the_per_cell_lookup() {
+        use crate::rng::SimRng;
+        use crate::Vec2;
+        let env = Env::new(Arc::new(EnvConfig::new(TaskKind::Coverage)), 9);
+        let TaskState::Coverage(c) = env.task() else {
+            panic!("not coverage");
+        };
+        let mut rng = SimRng::new(3);
+        for _ in 0..300 {
+            let p = Vec2::new(rng.range_f32(-30.0, 230.0), rng.range_f32(-30.0, 230.0));
+            let half = rng.range_f32(10.0, 70.0);
+            let map = GridMap::local(p, half);
+            let clip = (rng.range_f32(0.0, 1.0) < 0.8).then(|| (p, rng.range_f32(0.0, 1.6 * half)));
+            let mut got = vec![0.0f32; crate::obs::CELLS];
+            c.render(&map, clip, &mut got);
+            for (k, g) in got.iter().enumerate() {
+                let q = map.center(k / crate::obs::GRID, k % crate::obs::GRID);
+                let inside = clip.is_none_or(|(cc, r)| (q - cc).length_squared() <= r * r);
+                let want = if inside { c.uncovered_at(q) } else { 0.0 };
+                assert_eq!(g.to_bits(), want.to_bits(), "p {p:?} half {half} cell {k}");
+            }
         }
     }
 }

@@ -20,6 +20,7 @@ use std::path::Path;
 use std::sync::OnceLock;
 
 use anyhow::{anyhow, ensure, Context, Result};
+use plotters::coord::types::RangedCoordf64;
 use plotters::coord::Shift;
 use plotters::prelude::*;
 
@@ -235,6 +236,99 @@ fn runs_without_sharp_turns(px: &[(i32, i32)]) -> Vec<std::ops::Range<usize>> {
     runs
 }
 
+/// A chart of f64 axes.
+type Chart<'a, DB> = ChartContext<'a, DB, Cartesian2d<RangedCoordf64, RangedCoordf64>>;
+
+/// A chart on `area` with `title` above it, room for the tick labels
+/// (`y_room` pixels left of the axis) and the data ranges `x` and `y`.
+fn chart_on<'a, DB: DrawingBackend>(
+    area: &'a DrawingArea<DB, Shift>,
+    title: &str,
+    y_room: u32,
+    x: std::ops::Range<f64>,
+    y: std::ops::Range<f64>,
+) -> Result<Chart<'a, DB>> {
+    ChartBuilder::on(area)
+        .caption(title, (FAMILY, 16))
+        .margin(12)
+        .x_label_area_size(40)
+        .y_label_area_size(y_room)
+        .build_cartesian_2d(x, y)
+        .map_err(de)
+}
+
+/// The legend of the series drawn with labels, at `pos`.
+fn draw_legend<'a, DB: DrawingBackend + 'a>(
+    chart: &mut Chart<'a, DB>,
+    pos: SeriesLabelPosition,
+) -> Result<()> {
+    chart
+        .configure_series_labels()
+        .position(pos)
+        .label_font((FAMILY, 12))
+        .background_style(WHITE.mix(0.85))
+        .border_style(RGBColor(180, 180, 180))
+        .draw()
+        .map_err(de)
+}
+
+/// The axes: `labels` ticks a side labelled by [`fmt_tick`] for tick
+/// spacings `steps`, the axis labels and, with `grid`, light grid lines.
+fn draw_mesh<'a, DB: DrawingBackend + 'a>(
+    chart: &mut Chart<'a, DB>,
+    (x_label, y_label): (&str, &str),
+    labels: usize,
+    (x_step, y_step): (f64, f64),
+    grid: bool,
+) -> Result<()> {
+    let (x_fmt, y_fmt) = (
+        |v: &f64| fmt_tick(*v, x_step),
+        |v: &f64| fmt_tick(*v, y_step),
+    );
+    let mut mesh = chart.configure_mesh();
+    mesh.x_labels(labels)
+        .y_labels(labels)
+        .x_desc(x_label)
+        .y_desc(y_label)
+        .x_label_formatter(&x_fmt)
+        .y_label_formatter(&y_fmt)
+        .label_style((FAMILY, 12))
+        .axis_desc_style((FAMILY, 13))
+        .light_line_style(RGBColor(240, 240, 240))
+        .bold_line_style(RGBColor(222, 222, 222));
+    if !grid {
+        mesh.disable_mesh();
+    }
+    mesh.draw().map_err(de)
+}
+
+/// Draws every layer's points, moved by `place` (for clamping), with a
+/// legend entry for each named layer; whether any layer was named.
+fn draw_layers<'a, DB: DrawingBackend + 'a>(
+    chart: &mut Chart<'a, DB>,
+    layers: &[Layer],
+    place: impl Fn((f64, f64)) -> (f64, f64),
+) -> Result<bool> {
+    let mut named = false;
+    for l in layers {
+        let (color, radius) = (rgb(l.color), l.radius);
+        let series = chart
+            .draw_series(
+                l.points
+                    .iter()
+                    .map(|&q| Circle::new(place(q), radius, color.filled())),
+            )
+            .map_err(de)?;
+        if let Some(name) = &l.name {
+            named = true;
+            series
+                .label(name.clone())
+                .legend(move |(x, y)| Circle::new((x + 8, y), radius.max(3), color.filled()));
+        }
+    }
+    Ok(named)
+}
+
 /// One curve: its legend name and its (x, y) points (non-finite ones are
 /// left out).
 pub struct Series {
@@ -310,28 +404,9 @@ fn line_panel<DB: DrawingBackend>(
     let Some(((x0, x1), (y0, y1))) = bounds(all.iter().copied()) else {
         return empty_panel(area, &p.title);
     };
-    let mut chart = ChartBuilder::on(area)
-        .caption(&p.title, (FAMILY, 16))
-        .margin(10)
-        .x_label_area_size(40)
-        .y_label_area_size(62)
-        .build_cartesian_2d(x0..x1, y0..y1)
-        .map_err(de)?;
-    let (xs, ys) = ((x1 - x0) / 5.0, (y1 - y0) / 5.0);
-    chart
-        .configure_mesh()
-        .x_labels(6)
-        .y_labels(6)
-        .x_desc(x_label)
-        .y_desc(&p.y_label)
-        .x_label_formatter(&|v| fmt_tick(*v, xs))
-        .y_label_formatter(&|v| fmt_tick(*v, ys))
-        .label_style((FAMILY, 12))
-        .axis_desc_style((FAMILY, 13))
-        .light_line_style(RGBColor(240, 240, 240))
-        .bold_line_style(RGBColor(222, 222, 222))
-        .draw()
-        .map_err(de)?;
+    let mut chart = chart_on(area, &p.title, 62, x0..x1, y0..y1)?;
+    let steps = ((x1 - x0) / 5.0, (y1 - y0) / 5.0);
+    draw_mesh(&mut chart, (x_label, &p.y_label), 6, steps, true)?;
     for (i, s) in p.series.iter().enumerate() {
         let color = rgb(palette(i));
         let pts: Vec<(f64, f64)> = s
@@ -372,14 +447,7 @@ fn line_panel<DB: DrawingBackend>(
         }
     }
     if p.series.len() > 1 {
-        chart
-            .configure_series_labels()
-            .position(emptiest_corner(&all, (x0, x1), (y0, y1)))
-            .label_font((FAMILY, 12))
-            .background_style(WHITE.mix(0.85))
-            .border_style(RGBColor(180, 180, 180))
-            .draw()
-            .map_err(de)?;
+        draw_legend(&mut chart, emptiest_corner(&all, (x0, x1), (y0, y1)))?;
     }
     Ok(())
 }
@@ -429,54 +497,12 @@ impl Figure for ScatterFigure {
             .iter()
             .zip(root.split_evenly((1, self.panels.len().max(1))))
         {
-            let mut chart = ChartBuilder::on(&area)
-                .caption(&p.title, (FAMILY, 16))
-                .margin(12)
-                .x_label_area_size(40)
-                .y_label_area_size(52)
-                .build_cartesian_2d(-r..r, -r..r)
-                .map_err(de)?;
-            chart
-                .configure_mesh()
-                .x_labels(5)
-                .y_labels(5)
-                .x_desc(&self.x_label)
-                .y_desc(&self.y_label)
-                .x_label_formatter(&|v| fmt_tick(*v, r / 2.0))
-                .y_label_formatter(&|v| fmt_tick(*v, r / 2.0))
-                .label_style((FAMILY, 12))
-                .axis_desc_style((FAMILY, 13))
-                .light_line_style(RGBColor(242, 242, 242))
-                .bold_line_style(RGBColor(222, 222, 222))
-                .draw()
-                .map_err(de)?;
+            let mut chart = chart_on(&area, &p.title, 52, -r..r, -r..r)?;
+            let labels = (self.x_label.as_str(), self.y_label.as_str());
+            draw_mesh(&mut chart, labels, 5, (r / 2.0, r / 2.0), true)?;
             let clamp = |(x, y): (f64, f64)| (x.clamp(-r, r), y.clamp(-r, r));
-            let mut named = false;
-            for l in &p.layers {
-                let (color, radius) = (rgb(l.color), l.radius);
-                let series = chart
-                    .draw_series(
-                        l.points
-                            .iter()
-                            .map(|&q| Circle::new(clamp(q), radius, color.filled())),
-                    )
-                    .map_err(de)?;
-                if let Some(name) = &l.name {
-                    named = true;
-                    series.label(name.clone()).legend(move |(x, y)| {
-                        Circle::new((x + 8, y), radius.max(3), color.filled())
-                    });
-                }
-            }
-            if named {
-                chart
-                    .configure_series_labels()
-                    .position(SeriesLabelPosition::UpperLeft)
-                    .label_font((FAMILY, 12))
-                    .background_style(WHITE.mix(0.85))
-                    .border_style(RGBColor(180, 180, 180))
-                    .draw()
-                    .map_err(de)?;
+            if draw_layers(&mut chart, &p.layers, clamp)? {
+                draw_legend(&mut chart, SeriesLabelPosition::UpperLeft)?;
             }
         }
         Ok(())
@@ -565,26 +591,9 @@ impl Figure for ArenaFigure {
 }
 
 fn arena_panel<DB: DrawingBackend>(p: &ArenaPanel, area: &DrawingArea<DB, Shift>) -> Result<()> {
-    let mut chart = ChartBuilder::on(area)
-        .caption(&p.title, (FAMILY, 16))
-        .margin(12)
-        .x_label_area_size(40)
-        .y_label_area_size(52)
-        .build_cartesian_2d(0.0..p.side, 0.0..p.side)
-        .map_err(de)?;
-    chart
-        .configure_mesh()
-        .disable_mesh()
-        .x_labels(5)
-        .y_labels(5)
-        .x_desc("x (arena units)")
-        .y_desc("y (arena units)")
-        .x_label_formatter(&|v| fmt_tick(*v, p.side / 4.0))
-        .y_label_formatter(&|v| fmt_tick(*v, p.side / 4.0))
-        .label_style((FAMILY, 12))
-        .axis_desc_style((FAMILY, 13))
-        .draw()
-        .map_err(de)?;
+    let mut chart = chart_on(area, &p.title, 52, 0.0..p.side, 0.0..p.side)?;
+    let labels = ("x (arena units)", "y (arena units)");
+    draw_mesh(&mut chart, labels, 5, (p.side / 4.0, p.side / 4.0), false)?;
     chart
         .draw_series(std::iter::once(Rectangle::new(
             [(0.0, 0.0), (p.side, p.side)],
@@ -647,32 +656,11 @@ fn arena_panel<DB: DrawingBackend>(p: &ArenaPanel, area: &DrawingArea<DB, Shift>
             Shape::Segment { from, .. } => from,
         }))
         .collect();
-    let mut named = false;
-    for l in &p.tracks {
-        let (color, radius) = (rgb(l.color), l.radius);
-        let series = chart
-            .draw_series(
-                l.points
-                    .iter()
-                    .map(|&q| Circle::new(q, radius, color.filled())),
-            )
-            .map_err(de)?;
-        if let Some(name) = &l.name {
-            named = true;
-            series
-                .label(name.clone())
-                .legend(move |(x, y)| Circle::new((x + 8, y), 4, color.filled()));
-        }
-    }
-    if named {
-        chart
-            .configure_series_labels()
-            .position(emptiest_corner(&occupied, (0.0, p.side), (0.0, p.side)))
-            .label_font((FAMILY, 12))
-            .background_style(WHITE.mix(0.85))
-            .border_style(RGBColor(180, 180, 180))
-            .draw()
-            .map_err(de)?;
+    if draw_layers(&mut chart, &p.tracks, |q| q)? {
+        draw_legend(
+            &mut chart,
+            emptiest_corner(&occupied, (0.0, p.side), (0.0, p.side)),
+        )?;
     }
     Ok(())
 }

@@ -67,7 +67,29 @@ fn bench_env_json_has_the_documented_keys() {
     }
     assert_eq!(v["envs"], 4);
     assert_eq!(v["view"], "student");
+    assert_eq!(v["encoding"], "f32");
     assert!(v["env_steps_per_s"].as_f64().unwrap() > 0.0);
+    // Packed: the student view's 49,152 bytes per env-step shrink at
+    // least tenfold (docs/benchmarks.md: about 800 on pursuit).
+    let p = last_json(&codimad(&[
+        "bench",
+        "env",
+        "--task",
+        "pursuit",
+        "--envs",
+        "4",
+        "--steps",
+        "20",
+        "--encoding",
+        "packed",
+        "--json",
+    ]));
+    assert_eq!(p["encoding"], "packed");
+    let bytes = p["packed_bytes_per_env_step"].as_f64().unwrap();
+    assert!(
+        bytes > 0.0 && bytes < 4915.0,
+        "{bytes} packed bytes per env-step"
+    );
 }
 
 #[test]

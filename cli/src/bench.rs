@@ -79,13 +79,15 @@ pub struct EnvBenchArgs {
     #[arg(long, value_enum, default_value_t = BenchView::Student)]
     view: BenchView,
     /// `packed`: after every step, also encode the rendered views as a
-    /// server does for a session with `obs_encoding: packed` (one thread, as
-    /// the server's codec), and print the packed bytes per env-step.
+    /// server does for a session with `obs_encoding: packed` (the server's
+    /// codec: blocks of 64 planes in parallel), and print the bytes per
+    /// env-step (the packed grids, plus the state as the `f32` it stays).
+    /// Needs a view to pack (not `--view none`).
     #[arg(long, value_enum, default_value_t = BenchEncoding::F32)]
     encoding: BenchEncoding,
     /// Timed batch steps (after 20 warm-up steps).
-    #[arg(long, default_value_t = 400)]
-    steps: usize,
+    #[arg(long, default_value_t = 400, value_parser = clap::value_parser!(u32).range(1..))]
+    steps: u32,
     /// Team size N.
     #[arg(long)]
     n_robots: Option<usize>,
@@ -117,14 +119,17 @@ impl BenchView {
         }
     }
 
-    fn name(self) -> &'static str {
-        match self {
-            Self::Student => "student",
-            Self::Oracle => "oracle",
-            Self::All => "all",
-            Self::None => "none",
-        }
+    /// Its name on the command line (clap's).
+    fn name(self) -> String {
+        value_name(self)
     }
+}
+
+/// A `ValueEnum` value's name on the command line.
+fn value_name(v: impl clap::ValueEnum) -> String {
+    v.to_possible_value()
+        .map(|p| p.get_name().to_string())
+        .unwrap_or_default()
 }
 
 /// The observation encoding `bench env` produces.
@@ -137,15 +142,18 @@ pub enum BenchEncoding {
 }
 
 /// Packs every grid view of `vec` as the server's codec does; returns the
-/// packed bytes (codes and planes).
+/// bytes a packed session sends for them: codes and planes of the grids,
+/// and the state (which has no planes) as its `f32`s.
 fn pack_views(vec: &VecEnv, views: ViewSet) -> usize {
     let hints = codimad_proto::pack::velocity_hints(vec);
     views
         .iter()
-        .filter(|v| v.channels() > 0)
         .map(|v| {
-            let (codes, bytes) =
-                codimad_proto::pack::pack(vec.buffers().view(v), v.channels(), Some(&hints));
+            let data = vec.buffers().view(v);
+            if v.channels() == 0 {
+                return std::mem::size_of_val(data);
+            }
+            let (codes, bytes) = codimad_proto::pack::pack(data, v.channels(), Some(&hints));
             codes.len() + bytes.len()
         })
         .sum()
@@ -226,6 +234,11 @@ fn mappo_bench(a: MappoBenchArgs) -> Result<()> {
 fn env_bench(a: EnvBenchArgs) -> Result<()> {
     let views = a.view.views();
     let packed = a.encoding == BenchEncoding::Packed;
+    anyhow::ensure!(
+        !(packed && a.view == BenchView::None),
+        "--encoding packed needs a view to pack: pick --view student, oracle or all"
+    );
+    let steps = a.steps as usize;
     let cfg = crate::env_config(a.task, a.n_robots, None)?;
     let mut vec = VecEnv::new(BatchConfig {
         env: cfg,
@@ -248,15 +261,15 @@ fn env_bench(a: EnvBenchArgs) -> Result<()> {
     }
     let mut packed_bytes = 0usize;
     let t0 = Instant::now();
-    for s in 0..a.steps {
+    for s in 0..steps {
         vec.step(&pool[(s % k) * per..(s % k + 1) * per])?;
         if packed {
             packed_bytes += pack_views(&vec, views);
         }
     }
     let secs = t0.elapsed().as_secs_f64();
-    let packed_per_env_step = packed_bytes as f64 / (a.steps * a.envs) as f64;
-    let env_steps = (a.steps * a.envs) as f64 / secs;
+    let packed_per_env_step = packed_bytes as f64 / (steps * a.envs) as f64;
+    let env_steps = (steps * a.envs) as f64 / secs;
     let threads = std::thread::available_parallelism()
         .map(|n| n.get())
         .unwrap_or(1);
@@ -273,7 +286,7 @@ fn env_bench(a: EnvBenchArgs) -> Result<()> {
         n,
         env_steps,
         env_steps * n as f64,
-        secs * 1e6 / a.steps as f64,
+        secs * 1e6 / steps as f64,
         threads
     );
     if a.json {
@@ -283,7 +296,7 @@ fn env_bench(a: EnvBenchArgs) -> Result<()> {
                 "task": a.task.name(),
                 "envs": a.envs,
                 "view": a.view.name(),
-                "encoding": if packed { "packed" } else { "f32" },
+                "encoding": value_name(a.encoding),
                 "packed_bytes_per_env_step": packed.then_some(packed_per_env_step),
                 "n_robots": n,
                 "steps": a.steps,

@@ -144,28 +144,37 @@ pub fn render(fig: &impl Figure, format: Format) -> Result<Vec<u8>> {
 }
 
 /// Draws `fig` into `out` (PNG or SVG by its extension), through a
-/// temporary file so that a failed run leaves no half-written figure.
+/// temporary file of this process beside it, so that a failed run leaves
+/// no half-written figure and two processes drawing the same figure do not
+/// write into one temporary file.
 pub fn save(fig: &impl Figure, out: &Path) -> Result<()> {
     let bytes = render(fig, Format::of(out)?)?;
     let mut tmp = out.as_os_str().to_owned();
-    tmp.push(".tmp");
+    tmp.push(format!(".{}.tmp", std::process::id()));
     let tmp = std::path::PathBuf::from(tmp);
-    std::fs::write(&tmp, bytes).with_context(|| format!("writing {}", tmp.display()))?;
-    std::fs::rename(&tmp, out).with_context(|| format!("writing {}", out.display()))
+    let written = std::fs::write(&tmp, bytes).and_then(|()| std::fs::rename(&tmp, out));
+    if written.is_err() {
+        // Best effort: the error below is the one to report.
+        let _ = std::fs::remove_file(&tmp);
+    }
+    written.with_context(|| format!("writing {}", out.display()))
 }
 
 /// A tick label with as many decimals as the tick spacing `step` needs;
-/// thousands and millions as `k` and `M`.
+/// thousands and millions as `k` and `M` (the decimals counted in those
+/// units, so that close ticks such as 57.5k and 58k stay apart).
 pub fn fmt_tick(v: f64, step: f64) -> String {
     let a = v.abs().max(step.abs());
+    let decimals = |step: f64| (-(step.abs().max(1e-12)).log10()).ceil().clamp(0.0, 4.0) as usize;
     if a >= 1e6 {
-        let d = if step.abs() >= 1e6 { 0 } else { 1 };
+        let d = decimals(step / 1e6);
         format!("{:.d$}M", v / 1e6)
     } else if a >= 1e4 {
-        format!("{:.0}k", v / 1e3)
+        let d = decimals(step / 1e3);
+        format!("{:.d$}k", v / 1e3)
     } else {
-        let decimals = (-(step.abs().max(1e-12)).log10()).ceil().clamp(0.0, 4.0) as usize;
-        format!("{v:.decimals$}")
+        let d = decimals(step);
+        format!("{v:.d$}")
     }
 }
 
@@ -248,6 +257,15 @@ fn chart_on<'a, DB: DrawingBackend>(
     x: std::ops::Range<f64>,
     y: std::ops::Range<f64>,
 ) -> Result<Chart<'a, DB>> {
+    for (axis, r) in [("x", &x), ("y", &y)] {
+        // plotters asserts on a non-finite axis; an empty one draws nothing.
+        anyhow::ensure!(
+            r.start.is_finite() && r.end.is_finite() && r.start < r.end,
+            "{title}: the {axis} axis needs finite bounds with start < end, got {}..{}",
+            r.start,
+            r.end
+        );
+    }
     ChartBuilder::on(area)
         .caption(title, (FAMILY, 16))
         .margin(12)
@@ -316,6 +334,7 @@ fn draw_layers<'a, DB: DrawingBackend + 'a>(
             .draw_series(
                 l.points
                     .iter()
+                    .filter(|(x, y)| x.is_finite() && y.is_finite())
                     .map(|&q| Circle::new(place(q), radius, color.filled())),
             )
             .map_err(de)?;
@@ -862,12 +881,51 @@ mod tests {
     }
 
     #[test]
+    fn a_bad_range_is_an_error_and_bad_points_are_dropped() {
+        let scatter = |range: f64, points: Vec<(f64, f64)>| ScatterFigure {
+            panels: vec![ScatterPanel {
+                title: "actions".into(),
+                layers: vec![Layer {
+                    name: Some("samples".into()),
+                    points,
+                    color: palette(0),
+                    radius: 3,
+                }],
+            }],
+            range,
+            x_label: "vx".into(),
+            y_label: "vy".into(),
+        };
+        for r in [-50.0, 0.0, f64::NAN, f64::INFINITY] {
+            let e = render(&scatter(r, vec![(1.0, 2.0)]), Format::Svg).unwrap_err();
+            assert!(e.to_string().contains("finite bounds"), "range {r}: {e}");
+        }
+        let ok = scatter(
+            50.0,
+            vec![(1.0, 2.0), (f64::NAN, 0.0), (0.0, f64::INFINITY)],
+        );
+        let svg = String::from_utf8(render(&ok, Format::Svg).unwrap()).unwrap();
+        assert_eq!(
+            svg.matches("<circle").count(),
+            1 + 1,
+            "one point and its legend mark"
+        );
+    }
+
+    #[test]
     fn ticks_use_k_and_m_and_enough_decimals() {
         assert_eq!(fmt_tick(1_200_000.0, 200_000.0), "1.2M");
         assert_eq!(fmt_tick(2_000_000.0, 1_000_000.0), "2M");
         assert_eq!(fmt_tick(40_000.0, 20_000.0), "40k");
         assert_eq!(fmt_tick(0.55, 0.05), "0.55");
         assert_eq!(fmt_tick(12.0, 2.0), "12");
+        // Close ticks on a narrow throughput or step axis stay apart.
+        let narrow: Vec<String> = [57_000.0, 57_500.0, 58_000.0, 58_500.0]
+            .iter()
+            .map(|&v| fmt_tick(v, 400.0))
+            .collect();
+        assert_eq!(narrow, ["57.0k", "57.5k", "58.0k", "58.5k"]);
+        assert_eq!(fmt_tick(1_210_000.0, 2_000.0), "1.210M");
     }
 
     #[test]

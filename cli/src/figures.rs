@@ -139,69 +139,7 @@ pub fn fig4(data: &Dataset, codimad: &Path, bc: &Path, out: &Path) -> Result<Str
     };
     let in1 = samples.iter().filter(|a| nearest(a) == 1).count();
     let vmax = f64::from(data.manifest.env.common.max_speed);
-    let pts = |v: &[[f32; 2]]| -> Vec<(f64, f64)> {
-        v.iter()
-            .map(|a| (f64::from(a[0]), f64::from(a[1])))
-            .collect()
-    };
-    let cluster = |l: usize| -> Vec<[f32; 2]> {
-        oracle
-            .iter()
-            .zip(&lab)
-            .filter(|x| *x.1 == l)
-            .map(|x| *x.0)
-            .collect()
-    };
-    let (c0, c1) = (cluster(0), cluster(1));
-    let faint = |a: &[[f32; 2]], color| Layer {
-        name: None,
-        points: pts(a),
-        color,
-        radius: 2,
-    };
-    let background = || vec![faint(&c0, [170, 200, 225]), faint(&c1, [250, 205, 160])];
-    let oracle_panel = ScatterPanel {
-        title: format!("(a) oracle: {k} neighbours"),
-        layers: [(&c0, 0), (&c1, 1)]
-            .into_iter()
-            .map(|(c, l)| Layer {
-                name: Some(format!("cluster {}: {} actions", l + 1, c.len())),
-                points: pts(c),
-                color: chart::palette(l),
-                radius: 3,
-            })
-            .collect(),
-    };
-    let mut codimad_layers = background();
-    codimad_layers.push(Layer {
-        name: Some(format!("{} CoDiMAD samples", samples.len())),
-        points: pts(&samples),
-        color: [40, 40, 40],
-        radius: 2,
-    });
-    let mut bc_layers = background();
-    bc_layers.push(Layer {
-        name: Some("BC-RNN output".into()),
-        points: pts(&[bc_out]),
-        color: [214, 39, 40],
-        radius: 6,
-    });
-    let fig = ScatterFigure {
-        panels: vec![
-            oracle_panel,
-            ScatterPanel {
-                title: "(b) CoDiMAD: 200 samples".into(),
-                layers: codimad_layers,
-            },
-            ScatterPanel {
-                title: "(c) BC-RNN output".into(),
-                layers: bc_layers,
-            },
-        ],
-        range: vmax,
-        x_label: "action vx (units / s)".into(),
-        y_label: "action vy (units / s)".into(),
-    };
+    let fig = fig4_figure(&oracle, &lab, &samples, bc_out, vmax);
     chart::save(&fig, out)?;
     let note = serde_json::json!({
         "row": row, "neighbours": k, "ashman_d": score, "minor_cluster_share": share,
@@ -217,6 +155,81 @@ pub fn fig4(data: &Dataset, codimad: &Path, bc: &Path, out: &Path) -> Result<Str
         "row {row}: oracle clusters {}/{} (Ashman's D {score:.2}), CoDiMAD samples {}/{} in them, BC-RNN at ({:.1}, {:.1})",
         note["oracle_in_cluster"][0], note["oracle_in_cluster"][1], samples.len() - in1, in1, bc_out[0], bc_out[1]
     ))
+}
+
+/// Fig. 4's three panels: the oracle's neighbours' actions by cluster
+/// (`lab`), CoDiMAD's samples and BC-RNN's output over faint clusters,
+/// on `[-vmax, vmax]²`.
+fn fig4_figure(
+    oracle: &[[f32; 2]],
+    lab: &[usize],
+    samples: &[[f32; 2]],
+    bc_out: [f32; 2],
+    vmax: f64,
+) -> ScatterFigure {
+    let pts = |v: &[[f32; 2]]| -> Vec<(f64, f64)> {
+        v.iter()
+            .map(|a| (f64::from(a[0]), f64::from(a[1])))
+            .collect()
+    };
+    let cluster = |l: usize| -> Vec<[f32; 2]> {
+        oracle
+            .iter()
+            .zip(lab)
+            .filter(|x| *x.1 == l)
+            .map(|x| *x.0)
+            .collect()
+    };
+    let (c0, c1) = (cluster(0), cluster(1));
+    let faint = |a: &[[f32; 2]], color| Layer {
+        name: None,
+        points: pts(a),
+        color,
+        radius: 2,
+    };
+    let background = || vec![faint(&c0, [170, 200, 225]), faint(&c1, [250, 205, 160])];
+    let oracle_panel = ScatterPanel {
+        title: format!("(a) oracle: {} neighbours", oracle.len()),
+        layers: [(&c0, 0), (&c1, 1)]
+            .into_iter()
+            .map(|(c, l)| Layer {
+                name: Some(format!("cluster {}: {} actions", l + 1, c.len())),
+                points: pts(c),
+                color: chart::palette(l),
+                radius: 3,
+            })
+            .collect(),
+    };
+    let mut codimad_layers = background();
+    codimad_layers.push(Layer {
+        name: Some(format!("{} CoDiMAD samples", samples.len())),
+        points: pts(samples),
+        color: [40, 40, 40],
+        radius: 2,
+    });
+    let mut bc_layers = background();
+    bc_layers.push(Layer {
+        name: Some("BC-RNN output".into()),
+        points: pts(&[bc_out]),
+        color: [214, 39, 40],
+        radius: 6,
+    });
+    ScatterFigure {
+        panels: vec![
+            oracle_panel,
+            ScatterPanel {
+                title: format!("(b) CoDiMAD: {} samples", samples.len()),
+                layers: codimad_layers,
+            },
+            ScatterPanel {
+                title: "(c) BC-RNN output".into(),
+                layers: bc_layers,
+            },
+        ],
+        range: vmax,
+        x_label: "action vx (units / s)".into(),
+        y_label: "action vy (units / s)".into(),
+    }
 }
 
 /// Among 150 candidate rows, the one whose `k` nearest rows of other

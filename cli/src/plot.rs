@@ -37,13 +37,17 @@ pub fn run(a: PlotArgs) -> Result<()> {
     Ok(())
 }
 
-/// The last `parts` components of `dir`, joined by `/`.
+/// The last `parts` components of `dir`, joined by `/` (the whole path
+/// where it has no named component, as `.` or `/`).
 fn legend_name(dir: &Path, parts: usize) -> String {
     let comps: Vec<String> = dir
         .components()
         .filter(|c| matches!(c, std::path::Component::Normal(_)))
         .map(|c| c.as_os_str().to_string_lossy().into_owned())
         .collect();
+    if comps.is_empty() {
+        return dir.display().to_string();
+    }
     comps[comps.len().saturating_sub(parts)..].join("/")
 }
 
@@ -77,108 +81,120 @@ fn load_runs(dirs: &[PathBuf]) -> Result<Vec<(String, Vec<serde_json::Value>)>> 
     Ok(runs)
 }
 
+/// Where a training panel's values come from in a metrics.jsonl row.
+#[derive(Clone, Copy)]
+enum Source {
+    /// The per-iteration training figure, smoothed over 10 iterations.
+    TrainSmoothed,
+    /// The per-iteration training figure as logged.
+    Train,
+    /// The deterministic evaluation's figure (rows with an `eval`).
+    Eval,
+}
+
+/// The panels of `plot-training`: title, y axis label, metrics key, source.
+const TRAINING_PANELS: [(&str, &str, &str, Source); 8] = [
+    (
+        "mean return (train, smoothed)",
+        "return / episode",
+        "mean_return",
+        Source::TrainSmoothed,
+    ),
+    (
+        "task metric (train, smoothed)",
+        "task metric (%)",
+        "metric_mean",
+        Source::TrainSmoothed,
+    ),
+    (
+        "task metric (deterministic eval)",
+        "task metric (%)",
+        "metric_mean",
+        Source::Eval,
+    ),
+    (
+        "collisions (train, smoothed)",
+        "collisions / episode",
+        "collisions_mean",
+        Source::TrainSmoothed,
+    ),
+    (
+        "value loss (smoothed)",
+        "Huber loss, normalised returns",
+        "value_loss",
+        Source::TrainSmoothed,
+    ),
+    ("policy entropy", "entropy (nats)", "entropy", Source::Train),
+    (
+        "approximate KL (smoothed)",
+        "KL (nats)",
+        "approx_kl",
+        Source::TrainSmoothed,
+    ),
+    (
+        "throughput (smoothed)",
+        "env steps / s",
+        "steps_per_s",
+        Source::TrainSmoothed,
+    ),
+];
+
+/// The (env steps, value) points of `key` in `rows`, from `source`.
+fn training_points(rows: &[serde_json::Value], key: &str, source: Source) -> Vec<(f64, f64)> {
+    let points: Vec<(f64, f64)> = rows
+        .iter()
+        .filter_map(|r| {
+            let x = r["env_steps"].as_f64()?;
+            let v = match source {
+                Source::Eval => r.get("eval")?.get(key)?,
+                Source::Train | Source::TrainSmoothed => r.get(key)?,
+            };
+            Some((x, v.as_f64().unwrap_or(f64::NAN)))
+        })
+        .collect();
+    match source {
+        Source::TrainSmoothed => smooth(&points, 10),
+        Source::Train | Source::Eval => points,
+    }
+}
+
+/// Each point's value averaged with the `window - 1` before it (the
+/// non-finite ones left out; NaN where none is finite).
+fn smooth(s: &[(f64, f64)], window: usize) -> Vec<(f64, f64)> {
+    (0..s.len())
+        .map(|i| {
+            let w: Vec<f64> = s[(i + 1).saturating_sub(window)..=i]
+                .iter()
+                .map(|p| p.1)
+                .filter(|y| y.is_finite())
+                .collect();
+            let mean = if w.is_empty() {
+                f64::NAN
+            } else {
+                w.iter().sum::<f64>() / w.len() as f64
+            };
+            (s[i].0, mean)
+        })
+        .collect()
+}
+
 /// The learning curves of the runs in `dirs` (their metrics.jsonl) as one PNG.
 pub fn training_figure(dirs: &[PathBuf], out: &Path) -> Result<()> {
     let runs = load_runs(dirs)?;
-    let get = |rows: &[serde_json::Value], key: &str, eval: bool| -> Vec<(f64, f64)> {
-        rows.iter()
-            .filter_map(|r| {
-                let x = r["env_steps"].as_f64()?;
-                let v = if eval {
-                    r.get("eval")?.get(key)?
-                } else {
-                    r.get(key)?
-                };
-                Some((x, v.as_f64().unwrap_or(f64::NAN)))
-            })
-            .collect()
-    };
-    // Smooth the noisy per-iteration training metrics over 10 iterations.
-    let smooth = |s: Vec<(f64, f64)>| -> Vec<(f64, f64)> {
-        (0..s.len())
-            .map(|i| {
-                let w: Vec<f64> = s[i.saturating_sub(9)..=i]
-                    .iter()
-                    .map(|p| p.1)
-                    .filter(|y| y.is_finite())
-                    .collect();
-                (
-                    s[i].0,
-                    if w.is_empty() {
-                        f64::NAN
-                    } else {
-                        w.iter().sum::<f64>() / w.len() as f64
-                    },
-                )
-            })
-            .collect()
-    };
-    let panel = |title: &str, y_label: &str, key: &str, eval: bool, sm: bool| LinePanel {
-        title: title.into(),
-        y_label: y_label.into(),
-        series: runs
-            .iter()
-            .map(|(n, rows)| {
-                let s = get(rows, key, eval);
-                Series {
-                    name: n.clone(),
-                    points: if sm { smooth(s) } else { s },
-                }
-            })
-            .collect(),
-    };
-    let panels = vec![
-        panel(
-            "mean return (train, smoothed)",
-            "return / episode",
-            "mean_return",
-            false,
-            true,
-        ),
-        panel(
-            "task metric (train, smoothed)",
-            "task metric (%)",
-            "metric_mean",
-            false,
-            true,
-        ),
-        panel(
-            "task metric (deterministic eval)",
-            "task metric (%)",
-            "metric_mean",
-            true,
-            false,
-        ),
-        panel(
-            "collisions (train, smoothed)",
-            "collisions / episode",
-            "collisions_mean",
-            false,
-            true,
-        ),
-        panel(
-            "value loss (smoothed)",
-            "Huber loss, normalised returns",
-            "value_loss",
-            false,
-            true,
-        ),
-        panel("policy entropy", "entropy (nats)", "entropy", false, false),
-        panel(
-            "approximate KL (smoothed)",
-            "KL (nats)",
-            "approx_kl",
-            false,
-            true,
-        ),
-        panel(
-            "throughput (smoothed)",
-            "env steps / s",
-            "steps_per_s",
-            false,
-            true,
-        ),
-    ];
+    let panels = TRAINING_PANELS
+        .iter()
+        .map(|&(title, y_label, key, source)| LinePanel {
+            title: title.into(),
+            y_label: y_label.into(),
+            series: runs
+                .iter()
+                .map(|(name, rows)| Series {
+                    name: name.clone(),
+                    points: training_points(rows, key, source),
+                })
+                .collect(),
+        })
+        .collect();
     let fig = LineFigure {
         panels,
         cols: 4,
@@ -317,4 +333,48 @@ pub fn sensitivity(a: SensitivityArgs) -> Result<()> {
     chart::save(&fig, &a.out)?;
     println!("wrote {}", a.out.display());
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn legend_names_take_the_last_components_or_the_whole_path() {
+        assert_eq!(legend_name(Path::new("runs/a/bc-rnn-s0"), 2), "a/bc-rnn-s0");
+        assert_eq!(legend_name(Path::new("runs/a/bc-rnn-s0"), 1), "bc-rnn-s0");
+        assert_eq!(legend_name(Path::new("."), 1), ".");
+        assert_eq!(legend_name(Path::new("/"), 1), "/");
+    }
+
+    #[test]
+    fn smoothing_averages_the_window_and_skips_non_finite_values() {
+        let s = [(0.0, 1.0), (1.0, f64::NAN), (2.0, 3.0), (3.0, 5.0)];
+        let got = smooth(&s, 2);
+        assert_eq!(got[0], (0.0, 1.0));
+        assert_eq!(got[1], (1.0, 1.0));
+        assert_eq!(got[2], (2.0, 3.0));
+        assert_eq!(got[3], (3.0, 4.0));
+        assert!(smooth(&[(0.0, f64::NAN)], 10)[0].1.is_nan());
+    }
+
+    #[test]
+    fn the_eval_panel_reads_only_rows_with_an_evaluation() {
+        let rows: Vec<serde_json::Value> = vec![
+            serde_json::json!({"env_steps": 100, "metric_mean": 10.0}),
+            serde_json::json!({"env_steps": 200, "metric_mean": 20.0, "eval": {"metric_mean": 50.0}}),
+        ];
+        assert_eq!(
+            training_points(&rows, "metric_mean", Source::Eval),
+            [(200.0, 50.0)]
+        );
+        assert_eq!(
+            training_points(&rows, "metric_mean", Source::Train),
+            [(100.0, 10.0), (200.0, 20.0)]
+        );
+        assert_eq!(
+            training_points(&rows, "metric_mean", Source::TrainSmoothed),
+            [(100.0, 10.0), (200.0, 15.0)]
+        );
+    }
 }

@@ -128,4 +128,15 @@ fn bad_flags_fail_with_a_message() {
     let out = codimad(&["rollout", "--task", "coverage", "--config", "not json"]);
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("--config is not JSON"));
+    let bench = |extra: &[&str]| {
+        let mut args = vec!["bench", "env", "--task", "pursuit", "--envs", "2"];
+        args.extend_from_slice(extra);
+        codimad(&args)
+    };
+    let out = bench(&["--view", "none", "--encoding", "packed"]);
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("needs a view to pack"));
+    let out = bench(&["--steps", "0"]);
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("--steps"));
 }

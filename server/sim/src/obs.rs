@@ -218,11 +218,10 @@ impl GridMap {
         let xs = self.xs();
         let dx2: [f32; GRID] = std::array::from_fn(|c| (xs[c] - p.x) * (xs[c] - p.x));
         let xi: [Option<usize>; GRID] = std::array::from_fn(|c| arena.axis_index(xs[c]));
-        for row in r0..=r1 {
+        for (row, cells) in out.chunks_exact_mut(GRID).enumerate().take(r1 + 1).skip(r0) {
             let y = self.row_y(row);
             let dy2 = (y - p.y) * (y - p.y);
             let yi = arena.axis_index(y);
-            let cells = &mut out[row * GRID..(row + 1) * GRID];
             for col in c0..=c1 {
                 let hit = dx2[col] + dy2 <= r2 && arena.occupied_index(xi[col], yi);
                 cells[col] = hit as u8 as f32;
@@ -397,6 +396,9 @@ mod tests {
             ..Default::default()
         };
         let mut rng = SimRng::new(7);
+        // How many cases had occupied cells in range, so that the equality
+        // below is not only ever checked on empty grids.
+        let mut with_hits = 0;
         for k in 0..400 {
             // A new arena every 40 positions.
             let arena = Arena::generate(&cfg, &mut SimRng::new(k / 40), &[]);
@@ -418,7 +420,11 @@ mod tests {
                     .all(|(a, b)| a.to_bits() == b.to_bits()),
                 "p {p:?} half {half} range {range}"
             );
-            assert!(got.contains(&1.0) || !want.contains(&1.0));
+            with_hits += usize::from(want.contains(&1.0));
         }
+        assert!(
+            with_hits >= 100,
+            "only {with_hits} of 400 cases had an occupied cell in range"
+        );
     }
 }

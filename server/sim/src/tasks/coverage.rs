@@ -155,7 +155,9 @@ impl Coverage {
             let dy2 = (y - cy) * (y - cy);
             let gy = self.axis_cell(y);
             for (col, slot) in cells.iter_mut().enumerate() {
-                if clip.is_none() || dx2[col] + dy2 <= r2 {
+                // Not "inside", so that a NaN distance writes as it always has.
+                let outside = dx2[col] + dy2 > r2;
+                if clip.is_none() || !outside {
                     *slot = self.uncovered_index(gx[col], gy);
                 }
             }

@@ -439,15 +439,15 @@ fn line_panel<DB: DrawingBackend>(
         // backend needs it so: it draws a wide line as one polygon, and a
         // zero-length segment or a turn sharper than 90 degrees gives that
         // polygon a spike. So the line is drawn in runs split at such turns.
-        let mut last = None;
-        let pts: Vec<(f64, f64)> = pts
-            .into_iter()
-            .filter(|q| {
-                let px = Some(chart.backend_coord(q));
-                std::mem::replace(&mut last, px) != px
-            })
-            .collect();
-        let px: Vec<(i32, i32)> = pts.iter().map(|q| chart.backend_coord(q)).collect();
+        let mut pixels: Vec<((f64, f64), (i32, i32))> = Vec::with_capacity(pts.len());
+        for q in pts {
+            let px = chart.backend_coord(&q);
+            if pixels.last().is_none_or(|&(_, last)| last != px) {
+                pixels.push((q, px));
+            }
+        }
+        let pts: Vec<(f64, f64)> = pixels.iter().map(|p| p.0).collect();
+        let px: Vec<(i32, i32)> = pixels.iter().map(|p| p.1).collect();
         let runs = runs_without_sharp_turns(&px);
         chart
             .draw_series(

@@ -10,7 +10,7 @@ use codimad_policies::student::StudentPolicy;
 use codimad_sim::{View, ViewSet, CELLS};
 
 use crate::chart::{self, ArenaFigure, ArenaPanel, Layer, ScatterFigure, ScatterPanel};
-use crate::images::arena_shapes;
+use crate::images::{arena_shapes, xy};
 
 /// Student observations pooled to 4 x 8 x 8 (mean of 4 x 4 cells): the
 /// space the nearest-neighbour search runs in.
@@ -303,7 +303,7 @@ pub fn fig5(codimad: &Path, bc: &Path, out: &Path) -> Result<()> {
                     env.batch().vec_env().envs()[0]
                         .robot_positions()
                         .iter()
-                        .map(|p| (f64::from(p.x), f64::from(p.y))),
+                        .map(|&p| xy(p)),
                 );
             };
             tracks.push(Layer {

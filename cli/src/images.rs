@@ -11,8 +11,8 @@ use std::path::PathBuf;
 use anyhow::{Context, Result};
 use clap::Args;
 use codimad_sim::{
-    AutoresetMode, BatchConfig, Env, EnvConfig, ScriptedTeam, TaskKind, TaskState, Team, VecEnv,
-    View, ViewSet, CELLS, GRID,
+    AutoresetMode, BatchConfig, Env, EnvConfig, ScriptedTeam, TaskKind, TaskParams, TaskState,
+    Team, VecEnv, View, ViewSet, CELLS, GRID,
 };
 
 use crate::chart::{self, ArenaFigure, ArenaPanel, Channel, ColourMap, Format, GridFigure, Shape};
@@ -37,7 +37,8 @@ pub struct RenderObsArgs {
     format: Format,
 }
 
-fn xy(v: codimad_sim::Vec2) -> (f64, f64) {
+/// A point in arena units as the figures' `(x, y)`.
+pub(crate) fn xy(v: codimad_sim::Vec2) -> (f64, f64) {
     (f64::from(v.x), f64::from(v.y))
 }
 
@@ -64,9 +65,8 @@ pub fn arena_shapes(
         ring,
     };
     let mut shapes = Vec::new();
-    if let TaskState::Coverage(cov) = env.task() {
-        let cs = c.arena_size / (c.arena_size / 5.0).ceil();
-        let half = codimad_sim::Vec2::new(cs / 2.0, cs / 2.0);
+    if let (TaskState::Coverage(cov), TaskParams::Coverage(t)) = (env.task(), &env.config().task) {
+        let half = codimad_sim::Vec2::splat(t.cell_size / 2.0);
         shapes.extend(
             cov.uncovered_cells()
                 .map(|p| rect(p, half, [205, 230, 205])),

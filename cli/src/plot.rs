@@ -12,6 +12,8 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result};
 use clap::Args;
+use codimad_policies::student::StudentKind;
+use codimad_sim::TaskKind;
 
 use crate::chart::{self, LineFigure, LinePanel, Series};
 
@@ -261,8 +263,19 @@ pub struct SensitivityArgs {
     out: PathBuf,
 }
 
-/// One point of the sensitivity figure: (task, kind, radius, metric, collisions).
-fn sensitivity_point(p: &Path) -> Result<(String, String, f64, f64, f64)> {
+/// One point of the sensitivity figure: a student's evaluation at its
+/// sensing radius.
+struct SensitivityPoint {
+    task: TaskKind,
+    kind: StudentKind,
+    radius: f64,
+    metric: f64,
+    collisions: f64,
+}
+
+/// The sensitivity point of one `codimad eval --json` output; the task, the
+/// kind and the radius come from the student's `student.json`.
+fn sensitivity_point(p: &Path) -> Result<SensitivityPoint> {
     let text = std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
     let last = text
         .lines()
@@ -272,16 +285,17 @@ fn sensitivity_point(p: &Path) -> Result<(String, String, f64, f64, f64)> {
     let v: serde_json::Value = serde_json::from_str(last)?;
     let policy = v["policy"].as_str().context("no `policy`")?;
     let (kind, dir) = policy.split_once(':').context("policy is not KIND:PATH")?;
+    let kind: StudentKind = kind.parse()?;
     let meta = codimad_policies::student::StudentMeta::load(Path::new(dir))?;
-    Ok((
-        meta.env.kind().name().to_string(),
-        kind.to_string(),
-        meta.env.common.sensing_radius as f64,
-        v["metric_mean"].as_f64().context("no metric_mean")?,
-        v["collisions_mean"]
+    Ok(SensitivityPoint {
+        task: meta.env.kind(),
+        kind,
+        radius: meta.env.common.sensing_radius as f64,
+        metric: v["metric_mean"].as_f64().context("no metric_mean")?,
+        collisions: v["collisions_mean"]
             .as_f64()
             .context("no collisions_mean")?,
-    ))
+    })
 }
 
 /// `codimad plot-sensitivity`: each student's task metric and collisions
@@ -292,37 +306,37 @@ pub fn sensitivity(a: SensitivityArgs) -> Result<()> {
         .iter()
         .map(|p| sensitivity_point(p))
         .collect::<Result<Vec<_>>>()?;
-    pts.sort_by(|x, y| x.2.total_cmp(&y.2));
-    let mut tasks: Vec<String> = pts.iter().map(|p| p.0.clone()).collect();
-    tasks.sort();
+    pts.sort_by(|x, y| x.radius.total_cmp(&y.radius));
+    let mut tasks: Vec<TaskKind> = pts.iter().map(|p| p.task).collect();
+    tasks.sort_by_key(|t| t.name());
     tasks.dedup();
-    let mut kinds: Vec<String> = pts.iter().map(|p| p.1.clone()).collect();
-    kinds.sort();
+    let mut kinds: Vec<StudentKind> = pts.iter().map(|p| p.kind).collect();
+    kinds.sort_by_key(|k| k.name());
     kinds.dedup();
-    let series = |t: &str, col: usize| -> Vec<Series> {
+    let series = |t: TaskKind, value: fn(&SensitivityPoint) -> f64| -> Vec<Series> {
         kinds
             .iter()
-            .map(|k| Series {
-                name: k.clone(),
+            .map(|&k| Series {
+                name: k.name().to_string(),
                 points: pts
                     .iter()
-                    .filter(|p| p.0 == t && &p.1 == k)
-                    .map(|p| (p.2, if col == 0 { p.3 } else { p.4 }))
+                    .filter(|p| p.task == t && p.kind == k)
+                    .map(|p| (p.radius, value(p)))
                     .collect(),
             })
             .collect()
     };
     let mut panels = Vec::new();
-    for t in &tasks {
+    for &t in &tasks {
         panels.push(LinePanel {
-            title: format!("{t}: task metric"),
+            title: format!("{}: task metric", t.name()),
             y_label: "task metric (%)".into(),
-            series: series(t, 0),
+            series: series(t, |p| p.metric),
         });
         panels.push(LinePanel {
-            title: format!("{t}: collisions"),
+            title: format!("{}: collisions", t.name()),
             y_label: "collisions / episode".into(),
-            series: series(t, 1),
+            series: series(t, |p| p.collisions),
         });
     }
     let fig = LineFigure {

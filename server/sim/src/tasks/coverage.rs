@@ -133,10 +133,12 @@ impl Coverage {
     /// its area, since sampling at its centres would never show two of every
     /// eight coverage columns and rows (36 % of the cells).
     pub(crate) fn render(&self, map: &GridMap, clip: Option<(Vec2, f32)>, out: &mut [f32]) {
+        // A cell is skipped only when it is outside the clip disc (so a NaN
+        // distance writes, on both maps).
         if map.cell() > self.cfg.cell_size {
             for (k, slot) in out.iter_mut().enumerate() {
                 let p = map.center(k / GRID, k % GRID);
-                if clip.is_none_or(|(c, r)| (p - c).length_squared() <= r * r) {
+                if !clip.is_some_and(|(c, r)| (p - c).length_squared() > r * r) {
                     *slot = self.uncovered_share(p, map.cell());
                 }
             }
@@ -146,6 +148,7 @@ impl Coverage {
         // separable (x by column, y by row), computed once per column and
         // row with the arithmetic of `map.center`, `length_squared` and
         // `uncovered_at`, so the channel is the per-cell one bit for bit.
+        // Without a clip the disc is infinite, and no cell is outside it.
         let xs = map.xs();
         let (cx, cy, r2) = clip.map_or((0.0, 0.0, f32::INFINITY), |(c, r)| (c.x, c.y, r * r));
         let dx2: [f32; GRID] = std::array::from_fn(|c| (xs[c] - cx) * (xs[c] - cx));
@@ -155,9 +158,8 @@ impl Coverage {
             let dy2 = (y - cy) * (y - cy);
             let gy = self.axis_cell(y);
             for (col, slot) in cells.iter_mut().enumerate() {
-                // Not "inside", so that a NaN distance writes as it always has.
                 let outside = dx2[col] + dy2 > r2;
-                if clip.is_none() || !outside {
+                if !outside {
                     *slot = self.uncovered_index(gx[col], gy);
                 }
             }

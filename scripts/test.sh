@@ -81,6 +81,21 @@ rllib_stage() {
     (cd client-py && CODIMAD_URL="$1" CODIMAD_ZENOH="$2" CODIMAD_BIN="$3" \
         .venv-rllib/bin/python -m pytest -q tests/test_rllib.py)
 }
+benchmarl_stage() {
+    # BenchMARL 1.5.2 pins torchrl>=0.10,<0.12 (the trainers stage has 0.15),
+    # so it gets a venv of its own too, with torch again from pip's cache.
+    # Its tests run MAPPO and IPPO on every task for a few hundred env-steps.
+    # Skipped with CODIMAD_SKIP_TRAINERS=1.
+    step "python trainers: BenchMARL task family (own venv)"
+    trainers_wanted || return 0
+    local venv=client-py/.venv-benchmarl start=$SECONDS
+    make_venv "$venv"
+    "$venv/bin/python" -m pip install --quiet --disable-pip-version-check -e 'client-py[test,benchmarl]'
+    echo "installed in $((SECONDS - start)) s"
+    # One torch thread: two on these two cores fight the server (15x slower).
+    (cd client-py && CODIMAD_URL="$1" CODIMAD_ZENOH="$2" CODIMAD_BIN="$3" OMP_NUM_THREADS=1 \
+        .venv-benchmarl/bin/python -m pytest -q tests/test_benchmarl.py)
+}
 python_stage() {
     # Set CODIMAD_SKIP_PYTHON=1 to run the Rust checks only.
     if [[ "${CODIMAD_SKIP_PYTHON:-0}" == 1 ]]; then
@@ -125,6 +140,7 @@ PY
     (cd client-py && CODIMAD_URL="$url" CODIMAD_ZENOH="$zenoh" CODIMAD_BIN="$bin" \
         .venv/bin/python -m pytest -q)
     rllib_stage "$url" "$zenoh" "$bin"
+    benchmarl_stage "$url" "$zenoh" "$bin"
     kill "$server"
     wait "$server" 2>/dev/null || true
     trap - EXIT

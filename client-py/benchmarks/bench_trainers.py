@@ -2,7 +2,7 @@
 
     python benchmarks/bench_trainers.py [--url URL] [--zenoh ADDR] [--transports http,zenoh]
                                         [--task coverage] [--envs 8] [--steps 600] [--repeats 5]
-                                        [--adapters sb3-torchrl|rllib] [--json]
+                                        [--adapters sb3-torchrl|rllib|benchmarl] [--json]
 
 Needs the ``trainers`` extra (torch, stable-baselines3, torchrl). Without
 ``--url`` it starts ``codimad serve`` on free loopback ports (the binary
@@ -23,7 +23,11 @@ round (the machine's speed drifts between rounds). Rows, per transport:
 - ``torchrl-collector``: TorchRL's ``Collector`` with the MAPPO example's actor;
 - with ``--adapters rllib`` (run it with the ``rllib`` extra's venv), at
   M = 1 as each RLlib env runner holds one env: ``raw`` and ``rllib-env``,
-  :class:`codimad.rllib.CodimadMultiAgentEnv` ``step`` with fixed actions.
+  :class:`codimad.rllib.CodimadMultiAgentEnv` ``step`` with fixed actions;
+- with ``--adapters benchmarl`` (the ``benchmarl`` extra's venv): ``raw`` and
+  ``benchmarl-env``, the env a :class:`codimad.benchmarl.CodimadTask` builds
+  (channel-last), wrapped as BenchMARL wraps it, ``step_and_maybe_reset``
+  with fixed actions.
 
 Each row gives env-steps/s (one env-step moves N robots) and its share of ``raw``.
 """
@@ -153,6 +157,36 @@ def rllib_rows(url: str, task: str, steps: int, stack: ExitStack) -> Measures:
     }
 
 
+def benchmarl_rows(url: str, task: str, m: int, steps: int, stack: ExitStack) -> Measures:
+    """The ``benchmarl`` extra's rows: the task family's env as BenchMARL builds it."""
+    from torchrl.envs import Compose, TransformedEnv
+
+    from codimad.benchmarl import CodimadTask
+
+    actions = np.random.default_rng(0).uniform(-1, 1, (m, 3, 2)).astype(np.float32)
+    raw = stack.enter_context(
+        RemoteBatch(task, m, url=url, autoreset="same_step", views=("student", "state"))
+    )
+    scaled = actions * raw.max_speed
+    family = CodimadTask[task.upper()].get_task({"url": url})
+    base = family.get_env_fun(m, True, 0, "cpu")()
+    env = TransformedEnv(base, Compose(*family.get_env_transforms(base)))
+    stack.callback(env.close)
+    td = env.reset()
+    td["robots", "action"] = torch.from_numpy(actions)
+
+    def step() -> None:
+        nonlocal td
+        _, nxt = env.step_and_maybe_reset(td)
+        nxt["robots", "action"] = td["robots", "action"]
+        td = nxt
+
+    return {
+        "raw": lambda: m * _rate(lambda: raw.step(scaled), steps),
+        "benchmarl-env": lambda: m * _rate(step, steps),
+    }
+
+
 def bench(rows: Measures, kind: str, m: int, repeats: int) -> list[dict[str, Any]]:
     """Every row ``repeats`` times, interleaved; the medians of the rates and of the shares."""
     rates: dict[str, list[float]] = {name: [] for name in rows}
@@ -191,9 +225,9 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=1, help="torch threads")
     ap.add_argument(
         "--adapters",
-        choices=["sb3-torchrl", "rllib"],
+        choices=["sb3-torchrl", "rllib", "benchmarl"],
         default="sb3-torchrl",
-        help="which rows (rllib: in the venv of the rllib extra)",
+        help="which rows (rllib, benchmarl: in the venv of that extra)",
     )
     ap.add_argument("--json", action="store_true", help="print one JSON object as the last line")
     a = ap.parse_args()
@@ -209,6 +243,9 @@ def main() -> None:
             with ExitStack() as stack:
                 if a.adapters == "rllib":
                     rows, m = rllib_rows(str(addr[kind]), a.task, a.steps, stack), 1
+                elif a.adapters == "benchmarl":
+                    rows = benchmarl_rows(str(addr[kind]), a.task, a.envs, a.steps, stack)
+                    m = a.envs
                 else:
                     rows = sb3_torchrl_rows(str(addr[kind]), a.task, a.envs, a.steps, stack)
                     m = a.envs

@@ -91,6 +91,24 @@ def test_native_env_passes_check_env_specs(url: str, task: str) -> None:
         env.close()  # type: ignore[attr-defined]
 
 
+def test_native_env_channels_last(server_url: str) -> None:
+    from torchrl.envs.utils import check_env_specs
+
+    last = _native(server_url, "box", 2, seed=4, horizon=8, channels_last=True)
+    first = _native(server_url, "box", 2, seed=4, horizon=8)
+    try:
+        spec = last.observation_spec["robots", "observation"]  # type: ignore[attr-defined]
+        assert spec.shape == (2, 3, 32, 32, 4)
+        a, b = last.reset(), first.reset()  # type: ignore[attr-defined]
+        seen = a["robots", "observation"]
+        assert seen.is_contiguous()
+        assert torch.equal(seen, b["robots", "observation"].permute(0, 1, 3, 4, 2))
+        check_env_specs(last)  # type: ignore[arg-type]
+    finally:
+        last.close()  # type: ignore[attr-defined]
+        first.close()  # type: ignore[attr-defined]
+
+
 def test_native_env_matches_the_vector_env(server_url: str) -> None:
     from codimad.gym_env import CodimadVectorEnv
 

@@ -5,6 +5,7 @@ the way TorchRL's own multi-agent envs (VMAS) are, with the group name
 ``robots`` (``group=`` to change it)::
 
     observation spec  ("robots", "observation")  [M, N, C, 32, 32]  float32
+                                                 ([M, N, 32, 32, C] with channels_last)
                       "state"                    [M, S]             the critic's global state
                       ("episode", "metric" | "success" | "collisions" | "length")  [M, 1]
                       "collisions"               [M, 1]             this step's collision starts
@@ -60,7 +61,7 @@ _EPISODE = {
 def _tensor(a: npt.NDArray[Any], dtype: type[np.generic] = np.float32) -> torch.Tensor:
     # A copy: the wire buffers are read-only, and torch wants writable memory
     # (numpy's copy and from_numpy take a third of torch.tensor's time).
-    return torch.from_numpy(np.array(a, dtype=dtype))
+    return torch.from_numpy(np.array(a, dtype=dtype, order="C"))
 
 
 class CodimadTorchRLEnv(EnvBase):
@@ -79,6 +80,8 @@ class CodimadTorchRLEnv(EnvBase):
         unit_actions: Actions in ``[-1, 1]`` scaled by ``max_speed``
             (default), or arena units with False.
         obs_encoding: ``f32`` or ``packed``.
+        channels_last: Views as ``[..., 32, 32, C]`` (what BenchMARL's CNN
+            and RLlib read) instead of the server's ``[..., C, 32, 32]``.
         **task_config: Config overrides by name (``horizon=100``).
     """
 
@@ -96,6 +99,7 @@ class CodimadTorchRLEnv(EnvBase):
         token: str | None = None,
         unit_actions: bool = True,
         obs_encoding: str = "f32",
+        channels_last: bool = False,
         **task_config: Any,
     ) -> None:
         batch, t, owns = _open(
@@ -115,6 +119,7 @@ class CodimadTorchRLEnv(EnvBase):
         self.batch, self._transport, self._owns_transport = batch, t, owns
         self.task, self.view, self.group = task, view, group
         self.unit_actions = bool(unit_actions)
+        self.channels_last = bool(channels_last)
         self.n_robots = batch.n_robots
         self._seeds: npt.NDArray[np.uint64] | None = None
         self._make_specs()
@@ -122,6 +127,11 @@ class CodimadTorchRLEnv(EnvBase):
     def _make_specs(self) -> None:
         m, n = self.batch.num_envs, self.n_robots
         obs = robot_observation_space(self.view)
+        low, high = (
+            (np.moveaxis(obs.low, 0, -1), np.moveaxis(obs.high, 0, -1))
+            if self.channels_last
+            else (obs.low, obs.high)
+        )
         state = state_space(task_name(self.task), n, self.batch.state_dim)
         bound = 1.0 if self.unit_actions else self.batch.max_speed
 
@@ -143,7 +153,7 @@ class CodimadTorchRLEnv(EnvBase):
         )
         self.observation_spec = Composite(
             {
-                self.group: Composite(observation=bounded(obs.low, obs.high, m, n), shape=(m, n)),
+                self.group: Composite(observation=bounded(low, high, m, n), shape=(m, n)),
                 "state": bounded(state.low, state.high, m),
                 "episode": episode,
                 "collisions": Unbounded(shape=(m, 1), dtype=torch.int64),
@@ -211,7 +221,10 @@ class CodimadTorchRLEnv(EnvBase):
         n = self.n_robots
         root = {"terminated": terminated, "truncated": truncated, "done": terminated | truncated}
         robots = {k: v.unsqueeze(1).expand(-1, n, -1).clone() for k, v in root.items()}
-        robots["observation"] = _tensor(compose(tensors, self.view))
+        views = compose(tensors, self.view)
+        if self.channels_last:  # (one copy either way: _tensor copies)
+            views = np.moveaxis(views, -3, -1)
+        robots["observation"] = _tensor(views)
         robots.update(per_robot)
         group = TensorDict(robots, batch_size=[self.batch.num_envs, n])
         return {**root, self.group: group, "state": _tensor(tensors["state"])}

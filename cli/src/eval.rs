@@ -3,6 +3,7 @@
 use anyhow::{bail, Result};
 use clap::Args;
 use codimad_policies::eval::{evaluate_on, Controller};
+use codimad_policies::student::NoiseMode;
 use codimad_sim::{rollout_team, EnvConfig, EpisodeInfo, RolloutSummary, TaskKind};
 use indicatif::{ProgressBar, ProgressStyle};
 
@@ -38,6 +39,16 @@ pub struct EvalArgs {
     /// lockstep` with the same seed and `--envs 1`.
     #[arg(long)]
     fused: bool,
+    /// When a diffusion student draws its initial DDIM noise: at every step
+    /// (per-step, the paper's) or once per robot and episode (per-episode;
+    /// docs/student.md, "Noise per episode").
+    #[arg(long, default_value = "per-step")]
+    student_noise: NoiseMode,
+    /// The first evaluation seed: seeds first-seed .. first-seed + seeds
+    /// (docs/results.md keeps 0, 1, 2 for tables and 10, 11, 12 for
+    /// choosing settings).
+    #[arg(long, default_value_t = 0)]
+    first_seed: usize,
     /// Where the envs run: in-process (default), embedded, http://HOST:PORT
     /// or zenoh:tcp/HOST:PORT[?server=ID]. Same seeds, same figures on each.
     #[arg(long, default_value = "in-process")]
@@ -71,12 +82,14 @@ pub fn run(a: EvalArgs) -> Result<()> {
     );
     let backend = Backend::new(&a.server, a.server_token.clone())?;
     let mut per_seed: Vec<RolloutSummary> = Vec::new();
-    for s in 0..a.seeds {
-        let loaded = if a.fused {
-            spec.load_fused(a.task, s as u64)?
-        } else {
-            spec.load(a.task, s as u64)?
-        };
+    let seeds = a.first_seed..a.first_seed.saturating_add(a.seeds);
+    anyhow::ensure!(
+        seeds.len() == a.seeds,
+        "--first-seed {} is too large",
+        a.first_seed
+    );
+    for s in seeds {
+        let loaded = spec.load_as(a.task, s as u64, a.fused, a.student_noise)?;
         let infos = match (&spec, loaded) {
             (PolicySpec::Team(team), _) => {
                 anyhow::ensure!(
@@ -110,7 +123,7 @@ pub fn run(a: EvalArgs) -> Result<()> {
     if let (Some(sv), Some(dir)) = (&saver, &a.save.save_episodes) {
         println!("saved {} episodes to {}", sv.saved().len(), dir.display());
     }
-    let json = report(a.task, &a.policy, &per_seed, a.episodes, 0);
+    let json = report(a.task, &a.policy, &per_seed, a.episodes, a.first_seed);
     if a.json {
         println!("{json}");
     }

@@ -5,7 +5,7 @@ use std::path::PathBuf;
 
 use anyhow::{bail, Context, Result};
 use codimad_policies::eval::{Controller, MappoController, StudentController};
-use codimad_policies::student::{FusedStudent, StudentKind, StudentPolicy};
+use codimad_policies::student::{FusedStudent, NoiseMode, StudentKind, StudentPolicy};
 use codimad_sim::{EnvConfig, TaskKind, TeamKind};
 
 /// The kinds `--policy` takes, for help and errors.
@@ -65,16 +65,19 @@ impl PolicySpec {
     /// Loads a learned policy, checking that it was trained on `task`;
     /// `seed` seeds a student's sampling noise. `None` for a team.
     pub fn load(&self, task: TaskKind, seed: u64) -> Result<Option<Loaded>> {
-        self.load_as(task, seed, false)
+        self.load_as(task, seed, false, NoiseMode::PerStep)
     }
 
     /// [`PolicySpec::load`], with a student on the fused inference path
-    /// ([`FusedStudent`]: what `codimad agent` runs) instead of candle's.
-    pub fn load_fused(&self, task: TaskKind, seed: u64) -> Result<Option<Loaded>> {
-        self.load_as(task, seed, true)
-    }
-
-    fn load_as(&self, task: TaskKind, seed: u64, fused: bool) -> Result<Option<Loaded>> {
+    /// ([`FusedStudent`]: what `codimad agent` runs) instead of candle's
+    /// when `fused`, and a diffusion student drawing its noise by `noise`.
+    pub fn load_as(
+        &self,
+        task: TaskKind,
+        seed: u64,
+        fused: bool,
+        noise: NoiseMode,
+    ) -> Result<Option<Loaded>> {
         let loaded = match self {
             PolicySpec::Team(_) => return Ok(None),
             PolicySpec::Mappo(p) => {
@@ -87,7 +90,8 @@ impl PolicySpec {
             }
             PolicySpec::Student(kind, p) if fused => {
                 let pol = FusedStudent::load(p, seed)
-                    .with_context(|| format!("loading {}", p.display()))?;
+                    .with_context(|| format!("loading {}", p.display()))?
+                    .with_noise(noise);
                 check_kind(p, pol.kind(), *kind)?;
                 let env = pol.meta().env.clone();
                 Loaded {
@@ -97,7 +101,8 @@ impl PolicySpec {
             }
             PolicySpec::Student(kind, p) => {
                 let pol = StudentPolicy::load(p, seed)
-                    .with_context(|| format!("loading {}", p.display()))?;
+                    .with_context(|| format!("loading {}", p.display()))?
+                    .with_noise(noise);
                 check_kind(p, pol.meta().kind, *kind)?;
                 let env = pol.meta().env.clone();
                 Loaded {

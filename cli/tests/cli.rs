@@ -140,3 +140,42 @@ fn bad_flags_fail_with_a_message() {
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("--steps"));
 }
+
+/// `eval --first-seed` names and plays other evaluation seeds, and
+/// `--student-noise per-episode` changes a diffusion student's episodes.
+#[test]
+fn eval_takes_a_first_seed_and_a_noise_mode() {
+    let student = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/../checkpoints/pursuit/codimad-no-rnn-s0"
+    );
+    let policy = format!("codimad-no-rnn:{student}");
+    let eval = |extra: &[&str]| {
+        let mut args = vec!["eval", "--task", "pursuit", "--policy", &policy];
+        args.extend_from_slice(&["--seeds", "1", "--episodes", "2", "--envs", "2", "--json"]);
+        args.extend_from_slice(extra);
+        codimad(&args)
+    };
+    let base = eval(&[]);
+    let first = eval(&["--first-seed", "10"]);
+    let held = eval(&["--student-noise", "per-episode"]);
+    assert!(String::from_utf8_lossy(&first.stdout).contains("seed 10: capture_rate"));
+    let (base, first, held) = (last_json(&base), last_json(&first), last_json(&held));
+    let ret = |v: &serde_json::Value| v["per_seed"][0]["return_mean"].as_f64().unwrap();
+    assert_ne!(
+        ret(&base),
+        ret(&first),
+        "another evaluation seed, the same episodes"
+    );
+    assert_ne!(ret(&base), ret(&held), "per-episode noise changed nothing");
+    assert_eq!(
+        ret(&base),
+        ret(&last_json(&eval(&["--student-noise", "per-step"])))
+    );
+    let bad = eval(&["--student-noise", "sometimes"]);
+    assert!(!bad.status.success());
+    assert!(String::from_utf8_lossy(&bad.stderr).contains("per-step, per-episode"));
+    let bad = eval(&["--first-seed", "18446744073709551615"]);
+    assert!(!bad.status.success());
+    assert!(String::from_utf8_lossy(&bad.stderr).contains("--first-seed"));
+}

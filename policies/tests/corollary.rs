@@ -85,7 +85,8 @@ fn diffusion_head_keeps_both_modes_and_mse_averages_them() {
             .collect();
         let oh = Tensor::from_vec(oh, (n, 2), &dev).unwrap();
         let c = emb.forward(&oh).unwrap();
-        let samples = sample_actions(&pred, &sched, cfg.ddim_steps, &c, &mut rng).unwrap();
+        let init: Vec<f32> = (0..2 * n).map(|_| rng.normal_f32()).collect();
+        let samples = sample_actions(&pred, &sched, cfg.ddim_steps, &c, init).unwrap();
         let ms = modes(cond);
         let mut near = [0usize; 2];
         for s in samples.chunks(2) {

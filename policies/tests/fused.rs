@@ -18,7 +18,7 @@
 use std::path::PathBuf;
 
 use codimad_policies::envs::local_env;
-use codimad_policies::student::{FusedStudent, StudentKind, StudentPolicy};
+use codimad_policies::student::{FusedStudent, NoiseMode, StudentKind, StudentPolicy};
 use codimad_sim::{View, ViewSet};
 
 /// Max abs difference between candle and fused actions, arena units.
@@ -224,4 +224,43 @@ fn one_student_per_robot_equals_the_team_student() {
             .is_err());
         assert!(robots[0].set_team_slot(3, 3).is_err());
     }
+}
+
+/// Per-episode noise on both paths: the same actions up to rounding, the
+/// same first step as per-step noise (one stream), other actions after it.
+#[test]
+fn per_episode_noise_matches_candle_and_holds_the_noise() {
+    let dir = checkpoint("codimad-no-rnn-s0");
+    let mut candle = StudentPolicy::load(&dir, 11)
+        .expect("candle student")
+        .with_noise(NoiseMode::PerEpisode);
+    let mut fused = FusedStudent::load(&dir, 11)
+        .expect("fused student")
+        .with_noise(NoiseMode::PerEpisode);
+    let mut per_step = StudentPolicy::load(&dir, 11).expect("candle student");
+    let env_cfg = candle.meta().env.clone();
+    let mut env = local_env(env_cfg, ENVS, 100, ViewSet::of(&[View::Student])).expect("env");
+    env.reset(100).expect("reset");
+    let mut reset = vec![true; ENVS * env.n_robots()];
+    let (mut diff, mut diff_mode) = (0.0f32, 0.0f32);
+    for step in 0..40 {
+        let obs = env.view(View::Student).to_vec();
+        let a = candle.act(&obs, &reset).expect("candle act");
+        diff = diff.max(max_abs_diff(&a, &fused.act(&obs, &reset).unwrap()));
+        let p = per_step.act(&obs, &reset).expect("per-step act");
+        if step == 0 {
+            assert!(
+                max_abs_diff(&a, &p) <= TOL,
+                "the first step differs by mode"
+            );
+        }
+        diff_mode = diff_mode.max(max_abs_diff(&a, &p));
+        env.step(&a).expect("step");
+        reset.fill(false);
+    }
+    assert!(diff <= TOL, "fused differs from candle by {diff} > {TOL}");
+    assert!(
+        diff_mode > 100.0 * TOL,
+        "per-episode noise changes nothing ({diff_mode})"
+    );
 }

@@ -13,8 +13,9 @@
 //! `U t_k + b` in every residual block, so a DDIM step costs six 128x128
 //! products per robot instead of nine.
 //!
-//! It draws the same initial noise from the same [`SimRng`] stream in the
-//! same order as [`StudentPolicy::act`], so for the same seed it gives the
+//! It draws the same initial noise from the same seeded stream
+//! ([`InitialNoise`], either [`NoiseMode`]) in the same order as
+//! [`StudentPolicy::act`], so for the same seed it gives the
 //! same actions up to float rounding (`policies/tests/fused.rs`).
 //!
 //! ```no_run
@@ -30,13 +31,12 @@ use std::collections::HashMap;
 use std::path::Path;
 
 use candle_core::{Device, Tensor};
-use codimad_sim::rng::SimRng;
 use codimad_sim::{View, ViewSet, CELLS, GRID};
 
 use crate::envs::WorkerEnv;
 use crate::error::{PolicyError, PolicyResult};
 use crate::eval::Controller;
-use crate::student::model::{StudentKind, StudentObs};
+use crate::student::model::{InitialNoise, NoiseMode, StudentKind, StudentObs};
 use crate::student::schedule::Schedule;
 use crate::student::train::StudentMeta;
 #[cfg(doc)]
@@ -251,7 +251,7 @@ struct Buffers {
 pub struct FusedStudent {
     meta: StudentMeta,
     sched: Schedule,
-    rng: SimRng,
+    noise: InitialNoise,
     hidden: usize,
     patch: usize,
     proj: Dense,
@@ -366,7 +366,7 @@ impl FusedStudent {
             ])
         };
         Ok(Self {
-            rng: SimRng::new(seed),
+            noise: InitialNoise::new(seed, NoiseMode::PerStep),
             sched,
             hidden: h,
             patch: p,
@@ -450,6 +450,13 @@ impl FusedStudent {
         Ok(())
     }
 
+    /// When the diffusion noise is drawn ([`NoiseMode::PerStep`] unless
+    /// set), as [`StudentPolicy::with_noise`].
+    pub fn with_noise(mut self, mode: NoiseMode) -> Self {
+        self.noise.set_mode(mode);
+        self
+    }
+
     /// The metadata of the checkpoint.
     pub fn meta(&self) -> &StudentMeta {
         &self.meta
@@ -490,7 +497,7 @@ impl FusedStudent {
         let buf = &mut self.buf;
         let a = match &self.head {
             Head::Diffusion(d) => {
-                let noise = draw_noise(&mut self.rng, b, self.slot);
+                let noise = self.noise.draw(reset, self.slot);
                 sample(d, &self.sched, c, b, hd, noise, buf)
             }
             Head::Bc(layers) => {
@@ -598,18 +605,6 @@ impl FusedStudent {
     }
 }
 
-/// The initial DDIM noise `[B, 2]`: the same draws in the same order as
-/// `sample_actions`; for one robot of a team, the team's draws and its pair.
-fn draw_noise(rng: &mut SimRng, b: usize, slot: Option<(usize, usize)>) -> Vec<f32> {
-    match slot {
-        None => (0..2 * b).map(|_| rng.normal_f32()).collect(),
-        Some((robot, team)) => {
-            let all: Vec<f32> = (0..2 * team).map(|_| rng.normal_f32()).collect();
-            all[2 * robot..2 * robot + 2].to_vec()
-        }
-    }
-}
-
 /// DDIM (η = 0) from the initial noise `a` with the fused noise predictor;
 /// the normalised actions `[B, 2]`.
 fn sample(
@@ -687,6 +682,7 @@ impl Controller for FusedStudent {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use codimad_sim::rng::SimRng;
 
     #[test]
     fn dense_matches_a_naive_product_for_every_row_count() {

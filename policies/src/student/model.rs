@@ -367,17 +367,100 @@ pub fn diffusion_loss_rows(
     (eps - e_hat)?.sqr()?.sum(1)? * w
 }
 
+/// When a diffusion student draws the initial DDIM noise of a robot.
+///
+/// DDIM is deterministic given its initial noise, and the noise picks the
+/// mode (paper, Sec. III-D), so drawing it afresh at every control step lets
+/// a robot switch between modes from one step to the next.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum NoiseMode {
+    /// Fresh noise at every step (the paper's Algorithm 1; the default).
+    #[default]
+    PerStep,
+    /// One draw per robot and episode, kept until `reset` restarts that robot.
+    PerEpisode,
+}
+
+impl std::str::FromStr for NoiseMode {
+    type Err = PolicyError;
+    fn from_str(s: &str) -> Result<Self, PolicyError> {
+        match s {
+            "per-step" => Ok(Self::PerStep),
+            "per-episode" => Ok(Self::PerEpisode),
+            o => Err(PolicyError::Config(format!(
+                "unknown noise mode `{o}` (per-step, per-episode)"
+            ))),
+        }
+    }
+}
+
+/// The initial DDIM noise of B robots, drawn from a seeded stream.
+///
+/// Both modes take the same `2 B` draws at every call, so their streams
+/// stay aligned: the first step of every episode gets the same noise in
+/// both, and [`NoiseMode::PerEpisode`] only keeps a robot's earlier pair
+/// while its episode goes on.
+#[derive(Debug, Clone)]
+pub struct InitialNoise {
+    rng: SimRng,
+    mode: NoiseMode,
+    held: Vec<f32>,
+}
+
+impl InitialNoise {
+    /// A stream seeded with `seed`.
+    pub fn new(seed: u64, mode: NoiseMode) -> Self {
+        Self {
+            rng: SimRng::new(seed),
+            mode,
+            held: Vec::new(),
+        }
+    }
+
+    /// Which mode.
+    pub fn mode(&self) -> NoiseMode {
+        self.mode
+    }
+
+    /// Sets the mode; the next call starts every robot afresh.
+    pub fn set_mode(&mut self, mode: NoiseMode) {
+        self.mode = mode;
+        self.held.clear();
+    }
+
+    /// `[B, 2]` noise for robots `reset.len()`; `team` draws for a whole
+    /// team of that many robots and keeps robot `slot.0`'s pair.
+    pub fn draw(&mut self, reset: &[bool], slot: Option<(usize, usize)>) -> Vec<f32> {
+        let b = reset.len();
+        let fresh = match slot {
+            None => (0..2 * b).map(|_| self.rng.normal_f32()).collect(),
+            Some((robot, team)) => {
+                let all: Vec<f32> = (0..2 * team).map(|_| self.rng.normal_f32()).collect();
+                all[2 * robot..2 * robot + 2].to_vec()
+            }
+        };
+        if self.mode == NoiseMode::PerStep || self.held.len() != fresh.len() {
+            self.held = fresh;
+        } else {
+            for (i, _) in reset.iter().enumerate().filter(|(_, &r)| r) {
+                self.held[2 * i..2 * i + 2].copy_from_slice(&fresh[2 * i..2 * i + 2]);
+            }
+        }
+        self.held.clone()
+    }
+}
+
 /// Draws one normalised action per row of `c` with DDIM (K steps, η = 0)
-/// from seeded initial noise.
+/// from the initial noise `init` (`[B, 2]`).
 pub fn sample_actions(
     pred: &NoisePredictor,
     schedule: &Schedule,
     k_steps: usize,
     c: &Tensor,
-    rng: &mut SimRng,
+    init: Vec<f32>,
 ) -> PolicyResult<Vec<f32>> {
     let b = c.dims()[0];
-    let init: Vec<f32> = (0..2 * b).map(|_| rng.normal_f32()).collect();
     ddim_sample(schedule, k_steps, init, |a, k| {
         let at = Tensor::from_slice(a, (b, 2), &Device::Cpu)?;
         Ok(pred
@@ -395,6 +478,43 @@ pub fn zeros(b: usize, h: usize) -> candle_core::Result<Tensor> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn per_episode_noise_is_held_until_a_reset_and_shares_the_stream() {
+        let mut step = InitialNoise::new(7, NoiseMode::PerStep);
+        let mut episode = InitialNoise::new(7, NoiseMode::PerEpisode);
+        let (s1, e1) = (step.draw(&[true; 3], None), episode.draw(&[true; 3], None));
+        assert_eq!(s1, e1, "the first draw is the same in both modes");
+        let (s2, e2) = (
+            step.draw(&[false; 3], None),
+            episode.draw(&[false; 3], None),
+        );
+        assert_ne!(s2, s1, "per step: fresh noise");
+        assert_eq!(e2, e1, "per episode: held while no robot resets");
+        // Robot 1 restarts: it takes this call's draw, the others keep theirs.
+        let (s3, e3) = (
+            step.draw(&[false, true, false], None),
+            episode.draw(&[false, true, false], None),
+        );
+        assert_eq!(e3[2..4], s3[2..4]);
+        assert_eq!([&e3[..2], &e3[4..]], [&e1[..2], &e1[4..]]);
+        // Another robot count starts every robot afresh.
+        let (s4, e4) = (
+            step.draw(&[false; 2], None),
+            episode.draw(&[false; 2], None),
+        );
+        assert_eq!(s4, e4);
+        // One robot of a team keeps its pair of the team's draws.
+        let mut team = InitialNoise::new(7, NoiseMode::PerEpisode);
+        assert_eq!(team.draw(&[true], Some((2, 3))), s1[4..6]);
+        assert_eq!(team.draw(&[false], Some((2, 3))), s1[4..6]);
+        assert_eq!(team.draw(&[true], Some((2, 3))), s3[4..6]);
+        assert_eq!(
+            "per-episode".parse::<NoiseMode>().ok(),
+            Some(NoiseMode::PerEpisode)
+        );
+        assert!("sometimes".parse::<NoiseMode>().is_err());
+    }
 
     #[test]
     fn ddim_with_the_exact_predictor_recovers_a_gaussian() {

@@ -15,8 +15,8 @@ use crate::nn::init_seeded;
 use crate::optim::{AdamParams, AdamW};
 use crate::student::dataset::{ActionStats, Dataset};
 use crate::student::model::{
-    diffusion_loss_rows, sample_actions, BcHead, NoisePredictor, StudentConfig, StudentEncoder,
-    StudentKind, StudentObs,
+    diffusion_loss_rows, sample_actions, BcHead, InitialNoise, NoiseMode, NoisePredictor,
+    StudentConfig, StudentEncoder, StudentKind, StudentObs,
 };
 use crate::student::schedule::Schedule;
 
@@ -611,7 +611,7 @@ pub struct StudentPolicy {
     net: StudentNet,
     meta: StudentMeta,
     sched: Schedule,
-    rng: SimRng,
+    noise: InitialNoise,
     h: Option<Tensor>,
     _vars: VarMap,
 }
@@ -647,7 +647,7 @@ impl StudentPolicy {
             sched: Schedule::new(&meta.config.schedule),
             net,
             meta,
-            rng: SimRng::new(seed),
+            noise: InitialNoise::new(seed, NoiseMode::PerStep),
             h: None,
             _vars: vm,
         })
@@ -656,6 +656,12 @@ impl StudentPolicy {
     /// The metadata.
     pub fn meta(&self) -> &StudentMeta {
         &self.meta
+    }
+
+    /// When the diffusion noise is drawn ([`NoiseMode::PerStep`] unless set).
+    pub fn with_noise(mut self, mode: NoiseMode) -> Self {
+        self.noise.set_mode(mode);
+        self
     }
 
     /// Actions `[B, 2]` in arena units for `B` robots' student views
@@ -683,7 +689,7 @@ impl StudentPolicy {
                 &self.sched,
                 self.meta.config.ddim_steps,
                 &c,
-                &mut self.rng,
+                self.noise.draw(reset, None),
             )?,
             (None, Some(bc)) => bc.forward(&c)?.flatten_all()?.to_vec1::<f32>()?,
             _ => unreachable!("a student has one head"),

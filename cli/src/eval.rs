@@ -1,7 +1,7 @@
 //! `codimad eval`: a policy over seeds × episodes, per seed and mean ± std.
 
 use anyhow::{bail, Result};
-use clap::Args;
+use clap::{Args, ValueEnum};
 use codimad_policies::eval::{evaluate_on, Controller};
 use codimad_policies::student::NoiseMode;
 use codimad_sim::{rollout_team, EnvConfig, EpisodeInfo, RolloutSummary, TaskKind};
@@ -40,10 +40,10 @@ pub struct EvalArgs {
     #[arg(long)]
     fused: bool,
     /// When a diffusion student draws its initial DDIM noise: at every step
-    /// (per-step, the paper's) or once per robot and episode (per-episode;
-    /// docs/student.md, "Noise per episode").
-    #[arg(long, default_value = "per-step")]
-    student_noise: NoiseMode,
+    /// (the paper's) or once per robot and episode (docs/student.md, "Noise
+    /// per episode").
+    #[arg(long, value_enum, default_value_t = StudentNoise::PerStep)]
+    student_noise: StudentNoise,
     /// The first evaluation seed: seeds first-seed .. first-seed + seeds
     /// (docs/results.md keeps 0, 1, 2 for tables and 10, 11, 12 for
     /// choosing settings).
@@ -60,6 +60,24 @@ pub struct EvalArgs {
     save: crate::replay::SaveArgs,
 }
 
+/// `--student-noise`: [`NoiseMode`] by its command-line names.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+pub enum StudentNoise {
+    /// Fresh noise at every control step (the paper's Algorithm 1).
+    PerStep,
+    /// One draw per robot and episode.
+    PerEpisode,
+}
+
+impl From<StudentNoise> for NoiseMode {
+    fn from(n: StudentNoise) -> Self {
+        match n {
+            StudentNoise::PerStep => NoiseMode::PerStep,
+            StudentNoise::PerEpisode => NoiseMode::PerEpisode,
+        }
+    }
+}
+
 /// The first episode seed of evaluation seed `s` (episode e of a round of
 /// one env: `seed_base(s) + e`).
 pub fn seed_base(s: usize) -> u64 {
@@ -70,6 +88,13 @@ pub fn seed_base(s: usize) -> u64 {
 /// Runs `codimad eval`.
 pub fn run(a: EvalArgs) -> Result<()> {
     let spec: PolicySpec = a.policy.parse()?;
+    let noise = NoiseMode::from(a.student_noise);
+    anyhow::ensure!(
+        noise == NoiseMode::PerStep
+            || matches!(spec, PolicySpec::Student(k, _) if k.diffusion()),
+        "--student-noise per-episode applies to diffusion students (codimad, codimad-no-rnn), not {}",
+        a.policy
+    );
     let bar = ProgressBar::new((a.seeds * a.episodes) as u64);
     bar.set_style(ProgressStyle::with_template(
         "{msg} [{bar:30}] {pos}/{len} episodes, eta {eta}",
@@ -89,7 +114,7 @@ pub fn run(a: EvalArgs) -> Result<()> {
         a.first_seed
     );
     for s in seeds {
-        let loaded = spec.load_as(a.task, s as u64, a.fused, a.student_noise)?;
+        let loaded = spec.load_as(a.task, s as u64, a.fused, noise)?;
         let infos = match (&spec, loaded) {
             (PolicySpec::Team(team), _) => {
                 anyhow::ensure!(
@@ -123,7 +148,11 @@ pub fn run(a: EvalArgs) -> Result<()> {
     if let (Some(sv), Some(dir)) = (&saver, &a.save.save_episodes) {
         println!("saved {} episodes to {}", sv.saved().len(), dir.display());
     }
-    let json = report(a.task, &a.policy, &per_seed, a.episodes, a.first_seed);
+    let mut json = report(a.task, &a.policy, &per_seed, a.episodes, a.first_seed);
+    if let Some(o) = json.as_object_mut() {
+        o.insert("first_seed".into(), a.first_seed.into());
+        o.insert("student_noise".into(), serde_json::to_value(noise)?);
+    }
     if a.json {
         println!("{json}");
     }

@@ -175,6 +175,24 @@ fn eval_takes_a_first_seed_and_a_noise_mode() {
     let bad = eval(&["--student-noise", "sometimes"]);
     assert!(!bad.status.success());
     assert!(String::from_utf8_lossy(&bad.stderr).contains("per-step, per-episode"));
+    assert_eq!(held["student_noise"], "per-episode");
+    assert_eq!(
+        (first["first_seed"].as_u64(), base["first_seed"].as_u64()),
+        (Some(10), Some(0))
+    );
+    let out = codimad(&[
+        "eval",
+        "--task",
+        "pursuit",
+        "--policy",
+        "scripted",
+        "--episodes",
+        "1",
+        "--student-noise",
+        "per-episode",
+    ]);
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("applies to diffusion students"));
     let bad = eval(&["--first-seed", "18446744073709551615"]);
     assert!(!bad.status.success());
     assert!(String::from_utf8_lossy(&bad.stderr).contains("--first-seed"));

@@ -26,8 +26,9 @@ round (the machine's speed drifts between rounds). Rows, per transport:
   :class:`codimad.rllib.CodimadMultiAgentEnv` ``step`` with fixed actions;
 - with ``--adapters benchmarl`` (the ``benchmarl`` extra's venv): ``raw`` and
   ``benchmarl-env``, the env a :class:`codimad.benchmarl.CodimadTask` builds
-  (channel-last), wrapped as BenchMARL wraps it, ``step_and_maybe_reset``
-  with fixed actions.
+  (channel-last), in the ``TransformedEnv`` BenchMARL wraps it in (without
+  the ``RewardSum`` it adds for collection), ``step_and_maybe_reset`` with
+  fixed actions.
 
 Each row gives env-steps/s (one env-step moves N robots) and its share of ``raw``.
 """

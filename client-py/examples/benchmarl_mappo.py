@@ -120,6 +120,10 @@ def main() -> None:
     p.add_argument("--folder", default=None, help="BenchMARL's output folder (default: a temp dir)")
     p.add_argument("--out", default=None, help="write the result as JSON here")
     args = p.parse_args()
+    counts = ("envs", "frames", "frames_per_batch", "minibatch", "epochs", "eval_every")
+    for name in (*counts, "eval_seeds"):
+        if getattr(args, name) < 1:
+            p.error(f"--{name.replace('_', '-')} must be at least 1")
     if args.frames_per_batch % args.envs or args.frames_per_batch % args.minibatch:
         p.error("--frames-per-batch must be a multiple of --envs and of --minibatch")
 

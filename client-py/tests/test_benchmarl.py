@@ -50,6 +50,18 @@ def test_bad_options_are_refused_with_the_known_ones_named() -> None:
         task.get_env_fun(2, True, 0, "cuda:0")
 
 
+def test_the_token_stays_out_of_the_logged_config() -> None:
+    task = CodimadTask.BOX.get_task({"url": "http://127.0.0.1:1", "token": "s3cret"})
+    assert task.config["token"] == "<redacted>"
+    assert "s3cret" not in repr(task) and "s3cret" not in repr(task.config)
+    assert task.options.token == "s3cret"
+    # An edit of task.config (BenchMARL's reload does this) is what the env uses.
+    task.config["view"] = "oracle"
+    task.config["token"] = "other"
+    assert (task.options.view, task.options.token) == ("oracle", "other")
+    assert CodimadTask.BOX.get_task({}).config["token"] is None
+
+
 def test_yaml_options_and_defaults(tmp_path: Path) -> None:
     path = tmp_path / "box.yaml"
     path.write_text("view: oracle\ntask_config:\n  horizon: 50\n")
@@ -122,6 +134,15 @@ def test_get_env_fun_follows_the_seed(server_url: str) -> None:
     finally:
         for e in (a, b, c):
             e.close()
+
+
+def test_the_example_refuses_bad_counts() -> None:
+    for args in (["--eval-seeds", "0"], ["--envs", "0"], ["--frames-per-batch", "100"]):
+        p = subprocess.run(
+            [sys.executable, str(EXAMPLE), *args], capture_output=True, text=True, timeout=120
+        )
+        assert p.returncode == 2, (args, p.stderr)
+        assert "must be" in p.stderr, p.stderr
 
 
 @pytest.mark.parametrize("algorithm", ["mappo", "ippo"])

@@ -189,15 +189,26 @@ fn fused_takes_the_batchs_array_view() {
 /// team's draws.
 #[test]
 fn one_student_per_robot_equals_the_team_student() {
-    for name in ["codimad-s0", "bc-rnn-s0", "codimad-no-rnn-s0"] {
+    let cases = [
+        ("codimad-s0", NoiseMode::PerStep),
+        ("bc-rnn-s0", NoiseMode::PerStep),
+        ("codimad-no-rnn-s0", NoiseMode::PerStep),
+        ("codimad-s0", NoiseMode::PerEpisode),
+    ];
+    for (name, mode) in cases {
         let dir = checkpoint(name);
-        let mut team = FusedStudent::load(&dir, 4).expect("fused student");
+        let load = || {
+            FusedStudent::load(&dir, 4)
+                .expect("fused student")
+                .with_noise(mode)
+        };
+        let mut team = load();
         let mut env = local_env(team.meta().env.clone(), 1, 40, ViewSet::student()).expect("env");
         env.reset(40).expect("reset");
         let n = env.n_robots();
         let mut robots: Vec<FusedStudent> = (0..n)
             .map(|i| {
-                let mut s = FusedStudent::load(&dir, 4).expect("fused student");
+                let mut s = load();
                 s.set_team_slot(i, n).expect("slot");
                 s
             })
@@ -210,7 +221,7 @@ fn one_student_per_robot_equals_the_team_student() {
             let per = obs.len() / n;
             for (i, r) in robots.iter_mut().enumerate() {
                 let got = r.act(&obs[i * per..(i + 1) * per], &reset[i..=i]).unwrap();
-                assert_eq!(got, want[2 * i..2 * i + 2], "{name}, robot {i}");
+                assert_eq!(got, want[2 * i..2 * i + 2], "{name} {mode:?}, robot {i}");
             }
             env.step(&want).expect("step");
             let ended = env.terminated()[0] || env.truncated()[0];
@@ -226,8 +237,9 @@ fn one_student_per_robot_equals_the_team_student() {
     }
 }
 
-/// Per-episode noise on both paths: the same actions up to rounding, the
-/// same first step as per-step noise (one stream), other actions after it.
+/// Per-episode noise on both paths, over episode ends: the same actions up
+/// to rounding, the same first call as per-step noise (one stream), other
+/// actions after it.
 #[test]
 fn per_episode_noise_matches_candle_and_holds_the_noise() {
     let dir = checkpoint("codimad-no-rnn-s0");
@@ -241,9 +253,10 @@ fn per_episode_noise_matches_candle_and_holds_the_noise() {
     let env_cfg = candle.meta().env.clone();
     let mut env = local_env(env_cfg, ENVS, 100, ViewSet::of(&[View::Student])).expect("env");
     env.reset(100).expect("reset");
-    let mut reset = vec![true; ENVS * env.n_robots()];
-    let (mut diff, mut diff_mode) = (0.0f32, 0.0f32);
-    for step in 0..40 {
+    let n = env.n_robots();
+    let mut reset = vec![true; ENVS * n];
+    let (mut diff, mut diff_mode, mut resets) = (0.0f32, 0.0f32, 0usize);
+    for step in 0..STEPS {
         let obs = env.view(View::Student).to_vec();
         let a = candle.act(&obs, &reset).expect("candle act");
         diff = diff.max(max_abs_diff(&a, &fused.act(&obs, &reset).unwrap()));
@@ -256,8 +269,13 @@ fn per_episode_noise_matches_candle_and_holds_the_noise() {
         }
         diff_mode = diff_mode.max(max_abs_diff(&a, &p));
         env.step(&a).expect("step");
-        reset.fill(false);
+        for e in 0..ENVS {
+            let ended = env.terminated()[e] || env.truncated()[e];
+            reset[e * n..(e + 1) * n].fill(ended);
+        }
+        resets += reset.iter().filter(|&&r| r).count();
     }
+    assert!(resets >= ENVS * n, "only {resets} robot resets");
     assert!(diff <= TOL, "fused differs from candle by {diff} > {TOL}");
     assert!(
         diff_mode > 100.0 * TOL,

@@ -4,8 +4,9 @@ Needs the ``benchmarl`` extra (``pip install 'codimad[benchmarl]'``).
 BenchMARL 1.5.2 pins ``torchrl>=0.10,<0.12``, older than the ``torchrl``
 extra's, so it goes in a venv of its own (the test command makes one).
 
-Every BenchMARL algorithm with continuous actions (MAPPO, IPPO, MADDPG,
-ISAC, ...) runs on a server session through :class:`CodimadTorchRLEnv`::
+BenchMARL's algorithms with continuous actions run on a server session
+through :class:`CodimadTorchRLEnv` (MAPPO and IPPO are tested on every
+task; the off-policy ones, MADDPG, ISAC and the rest, are not)::
 
     from benchmarl.algorithms import MappoConfig
     from benchmarl.experiment import Experiment, ExperimentConfig
@@ -13,18 +14,24 @@ ISAC, ...) runs on a server session through :class:`CodimadTorchRLEnv`::
     from codimad.benchmarl import CodimadTask
 
     task = CodimadTask.COVERAGE.get_task({"url": "http://127.0.0.1:8765"})
+    config = ExperimentConfig.get_from_yaml()
+    config.loggers = ["csv"]  # BenchMARL's default adds wandb, not installed here
+    config.max_n_frames = 300_000  # the default budget (3M) and epochs (45) are VMAS's
+    config.on_policy_n_minibatch_iters = 4
     Experiment(task=task, algorithm_config=MappoConfig.get_from_yaml(),
                model_config=CnnConfig.get_from_yaml(),
                critic_model_config=MlpConfig.get_from_yaml(),
-               seed=0, config=ExperimentConfig.get_from_yaml()).run()
+               seed=0, config=config).run()
+
+``examples/benchmarl_mappo.py`` is the same with every setting on the
+command line.
 
 What BenchMARL sees:
     - one group (``robots`` by default) of N robots, continuous actions in
       ``[-1, 1]`` (scaled by the server's ``max_speed``);
     - ``(group, "observation")`` channel-last, ``[N, 32, 32, C]``, as
-      BenchMARL's ``CnnConfig`` reads images (the env's ``channels_last``,
-      not a transform: a ``PermuteTransform`` cost a fifth of the
-      env-steps/s, docs/python-trainers.md);
+      BenchMARL's ``CnnConfig`` reads images (the env's ``channels_last``:
+      one copy, no transform);
     - ``state`` as the state spec, so MAPPO's centralised critic sees the
       global state (as in the paper) and IPPO's critics the observations;
     - the task metric, success and collisions of the episodes that ended in
@@ -34,6 +41,10 @@ What BenchMARL sees:
 BenchMARL asks for two envs, one for collection and one for evaluation;
 each opens its own server session. Both start from the experiment's seed
 (env ``e`` from ``seed + e``), as BenchMARL's own tasks do.
+
+A ``token`` never reaches ``task.config`` (which BenchMARL logs as
+hyperparameters and pickles): it shows there as ``"<redacted>"`` and is
+kept on the task object.
 
 Layout:
     - :class:`CodimadTaskConfig`: the task options, checked on creation.
@@ -58,6 +69,9 @@ from torchrl.envs import EnvBase
 from codimad.torchrl import CodimadTorchRLEnv
 
 __all__ = ["CodimadTask", "CodimadTaskClass", "CodimadTaskConfig"]
+
+#: What ``task.config["token"]`` holds when a token is set.
+REDACTED = "<redacted>"
 
 
 @dataclasses.dataclass
@@ -127,8 +141,20 @@ class CodimadTaskClass(TaskClass):
     """
 
     def __init__(self, name: str, config: dict[str, Any] | None) -> None:
-        self.options = CodimadTaskConfig.from_dict(config)
-        super().__init__(name, dataclasses.asdict(self.options))
+        options = CodimadTaskConfig.from_dict(config)
+        self._token = options.token
+        public = dataclasses.asdict(options)
+        if options.token is not None:
+            public["token"] = REDACTED
+        super().__init__(name, public)
+
+    @property
+    def options(self) -> CodimadTaskConfig:
+        """The options, read from ``self.config`` (which BenchMARL may edit or reload)."""
+        config = dict(self.config)
+        if config.get("token") == REDACTED:
+            config["token"] = self._token
+        return CodimadTaskConfig.from_dict(config)
 
     def get_env_fun(
         self,
@@ -189,7 +215,7 @@ class CodimadTaskClass(TaskClass):
         return {base.group: [f"robot_{i}" for i in range(base.n_robots)]}
 
     def observation_spec(self, env: EnvBase) -> Composite:
-        """The robots' observations (channel-last after the env's transform)."""
+        """The robots' observations, channel-last."""
         group = _base(env).group
         spec = env.full_observation_spec_unbatched
         return Composite({group: spec[group].clone()})

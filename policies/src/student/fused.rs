@@ -497,7 +497,7 @@ impl FusedStudent {
         let buf = &mut self.buf;
         let a = match &self.head {
             Head::Diffusion(d) => {
-                let noise = self.noise.draw(reset, self.slot);
+                let noise = self.noise.draw(reset, self.slot)?;
                 sample(d, &self.sched, c, b, hd, noise, buf)
             }
             Head::Bc(layers) => {

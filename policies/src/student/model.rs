@@ -397,10 +397,10 @@ impl std::str::FromStr for NoiseMode {
 
 /// The initial DDIM noise of B robots, drawn from a seeded stream.
 ///
-/// Both modes take the same `2 B` draws at every call, so their streams
-/// stay aligned: the first step of every episode gets the same noise in
-/// both, and [`NoiseMode::PerEpisode`] only keeps a robot's earlier pair
-/// while its episode goes on.
+/// Both modes take the same draws at every call (`2 B`, or `2 team` for
+/// one robot of a team), so a call gets the same fresh noise in both, and
+/// [`NoiseMode::PerEpisode`] only keeps a robot's earlier pair while its
+/// episode goes on.
 #[derive(Debug, Clone)]
 pub struct InitialNoise {
     rng: SimRng,
@@ -429,15 +429,21 @@ impl InitialNoise {
         self.held.clear();
     }
 
-    /// `[B, 2]` noise for robots `reset.len()`; `team` draws for a whole
-    /// team of that many robots and keeps robot `slot.0`'s pair.
-    pub fn draw(&mut self, reset: &[bool], slot: Option<(usize, usize)>) -> Vec<f32> {
+    /// `[B, 2]` noise for the `B = reset.len()` robots. With
+    /// `slot = Some((robot, team))` it is one robot of a team (`B = 1`): it
+    /// draws the whole team's noise and keeps robot `robot`'s pair.
+    pub fn draw(&mut self, reset: &[bool], slot: Option<(usize, usize)>) -> PolicyResult<Vec<f32>> {
         let b = reset.len();
         let fresh = match slot {
             None => (0..2 * b).map(|_| self.rng.normal_f32()).collect(),
-            Some((robot, team)) => {
+            Some((robot, team)) if robot < team && b == 1 => {
                 let all: Vec<f32> = (0..2 * team).map(|_| self.rng.normal_f32()).collect();
                 all[2 * robot..2 * robot + 2].to_vec()
+            }
+            Some((robot, team)) => {
+                return Err(PolicyError::Config(format!(
+                    "the noise of robot {robot} of a team of {team} is drawn for one robot, got {b}"
+                )))
             }
         };
         if self.mode == NoiseMode::PerStep || self.held.len() != fresh.len() {
@@ -447,7 +453,7 @@ impl InitialNoise {
                 self.held[2 * i..2 * i + 2].copy_from_slice(&fresh[2 * i..2 * i + 2]);
             }
         }
-        self.held.clone()
+        Ok(self.held.clone())
     }
 }
 
@@ -483,37 +489,43 @@ mod tests {
     fn per_episode_noise_is_held_until_a_reset_and_shares_the_stream() {
         let mut step = InitialNoise::new(7, NoiseMode::PerStep);
         let mut episode = InitialNoise::new(7, NoiseMode::PerEpisode);
-        let (s1, e1) = (step.draw(&[true; 3], None), episode.draw(&[true; 3], None));
+        let (s1, e1) = (
+            step.draw(&[true; 3], None).unwrap(),
+            episode.draw(&[true; 3], None).unwrap(),
+        );
         assert_eq!(s1, e1, "the first draw is the same in both modes");
         let (s2, e2) = (
-            step.draw(&[false; 3], None),
-            episode.draw(&[false; 3], None),
+            step.draw(&[false; 3], None).unwrap(),
+            episode.draw(&[false; 3], None).unwrap(),
         );
         assert_ne!(s2, s1, "per step: fresh noise");
         assert_eq!(e2, e1, "per episode: held while no robot resets");
         // Robot 1 restarts: it takes this call's draw, the others keep theirs.
         let (s3, e3) = (
-            step.draw(&[false, true, false], None),
-            episode.draw(&[false, true, false], None),
+            step.draw(&[false, true, false], None).unwrap(),
+            episode.draw(&[false, true, false], None).unwrap(),
         );
         assert_eq!(e3[2..4], s3[2..4]);
         assert_eq!([&e3[..2], &e3[4..]], [&e1[..2], &e1[4..]]);
         // Another robot count starts every robot afresh.
         let (s4, e4) = (
-            step.draw(&[false; 2], None),
-            episode.draw(&[false; 2], None),
+            step.draw(&[false; 2], None).unwrap(),
+            episode.draw(&[false; 2], None).unwrap(),
         );
         assert_eq!(s4, e4);
         // One robot of a team keeps its pair of the team's draws.
         let mut team = InitialNoise::new(7, NoiseMode::PerEpisode);
-        assert_eq!(team.draw(&[true], Some((2, 3))), s1[4..6]);
-        assert_eq!(team.draw(&[false], Some((2, 3))), s1[4..6]);
-        assert_eq!(team.draw(&[true], Some((2, 3))), s3[4..6]);
+        assert_eq!(team.draw(&[true], Some((2, 3))).unwrap(), s1[4..6]);
+        assert_eq!(team.draw(&[false], Some((2, 3))).unwrap(), s1[4..6]);
+        assert_eq!(team.draw(&[true], Some((2, 3))).unwrap(), s3[4..6]);
         assert_eq!(
             "per-episode".parse::<NoiseMode>().ok(),
             Some(NoiseMode::PerEpisode)
         );
         assert!("sometimes".parse::<NoiseMode>().is_err());
+        // A slot outside the team, or a slot for more than one robot: errors.
+        assert!(team.draw(&[true], Some((3, 3))).is_err());
+        assert!(team.draw(&[true, true], Some((0, 3))).is_err());
     }
 
     #[test]

@@ -689,7 +689,7 @@ impl StudentPolicy {
                 &self.sched,
                 self.meta.config.ddim_steps,
                 &c,
-                self.noise.draw(reset, None),
+                self.noise.draw(reset, None)?,
             )?,
             (None, Some(bc)) => bc.forward(&c)?.flatten_all()?.to_vec1::<f32>()?,
             _ => unreachable!("a student has one head"),

@@ -111,7 +111,8 @@ def main() -> None:
     p.add_argument("--frames-per-batch", type=int, default=2048, help="env-steps per collection")
     p.add_argument("--epochs", type=int, default=4)
     p.add_argument("--minibatch", type=int, default=256, help="env-steps per minibatch")
-    p.add_argument("--lr", type=float, default=3e-4)
+    # BenchMARL's own default: 3e-4 (the TorchRL example's) collapsed here (docs).
+    p.add_argument("--lr", type=float, default=5e-5)
     p.add_argument("--eval-every", type=int, default=20, help="evaluate every N batches")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--eval-seeds", type=int, default=20)

@@ -67,34 +67,31 @@ trainers_stage() {
     "$1/bin/python" -m pip install --quiet --disable-pip-version-check -e 'client-py[test,trainers]'
     echo "installed in $((SECONDS - start)) s"
 }
-rllib_stage() {
-    # RLlib pins its own Gymnasium (ray 2.61: gymnasium==1.2.2), so it gets a
-    # venv of its own, with torch again (from pip's cache after the trainers
-    # stage). Its tests start a local Ray cluster on 127.0.0.1. Skipped with
-    # CODIMAD_SKIP_TRAINERS=1.
-    step "python trainers: RLlib on a local Ray cluster (own venv)"
-    trainers_wanted || return 0
-    local venv=client-py/.venv-rllib start=$SECONDS
-    make_venv "$venv"
-    "$venv/bin/python" -m pip install --quiet --disable-pip-version-check -e 'client-py[test,rllib]'
-    echo "installed in $((SECONDS - start)) s"
-    (cd client-py && CODIMAD_URL="$1" CODIMAD_ZENOH="$2" CODIMAD_BIN="$3" \
-        .venv-rllib/bin/python -m pytest -q tests/test_rllib.py)
-}
-benchmarl_stage() {
-    # BenchMARL 1.5.2 pins torchrl>=0.10,<0.12 (the trainers stage has 0.15),
-    # so it gets a venv of its own too, with torch again from pip's cache.
-    # Its tests run MAPPO and IPPO on every task for a few hundred env-steps.
+own_venv_stage() {
+    # A trainer whose pins clash with the trainers stage's gets a venv of its
+    # own (torch again, from pip's cache), the extra NAME installed into
+    # client-py/.venv-NAME, and its test file run there against the server.
     # Skipped with CODIMAD_SKIP_TRAINERS=1.
-    step "python trainers: BenchMARL task family (own venv)"
+    # usage: own_venv_stage TITLE NAME TESTS URL ZENOH BIN [VAR=VALUE...]
+    local title=$1 name=$2 tests=$3 url=$4 zenoh=$5 bin=$6
+    shift 6
+    step "python trainers: $title (own venv)"
     trainers_wanted || return 0
-    local venv=client-py/.venv-benchmarl start=$SECONDS
+    local venv=client-py/.venv-$name start=$SECONDS
     make_venv "$venv"
-    "$venv/bin/python" -m pip install --quiet --disable-pip-version-check -e 'client-py[test,benchmarl]'
+    "$venv/bin/python" -m pip install --quiet --disable-pip-version-check -e "client-py[test,$name]"
     echo "installed in $((SECONDS - start)) s"
+    (cd client-py && env CODIMAD_URL="$url" CODIMAD_ZENOH="$zenoh" CODIMAD_BIN="$bin" "$@" \
+        ".venv-$name/bin/python" -m pytest -q "$tests")
+}
+trainers_own_venvs() {
+    # RLlib pins its own Gymnasium (ray 2.61: gymnasium==1.2.2); its tests
+    # start a local Ray cluster on 127.0.0.1.
+    own_venv_stage "RLlib on a local Ray cluster" rllib tests/test_rllib.py "$@"
+    # BenchMARL 1.5.2 pins torchrl>=0.10,<0.12 (the trainers stage has 0.15);
+    # its tests run MAPPO and IPPO on every task for a few hundred env-steps.
     # One torch thread: two on these two cores fight the server (15x slower).
-    (cd client-py && CODIMAD_URL="$1" CODIMAD_ZENOH="$2" CODIMAD_BIN="$3" OMP_NUM_THREADS=1 \
-        .venv-benchmarl/bin/python -m pytest -q tests/test_benchmarl.py)
+    own_venv_stage "BenchMARL task family" benchmarl tests/test_benchmarl.py "$@" OMP_NUM_THREADS=1
 }
 python_stage() {
     # Set CODIMAD_SKIP_PYTHON=1 to run the Rust checks only.
@@ -139,8 +136,7 @@ PY
     # (the zenoh transport waits for the server's zenoh route by itself)
     (cd client-py && CODIMAD_URL="$url" CODIMAD_ZENOH="$zenoh" CODIMAD_BIN="$bin" \
         .venv/bin/python -m pytest -q)
-    rllib_stage "$url" "$zenoh" "$bin"
-    benchmarl_stage "$url" "$zenoh" "$bin"
+    trainers_own_venvs "$url" "$zenoh" "$bin"
     kill "$server"
     wait "$server" 2>/dev/null || true
     trap - EXIT

@@ -149,15 +149,8 @@ pub fn render(fig: &impl Figure, format: Format) -> Result<Vec<u8>> {
 /// write into one temporary file.
 pub fn save(fig: &impl Figure, out: &Path) -> Result<()> {
     let bytes = render(fig, Format::of(out)?)?;
-    let mut tmp = out.as_os_str().to_owned();
-    tmp.push(format!(".{}.tmp", std::process::id()));
-    let tmp = std::path::PathBuf::from(tmp);
-    let written = std::fs::write(&tmp, bytes).and_then(|()| std::fs::rename(&tmp, out));
-    if written.is_err() {
-        // Best effort: the error below is the one to report.
-        let _ = std::fs::remove_file(&tmp);
-    }
-    written.with_context(|| format!("writing {}", out.display()))
+    codimad_sim::files::replace_file(out, |tmp| std::fs::write(tmp, &bytes))
+        .with_context(|| format!("writing {}", out.display()))
 }
 
 /// A tick label with as many decimals as the tick spacing `step` needs;

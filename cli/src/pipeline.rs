@@ -363,9 +363,8 @@ fn read_record(dir: &Path) -> Option<StageRecord> {
 
 fn write_record(dir: &Path, rec: &StageRecord) -> Result<()> {
     std::fs::create_dir_all(dir)?;
-    let tmp = dir.join(".stage.json.tmp");
-    std::fs::write(&tmp, serde_json::to_vec_pretty(rec)?)?;
-    std::fs::rename(&tmp, dir.join("stage.json"))?;
+    let bytes = serde_json::to_vec_pretty(rec)?;
+    codimad_sim::files::replace_file(&dir.join("stage.json"), |tmp| std::fs::write(tmp, &bytes))?;
     Ok(())
 }
 

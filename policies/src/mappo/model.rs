@@ -338,10 +338,7 @@ impl MappoModel {
     pub fn save(&self, dir: &Path, meta: &ModelMeta) -> PolicyResult<()> {
         std::fs::create_dir_all(dir).map_err(io_err(dir))?;
         for (name, vm) in [("actor", &self.actor_vars), ("critic", &self.critic_vars)] {
-            let path = dir.join(format!("{name}.safetensors"));
-            let tmp = dir.join(format!(".{name}.safetensors.tmp"));
-            vm.save(&tmp)?;
-            std::fs::rename(&tmp, &path).map_err(io_err(&path))?;
+            save_vars(vm, &dir.join(format!("{name}.safetensors")))?;
         }
         write_json_atomic(&dir.join("model.json"), meta)
     }
@@ -375,11 +372,39 @@ impl MappoModel {
 
 /// Serialises `value` to `path` through a temp file and a rename.
 pub fn write_json_atomic<T: Serialize>(path: &Path, value: &T) -> PolicyResult<()> {
-    let tmp = path.with_extension("json.tmp");
     let text =
         serde_json::to_string_pretty(value).map_err(|e| PolicyError::Config(e.to_string()))?;
-    std::fs::write(&tmp, text).map_err(io_err(&tmp))?;
-    std::fs::rename(&tmp, path).map_err(io_err(path))
+    write_atomic(path, |tmp| std::fs::write(tmp, &text).map_err(io_err(tmp)))
+}
+
+/// [`codimad_sim::files::replace_file`] with the error naming `path`.
+pub fn write_atomic(
+    path: &Path,
+    write: impl FnOnce(&Path) -> PolicyResult<()>,
+) -> PolicyResult<()> {
+    codimad_sim::files::replace_file(path, |tmp| write(tmp).map_err(WriteError::Write)).map_err(
+        |e| match e {
+            WriteError::Write(e) => e,
+            WriteError::Rename(e) => io_err(path)(e),
+        },
+    )
+}
+
+/// Saves a variable map to `path` whole.
+pub fn save_vars(vm: &candle_nn::VarMap, path: &Path) -> PolicyResult<()> {
+    write_atomic(path, |tmp| Ok(vm.save(tmp)?))
+}
+
+/// The two ways [`write_atomic`] fails.
+enum WriteError {
+    Write(PolicyError),
+    Rename(std::io::Error),
+}
+
+impl From<std::io::Error> for WriteError {
+    fn from(e: std::io::Error) -> Self {
+        WriteError::Rename(e)
+    }
 }
 
 #[cfg(test)]

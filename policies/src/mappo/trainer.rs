@@ -14,7 +14,7 @@ use crate::envs::WorkerEnv;
 use crate::error::{io_err, PolicyError, PolicyResult};
 use crate::mappo::config::{ActorKind, MappoConfig};
 use crate::mappo::gae::gae;
-use crate::mappo::model::{write_json_atomic, MappoModel, ModelMeta};
+use crate::mappo::model::{write_atomic, write_json_atomic, MappoModel, ModelMeta};
 use crate::mappo::value_norm::ValueNorm;
 use crate::nn::{clip_grad_norm, gaussian_log_prob};
 use crate::optim::{AdamParams, AdamW};
@@ -728,9 +728,7 @@ impl<'a> TrainRun<'a> {
         if due {
             self.model.save(&self.ckpt, &self.meta)?;
             for (opt, name) in [(&self.opt_a, ADAM_ACTOR), (&self.opt_c, ADAM_CRITIC)] {
-                let (tmp, path) = (self.ckpt.join(format!(".{name}.tmp")), self.ckpt.join(name));
-                opt.save(&tmp)?;
-                std::fs::rename(&tmp, &path).map_err(io_err(&path))?;
+                write_atomic(&self.ckpt.join(name), |tmp| opt.save(tmp))?;
             }
             // The state is written last: it names a complete checkpoint.
             write_json_atomic(&self.ckpt.join("train_state.json"), &self.state)?;

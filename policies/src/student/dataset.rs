@@ -18,7 +18,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::envs::{local_env, WorkerEnv};
 use crate::error::{io_err, PolicyError, PolicyResult};
-use crate::mappo::model::{write_json_atomic, MappoModel};
+use crate::mappo::model::{write_atomic, write_json_atomic, MappoModel};
 
 /// Dataset format tag.
 pub const FORMAT: &str = "codimad-dataset-v1";
@@ -186,10 +186,9 @@ fn write_shard(dir: &Path, name: &str, eps: &[Episode], first_seq: u32) -> Polic
     map.insert("seq".to_string(), Tensor::from_vec(seq, rows, &dev)?);
     map.insert("t".to_string(), Tensor::from_vec(t, rows, &dev)?);
     map.insert("robot".to_string(), Tensor::from_vec(robot, rows, &dev)?);
-    let path = dir.join(name);
-    let tmp = dir.join(format!(".{name}.tmp"));
-    candle_core::safetensors::save(&map, &tmp)?;
-    std::fs::rename(&tmp, &path).map_err(io_err(&path))?;
+    write_atomic(&dir.join(name), |tmp| {
+        Ok(candle_core::safetensors::save(&map, tmp)?)
+    })?;
     Ok(ShardInfo {
         file: name.to_string(),
         episodes: eps.len(),

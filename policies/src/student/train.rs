@@ -10,7 +10,7 @@ use codimad_sim::{CELLS, GRID};
 use serde::{Deserialize, Serialize};
 
 use crate::error::{io_err, PolicyError, PolicyResult};
-use crate::mappo::model::write_json_atomic;
+use crate::mappo::model::{save_vars, write_atomic, write_json_atomic};
 use crate::nn::init_seeded;
 use crate::optim::{AdamParams, AdamW};
 use crate::student::dataset::{ActionStats, Dataset};
@@ -384,10 +384,7 @@ impl Run {
         for (name, vm) in [("weights", &self.vm), ("ema", &self.ema)] {
             save_vars(vm, &dir.join(format!("{name}.safetensors")))?;
         }
-        let tmp = dir.join(".adam.tmp");
-        self.opt.save(&tmp)?;
-        let path = dir.join("adam.safetensors");
-        std::fs::rename(&tmp, &path).map_err(io_err(&path))?;
+        write_atomic(&dir.join("adam.safetensors"), |tmp| self.opt.save(tmp))?;
         // The state is written last: it names a complete checkpoint.
         write_json_atomic(&dir.join("state.json"), state)
     }
@@ -562,13 +559,6 @@ fn write_student(
     write_json_atomic(&out.join("student.json"), &meta)
 }
 
-/// Saves `vm` to `path` through a temporary file.
-fn save_vars(vm: &VarMap, path: &Path) -> PolicyResult<()> {
-    let tmp = path.with_extension("tmp");
-    vm.save(&tmp)?;
-    std::fs::rename(&tmp, path).map_err(io_err(path))
-}
-
 /// Rewrites `metrics.jsonl` with one line per epoch so far.
 fn write_metrics(path: &Path, history: &[EpochStats]) -> PolicyResult<()> {
     let mut text = String::new();
@@ -576,9 +566,7 @@ fn write_metrics(path: &Path, history: &[EpochStats]) -> PolicyResult<()> {
         text.push_str(&serde_json::to_string(s).map_err(|e| PolicyError::Config(e.to_string()))?);
         text.push('\n');
     }
-    let tmp = path.with_extension("jsonl.tmp");
-    std::fs::write(&tmp, text).map_err(io_err(&tmp))?;
-    std::fs::rename(&tmp, path).map_err(io_err(path))
+    write_atomic(path, |tmp| std::fs::write(tmp, &text).map_err(io_err(tmp)))
 }
 
 /// `dst = decay * dst + (1 - decay) * src` for every variable (by name).

@@ -25,6 +25,8 @@
 //! - [`tasks`]: coverage, pursuit-evasion, box pushing.
 //! - [`scripted`]: heuristic and random teams.
 //! - [`arena`], [`rng`]: obstacles, occupancy and the seedable generator.
+//! - [`files`]: whole-file writes (temporary file, then rename), for every
+//!   crate that writes checkpoints, datasets, figures or replays.
 //!
 //! No networking here: the server crate puts HTTP and zenoh on top.
 
@@ -33,6 +35,7 @@ pub mod batch;
 pub mod config;
 pub mod env;
 pub mod error;
+pub mod files;
 pub mod obs;
 mod physics;
 pub mod rng;

@@ -8,7 +8,7 @@
 //! documents every field.
 
 use std::io::{BufRead, BufReader, Read, Write};
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use codimad_sim::EpisodeInfo;
 use serde::{Deserialize, Serialize};
@@ -147,30 +147,30 @@ pub fn read(path: &Path) -> std::io::Result<(ReplayHeader, Vec<ReplayFrame>)> {
 }
 
 /// Writes a replay (gzip when `path` ends in `.gz`) through a temporary
-/// file, so a reader never sees half a file.
+/// file ([`codimad_sim::files::replace_file`]), so a reader never sees half
+/// a file.
 pub fn write(path: &Path, header: &ReplayHeader, frames: &[ReplayFrame]) -> std::io::Result<()> {
-    let mut tmp = path.as_os_str().to_owned();
-    tmp.push(".tmp");
-    let tmp = PathBuf::from(tmp);
-    let f = std::io::BufWriter::new(std::fs::File::create(&tmp)?);
-    let lines = |out: &mut dyn Write| -> std::io::Result<()> {
-        put_line(out, header)?;
-        for fr in frames {
-            put_line(out, fr)?;
-        }
+    codimad_sim::files::replace_file(path, |tmp| {
+        let f = std::io::BufWriter::new(std::fs::File::create(tmp)?);
+        let lines = |out: &mut dyn Write| -> std::io::Result<()> {
+            put_line(out, header)?;
+            for fr in frames {
+                put_line(out, fr)?;
+            }
+            Ok(())
+        };
+        let f = if is_gzip(path) {
+            let mut enc = flate2::write::GzEncoder::new(f, flate2::Compression::default());
+            lines(&mut enc)?;
+            enc.finish()?
+        } else {
+            let mut f = f;
+            lines(&mut f)?;
+            f
+        };
+        f.into_inner().map_err(|e| e.into_error())?;
         Ok(())
-    };
-    let f = if is_gzip(path) {
-        let mut enc = flate2::write::GzEncoder::new(f, flate2::Compression::default());
-        lines(&mut enc)?;
-        enc.finish()?
-    } else {
-        let mut f = f;
-        lines(&mut f)?;
-        f
-    };
-    f.into_inner().map_err(|e| e.into_error())?;
-    std::fs::rename(&tmp, path)
+    })
 }
 
 fn put_line<T: Serialize>(out: &mut dyn Write, v: &T) -> std::io::Result<()> {

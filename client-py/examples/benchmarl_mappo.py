@@ -30,7 +30,6 @@ from benchmarl.experiment import Callback, Experiment, ExperimentConfig
 from benchmarl.models import CnnConfig, MlpConfig
 from tensordict import TensorDictBase
 from torch import nn
-from torchrl.envs import Compose, TransformedEnv
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from codimad.benchmarl import CodimadTask, CodimadTaskClass
@@ -88,13 +87,12 @@ def experiment_config(args: argparse.Namespace, folder: str) -> ExperimentConfig
 
 def evaluate(task: CodimadTaskClass, policy: Any, seeds: list[int]) -> list[float]:
     """Metric of the first episode of each held-out seed (every episode ends by the horizon)."""
-    base = task.get_env_fun(len(seeds), True, None, "cpu")()
-    assert isinstance(base, CodimadTorchRLEnv)
-    env = TransformedEnv(base, Compose(*task.get_env_transforms(base)))
+    env = task.get_env_fun(len(seeds), True, None, "cpu")()  # the task adds no transforms
+    assert isinstance(env, CodimadTorchRLEnv)
     try:
-        base.set_env_seeds(seeds)
+        env.set_env_seeds(seeds)
         with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
-            td = env.rollout(base.batch.horizon, policy=policy, break_when_any_done=False)
+            td = env.rollout(env.batch.horizon, policy=policy, break_when_any_done=False)
         done = td["next", "done"][..., 0]
         return [float(td["next", "episode", "metric"][e][done[e]][0]) for e in range(len(seeds))]
     finally:

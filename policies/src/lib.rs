@@ -6,6 +6,8 @@
 //!   a GRU cell with masks, MLPs), seeded initialisation, gradient clipping.
 //! - [`mappo`]: model, buffers, GAE, value normalisation, the trainer.
 //! - [`envs`]: the environment interface the workers drive.
+//! - `files` (crate-private): whole-file writes of checkpoints, metrics and
+//!   datasets.
 //!
 //! Workers never touch the simulation directly: they step a batch through
 //! an [`envs::WorkerEnv`] (any `codimad-client` batch), so the same trainer
@@ -14,6 +16,7 @@
 pub mod envs;
 pub mod error;
 pub mod eval;
+mod files;
 pub mod mappo;
 pub mod nn;
 pub mod optim;

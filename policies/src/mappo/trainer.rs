@@ -12,9 +12,10 @@ use serde::{Deserialize, Serialize};
 
 use crate::envs::WorkerEnv;
 use crate::error::{io_err, PolicyError, PolicyResult};
+use crate::files::{write_atomic, write_json_atomic};
 use crate::mappo::config::{ActorKind, MappoConfig};
 use crate::mappo::gae::gae;
-use crate::mappo::model::{write_atomic, write_json_atomic, MappoModel, ModelMeta};
+use crate::mappo::model::{MappoModel, ModelMeta};
 use crate::mappo::value_norm::ValueNorm;
 use crate::nn::{clip_grad_norm, gaussian_log_prob};
 use crate::optim::{AdamParams, AdamW};

@@ -18,7 +18,8 @@ use serde::{Deserialize, Serialize};
 
 use crate::envs::{local_env, WorkerEnv};
 use crate::error::{io_err, PolicyError, PolicyResult};
-use crate::mappo::model::{write_atomic, write_json_atomic, MappoModel};
+use crate::files::{write_atomic, write_json_atomic};
+use crate::mappo::model::MappoModel;
 
 /// Dataset format tag.
 pub const FORMAT: &str = "codimad-dataset-v1";

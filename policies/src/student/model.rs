@@ -418,11 +418,6 @@ impl InitialNoise {
         }
     }
 
-    /// Which mode.
-    pub fn mode(&self) -> NoiseMode {
-        self.mode
-    }
-
     /// Sets the mode; the next call starts every robot afresh.
     pub fn set_mode(&mut self, mode: NoiseMode) {
         self.mode = mode;

@@ -10,7 +10,7 @@ use codimad_sim::{CELLS, GRID};
 use serde::{Deserialize, Serialize};
 
 use crate::error::{io_err, PolicyError, PolicyResult};
-use crate::mappo::model::{save_vars, write_atomic, write_json_atomic};
+use crate::files::{save_vars, write_atomic, write_json_atomic};
 use crate::nn::init_seeded;
 use crate::optim::{AdamParams, AdamW};
 use crate::student::dataset::{ActionStats, Dataset};

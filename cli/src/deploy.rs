@@ -20,7 +20,7 @@ use std::time::{Duration, Instant};
 use anyhow::{bail, Context, Result};
 use clap::{Args, ValueEnum};
 use codimad_client::zenoh::ZenohClient;
-use codimad_policies::student::NoiseMode;
+use codimad_policies::student::NoiseSpec;
 use codimad_proto::net::{Credentials, NetConfig};
 use codimad_proto::robot_io::{
     access_control, robot_user, Clock, EpisodeReport, RobotIoInfo, RobotIoKeys, RobotIoRequest,
@@ -514,7 +514,7 @@ fn policy_env(policy: &str, task: TaskKind) -> Result<EnvConfig> {
         return Ok(EnvConfig::new(task));
     };
     Ok(PolicySpec::Student(kind, dir)
-        .load_as(task, 0, true, NoiseMode::PerStep)?
+        .load_as(task, 0, true, NoiseSpec::default())?
         .context("no student loaded")?
         .env)
 }

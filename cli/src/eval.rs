@@ -3,7 +3,7 @@
 use anyhow::{bail, Result};
 use clap::{Args, ValueEnum};
 use codimad_policies::eval::{evaluate_on, Controller};
-use codimad_policies::student::NoiseMode;
+use codimad_policies::student::{NoiseMode, NoiseSpec};
 use codimad_sim::{rollout_team, EnvConfig, EpisodeInfo, RolloutSummary, TaskKind};
 use indicatif::{ProgressBar, ProgressStyle};
 
@@ -44,6 +44,11 @@ pub struct EvalArgs {
     /// per episode").
     #[arg(long, value_enum, default_value_t = StudentNoise::PerStep)]
     student_noise: StudentNoise,
+    /// What a diffusion student's initial DDIM noise is multiplied by: 1 is
+    /// the paper's sampler, below 1 samples nearer the modes, 0 is
+    /// deterministic (docs/student.md, "Sampling temperature").
+    #[arg(long, default_value_t = 1.0)]
+    noise_scale: f32,
     /// The first evaluation seed: seeds first-seed .. first-seed + seeds
     /// (docs/results.md keeps 0, 1, 2 for tables and 10, 11, 12 for
     /// choosing settings).
@@ -88,11 +93,11 @@ pub fn seed_base(s: usize) -> u64 {
 /// Runs `codimad eval`.
 pub fn run(a: EvalArgs) -> Result<()> {
     let spec: PolicySpec = a.policy.parse()?;
-    let noise = NoiseMode::from(a.student_noise);
+    let noise = NoiseSpec::new(NoiseMode::from(a.student_noise), a.noise_scale)
+        .map_err(|e| anyhow::anyhow!("--noise-scale: {e}"))?;
     anyhow::ensure!(
-        noise == NoiseMode::PerStep
-            || matches!(spec, PolicySpec::Student(k, _) if k.diffusion()),
-        "--student-noise per-episode applies to diffusion students (codimad, codimad-no-rnn), not {}",
+        noise.is_default() || matches!(spec, PolicySpec::Student(k, _) if k.diffusion()),
+        "--student-noise and --noise-scale apply to diffusion students (codimad, codimad-no-rnn), not {}",
         a.policy
     );
     let bar = ProgressBar::new((a.seeds * a.episodes) as u64);
@@ -151,7 +156,8 @@ pub fn run(a: EvalArgs) -> Result<()> {
     let mut json = report(a.task, &a.policy, &per_seed, a.episodes, a.first_seed);
     if let Some(o) = json.as_object_mut() {
         o.insert("first_seed".into(), a.first_seed.into());
-        o.insert("student_noise".into(), serde_json::to_value(noise)?);
+        o.insert("student_noise".into(), serde_json::to_value(noise.mode())?);
+        o.insert("noise_scale".into(), noise.scale().into());
     }
     if a.json {
         println!("{json}");

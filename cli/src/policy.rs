@@ -5,7 +5,7 @@ use std::path::PathBuf;
 
 use anyhow::{bail, Context, Result};
 use codimad_policies::eval::{Controller, MappoController, StudentController};
-use codimad_policies::student::{FusedStudent, NoiseMode, StudentKind, StudentPolicy};
+use codimad_policies::student::{FusedStudent, NoiseSpec, StudentKind, StudentPolicy};
 use codimad_sim::{EnvConfig, TaskKind, TeamKind};
 
 /// The kinds `--policy` takes, for help and errors.
@@ -65,18 +65,19 @@ impl PolicySpec {
     /// Loads a learned policy, checking that it was trained on `task`;
     /// `seed` seeds a student's sampling noise. `None` for a team.
     pub fn load(&self, task: TaskKind, seed: u64) -> Result<Option<Loaded>> {
-        self.load_as(task, seed, false, NoiseMode::PerStep)
+        self.load_as(task, seed, false, NoiseSpec::default())
     }
 
     /// [`PolicySpec::load`], with a student on the fused inference path
     /// ([`FusedStudent`]: what `codimad agent` runs) instead of candle's
-    /// when `fused`, and a diffusion student drawing its noise by `noise`.
+    /// when `fused`, and a diffusion student drawing its noise by `noise`
+    /// (when and at what scale).
     pub fn load_as(
         &self,
         task: TaskKind,
         seed: u64,
         fused: bool,
-        noise: NoiseMode,
+        noise: NoiseSpec,
     ) -> Result<Option<Loaded>> {
         let loaded = match self {
             PolicySpec::Team(_) => return Ok(None),

@@ -142,7 +142,8 @@ fn bad_flags_fail_with_a_message() {
 }
 
 /// `eval --first-seed` names and plays other evaluation seeds, and
-/// `--student-noise per-episode` changes a diffusion student's episodes.
+/// `--student-noise per-episode` and `--noise-scale` change a diffusion
+/// student's episodes.
 #[test]
 fn eval_takes_a_first_seed_and_a_noise_mode() {
     let student = concat!(
@@ -192,7 +193,16 @@ fn eval_takes_a_first_seed_and_a_noise_mode() {
         "per-episode",
     ]);
     assert!(!out.status.success());
-    assert!(String::from_utf8_lossy(&out.stderr).contains("applies to diffusion students"));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("apply to diffusion students"));
+    // The noise scale: 1 is the default sampler, 0 another (deterministic)
+    // one; it is recorded, and a negative scale is refused.
+    let zero = last_json(&eval(&["--noise-scale", "0"]));
+    assert_ne!(ret(&base), ret(&zero), "noise scale 0 changed nothing");
+    assert_eq!(ret(&base), ret(&last_json(&eval(&["--noise-scale", "1"]))));
+    assert_eq!(zero["noise_scale"].as_f64(), Some(0.0));
+    let bad = eval(&["--noise-scale=-1"]);
+    assert!(!bad.status.success());
+    assert!(String::from_utf8_lossy(&bad.stderr).contains("noise scale"));
     let bad = eval(&["--first-seed", "18446744073709551615"]);
     assert!(!bad.status.success());
     assert!(String::from_utf8_lossy(&bad.stderr).contains("--first-seed"));

@@ -36,7 +36,7 @@ use codimad_sim::{View, ViewSet, CELLS, GRID};
 use crate::envs::WorkerEnv;
 use crate::error::{PolicyError, PolicyResult};
 use crate::eval::Controller;
-use crate::student::model::{InitialNoise, NoiseMode, StudentKind, StudentObs};
+use crate::student::model::{InitialNoise, NoiseMode, NoiseSpec, StudentKind, StudentObs};
 use crate::student::schedule::Schedule;
 use crate::student::train::StudentMeta;
 #[cfg(doc)]
@@ -450,10 +450,10 @@ impl FusedStudent {
         Ok(())
     }
 
-    /// When the diffusion noise is drawn ([`NoiseMode::PerStep`] unless
-    /// set), as [`StudentPolicy::with_noise`].
-    pub fn with_noise(mut self, mode: NoiseMode) -> Self {
-        self.noise.set_mode(mode);
+    /// When and at what scale the diffusion noise is drawn
+    /// ([`NoiseSpec::default`] unless set), as [`StudentPolicy::with_noise`].
+    pub fn with_noise(mut self, spec: impl Into<NoiseSpec>) -> Self {
+        self.noise.set_spec(spec);
         self
     }
 

@@ -11,7 +11,7 @@ pub mod train;
 pub use fused::FusedStudent;
 pub use model::{
     ddim_sample, diffusion_loss, diffusion_loss_rows, sample_actions, BcHead, InitialNoise,
-    NoiseMode, NoisePredictor, StudentConfig, StudentEncoder, StudentKind, StudentObs,
+    NoiseMode, NoisePredictor, NoiseSpec, StudentConfig, StudentEncoder, StudentKind, StudentObs,
 };
 pub use schedule::{Schedule, ScheduleConfig};
 pub use train::{train_student, EpochStats, StudentMeta, StudentPolicy};

@@ -404,23 +404,82 @@ impl std::str::FromStr for NoiseMode {
 #[derive(Debug, Clone)]
 pub struct InitialNoise {
     rng: SimRng,
-    mode: NoiseMode,
+    spec: NoiseSpec,
     held: Vec<f32>,
+}
+
+/// How a diffusion student draws its initial DDIM noise: when
+/// ([`NoiseMode`]) and at what scale.
+///
+/// The scale multiplies every standard-normal draw. 1 is the paper's
+/// sampler; below 1 the samples come from nearer the modes of the learned
+/// action distribution (the "low-temperature" sampling of diffusion
+/// planners), and 0 makes the student deterministic (DDIM with η = 0 from
+/// the zero vector). docs/student.md, "Sampling temperature".
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct NoiseSpec {
+    mode: NoiseMode,
+    scale: f32,
+}
+
+impl Default for NoiseSpec {
+    fn default() -> Self {
+        Self {
+            mode: NoiseMode::PerStep,
+            scale: 1.0,
+        }
+    }
+}
+
+impl From<NoiseMode> for NoiseSpec {
+    fn from(mode: NoiseMode) -> Self {
+        Self {
+            mode,
+            ..Self::default()
+        }
+    }
+}
+
+impl NoiseSpec {
+    /// `mode` at `scale`, which must be finite and at least 0.
+    pub fn new(mode: NoiseMode, scale: f32) -> PolicyResult<Self> {
+        if !(scale.is_finite() && scale >= 0.0) {
+            return Err(PolicyError::Config(format!(
+                "the noise scale must be a finite number ≥ 0, got {scale}"
+            )));
+        }
+        Ok(Self { mode, scale })
+    }
+
+    /// When the noise is drawn.
+    pub fn mode(&self) -> NoiseMode {
+        self.mode
+    }
+
+    /// What every draw is multiplied by.
+    pub fn scale(&self) -> f32 {
+        self.scale
+    }
+
+    /// The paper's sampler: fresh noise at every step, at scale 1.
+    pub fn is_default(&self) -> bool {
+        *self == Self::default()
+    }
 }
 
 impl InitialNoise {
     /// A stream seeded with `seed`.
-    pub fn new(seed: u64, mode: NoiseMode) -> Self {
+    pub fn new(seed: u64, spec: impl Into<NoiseSpec>) -> Self {
         Self {
             rng: SimRng::new(seed),
-            mode,
+            spec: spec.into(),
             held: Vec::new(),
         }
     }
 
-    /// Sets the mode; the next call starts every robot afresh.
-    pub fn set_mode(&mut self, mode: NoiseMode) {
-        self.mode = mode;
+    /// Sets the mode and scale; the next call starts every robot afresh.
+    pub fn set_spec(&mut self, spec: impl Into<NoiseSpec>) {
+        self.spec = spec.into();
         self.held.clear();
     }
 
@@ -429,10 +488,11 @@ impl InitialNoise {
     /// draws the whole team's noise and keeps robot `robot`'s pair.
     pub fn draw(&mut self, reset: &[bool], slot: Option<(usize, usize)>) -> PolicyResult<Vec<f32>> {
         let b = reset.len();
+        let k = self.spec.scale;
         let fresh = match slot {
-            None => (0..2 * b).map(|_| self.rng.normal_f32()).collect(),
+            None => (0..2 * b).map(|_| k * self.rng.normal_f32()).collect(),
             Some((robot, team)) if robot < team && b == 1 => {
-                let all: Vec<f32> = (0..2 * team).map(|_| self.rng.normal_f32()).collect();
+                let all: Vec<f32> = (0..2 * team).map(|_| k * self.rng.normal_f32()).collect();
                 all[2 * robot..2 * robot + 2].to_vec()
             }
             Some((robot, team)) => {
@@ -441,7 +501,7 @@ impl InitialNoise {
                 )))
             }
         };
-        if self.mode == NoiseMode::PerStep || self.held.len() != fresh.len() {
+        if self.spec.mode == NoiseMode::PerStep || self.held.len() != fresh.len() {
             self.held = fresh;
         } else {
             for (i, _) in reset.iter().enumerate().filter(|(_, &r)| r) {
@@ -521,6 +581,34 @@ mod tests {
         // A slot outside the team, or a slot for more than one robot: errors.
         assert!(team.draw(&[true], Some((3, 3))).is_err());
         assert!(team.draw(&[true, true], Some((0, 3))).is_err());
+    }
+
+    #[test]
+    fn the_noise_scale_multiplies_every_draw_and_is_checked() {
+        let mut one = InitialNoise::new(7, NoiseMode::PerStep);
+        let half = NoiseSpec::new(NoiseMode::PerEpisode, 0.5).unwrap();
+        let mut scaled = InitialNoise::new(7, half);
+        let (a, b) = (
+            one.draw(&[true; 3], None).unwrap(),
+            scaled.draw(&[true; 3], None).unwrap(),
+        );
+        assert!(a.iter().any(|&x| x != 0.0));
+        assert_eq!(b, a.iter().map(|x| 0.5 * x).collect::<Vec<_>>());
+        // Held per episode at its scale.
+        assert_eq!(scaled.draw(&[false; 3], None).unwrap(), b);
+        let mut zero = InitialNoise::new(7, NoiseSpec::new(NoiseMode::PerStep, 0.0).unwrap());
+        assert!(zero
+            .draw(&[true; 2], None)
+            .unwrap()
+            .iter()
+            .all(|&x| x == 0.0));
+        for bad in [-0.1, f32::NAN, f32::INFINITY] {
+            let e = NoiseSpec::new(NoiseMode::PerStep, bad).unwrap_err();
+            assert!(e.to_string().contains("noise scale"), "{e}");
+        }
+        assert!(NoiseSpec::default().is_default());
+        assert!(!half.is_default());
+        assert_eq!((half.mode(), half.scale()), (NoiseMode::PerEpisode, 0.5));
     }
 
     #[test]

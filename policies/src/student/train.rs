@@ -16,7 +16,7 @@ use crate::optim::{AdamParams, AdamW};
 use crate::student::dataset::{ActionStats, Dataset};
 use crate::student::model::{
     diffusion_loss_rows, sample_actions, BcHead, InitialNoise, NoiseMode, NoisePredictor,
-    StudentConfig, StudentEncoder, StudentKind, StudentObs,
+    NoiseSpec, StudentConfig, StudentEncoder, StudentKind, StudentObs,
 };
 use crate::student::schedule::Schedule;
 
@@ -646,9 +646,10 @@ impl StudentPolicy {
         &self.meta
     }
 
-    /// When the diffusion noise is drawn ([`NoiseMode::PerStep`] unless set).
-    pub fn with_noise(mut self, mode: NoiseMode) -> Self {
-        self.noise.set_mode(mode);
+    /// When and at what scale the diffusion noise is drawn
+    /// ([`NoiseSpec::default`], the paper's, unless set).
+    pub fn with_noise(mut self, spec: impl Into<NoiseSpec>) -> Self {
+        self.noise.set_spec(spec);
         self
     }
 

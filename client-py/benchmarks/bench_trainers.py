@@ -26,9 +26,9 @@ round (the machine's speed drifts between rounds). Rows, per transport:
   :class:`codimad.rllib.CodimadMultiAgentEnv` ``step`` with fixed actions;
 - with ``--adapters benchmarl`` (the ``benchmarl`` extra's venv): ``raw`` and
   ``benchmarl-env``, the env a :class:`codimad.benchmarl.CodimadTask` builds
-  (channel-last), in the ``TransformedEnv`` BenchMARL wraps it in (without
-  the ``RewardSum`` it adds for collection), ``step_and_maybe_reset`` with
-  fixed actions.
+  (channel-last), in the ``TransformedEnv`` BenchMARL's experiment wraps it
+  in for collection (the task's transforms and BenchMARL's ``RewardSum``),
+  ``step_and_maybe_reset`` with fixed actions.
 
 Each row gives env-steps/s (one env-step moves N robots) and its share of ``raw``.
 """
@@ -171,7 +171,10 @@ def benchmarl_rows(url: str, task: str, m: int, steps: int, stack: ExitStack) ->
     scaled = actions * raw.max_speed
     family = CodimadTask[task.upper()].get_task({"url": url})
     base = family.get_env_fun(m, True, 0, "cpu")()
-    env = TransformedEnv(base, Compose(*family.get_env_transforms(base)))
+    # What BenchMARL's experiment builds for collection: the task's
+    # transforms, then the episode-return sum it adds.
+    transforms = [*family.get_env_transforms(base), family.get_reward_sum_transform(base)]
+    env = TransformedEnv(base, Compose(*transforms))
     stack.callback(env.close)
     td = env.reset()
     td["robots", "action"] = torch.from_numpy(actions)

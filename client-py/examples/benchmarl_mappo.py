@@ -87,7 +87,7 @@ def experiment_config(args: argparse.Namespace, folder: str) -> ExperimentConfig
 
 def evaluate(task: CodimadTaskClass, policy: Any, seeds: list[int]) -> list[float]:
     """Metric of the first episode of each held-out seed (every episode ends by the horizon)."""
-    env = task.get_env_fun(len(seeds), True, None, "cpu")()  # the task adds no transforms
+    env = task.get_env_fun(len(seeds), True, None, "cpu")()  # its one transform changes no data
     assert isinstance(env, CodimadTorchRLEnv)
     try:
         env.set_env_seeds(seeds)

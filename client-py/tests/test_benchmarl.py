@@ -21,17 +21,18 @@ import torch
 from torchrl.envs import Compose, TransformedEnv
 from torchrl.envs.utils import check_env_specs
 
-from codimad.benchmarl import CodimadTask, CodimadTaskClass, CodimadTaskConfig
+from codimad.benchmarl import CodimadTask, CodimadTaskClass, CodimadTaskConfig, LockSpecs
 from codimad.torchrl import CodimadTorchRLEnv
 
 EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "benchmarl_mappo.py"
 
 
 def _env(task: CodimadTaskClass, num_envs: int, seed: int = 0) -> TransformedEnv:
-    """The env as BenchMARL's experiment wraps it (the task's transforms: none)."""
+    """The env as BenchMARL's experiment wraps it (with the task's transforms)."""
     base = task.get_env_fun(num_envs, True, seed, "cpu")()
-    assert task.get_env_transforms(base) == []
-    return TransformedEnv(base, Compose(*task.get_env_transforms(base)))
+    transforms = task.get_env_transforms(base)
+    assert [type(t) for t in transforms] == [LockSpecs]
+    return TransformedEnv(base, Compose(*transforms))
 
 
 def test_bad_options_are_refused_with_the_known_ones_named() -> None:
@@ -134,6 +135,27 @@ def test_get_env_fun_follows_the_seed(server_url: str) -> None:
     finally:
         for e in (a, b, c):
             e.close()
+
+
+def test_lock_specs_locks_at_reset_and_changes_no_data(server_url: str) -> None:
+    """The locked env caches TorchRL's step keys and steps the same tensors as an unlocked one."""
+    task = CodimadTask.PURSUIT.get_task({"url": server_url, "task_config": {"horizon": 5}})
+    locked = _env(task, 3, seed=4)
+    plain = TransformedEnv(task.get_env_fun(3, True, 4, "cpu")(), Compose())
+    try:
+        assert not locked.is_spec_locked
+        torch.manual_seed(0)
+        a = locked.rollout(12, break_when_any_done=False)  # two partial resets on the way
+        assert locked.is_spec_locked and not plain.is_spec_locked
+        assert "_step_mdp" in locked.__dict__.get("_cache", {})
+        torch.manual_seed(0)
+        b = plain.rollout(12, break_when_any_done=False)
+        assert set(a.keys(True, True)) == set(b.keys(True, True))
+        for key in a.keys(True, True):
+            assert torch.equal(a[key], b[key]), key
+    finally:
+        locked.close()
+        plain.close()
 
 
 def test_the_example_refuses_bad_counts() -> None:

@@ -48,6 +48,8 @@ kept on the task object.
 
 Layout:
     - :class:`CodimadTaskConfig`: the task options, checked on creation.
+    - :class:`LockSpecs`: the transform that lets TorchRL cache the wrapped
+      env's step keys.
     - :class:`CodimadTaskClass`: BenchMARL's ``TaskClass`` for one task.
     - :class:`CodimadTask`: the enum ``COVERAGE``, ``PURSUIT``, ``BOX``.
 """
@@ -64,7 +66,7 @@ import yaml
 from benchmarl.environments.common import Task, TaskClass
 from tensordict import TensorDictBase
 from torchrl.data import Composite
-from torchrl.envs import EnvBase
+from torchrl.envs import EnvBase, Transform
 
 from codimad.torchrl import CodimadTorchRLEnv
 
@@ -132,6 +134,29 @@ def _base(env: EnvBase) -> CodimadTorchRLEnv:
     return env
 
 
+class LockSpecs(Transform):
+    """Locks the specs of the ``TransformedEnv`` it is in, at its first reset; changes no data.
+
+    TorchRL caches an env's step bookkeeping (the key lists ``step_mdp``
+    moves from ``next`` to the root, the done and reward keys) only while
+    the env's specs are locked. A ``TransformedEnv`` starts unlocked (a
+    lazy transform may still change its specs) and BenchMARL never locks
+    its envs, so each step rebuilt those lists from the specs: about a
+    fifth of a step's Python time (docs/python-trainers.md, "BenchMARL").
+    By the first reset every transform BenchMARL adds is in place;
+    appending one later clears the cache, as TorchRL does for any locked
+    env.
+    """
+
+    def _reset(
+        self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase
+    ) -> TensorDictBase:
+        env = self.container
+        if isinstance(env, EnvBase) and not env.is_spec_locked:
+            env.set_spec_lock_(True)
+        return tensordict_reset
+
+
 class CodimadTaskClass(TaskClass):
     """One codimad task for BenchMARL: builds its env and names its specs.
 
@@ -192,6 +217,10 @@ class CodimadTaskClass(TaskClass):
             )
 
         return make
+
+    def get_env_transforms(self, env: EnvBase) -> list[Transform]:
+        """:class:`LockSpecs`, so that TorchRL caches the wrapped env's step keys."""
+        return [LockSpecs()]
 
     def supports_continuous_actions(self) -> bool:
         """True: 2D velocity commands."""

@@ -208,7 +208,7 @@ class CodimadTorchRLEnv(EnvBase):
         out = self._outputs(tensors, no, no.clone())
         out["episode"] = self._episode(None)
         out["collisions"] = torch.zeros(m, 1, dtype=torch.int64)
-        return TensorDict(out, batch_size=self.batch_size)
+        return TensorDict(out, batch_size=self.batch_size, device=self.device)
 
     def _outputs(
         self,
@@ -226,7 +226,7 @@ class CodimadTorchRLEnv(EnvBase):
             views = np.moveaxis(views, -3, -1)
         robots["observation"] = _tensor(views)
         robots.update(per_robot)
-        group = TensorDict(robots, batch_size=[self.batch.num_envs, n])
+        group = TensorDict(robots, batch_size=[self.batch.num_envs, n], device=self.device)
         return {**root, self.group: group, "state": _tensor(tensors["state"])}
 
     def _episode(self, tensors: dict[str, npt.NDArray[Any]] | None) -> TensorDictBase:
@@ -234,13 +234,13 @@ class CodimadTorchRLEnv(EnvBase):
         m = self.batch.num_envs
         if tensors is None or not tensors["final_mask"].any():
             zeros = {k: torch.zeros(m, 1, dtype=t) for k, t in _EPISODE.items()}
-            return TensorDict(zeros, batch_size=[m])
+            return TensorDict(zeros, batch_size=[m], device=self.device)
         ended = torch.from_numpy(tensors["final_mask"].astype(bool)).reshape(m, 1)
         ep = {
             k: torch.where(ended, _tensor(tensors["final_" + k]).reshape(m, 1), 0).to(t)
             for k, t in _EPISODE.items()
         }
-        return TensorDict(ep, batch_size=[m])
+        return TensorDict(ep, batch_size=[m], device=self.device)
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         a = tensordict.get((self.group, "action")).detach().cpu().numpy().astype(np.float32)
@@ -254,7 +254,7 @@ class CodimadTorchRLEnv(EnvBase):
         td = self._outputs(out.tensors, terminated, truncated, reward=reward)
         td["episode"] = self._episode(out.tensors)
         td["collisions"] = _tensor(out.collisions, np.int64).reshape(m, 1)
-        return TensorDict(td, batch_size=self.batch_size)
+        return TensorDict(td, batch_size=self.batch_size, device=self.device)
 
     def close(self, *, raise_if_closed: bool = True) -> None:
         """Closes the server session (and the transport, if this env opened it)."""

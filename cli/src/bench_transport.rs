@@ -72,6 +72,8 @@ enum Transport {
     /// A bare TCP round trip of the `f32` step answer's size: the floor of
     /// any TCP transport.
     TcpFloor,
+    /// The same with the `packed` step answer's size.
+    TcpFloorPacked,
 }
 
 impl Transport {
@@ -85,6 +87,7 @@ impl Transport {
             Transport::ZenohPacked => "zenoh-packed",
             Transport::ZenohJson => "zenoh-json",
             Transport::TcpFloor => "tcp-floor",
+            Transport::TcpFloorPacked => "tcp-floor-packed",
         }
     }
 
@@ -313,8 +316,12 @@ impl Clients {
             Transport::Zenoh => Box::new(self.zenoh.create(req, st)?),
             Transport::ZenohPacked => Box::new(self.zenoh.create(&packed, st)?),
             Transport::ZenohJson => Box::new(self.zenoh.create(req, Format::Json)?),
-            Transport::TcpFloor => {
-                let floor = TcpFloor::start(answer_bytes(req, ObsEncoding::F32)?, self.link)?;
+            Transport::TcpFloor | Transport::TcpFloorPacked => {
+                let enc = match t {
+                    Transport::TcpFloor => ObsEncoding::F32,
+                    _ => ObsEncoding::Packed,
+                };
+                let floor = TcpFloor::start(answer_bytes(req, enc)?, self.link)?;
                 return Run::new(t.name(), req.num_envs, Stepper::Floor(floor), n);
             }
         };

@@ -5,7 +5,9 @@
 //! Model: bytes leave in the order they came, one chunk (at most 64 KiB, as
 //! read) at a time, each taking `8 · len / rate` seconds on the wire after
 //! the one before it (a token bucket one chunk deep), then arrive `delay`
-//! later. Nothing leaves loopback: the proxy listens on 127.0.0.1 and
+//! later. The writer sleeps until just before a chunk's arrival time and
+//! yields the core for the last [`SPIN`], so that the OS's late wake-ups
+//! do not add to the link's delay. Nothing leaves loopback: the proxy listens on 127.0.0.1 and
 //! connects to a 127.0.0.1 upstream.
 //!
 //! # Layout
@@ -162,10 +164,7 @@ fn pipe(name: &str, mut from: TcpStream, mut to: TcpStream, spec: LinkSpec) -> R
         .name(format!("{name}-tx"))
         .spawn(move || {
             for (at, chunk) in rx {
-                let now = Instant::now();
-                if at > now {
-                    std::thread::sleep(at - now);
-                }
+                wait_until(at);
                 if to.write_all(&chunk).is_err() {
                     break;
                 }
@@ -173,6 +172,27 @@ fn pipe(name: &str, mut from: TcpStream, mut to: TcpStream, spec: LinkSpec) -> R
             let _ = to.shutdown(Shutdown::Write);
         })?;
     Ok(())
+}
+
+/// How early a waiting writer stops sleeping and starts yielding: Linux
+/// wakes a sleeping thread 50–100 µs after the time it asked for (the timer
+/// slack and the scheduler), which at 1 Gbit/s is the time 6–12 KB take on
+/// the wire.
+const SPIN: Duration = Duration::from_micros(150);
+
+/// Returns at `at` (or at once if it has passed): sleeps until [`SPIN`]
+/// before it, then yields the core until it comes.
+fn wait_until(at: Instant) {
+    loop {
+        let now = Instant::now();
+        let Some(left) = at.checked_duration_since(now).filter(|d| !d.is_zero()) else {
+            return;
+        };
+        match left.checked_sub(SPIN) {
+            Some(sleep) if !sleep.is_zero() => std::thread::sleep(sleep),
+            _ => std::thread::yield_now(),
+        }
+    }
 }
 
 #[cfg(test)]
@@ -199,6 +219,17 @@ mod tests {
             "9e99",
         ] {
             assert!(bad.parse::<LinkSpec>().is_err(), "{bad}");
+        }
+    }
+
+    /// The writer's wait never ends before the chunk's time, whether that
+    /// is past, inside the yielding window or beyond it.
+    #[test]
+    fn wait_until_never_returns_early() {
+        for us in [0u64, 20, 140, 160, 400, 2_000] {
+            let at = Instant::now() + Duration::from_micros(us);
+            wait_until(at);
+            assert!(Instant::now() >= at, "returned before +{us} us");
         }
     }
 

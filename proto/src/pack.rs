@@ -277,7 +277,8 @@ fn bad(msg: String) -> ApiError {
 /// (512 MiB decoded), so that a few bytes of codes cannot ask for more.
 pub const MAX_PLANES: usize = 4096 * 8 * 4;
 
-/// Unpacks `codes` and `bytes` (as [`pack`] wrote them) into `f32` planes.
+/// Unpacks `codes` and `bytes` (as [`pack`] wrote them) into `f32` planes
+/// (bit and ternary planes through tables of a byte's cells).
 /// Unknown codes, a byte count that does not match the codes, a ternary
 /// cell of value 3 and more than [`MAX_PLANES`] planes are refused.
 pub fn unpack(codes: &[u8], bytes: &[u8]) -> ApiResult<Vec<f32>> {
@@ -315,25 +316,59 @@ pub fn unpack(codes: &[u8], bytes: &[u8]) -> ApiResult<Vec<f32>> {
     Ok(out)
 }
 
+/// The eight cells of a [`PlaneCode::Bits`] byte, for each byte value
+/// (cell k is bit k).
+const BIT_CELLS: [[f32; 8]; 256] = {
+    let mut t = [[0.0f32; 8]; 256];
+    let mut b = 0;
+    while b < 256 {
+        let mut k = 0;
+        while k < 8 {
+            t[b][k] = ((b >> k) & 1) as f32;
+            k += 1;
+        }
+        b += 1;
+    }
+    t
+};
+
+/// The four cells of a [`PlaneCode::Ternary`] byte, for each byte value
+/// (cell k is bits 2k, 2k + 1: 0, 1, 2 for 0.0, 0.5, 1.0), or `None` when
+/// a cell holds 3.
+const TERNARY_CELLS: [Option<[f32; 4]>; 256] = {
+    let mut t = [None; 256];
+    let mut b = 0;
+    while b < 256 {
+        let mut cells = [0.0f32; 4];
+        let mut ok = true;
+        let mut k = 0;
+        while k < 4 {
+            let v = (b >> (2 * k)) & 3;
+            ok &= v < 3;
+            cells[k] = v as f32 * 0.5;
+            k += 1;
+        }
+        if ok {
+            t[b] = Some(cells);
+        }
+        b += 1;
+    }
+    t
+};
+
 fn unpack_plane(code: PlaneCode, src: &[u8], plane: &mut [f32]) -> Result<(), String> {
     match code {
         PlaneCode::Zero => {}
         PlaneCode::Bits => {
-            for (cells, byte) in plane.chunks_exact_mut(8).zip(src) {
-                for (k, c) in cells.iter_mut().enumerate() {
-                    *c = f32::from((byte >> k) & 1);
-                }
+            for (cells, &byte) in plane.chunks_exact_mut(8).zip(src) {
+                cells.copy_from_slice(&BIT_CELLS[usize::from(byte)]);
             }
         }
         PlaneCode::Ternary => {
-            const VALUES: [f32; 3] = [0.0, 0.5, 1.0];
-            for (cells, byte) in plane.chunks_exact_mut(4).zip(src) {
-                for (k, c) in cells.iter_mut().enumerate() {
-                    let v = ((byte >> (2 * k)) & 3) as usize;
-                    *c = *VALUES
-                        .get(v)
-                        .ok_or_else(|| "a ternary cell holds 3 (0, 1 or 2 allowed)".to_string())?;
-                }
+            for (cells, &byte) in plane.chunks_exact_mut(4).zip(src) {
+                let four = TERNARY_CELLS[usize::from(byte)]
+                    .ok_or_else(|| "a ternary cell holds 3 (0, 1 or 2 allowed)".to_string())?;
+                cells.copy_from_slice(&four);
             }
         }
         PlaneCode::Linear => {
@@ -356,6 +391,38 @@ mod tests {
 
     fn bits_eq(a: &[f32], b: &[f32]) -> bool {
         a.len() == b.len() && a.iter().zip(b).all(|(x, y)| x.to_bits() == y.to_bits())
+    }
+
+    /// Every byte value of a bits or ternary plane decodes to the cells its
+    /// bits name (the tables against the definitions), and each ternary
+    /// byte with a 3 in any of its four cells is refused.
+    #[test]
+    fn every_byte_value_decodes_by_its_bits() {
+        let bits: Vec<u8> = (0..128u8).map(|i| i.wrapping_mul(2)).collect();
+        let odd: Vec<u8> = (0..128u8).map(|i| i * 2 + 1).collect();
+        for src in [bits, odd] {
+            let got = unpack(&[PlaneCode::Bits as u8], &src).unwrap();
+            for (k, c) in got.iter().enumerate() {
+                let want = f32::from((src[k / 8] >> (k % 8)) & 1);
+                assert_eq!(c.to_bits(), want.to_bits(), "bit cell {k}");
+            }
+        }
+        let mut checked = 0;
+        for b in 0..=255u8 {
+            let cells: Vec<u8> = (0..4).map(|k| (b >> (2 * k)) & 3).collect();
+            let got = unpack(&[PlaneCode::Ternary as u8], &[b; 256]);
+            if cells.contains(&3) {
+                assert!(got.is_err(), "byte {b:#04x} holds a 3");
+                continue;
+            }
+            let got = got.unwrap();
+            for (k, c) in got.iter().enumerate() {
+                let want = [0.0f32, 0.5, 1.0][usize::from(cells[k % 4])];
+                assert_eq!(c.to_bits(), want.to_bits(), "byte {b:#04x} cell {k}");
+            }
+            checked += 1;
+        }
+        assert_eq!(checked, 81, "3^4 valid ternary bytes");
     }
 
     #[test]

@@ -221,10 +221,11 @@ class CodimadTorchRLEnv(EnvBase):
         n = self.n_robots
         root = {"terminated": terminated, "truncated": truncated, "done": terminated | truncated}
         robots = {k: v.unsqueeze(1).expand(-1, n, -1).clone() for k, v in root.items()}
-        views = compose(tensors, self.view)
-        if self.channels_last:  # (one copy either way: _tensor copies)
-            views = np.moveaxis(views, -3, -1)
-        robots["observation"] = _tensor(views)
+        obs = _tensor(compose(tensors, self.view))
+        if self.channels_last:
+            # torch's permuting copy takes about half the time of numpy's.
+            obs = obs.permute(0, 1, 3, 4, 2).contiguous()
+        robots["observation"] = obs
         robots.update(per_robot)
         group = TensorDict(robots, batch_size=[self.batch.num_envs, n], device=self.device)
         return {**root, self.group: group, "state": _tensor(tensors["state"])}

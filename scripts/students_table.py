@@ -5,8 +5,11 @@ Reads checkpoints/<task>/<kind>-s<seed>/eval.json (the last line of
 `codimad eval --seeds 3 --episodes 200 --json`) and prints, per task and
 kind, the mean over the student seeds of each seed's mean over its 600
 episodes, with a 95 % confidence interval over the seeds (Student's t).
+`--eval eval-noise0.5.json` reads another evaluation of the same folders
+(there: the diffusion students at noise scale 0.5), `--kinds` names the
+students to list.
 
-    python3 scripts/students_table.py [--tasks pursuit box]
+    python3 scripts/students_table.py [--tasks pursuit box] [--eval FILE] [--kinds K ...]
 """
 
 from __future__ import annotations
@@ -34,14 +37,16 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--tasks", nargs="+", default=["coverage", "pursuit", "box"])
     ap.add_argument("--root", default="checkpoints")
+    ap.add_argument("--eval", default="eval.json", help="the evaluation file in each folder")
+    ap.add_argument("--kinds", nargs="+", default=KINDS, choices=KINDS)
     a = ap.parse_args()
     print("| task | student | seeds | metric % (95 % CI over seeds) | collisions / episode | per seed (metric / collisions) |")
     print("|---|---|---|---|---|---|")
     for task in a.tasks:
-        for kind in KINDS:
+        for kind in a.kinds:
             rows = []
             for d in sorted(Path(a.root, task).glob(f"{kind}-s*")):
-                f = d / "eval.json"
+                f = d / a.eval
                 if d.name[len(kind) + 2 :].isdigit() and f.exists():
                     rows.append(json.loads(f.read_text().strip().splitlines()[-1]))
             if not rows:

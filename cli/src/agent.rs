@@ -21,7 +21,7 @@ use anyhow::{bail, Context, Result};
 use clap::Args;
 use std::path::PathBuf;
 
-use codimad_policies::student::{FusedStudent, StudentKind};
+use codimad_policies::student::{FusedStudent, NoiseMode, NoiseSpec, StudentKind};
 use codimad_proto::net::{Credentials, NetConfig, ZenohMode};
 use codimad_proto::robot_io::{robot_user, CmdFrame, Latency, ObsFrame, RobotIoKeys};
 use codimad_sim::{EnvConfig, TaskKind, GRID};
@@ -59,6 +59,10 @@ pub struct AgentArgs {
     /// index: the same seed gives the same actions).
     #[arg(long, default_value_t = 0)]
     seed: u64,
+    /// What a diffusion student's initial DDIM noise is multiplied by (as
+    /// `codimad eval --noise-scale`; 1 is the paper's sampler).
+    #[arg(long, default_value_t = 1.0)]
+    noise_scale: f32,
     /// zenoh user name (default `robot<i>` when a password is set in
     /// CODIMAD_ZENOH_PASSWORD); access control matches it.
     #[arg(long)]
@@ -170,13 +174,21 @@ pub fn agent_policy(spec: &str) -> Result<Option<(StudentKind, PathBuf)>> {
 }
 
 impl RobotPolicy {
-    fn load(spec: &str, robot: usize, seed: u64) -> Result<Self> {
+    fn load(spec: &str, robot: usize, seed: u64, noise_scale: f32) -> Result<Self> {
+        let noise = NoiseSpec::new(NoiseMode::PerStep, noise_scale)
+            .map_err(|e| anyhow::anyhow!("--noise-scale: {e}"))?;
+        let diffusion = matches!(agent_policy(spec)?, Some((k, _)) if k.diffusion());
+        anyhow::ensure!(
+            noise.is_default() || diffusion,
+            "--noise-scale applies to diffusion students (codimad, codimad-no-rnn), not {spec}"
+        );
         let Some((kind, dir)) = agent_policy(spec)? else {
             let speed = EnvConfig::new(TaskKind::Coverage).common.max_speed;
             return Ok(RobotPolicy::Scripted { robot, speed });
         };
-        let s =
-            FusedStudent::load(&dir, seed).with_context(|| format!("loading {}", dir.display()))?;
+        let s = FusedStudent::load(&dir, seed)
+            .with_context(|| format!("loading {}", dir.display()))?
+            .with_noise(noise);
         crate::policy::check_kind(&dir, s.kind(), kind)?;
         Ok(RobotPolicy::Student(Box::new(s)))
     }
@@ -302,7 +314,7 @@ pub fn run(a: AgentArgs) -> Result<()> {
     init_logs();
     let t_start = Instant::now();
     let cpu0 = cpu_seconds();
-    let mut policy = RobotPolicy::load(&a.policy, a.robot, a.seed)?;
+    let mut policy = RobotPolicy::load(&a.policy, a.robot, a.seed, a.noise_scale)?;
     let net = NetConfig {
         mode: a.mode,
         connect: vec![a.zenoh.clone()],

@@ -80,6 +80,10 @@ pub struct DeployArgs {
     /// 3,000,000 + 100,000 s + e, and the agents' noise seed is s.
     #[arg(long, default_value_t = 0)]
     seed: usize,
+    /// The agents' noise scale (`codimad agent --noise-scale`; 1 is the
+    /// paper's sampler).
+    #[arg(long, default_value_t = 1.0)]
+    noise_scale: f32,
     /// How long the server waits for the agents to join (seconds).
     #[arg(long, default_value_t = 60)]
     join_timeout_s: u64,
@@ -342,13 +346,14 @@ impl Deployment {
     }
 
     /// The command line of robot `robot`'s agent (its password in the
-    /// environment).
+    /// environment), running `policy` with noise seed `seed` and noise
+    /// scale `noise_scale`.
     pub fn agent_command(
         &self,
         info: &RobotIoInfo,
         robot: usize,
         policy: &str,
-        seed: u64,
+        (seed, noise_scale): (u64, f32),
     ) -> Result<Command> {
         let mut c = Command::new(&self.agent_exe);
         c.args(["agent", "--json", "--zenoh", &self.endpoint])
@@ -360,6 +365,7 @@ impl Deployment {
             ])
             .args(["--robot", &robot.to_string(), "--policy", policy])
             .args(["--seed", &seed.to_string()])
+            .args(["--noise-scale", &noise_scale.to_string()])
             .env(
                 PASSWORD_ENV,
                 self.secrets.credentials(&robot_user(robot))?.password,
@@ -585,7 +591,7 @@ fn deployment(a: &DeployArgs, n: usize) -> Result<Deployment> {
 fn start_agents(a: &DeployArgs, d: &Deployment, info: &RobotIoInfo) -> Result<Agents> {
     let mut children = Agents(Vec::with_capacity(info.n_robots));
     for i in 0..info.n_robots {
-        let mut c = d.agent_command(info, i, &a.policy, a.seed as u64)?;
+        let mut c = d.agent_command(info, i, &a.policy, (a.seed as u64, a.noise_scale))?;
         if a.agents == AgentsMode::None {
             let args: Vec<String> = c
                 .get_args()
@@ -610,6 +616,14 @@ fn start_agents(a: &DeployArgs, d: &Deployment, info: &RobotIoInfo) -> Result<Ag
 /// Runs one deployment of `a` to its end.
 pub fn deploy(a: &DeployArgs) -> Result<DeployOutcome> {
     let env = policy_env(&a.policy, a.task)?;
+    // The agents check it too; here it fails before any agent starts.
+    let diffusion = matches!(crate::agent::agent_policy(&a.policy)?, Some((k, _)) if k.diffusion());
+    anyhow::ensure!(
+        a.noise_scale == 1.0 || (diffusion && a.noise_scale.is_finite() && a.noise_scale >= 0.0),
+        "--noise-scale must be a finite number ≥ 0, for a diffusion student (codimad, codimad-no-rnn); got {} for {}",
+        a.noise_scale,
+        a.policy
+    );
     let d = deployment(a, env.common.n_robots)?;
     let reports = Reports::subscribe(&d.client)?;
     let info = d
@@ -728,6 +742,7 @@ pub fn bench(b: DeployBenchArgs) -> Result<()> {
         hz: Some(b.hz),
         deadline_ms: 10_000,
         seed: 0,
+        noise_scale: 1.0,
         join_timeout_s: 60,
         max_steps: Some(steps),
         watch: false,

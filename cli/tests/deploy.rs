@@ -22,7 +22,7 @@ use codimad::deploy::{wait_exit, Agents, Deployment, Reports};
 use codimad_policies::envs::WorkerEnv;
 use codimad_policies::eval::evaluate_controller;
 use codimad_policies::eval::Controller;
-use codimad_policies::student::FusedStudent;
+use codimad_policies::student::{FusedStudent, NoiseMode, NoiseSpec};
 use codimad_proto::net::{Credentials, NetConfig};
 use codimad_proto::robot_io::{
     robot_user, Clock, RobotIoInfo, RobotIoKeys, RobotIoRequest, RunState, StatusReport,
@@ -56,16 +56,28 @@ fn checkpoint(task: &str, name: &str) -> PathBuf {
 
 #[test]
 fn lockstep_deployment_equals_the_fused_evaluation() {
-    for (task, kind, name) in [
-        (TaskKind::Pursuit, "codimad", "codimad-s0"),
-        (TaskKind::BoxPushing, "bc-rnn", "bc-rnn-s0"),
-        (TaskKind::Coverage, "codimad-no-rnn", "codimad-no-rnn-s0"),
+    for (task, kind, name, scale) in [
+        (TaskKind::Pursuit, "codimad", "codimad-s0", 1.0),
+        (TaskKind::Pursuit, "codimad", "codimad-s0", 0.5),
+        (TaskKind::BoxPushing, "bc-rnn", "bc-rnn-s0", 1.0),
+        (
+            TaskKind::Coverage,
+            "codimad-no-rnn",
+            "codimad-no-rnn-s0",
+            1.0,
+        ),
     ] {
         let dir = checkpoint(task.name(), name);
         let policy = format!("{kind}:{}", dir.display());
         let out = Command::new(bin())
             .args(["deploy", "--task", task.name(), "--policy", &policy])
-            .args(["--episodes", "3", "--json"])
+            .args([
+                "--episodes",
+                "3",
+                "--json",
+                "--noise-scale",
+                &scale.to_string(),
+            ])
             .output()
             .expect("codimad deploy runs");
         let json = last_json(&out, &format!("{task} deploy"));
@@ -77,7 +89,10 @@ fn lockstep_deployment_equals_the_fused_evaluation() {
             .collect();
         // The same seeds as `codimad eval --seeds 1 --envs 1 --fused`, with
         // a digest of each robot's commands.
-        let fused = FusedStudent::load(&dir, 0).expect("student");
+        let noise = NoiseSpec::new(NoiseMode::PerStep, scale).expect("a noise scale");
+        let fused = FusedStudent::load(&dir, 0)
+            .expect("student")
+            .with_noise(noise);
         let env = fused.meta().env.clone();
         let mut ctrl = Digesting {
             inner: fused,
@@ -86,7 +101,7 @@ fn lockstep_deployment_equals_the_fused_evaluation() {
         let seed = codimad::eval::seed_base(0);
         let want =
             evaluate_controller(&mut ctrl, &env, 3, 1, seed, &mut |_| {}).expect("evaluation");
-        assert_eq!(deployed, want, "{task} {kind}");
+        assert_eq!(deployed, want, "{task} {kind} at noise scale {scale}");
         assert_eq!(json["deploy"]["missed"], serde_json::json!([0, 0, 0]));
         let agents = json["deploy"]["agents"].as_array().expect("agents");
         assert_eq!(agents.len(), 3);
@@ -150,7 +165,7 @@ fn started(req: &RobotIoRequest) -> (Deployment, Reports, RobotIoInfo) {
 }
 
 fn spawn_agent(d: &Deployment, info: &RobotIoInfo, robot: usize) -> Child {
-    d.agent_command(info, robot, "scripted", 0)
+    d.agent_command(info, robot, "scripted", (0, 1.0))
         .expect("agent command")
         .stdout(Stdio::piped())
         .spawn()
@@ -351,6 +366,46 @@ fn bad_requests_are_refused_with_clear_errors() {
             .contains("robots [0, 1, 2] did not join within 300 ms"),
         "{e}"
     );
+}
+
+/// A noise scale other than 1 is refused for a student without diffusion
+/// and for the scripted controller, by `deploy` and by `agent`, before any
+/// connection; a negative scale too.
+#[test]
+fn a_noise_scale_needs_a_diffusion_student() {
+    let bc = format!("bc-rnn:{}", checkpoint("box", "bc-rnn-s0").display());
+    let codimad = format!("codimad:{}", checkpoint("pursuit", "codimad-s0").display());
+    for (task, policy, scale, why) in [
+        ("box", bc.as_str(), "0.5", "diffusion student"),
+        ("pursuit", "scripted", "0", "diffusion student"),
+        ("pursuit", codimad.as_str(), "-1", "finite number"),
+    ] {
+        let out = Command::new(bin())
+            .args([
+                "deploy",
+                "--task",
+                task,
+                "--policy",
+                policy,
+                "--episodes",
+                "1",
+            ])
+            .arg(format!("--noise-scale={scale}"))
+            .output()
+            .expect("codimad deploy runs");
+        assert!(!out.status.success(), "{policy} at {scale}");
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(err.contains(why), "{policy} at {scale}: {err}");
+    }
+    let out = Command::new(bin())
+        .args(["agent", "--zenoh", "tcp/127.0.0.1:9", "--server-id", "x"])
+        .args(["--session", "y", "--robot", "0", "--policy", &bc])
+        .arg("--noise-scale=0.5")
+        .output()
+        .expect("codimad agent runs");
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("applies to diffusion students"), "{err}");
 }
 
 /// docs/deploy/access-control.json, the file `codimad serve

@@ -21,7 +21,7 @@ use anyhow::{bail, Context, Result};
 use clap::Args;
 use std::path::PathBuf;
 
-use codimad_policies::student::{FusedStudent, NoiseMode, NoiseSpec, StudentKind};
+use codimad_policies::student::{FusedStudent, NoiseMode, StudentKind};
 use codimad_proto::net::{Credentials, NetConfig, ZenohMode};
 use codimad_proto::robot_io::{robot_user, CmdFrame, Latency, ObsFrame, RobotIoKeys};
 use codimad_sim::{EnvConfig, TaskKind, GRID};
@@ -175,14 +175,10 @@ pub fn agent_policy(spec: &str) -> Result<Option<(StudentKind, PathBuf)>> {
 
 impl RobotPolicy {
     fn load(spec: &str, robot: usize, seed: u64, noise_scale: f32) -> Result<Self> {
-        let noise = NoiseSpec::new(NoiseMode::PerStep, noise_scale)
-            .map_err(|e| anyhow::anyhow!("--noise-scale: {e}"))?;
-        let diffusion = matches!(agent_policy(spec)?, Some((k, _)) if k.diffusion());
-        anyhow::ensure!(
-            noise.is_default() || diffusion,
-            "--noise-scale applies to diffusion students (codimad, codimad-no-rnn), not {spec}"
-        );
-        let Some((kind, dir)) = agent_policy(spec)? else {
+        let student = agent_policy(spec)?;
+        let diffusion = matches!(student, Some((k, _)) if k.diffusion());
+        let noise = crate::policy::student_noise(diffusion, spec, NoiseMode::PerStep, noise_scale)?;
+        let Some((kind, dir)) = student else {
             let speed = EnvConfig::new(TaskKind::Coverage).common.max_speed;
             return Ok(RobotPolicy::Scripted { robot, speed });
         };

@@ -20,7 +20,7 @@ use std::time::{Duration, Instant};
 use anyhow::{bail, Context, Result};
 use clap::{Args, ValueEnum};
 use codimad_client::zenoh::ZenohClient;
-use codimad_policies::student::NoiseSpec;
+use codimad_policies::student::{NoiseMode, NoiseSpec};
 use codimad_proto::net::{Credentials, NetConfig};
 use codimad_proto::robot_io::{
     access_control, robot_user, Clock, EpisodeReport, RobotIoInfo, RobotIoKeys, RobotIoRequest,
@@ -618,12 +618,7 @@ pub fn deploy(a: &DeployArgs) -> Result<DeployOutcome> {
     let env = policy_env(&a.policy, a.task)?;
     // The agents check it too; here it fails before any agent starts.
     let diffusion = matches!(crate::agent::agent_policy(&a.policy)?, Some((k, _)) if k.diffusion());
-    anyhow::ensure!(
-        a.noise_scale == 1.0 || (diffusion && a.noise_scale.is_finite() && a.noise_scale >= 0.0),
-        "--noise-scale must be a finite number ≥ 0, for a diffusion student (codimad, codimad-no-rnn); got {} for {}",
-        a.noise_scale,
-        a.policy
-    );
+    crate::policy::student_noise(diffusion, &a.policy, NoiseMode::PerStep, a.noise_scale)?;
     let d = deployment(a, env.common.n_robots)?;
     let reports = Reports::subscribe(&d.client)?;
     let info = d

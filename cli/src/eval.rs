@@ -3,7 +3,7 @@
 use anyhow::{bail, Result};
 use clap::{Args, ValueEnum};
 use codimad_policies::eval::{evaluate_on, Controller};
-use codimad_policies::student::{NoiseMode, NoiseSpec};
+use codimad_policies::student::NoiseMode;
 use codimad_sim::{rollout_team, EnvConfig, EpisodeInfo, RolloutSummary, TaskKind};
 use indicatif::{ProgressBar, ProgressStyle};
 
@@ -93,13 +93,9 @@ pub fn seed_base(s: usize) -> u64 {
 /// Runs `codimad eval`.
 pub fn run(a: EvalArgs) -> Result<()> {
     let spec: PolicySpec = a.policy.parse()?;
-    let noise = NoiseSpec::new(NoiseMode::from(a.student_noise), a.noise_scale)
-        .map_err(|e| anyhow::anyhow!("--noise-scale: {e}"))?;
-    anyhow::ensure!(
-        noise.is_default() || matches!(spec, PolicySpec::Student(k, _) if k.diffusion()),
-        "--student-noise and --noise-scale apply to diffusion students (codimad, codimad-no-rnn), not {}",
-        a.policy
-    );
+    let diffusion = matches!(spec, PolicySpec::Student(k, _) if k.diffusion());
+    let mode = NoiseMode::from(a.student_noise);
+    let noise = crate::policy::student_noise(diffusion, &a.policy, mode, a.noise_scale)?;
     let bar = ProgressBar::new((a.seeds * a.episodes) as u64);
     bar.set_style(ProgressStyle::with_template(
         "{msg} [{bar:30}] {pos}/{len} episodes, eta {eta}",

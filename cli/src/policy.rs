@@ -5,7 +5,7 @@ use std::path::PathBuf;
 
 use anyhow::{bail, Context, Result};
 use codimad_policies::eval::{Controller, MappoController, StudentController};
-use codimad_policies::student::{FusedStudent, NoiseSpec, StudentKind, StudentPolicy};
+use codimad_policies::student::{FusedStudent, NoiseMode, NoiseSpec, StudentKind, StudentPolicy};
 use codimad_sim::{EnvConfig, TaskKind, TeamKind};
 
 /// The kinds `--policy` takes, for help and errors.
@@ -119,6 +119,23 @@ impl PolicySpec {
         );
         Ok(Some(loaded))
     }
+}
+
+/// The noise `--student-noise` / `--noise-scale` ask for (`mode` at
+/// `scale`), refused unless it is the paper's sampler or `policy` is a
+/// diffusion student (`diffusion`).
+pub(crate) fn student_noise(
+    diffusion: bool,
+    policy: &str,
+    mode: NoiseMode,
+    scale: f32,
+) -> Result<NoiseSpec> {
+    let noise = NoiseSpec::new(mode, scale).map_err(|e| anyhow::anyhow!("--noise-scale: {e}"))?;
+    anyhow::ensure!(
+        noise.is_default() || diffusion,
+        "--student-noise and --noise-scale apply to diffusion students (codimad, codimad-no-rnn), not {policy}"
+    );
+    Ok(noise)
 }
 
 /// That the student in `dir` is of the kind `--policy` named.

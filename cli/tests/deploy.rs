@@ -376,8 +376,8 @@ fn a_noise_scale_needs_a_diffusion_student() {
     let bc = format!("bc-rnn:{}", checkpoint("box", "bc-rnn-s0").display());
     let codimad = format!("codimad:{}", checkpoint("pursuit", "codimad-s0").display());
     for (task, policy, scale, why) in [
-        ("box", bc.as_str(), "0.5", "diffusion student"),
-        ("pursuit", "scripted", "0", "diffusion student"),
+        ("box", bc.as_str(), "0.5", "apply to diffusion students"),
+        ("pursuit", "scripted", "0", "apply to diffusion students"),
         ("pursuit", codimad.as_str(), "-1", "finite number"),
     ] {
         let out = Command::new(bin())
@@ -405,7 +405,7 @@ fn a_noise_scale_needs_a_diffusion_student() {
         .expect("codimad agent runs");
     assert!(!out.status.success());
     let err = String::from_utf8_lossy(&out.stderr);
-    assert!(err.contains("applies to diffusion students"), "{err}");
+    assert!(err.contains("apply to diffusion students"), "{err}");
 }
 
 /// docs/deploy/access-control.json, the file `codimad serve

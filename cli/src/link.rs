@@ -6,9 +6,9 @@
 //! read) at a time, each taking `8 · len / rate` seconds on the wire after
 //! the one before it (a token bucket one chunk deep), then arrive `delay`
 //! later. The writer sleeps until just before a chunk's arrival time and
-//! yields the core for the last [`SPIN`], so that the OS's late wake-ups
-//! do not add to the link's delay. Nothing leaves loopback: the proxy listens on 127.0.0.1 and
-//! connects to a 127.0.0.1 upstream.
+//! yields the core for the last 150 µs, so that the OS's late wake-ups do
+//! not add to the link's delay. Nothing leaves loopback: the proxy listens
+//! on 127.0.0.1 and connects to a 127.0.0.1 upstream.
 //!
 //! # Layout
 //! - [`LinkSpec`]: `RATE[,DELAY]` as the option gives it (`1gbit,0.25ms`).

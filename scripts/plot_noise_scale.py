@@ -20,7 +20,7 @@ from pathlib import Path
 import matplotlib
 
 matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
+import matplotlib.pyplot as plt
 
 TASKS = {"pursuit": "capture %", "box": "success %", "coverage": "coverage %"}
 SCALES = ["0", "0.5", "1"]
@@ -44,15 +44,40 @@ def main() -> None:
             d = Path(a.root, task, f"codimad-s{s}")
             val = [load(d / f"eval-val-noise{k}.json") for k in SCALES]
             first = s == 0
-            ax.plot(ks, [m for m, _ in val], "o-", color="tab:blue", alpha=0.35,
-                    label="metric, validation seeds (per student)" if first else None)
-            twin.plot(ks, [c for _, c in val], "s--", color="tab:red", alpha=0.35,
-                      label="collisions, validation seeds" if first else None)
+            ax.plot(
+                ks,
+                [m for m, _ in val],
+                "o-",
+                color="tab:blue",
+                alpha=0.35,
+                label="metric, validation seeds (per student)" if first else None,
+            )
+            twin.plot(
+                ks,
+                [c for _, c in val],
+                "s--",
+                color="tab:red",
+                alpha=0.35,
+                label="collisions, validation seeds" if first else None,
+            )
             test = [load(d / "eval-noise0.5.json"), load(d / "eval.json")]
-            ax.plot([0.5, 1.0], [m for m, _ in test], "D", color="navy", ms=5,
-                    label="metric, Table II seeds" if first else None)
-            twin.plot([0.5, 1.0], [c for _, c in test], "D", color="darkred", ms=5,
-                      mfc="none", label="collisions, Table II seeds" if first else None)
+            ax.plot(
+                [0.5, 1.0],
+                [m for m, _ in test],
+                "D",
+                color="navy",
+                ms=5,
+                label="metric, Table II seeds" if first else None,
+            )
+            twin.plot(
+                [0.5, 1.0],
+                [c for _, c in test],
+                "D",
+                color="darkred",
+                ms=5,
+                mfc="none",
+                label="collisions, Table II seeds" if first else None,
+            )
         ax.axvline(0.5, color="grey", lw=0.8, ls=":")
         ax.set_title(f"{task}: CoDiMAD, 3 students")
         ax.set_xlabel("noise scale K (1 = the paper's sampler)")
@@ -62,7 +87,14 @@ def main() -> None:
         ax.grid(alpha=0.3)
     h1, l1 = axes[0].get_legend_handles_labels()
     h2, l2 = axes[0].get_figure().axes[3].get_legend_handles_labels()
-    fig.legend(h1 + h2, l1 + l2, loc="lower center", ncol=4, fontsize=8, bbox_to_anchor=(0.5, -0.12))
+    fig.legend(
+        h1 + h2,
+        l1 + l2,
+        loc="lower center",
+        ncol=4,
+        fontsize=8,
+        bbox_to_anchor=(0.5, -0.12),
+    )
     Path(a.out).parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(a.out, dpi=120, bbox_inches="tight")
     print(a.out)

@@ -43,41 +43,32 @@ def main() -> None:
         for s in range(3):
             d = Path(a.root, task, f"codimad-s{s}")
             val = [load(d / f"eval-val-noise{k}.json") for k in SCALES]
-            first = s == 0
-            ax.plot(
-                ks,
-                [m for m, _ in val],
-                "o-",
-                color="tab:blue",
-                alpha=0.35,
-                label="metric, validation seeds (per student)" if first else None,
-            )
-            twin.plot(
-                ks,
-                [c for _, c in val],
-                "s--",
-                color="tab:red",
-                alpha=0.35,
-                label="collisions, validation seeds" if first else None,
-            )
             test = [load(d / "eval-noise0.5.json"), load(d / "eval.json")]
-            ax.plot(
-                [0.5, 1.0],
-                [m for m, _ in test],
-                "D",
-                color="navy",
-                ms=5,
-                label="metric, Table II seeds" if first else None,
-            )
-            twin.plot(
-                [0.5, 1.0],
-                [c for _, c in test],
-                "D",
-                color="darkred",
-                ms=5,
-                mfc="none",
-                label="collisions, Table II seeds" if first else None,
-            )
+            # (points, x, metric style, collision style, which seeds)
+            for pts, xs, ms, cs, seeds in (
+                (
+                    val,
+                    ks,
+                    {"fmt": "o-", "color": "tab:blue", "alpha": 0.35},
+                    {"fmt": "s--", "color": "tab:red", "alpha": 0.35},
+                    "validation seeds",
+                ),
+                (
+                    test,
+                    [0.5, 1.0],
+                    {"fmt": "D", "color": "navy", "ms": 5},
+                    {"fmt": "D", "color": "darkred", "ms": 5, "mfc": "none"},
+                    "Table II seeds",
+                ),
+            ):
+                for axis, i, style, what in (
+                    (ax, 0, ms, "metric"),
+                    (twin, 1, cs, "collisions"),
+                ):
+                    style = dict(style)
+                    fmt = style.pop("fmt")
+                    legend = f"{what}, {seeds}" if s == 0 else None
+                    axis.plot(xs, [p[i] for p in pts], fmt, label=legend, **style)
         ax.axvline(0.5, color="grey", lw=0.8, ls=":")
         ax.set_title(f"{task}: CoDiMAD, 3 students")
         ax.set_xlabel("noise scale K (1 = the paper's sampler)")

@@ -21,7 +21,7 @@ use anyhow::{bail, Context, Result};
 use clap::Args;
 use std::path::PathBuf;
 
-use codimad_policies::student::{FusedStudent, NoiseMode, StudentKind};
+use codimad_policies::student::{FusedStudent, NoiseMode, NoiseSpec, StudentKind};
 use codimad_proto::net::{Credentials, NetConfig, ZenohMode};
 use codimad_proto::robot_io::{robot_user, CmdFrame, Latency, ObsFrame, RobotIoKeys};
 use codimad_sim::{EnvConfig, TaskKind, GRID};
@@ -173,11 +173,21 @@ pub fn agent_policy(spec: &str) -> Result<Option<(StudentKind, PathBuf)>> {
     }
 }
 
+/// [`agent_policy`] with the noise its student samples at `noise_scale`,
+/// checked as `codimad eval --noise-scale` checks it.
+pub fn agent_policy_noise(
+    spec: &str,
+    noise_scale: f32,
+) -> Result<(Option<(StudentKind, PathBuf)>, NoiseSpec)> {
+    let student = agent_policy(spec)?;
+    let diffusion = matches!(student, Some((k, _)) if k.diffusion());
+    let noise = crate::policy::student_noise(diffusion, spec, NoiseMode::PerStep, noise_scale)?;
+    Ok((student, noise))
+}
+
 impl RobotPolicy {
     fn load(spec: &str, robot: usize, seed: u64, noise_scale: f32) -> Result<Self> {
-        let student = agent_policy(spec)?;
-        let diffusion = matches!(student, Some((k, _)) if k.diffusion());
-        let noise = crate::policy::student_noise(diffusion, spec, NoiseMode::PerStep, noise_scale)?;
+        let (student, noise) = agent_policy_noise(spec, noise_scale)?;
         let Some((kind, dir)) = student else {
             let speed = EnvConfig::new(TaskKind::Coverage).common.max_speed;
             return Ok(RobotPolicy::Scripted { robot, speed });

@@ -20,7 +20,7 @@ use std::time::{Duration, Instant};
 use anyhow::{bail, Context, Result};
 use clap::{Args, ValueEnum};
 use codimad_client::zenoh::ZenohClient;
-use codimad_policies::student::{NoiseMode, NoiseSpec};
+use codimad_policies::student::NoiseSpec;
 use codimad_proto::net::{Credentials, NetConfig};
 use codimad_proto::robot_io::{
     access_control, robot_user, Clock, EpisodeReport, RobotIoInfo, RobotIoKeys, RobotIoRequest,
@@ -515,8 +515,10 @@ impl Drop for Agents {
 
 /// The task config a policy runs on (a student's own, with its sensing
 /// radius; the task's default for `scripted`).
-fn policy_env(policy: &str, task: TaskKind) -> Result<EnvConfig> {
-    let Some((kind, dir)) = crate::agent::agent_policy(policy)? else {
+/// The agents check `noise_scale` too; here it fails before any starts.
+fn policy_env(policy: &str, task: TaskKind, noise_scale: f32) -> Result<EnvConfig> {
+    let (student, _) = crate::agent::agent_policy_noise(policy, noise_scale)?;
+    let Some((kind, dir)) = student else {
         return Ok(EnvConfig::new(task));
     };
     Ok(PolicySpec::Student(kind, dir)
@@ -615,10 +617,7 @@ fn start_agents(a: &DeployArgs, d: &Deployment, info: &RobotIoInfo) -> Result<Ag
 
 /// Runs one deployment of `a` to its end.
 pub fn deploy(a: &DeployArgs) -> Result<DeployOutcome> {
-    let env = policy_env(&a.policy, a.task)?;
-    // The agents check it too; here it fails before any agent starts.
-    let diffusion = matches!(crate::agent::agent_policy(&a.policy)?, Some((k, _)) if k.diffusion());
-    crate::policy::student_noise(diffusion, &a.policy, NoiseMode::PerStep, a.noise_scale)?;
+    let env = policy_env(&a.policy, a.task, a.noise_scale)?;
     let d = deployment(a, env.common.n_robots)?;
     let reports = Reports::subscribe(&d.client)?;
     let info = d

@@ -416,7 +416,7 @@ pub struct InitialNoise {
 /// action distribution (the "low-temperature" sampling of diffusion
 /// planners), and 0 makes the student deterministic (DDIM with η = 0 from
 /// the zero vector). docs/student.md, "Sampling temperature".
-#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq)]
 pub struct NoiseSpec {
     mode: NoiseMode,
     scale: f32,

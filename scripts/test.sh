@@ -49,6 +49,27 @@ make_venv() {
         }
     fi
 }
+# Every Python install goes through uv (pinned, bootstrapped with pip into
+# the client's venv): it unpacks each wheel once into a cache inside the
+# checkout and hardlinks the venvs' files to it, so the three venvs that
+# carry torch (client, RLlib, BenchMARL) hold one copy of its ~5 GB instead
+# of three, plus a pip cache. A CI run once died of a full disk installing
+# the second one (README, "The two commands"). UV_CACHE_DIR and UV_LINK_MODE may be set
+# by the caller.
+UV_VERSION=0.13.15
+export UV_CACHE_DIR="${UV_CACHE_DIR:-$PWD/.uv-cache}"
+export UV_LINK_MODE="${UV_LINK_MODE:-hardlink}"
+# usage: venv_install VENV PIP-ARGS...
+venv_install() {
+    local venv=$1
+    shift
+    local uv=client-py/.venv/bin/uv
+    if [[ ! -x "$uv" ]]; then
+        make_venv client-py/.venv
+        client-py/.venv/bin/python -m pip install --quiet --disable-pip-version-check "uv==$UV_VERSION"
+    fi
+    "$uv" pip install --quiet --python "$venv/bin/python" "$@"
+}
 # True unless CODIMAD_SKIP_TRAINERS=1 (which both trainers' stages honour).
 trainers_wanted() {
     if [[ "${CODIMAD_SKIP_TRAINERS:-0}" == 1 ]]; then
@@ -58,18 +79,18 @@ trainers_wanted() {
 }
 trainers_stage() {
     # The Python trainers' adapters (codimad.sb3, codimad.torchrl) need torch,
-    # stable-baselines3 and torchrl: about 4 GB, 1.5 min to install from PyPI
-    # here. Set CODIMAD_SKIP_TRAINERS=1 to leave them out; their tests are
+    # stable-baselines3 and torchrl: about 5.7 GB, half a minute to install
+    # from PyPI here. Set CODIMAD_SKIP_TRAINERS=1 to leave them out; their tests are
     # then reported as skipped.
     step "python trainers (torch, stable-baselines3, torchrl)"
     trainers_wanted || return 0
     local start=$SECONDS
-    "$1/bin/python" -m pip install --quiet --disable-pip-version-check -e 'client-py[test,trainers]'
+    venv_install "$1" -e 'client-py[test,trainers]'
     echo "installed in $((SECONDS - start)) s"
 }
 own_venv_stage() {
     # A trainer whose pins clash with the trainers stage's gets a venv of its
-    # own (torch again, from pip's cache), the extra NAME installed into
+    # own (torch again, hardlinked from uv's cache), the extra NAME installed into
     # client-py/.venv-NAME, and its test file run there against the server.
     # Skipped with CODIMAD_SKIP_TRAINERS=1.
     # usage: own_venv_stage TITLE NAME TESTS URL ZENOH BIN [VAR=VALUE...]
@@ -79,7 +100,7 @@ own_venv_stage() {
     trainers_wanted || return 0
     local venv=client-py/.venv-$name start=$SECONDS
     make_venv "$venv"
-    "$venv/bin/python" -m pip install --quiet --disable-pip-version-check -e "client-py[test,$name]"
+    venv_install "$venv" -e "client-py[test,$name]"
     echo "installed in $((SECONDS - start)) s"
     (cd client-py && env CODIMAD_URL="$url" CODIMAD_ZENOH="$zenoh" CODIMAD_BIN="$bin" "$@" \
         ".venv-$name/bin/python" -m pytest -q "$tests")
@@ -99,10 +120,14 @@ python_stage() {
         echo "skipped (CODIMAD_SKIP_PYTHON=1)"
         return
     fi
-    cargo build --release -p codimad
+    # The server binary as the tests stage built it: the same command, so
+    # nothing is compiled again (a plain `cargo build -p codimad` resolves
+    # the dependencies' features without the dev-dependencies' and rebuilt
+    # zenoh and candle a second time: 3 min 45 s and its own copy on disk).
+    cargo test --release --workspace --no-run
     local venv=client-py/.venv
     make_venv "$venv"
-    "$venv/bin/python" -m pip install --quiet --disable-pip-version-check -e 'client-py[test]'
+    venv_install "$venv" -e 'client-py[test]'
     trainers_stage "$venv"
     "$venv/bin/ruff" check client-py
     "$venv/bin/ruff" format --check client-py
@@ -147,7 +172,7 @@ PY
     # Pinned: a newer schemathesis may add checks (scripts/schemathesis.toml).
     local stv=client-py/.venv-schemathesis
     make_venv "$stv"
-    "$stv/bin/python" -m pip install --quiet --disable-pip-version-check 'schemathesis==4.32.5'
+    venv_install "$stv" 'schemathesis==4.32.5'
     CODIMAD_BIN="$bin" scripts/schemathesis.sh "$stv"
 }
 python_stage

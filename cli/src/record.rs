@@ -11,8 +11,14 @@ use indicatif::{ProgressBar, ProgressStyle};
 #[derive(Args)]
 pub struct RecordArgs {
     /// Oracle checkpoint folder (the `checkpoint/` of a train-mappo run).
-    #[arg(long)]
-    oracle: PathBuf,
+    #[arg(long, required_unless_present = "scripted")]
+    oracle: Option<PathBuf>,
+    /// Record the scripted team of this task (coverage, pursuit or box:
+    /// greedy frontier coverage, encirclement, get-behind-and-push, which
+    /// read the privileged simulation state) instead of an oracle, on the
+    /// task's default config; in-process only.
+    #[arg(long, conflicts_with = "oracle")]
+    scripted: Option<codimad_sim::TaskKind>,
     /// Episodes to roll out (only successful collision-free ones are kept).
     #[arg(long, default_value_t = 200)]
     episodes: usize,
@@ -59,38 +65,28 @@ pub fn run(a: RecordArgs) -> Result<()> {
         bar.set_position(done as u64);
         bar.set_message(format!("kept {kept}"));
     };
-    let policy = format!("oracle:{}", a.oracle.display());
-    let mut saver = a.save.saver("codimad record", &policy)?;
-    anyhow::ensure!(
-        saver.is_none() || a.server.is_in_process(),
-        "--save-episodes reads the simulation itself: use it with --server in-process"
-    );
-    // The batch dataset::record builds, on the chosen backend.
-    let (model, meta) = codimad_policies::mappo::MappoModel::load(&a.oracle)
-        .with_context(|| format!("loading {}", a.oracle.display()))?;
-    let m = a.envs.min(a.episodes).max(1);
-    let views = dataset::record_views(&model);
-    let env_cfg = dataset::student_env(&meta.env, a.sensing_radius)?;
-    let backend = crate::backend::Backend::new(&a.server, a.server_token.clone())?;
-    let mut env: Box<codimad_policies::envs::WorkerEnv<'_>> = match saver.as_mut() {
-        None => backend.env(&env_cfg, m, a.seed, views)?,
-        Some(sv) => Box::new(crate::replay::recording_env(
-            &env_cfg, m, a.seed, views, a.episodes, sv,
-        )?),
+    let m = match (&a.oracle, a.scripted) {
+        (Some(oracle), _) => record_oracle(&a, oracle, &mut progress)?,
+        (None, Some(task)) => {
+            anyhow::ensure!(
+                a.server.is_in_process() && a.save.save_episodes.is_none(),
+                "--scripted reads the simulation's state: use it with --server in-process and without --save-episodes"
+            );
+            let env_cfg =
+                dataset::student_env(&codimad_sim::EnvConfig::new(task), a.sensing_radius)?;
+            dataset::record_scripted(
+                &env_cfg,
+                a.keep,
+                a.episodes,
+                a.seed,
+                a.envs,
+                a.episodes_per_shard,
+                &a.out,
+                &mut progress,
+            )?
+        }
+        (None, None) => anyhow::bail!("give --oracle PATH or --scripted TASK"),
     };
-    let m = dataset::record_on(
-        env.as_mut(),
-        &env_cfg,
-        a.keep,
-        &a.oracle,
-        a.episodes,
-        a.seed,
-        a.episodes_per_shard.max(1),
-        &a.out,
-        &mut progress,
-    )?;
-    // (the recording env borrows the saver)
-    drop(env);
     bar.finish_and_clear();
     println!(
         "{}: {} episodes, kept {} ({} of them cut before a collision; {} failed, {} successful with collisions), {} rows in {} shards; action mean {:?} std {:?} -> {}",
@@ -106,10 +102,51 @@ pub fn run(a: RecordArgs) -> Result<()> {
         m.action_stats.std,
         a.out.display()
     );
+    Ok(())
+}
+
+/// Records the oracle at `oracle` on the backend `--server` names.
+fn record_oracle(
+    a: &RecordArgs,
+    oracle: &std::path::Path,
+    progress: &mut dyn FnMut(usize, usize),
+) -> Result<dataset::Manifest> {
+    let policy = format!("oracle:{}", oracle.display());
+    let mut saver = a.save.saver("codimad record", &policy)?;
+    anyhow::ensure!(
+        saver.is_none() || a.server.is_in_process(),
+        "--save-episodes reads the simulation itself: use it with --server in-process"
+    );
+    // The batch dataset::record builds, on the chosen backend.
+    let (model, meta) = codimad_policies::mappo::MappoModel::load(oracle)
+        .with_context(|| format!("loading {}", oracle.display()))?;
+    let m = a.envs.min(a.episodes).max(1);
+    let views = dataset::record_views(&model);
+    let env_cfg = dataset::student_env(&meta.env, a.sensing_radius)?;
+    let backend = crate::backend::Backend::new(&a.server, a.server_token.clone())?;
+    let mut env: Box<codimad_policies::envs::WorkerEnv<'_>> = match saver.as_mut() {
+        None => backend.env(&env_cfg, m, a.seed, views)?,
+        Some(sv) => Box::new(crate::replay::recording_env(
+            &env_cfg, m, a.seed, views, a.episodes, sv,
+        )?),
+    };
+    let manifest = dataset::record_on(
+        env.as_mut(),
+        &env_cfg,
+        a.keep,
+        oracle,
+        a.episodes,
+        a.seed,
+        a.episodes_per_shard.max(1),
+        &a.out,
+        progress,
+    )?;
+    // (the recording env borrows the saver)
+    drop(env);
     if let (Some(sv), Some(dir)) = (&saver, &a.save.save_episodes) {
         println!("saved {} episodes to {}", sv.saved().len(), dir.display());
     }
-    Ok(())
+    Ok(manifest)
 }
 
 /// Arguments of `codimad dataset-stats`.

@@ -207,3 +207,64 @@ fn eval_takes_a_first_seed_and_a_noise_mode() {
     assert!(!bad.status.success());
     assert!(String::from_utf8_lossy(&bad.stderr).contains("--first-seed"));
 }
+
+#[test]
+fn record_scripted_writes_a_dataset_and_refuses_what_it_cannot_do() {
+    let dir = std::env::temp_dir().join(format!("codimad-rec-scripted-{}", std::process::id()));
+    let out = dir.to_str().unwrap();
+    let ok = codimad(&[
+        "record",
+        "--scripted",
+        "pursuit",
+        "--episodes",
+        "4",
+        "--envs",
+        "2",
+        "--out",
+        out,
+    ]);
+    assert!(
+        ok.status.success(),
+        "{}",
+        String::from_utf8_lossy(&ok.stderr)
+    );
+    assert!(String::from_utf8_lossy(&ok.stdout).starts_with("pursuit: 4 episodes, kept "));
+    let m: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(dir.join("manifest.json")).unwrap()).unwrap();
+    assert_eq!(
+        (m["oracle"].as_str(), m["task"].as_str()),
+        (Some("scripted"), Some("pursuit"))
+    );
+    std::fs::remove_dir_all(&dir).ok();
+    for (args, says) in [
+        (
+            vec![
+                "record",
+                "--scripted",
+                "box",
+                "--server",
+                "http://127.0.0.1:9",
+                "--out",
+                out,
+            ],
+            "--scripted reads the simulation's state",
+        ),
+        (vec!["record", "--out", out], "--oracle"),
+        (
+            vec!["record", "--scripted", "box", "--oracle", "x", "--out", out],
+            "cannot be used with",
+        ),
+        (
+            vec!["record", "--scripted", "soccer", "--out", out],
+            "soccer",
+        ),
+    ] {
+        let bad = codimad(&args);
+        let err = String::from_utf8_lossy(&bad.stderr);
+        assert!(
+            !bad.status.success() && err.contains(says),
+            "{args:?}: {err}"
+        );
+    }
+    assert!(!dir.exists(), "a refused recording wrote nothing");
+}

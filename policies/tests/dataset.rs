@@ -307,3 +307,65 @@ fn enough_episodes_give_a_held_out_loss_and_its_blank_velocity_twin() {
     assert!(stats.iter().all(|s| s.heldout_loss.is_none()));
     std::fs::remove_dir_all(base).ok();
 }
+
+#[test]
+fn the_scripted_team_records_its_clipped_commands_reproducibly() {
+    use codimad_policies::student::dataset::{record_scripted, SCRIPTED_TEACHER};
+    use codimad_sim::{ScriptedTeam, Team};
+    // Short coverage episodes that count as successes, so every
+    // collision-free one is kept.
+    let env = EnvConfig::with_overrides(
+        TaskKind::Coverage,
+        &serde_json::json!({"common": {"horizon": 40}, "task": {"success_fraction": 0.01}}),
+    )
+    .unwrap();
+    let base = std::env::temp_dir().join(format!("codimad-scripted-{}", std::process::id()));
+    let rec = |name: &str| {
+        let out = base.join(name);
+        let m = record_scripted(
+            &env,
+            Keep::CutAtCollision,
+            5,
+            11,
+            2,
+            2,
+            &out,
+            &mut |_, _| {},
+        )
+        .unwrap();
+        (m, Dataset::load(&out).unwrap())
+    };
+    let (m, a) = rec("a");
+    let (_, b) = rec("b");
+    assert_eq!(
+        (m.oracle.as_str(), m.oracle_hash.as_str()),
+        (SCRIPTED_TEACHER, SCRIPTED_TEACHER)
+    );
+    assert_eq!(m.episodes_run, 5);
+    assert!(m.episodes_kept > 0 && m.rows == a.action.len() / 2);
+    assert_eq!(m.env, env);
+    // Same seeds, same bits.
+    assert_eq!((&a.obs, &a.action, &a.seq), (&b.obs, &b.action, &b.seq));
+    // Every command is within the speed limit, and the team moves.
+    let vmax = env.common.max_speed;
+    assert!(a
+        .action
+        .chunks(2)
+        .all(|v| (v[0] * v[0] + v[1] * v[1]).sqrt() <= vmax * (1.0 + 1e-6)));
+    assert!(a.action.chunks(2).any(|v| v[0].abs() + v[1].abs() > 1.0));
+    // The first row of the first kept episode is the team's command for
+    // that episode's first state (episode seeds 11, 12, ...).
+    let first_seed = (11..16u64).find(|&s| {
+        let e = codimad_sim::Env::new(std::sync::Arc::new(env.clone()), s);
+        let mut cmd = vec![0.0f32; 2 * env.common.n_robots];
+        ScriptedTeam.act(&e, &mut cmd);
+        let norm = (cmd[0] * cmd[0] + cmd[1] * cmd[1]).sqrt();
+        let f = if norm > vmax { vmax / norm } else { 1.0 };
+        [cmd[0] * f, cmd[1] * f] == a.action[..2]
+    });
+    assert!(
+        first_seed.is_some(),
+        "no episode's first command matches row 0"
+    );
+    std::fs::remove_dir_all(base).ok();
+}

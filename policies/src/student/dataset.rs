@@ -16,7 +16,10 @@ use candle_core::{DType, Device, Tensor};
 use codimad_sim::{EnvConfig, EpisodeInfo, View, ViewSet, CELLS, GRID};
 use serde::{Deserialize, Serialize};
 
-use crate::envs::{local_env, WorkerEnv};
+use codimad_client::EnvBatch;
+use codimad_sim::{ScriptedTeam, Team};
+
+use crate::envs::{local_env, ClientEnv, LocalEnv, WorkerEnv};
 use crate::error::{io_err, PolicyError, PolicyResult};
 use crate::files::{write_atomic, write_json_atomic};
 use crate::mappo::model::MappoModel;
@@ -53,9 +56,11 @@ pub struct Manifest {
     pub task: String,
     /// The env config the oracle ran on.
     pub env: EnvConfig,
-    /// Oracle checkpoint folder as given.
+    /// Oracle checkpoint folder as given, or `scripted` for a recording of
+    /// the scripted team ([`record_scripted`]).
     pub oracle: String,
-    /// FNV-1a 64 hash of the oracle's `actor.safetensors` (hex).
+    /// FNV-1a 64 hash of the oracle's `actor.safetensors` (hex), or
+    /// `scripted`.
     pub oracle_hash: String,
     /// Episodes rolled out.
     pub episodes_run: usize,
@@ -279,22 +284,135 @@ pub fn record_on(
                 .into(),
         ));
     }
-    let m = env.num_envs();
-    std::fs::create_dir_all(out).map_err(io_err(out))?;
-    let mut rec = Recorder::new(out, env.n_robots(), keep, episodes_per_shard);
     let vmax = meta.env.common.max_speed;
-    let mut round = 0u64;
-    while rec.run < episodes {
-        let this = m.min(episodes - rec.run);
-        env.reset(seed.wrapping_add(round * m as u64))?;
-        for (ep, info, clean_rows) in roll_round(env, &model, vmax, this)? {
-            rec.add(ep, info, clean_rows)?;
-            progress(rec.run, rec.kept);
+    let rows = env.num_envs() * env.n_robots();
+    let teacher = Teacher {
+        name: oracle_dir.display().to_string(),
+        hash: file_hash(&oracle_dir.join("actor.safetensors"))?,
+        env: &meta.env,
+    };
+    let mut rec = Recorder::new(out, env.n_robots(), keep, episodes_per_shard)?;
+    let mut round = Rounds {
+        episodes,
+        seed,
+        progress,
+    };
+    round.run(env, &mut rec, || {
+        let mut actor = OracleActor::new(&model, vmax, rows)?;
+        Ok(move |env: &WorkerEnv<'_>| actor.act(env))
+    })?;
+    commit(rec, &teacher, env_cfg, seed, out)
+}
+
+/// The name [`record_scripted`] gives its teacher in the manifest (as
+/// `oracle` and `oracle_hash`).
+pub const SCRIPTED_TEACHER: &str = "scripted";
+
+/// Records `episodes` episodes of the task's scripted team
+/// (`codimad_sim::ScriptedTeam`: greedy frontier coverage, encirclement,
+/// get-behind-and-push; it reads the privileged simulation state) on an
+/// in-process batch of `env_cfg`, keeping them as [`record_on`] keeps the
+/// oracle's. The actions are its commands norm-clipped to `max_speed`, as
+/// the env executes them; the manifest names the teacher [`SCRIPTED_TEACHER`].
+#[allow(clippy::too_many_arguments)]
+pub fn record_scripted(
+    env_cfg: &EnvConfig,
+    keep: Keep,
+    episodes: usize,
+    seed: u64,
+    num_envs: usize,
+    episodes_per_shard: usize,
+    out: &Path,
+    progress: &mut dyn FnMut(usize, usize),
+) -> PolicyResult<Manifest> {
+    env_cfg.validate()?;
+    let m = num_envs.min(episodes).max(1);
+    let mut env = local_env(env_cfg.clone(), m, seed, ViewSet::of(&[View::Student]))?;
+    let vmax = env_cfg.common.max_speed;
+    let teacher = Teacher {
+        name: SCRIPTED_TEACHER.into(),
+        hash: SCRIPTED_TEACHER.into(),
+        env: env_cfg,
+    };
+    let mut rec = Recorder::new(out, env.n_robots(), keep, episodes_per_shard.max(1))?;
+    let mut round = Rounds {
+        episodes,
+        seed,
+        progress,
+    };
+    round.run(&mut env, &mut rec, || {
+        Ok(|env: &LocalEnv| {
+            let vec = env.batch().vec_env();
+            let mut act = vec![0.0f32; vec.num_envs() * vec.n_robots() * 2];
+            for (e, out) in vec
+                .envs()
+                .iter()
+                .zip(act.chunks_exact_mut(vec.n_robots() * 2))
+            {
+                ScriptedTeam.act(e, out);
+            }
+            Ok(clip_norm(act, vmax))
+        })
+    })?;
+    commit(rec, &teacher, env_cfg, seed, out)
+}
+
+/// Who the recorded actions come from, as the manifest names it.
+struct Teacher<'a> {
+    /// The oracle's checkpoint folder as given, or [`SCRIPTED_TEACHER`].
+    name: String,
+    /// [`file_hash`] of the oracle's actor, or [`SCRIPTED_TEACHER`].
+    hash: String,
+    /// The config the teacher acts on (the oracle's own).
+    env: &'a EnvConfig,
+}
+
+/// The rounds of a recording: the batch reset with consecutive seeds,
+/// round after round, until `episodes` episodes have ended.
+struct Rounds<'p> {
+    episodes: usize,
+    seed: u64,
+    progress: &'p mut dyn FnMut(usize, usize),
+}
+
+impl Rounds<'_> {
+    /// Runs the rounds on `env` into `rec`; `actor()` gives the actor of
+    /// one round (a fresh memory for the freshly reset batch).
+    fn run<B, A>(
+        &mut self,
+        env: &mut ClientEnv<B>,
+        rec: &mut Recorder<'_>,
+        mut actor: impl FnMut() -> PolicyResult<A>,
+    ) -> PolicyResult<()>
+    where
+        B: EnvBatch + ?Sized,
+        A: FnMut(&ClientEnv<B>) -> PolicyResult<Vec<f32>>,
+    {
+        let m = env.num_envs();
+        let mut round = 0u64;
+        while rec.run < self.episodes {
+            let this = m.min(self.episodes - rec.run);
+            env.reset(self.seed.wrapping_add(round * m as u64))?;
+            for (ep, info, clean_rows) in roll_round(env, this, &mut actor()?)? {
+                rec.add(ep, info, clean_rows)?;
+                (self.progress)(rec.run, rec.kept);
+            }
+            round += 1;
         }
-        round += 1;
+        Ok(())
     }
-    let manifest = rec.finish(&meta.env, env_cfg, oracle_dir, seed)?;
-    // Commit point, then remove what the old manifest listed (and orphans).
+}
+
+/// Writes the recorder's last shard and the manifest (the commit point),
+/// then removes what an old manifest listed (and orphans).
+fn commit(
+    rec: Recorder<'_>,
+    teacher: &Teacher<'_>,
+    env_cfg: &EnvConfig,
+    seed: u64,
+    out: &Path,
+) -> PolicyResult<Manifest> {
+    let manifest = rec.finish(teacher, env_cfg, seed)?;
     write_json_atomic(&out.join("manifest.json"), &manifest)?;
     let listed: Vec<&str> = manifest.shards.iter().map(|s| s.file.as_str()).collect();
     if let Ok(rd) = std::fs::read_dir(out) {
@@ -308,18 +426,57 @@ pub fn record_on(
     Ok(manifest)
 }
 
-/// One round on a freshly reset batch: the oracle (its Gaussian mean,
-/// norm-clipped as the env does) drives every env until each of the first
-/// `this` has ended its episode. Returns those episodes with their infos
-/// and the rows before each one's first collision.
-fn roll_round(
-    env: &mut WorkerEnv<'_>,
-    model: &MappoModel,
+/// The oracle's recurrent actor over one round of a freshly reset batch:
+/// its Gaussian mean, norm-clipped as the env does.
+struct OracleActor<'m> {
+    model: &'m MappoModel,
     vmax: f32,
+    h: Tensor,
+    obs: Vec<f32>,
+}
+
+impl<'m> OracleActor<'m> {
+    fn new(model: &'m MappoModel, vmax: f32, rows: usize) -> PolicyResult<Self> {
+        Ok(Self {
+            model,
+            vmax,
+            h: Tensor::zeros((rows, model.actor.hidden()), DType::F32, &Device::Cpu)?,
+            obs: Vec::new(),
+        })
+    }
+
+    /// The commands for the batch's current views; the memory of every
+    /// env whose episode ended at the last step starts again from zero.
+    fn act(&mut self, env: &WorkerEnv<'_>) -> PolicyResult<Vec<f32>> {
+        let (m, n) = (env.num_envs(), env.n_robots());
+        let dev = Device::Cpu;
+        // (no flags before the first step of a round; the memory is zero then)
+        let ended = |e: usize| {
+            env.terminated().get(e).copied().unwrap_or(false)
+                || env.truncated().get(e).copied().unwrap_or(false)
+        };
+        let mask: Vec<f32> = (0..m * n)
+            .map(|i| if ended(i / n) { 0.0 } else { 1.0 })
+            .collect();
+        let layout = self.model.layout;
+        layout.assemble(env, &mut self.obs);
+        let x = Tensor::from_slice(&self.obs, (m * n, layout.channels(), GRID, GRID), &dev)?;
+        let mk = Tensor::from_slice(&mask, (m * n, 1), &dev)?;
+        let (mean, h) = self.model.actor.step(&x, &self.h, &mk)?;
+        self.h = h;
+        Ok(executed(&mean.flatten_all()?.to_vec1::<f32>()?, self.vmax))
+    }
+}
+
+/// One round on a freshly reset batch: `act` drives every env until each
+/// of the first `this` has ended its episode. Returns those episodes with
+/// their infos and the rows before each one's first collision.
+fn roll_round<B: EnvBatch + ?Sized>(
+    env: &mut ClientEnv<B>,
     this: usize,
+    act: &mut dyn FnMut(&ClientEnv<B>) -> PolicyResult<Vec<f32>>,
 ) -> PolicyResult<Vec<(Episode, EpisodeInfo, Option<usize>)>> {
     let (m, n) = (env.num_envs(), env.n_robots());
-    let dev = Device::Cpu;
     let mut cur: Vec<Episode> = (0..m)
         .map(|_| Episode {
             obs: vec![Vec::new(); n],
@@ -329,29 +486,19 @@ fn roll_round(
     let mut finished: Vec<Option<EpisodeInfo>> = vec![None; m];
     // Rows before the first collision of each env's episode.
     let mut clean_rows: Vec<Option<usize>> = vec![None; m];
-    let mut h = Tensor::zeros((m * n, model.actor.hidden()), DType::F32, &dev)?;
-    let mut mask = vec![0.0f32; m * n];
-    let mut obs = Vec::new();
     while finished[..this].iter().any(Option::is_none) {
-        model.layout.assemble(&*env, &mut obs);
-        let x = Tensor::from_slice(&obs, (m * n, model.layout.channels(), GRID, GRID), &dev)?;
-        let mk = Tensor::from_slice(&mask, (m * n, 1), &dev)?;
-        let (mean, h2) = model.actor.step(&x, &h, &mk)?;
-        h = h2;
-        let act = executed(&mean.flatten_all()?.to_vec1::<f32>()?, vmax);
+        let a = act(env)?;
         let student = env.view(View::Student);
         for e in (0..this).filter(|&e| finished[e].is_none()) {
             for r in 0..n {
                 let i = e * n + r;
                 cur[e].obs[r].push(student[i * 4 * CELLS..(i + 1) * 4 * CELLS].to_vec());
-                cur[e].act[r].push([act[2 * i], act[2 * i + 1]]);
+                cur[e].act[r].push([a[2 * i], a[2 * i + 1]]);
             }
         }
-        env.step(&act)?;
-        for e in 0..m {
-            let ended = env.terminated()[e] || env.truncated()[e];
-            mask[e * n..(e + 1) * n].fill(if ended { 0.0 } else { 1.0 });
-            if e < this && finished[e].is_none() {
+        env.step(&a)?;
+        for e in 0..this {
+            if finished[e].is_none() {
                 if clean_rows[e].is_none() && env.collisions().get(e).is_some_and(|&c| c > 0) {
                     // The row just pushed holds the action that collided.
                     clean_rows[e] = Some(cur[e].act[0].len() - 1);
@@ -374,13 +521,19 @@ fn roll_round(
 /// The executed commands of unit-scale means: in arena units, norm-clipped
 /// to `vmax` as the env does.
 fn executed(mean: &[f32], vmax: f32) -> Vec<f32> {
-    let mut act = vec![0.0f32; mean.len()];
-    for (a, u) in act.chunks_exact_mut(2).zip(mean.chunks_exact(2)) {
-        let (vx, vy) = (u[0] * vmax, u[1] * vmax);
-        let s = (vx * vx + vy * vy).sqrt();
-        let f = if s > vmax { vmax / s } else { 1.0 };
-        a[0] = vx * f;
-        a[1] = vy * f;
+    clip_norm(mean.iter().map(|u| u * vmax).collect(), vmax)
+}
+
+/// Commands in arena units, each `[vx, vy]` norm-clipped to `vmax` as the
+/// env does.
+fn clip_norm(mut act: Vec<f32>, vmax: f32) -> Vec<f32> {
+    for a in act.chunks_exact_mut(2) {
+        let s = (a[0] * a[0] + a[1] * a[1]).sqrt();
+        if s > vmax {
+            let f = vmax / s;
+            a[0] *= f;
+            a[1] *= f;
+        }
     }
     act
 }
@@ -408,7 +561,9 @@ struct Recorder<'a> {
 }
 
 impl<'a> Recorder<'a> {
-    fn new(out: &'a Path, n: usize, keep: Keep, per_shard: usize) -> Self {
+    /// A recorder writing into `out`, which it creates.
+    fn new(out: &'a Path, n: usize, keep: Keep, per_shard: usize) -> PolicyResult<Self> {
+        std::fs::create_dir_all(out).map_err(io_err(out))?;
         let tag = format!(
             "{:x}",
             std::time::SystemTime::now()
@@ -416,7 +571,7 @@ impl<'a> Recorder<'a> {
                 .map(|d| d.as_nanos())
                 .unwrap_or(0)
         );
-        Self {
+        Ok(Self {
             out,
             n,
             keep,
@@ -433,7 +588,7 @@ impl<'a> Recorder<'a> {
             sum: [0.0; 2],
             sq: [0.0; 2],
             count: 0.0,
-        }
+        })
     }
 
     /// Counts a finished episode and keeps it (maybe cut) if the filter says so.
@@ -486,9 +641,8 @@ impl<'a> Recorder<'a> {
     /// The last shard and the manifest.
     fn finish(
         mut self,
-        oracle_env: &EnvConfig,
+        teacher: &Teacher<'_>,
         env_cfg: &EnvConfig,
-        oracle_dir: &Path,
         seed: u64,
     ) -> PolicyResult<Manifest> {
         if !self.pending.is_empty() {
@@ -503,10 +657,10 @@ impl<'a> Recorder<'a> {
         ];
         Ok(Manifest {
             format: FORMAT.into(),
-            task: oracle_env.kind().name().into(),
+            task: teacher.env.kind().name().into(),
             env: env_cfg.clone(),
-            oracle: oracle_dir.display().to_string(),
-            oracle_hash: file_hash(&oracle_dir.join("actor.safetensors"))?,
+            oracle: teacher.name.clone(),
+            oracle_hash: teacher.hash.clone(),
             episodes_run: self.run,
             episodes_kept: self.kept,
             discarded_failed: self.failed,

@@ -23,7 +23,9 @@ use codimad_policies::eval::{
 };
 use codimad_policies::mappo::{self, ActorKind, MappoConfig, ObsLayout};
 use codimad_policies::student::dataset::{record_on, record_views, student_env, Dataset, Keep};
-use codimad_policies::student::{train_student, StudentConfig, StudentKind, StudentPolicy};
+use codimad_policies::student::{
+    train_student, NoiseMode, NoiseSpec, StudentConfig, StudentKind, StudentPolicy,
+};
 use codimad_sim::{EnvConfig, RolloutSummary, TaskKind};
 
 use crate::backend::{Backend, ServerSpec};
@@ -122,6 +124,17 @@ pub struct Budget {
     pub eval_seeds: usize,
     /// Episodes per evaluation seed.
     pub eval_episodes: usize,
+    /// What the diffusion students' initial DDIM noise is multiplied by at
+    /// evaluation: 1, the presets' value, is the paper's sampler; 0.5 was
+    /// chosen on validation seeds (docs/student.md, "Sampling
+    /// temperature"); 0 is deterministic. BC-RNN has no noise.
+    #[serde(default = "paper_noise_scale")]
+    pub noise_scale: f32,
+}
+
+/// The paper's sampler: standard-normal initial noise.
+fn paper_noise_scale() -> f32 {
+    1.0
 }
 
 impl Budget {
@@ -142,6 +155,7 @@ impl Budget {
                 student_seeds: 1,
                 eval_seeds: 1,
                 eval_episodes: 50,
+                noise_scale: paper_noise_scale(),
             },
             Preset::Cpu => Self {
                 mappo_preset: Preset::Cpu,
@@ -157,6 +171,7 @@ impl Budget {
                 student_seeds: 3,
                 eval_seeds: 3,
                 eval_episodes: 200,
+                noise_scale: paper_noise_scale(),
             },
             Preset::Paper => Self {
                 mappo_preset: Preset::Paper,
@@ -172,6 +187,7 @@ impl Budget {
                 student_seeds: 3,
                 eval_seeds: 3,
                 eval_episodes: 200,
+                noise_scale: paper_noise_scale(),
             },
         }
     }
@@ -354,6 +370,8 @@ struct StageRecord {
 struct Ctx<'a> {
     budget: &'a Budget,
     backend: &'a Backend,
+    /// The diffusion students' sampling noise at evaluation (`budget.noise_scale`).
+    noise: NoiseSpec,
 }
 
 fn read_record(dir: &Path) -> Option<StageRecord> {
@@ -752,7 +770,7 @@ impl<'a> TaskRun<'a> {
     ) -> Result<TaskEval> {
         let b = self.budget;
         let dir = self.tdir.join("eval");
-        let inputs = serde_json::json!({"stage": "eval", "oracle": oracle.hash, "local": local.hash, "students": students, "seeds": b.eval_seeds, "episodes": b.eval_episodes});
+        let inputs = serde_json::json!({"stage": "eval", "oracle": oracle.hash, "local": local.hash, "students": students, "seeds": b.eval_seeds, "episodes": b.eval_episodes, "noise_scale": b.noise_scale});
         let label = self.label(5, "evaluation");
         let work = |_: &Path, _: bool| Ok(serde_json::to_value(self.evaluate(oracle, local)?)?);
         let (_, eval) = stage(log, &label, &dir, inputs.clone(), work)?;
@@ -791,6 +809,10 @@ impl<'a> TaskRun<'a> {
                 .map(|s| {
                     let dir = self.tdir.join(format!("{}-s{s}", kind.name()));
                     let pol = StudentPolicy::load(&dir, s as u64)?;
+                    let pol = match kind {
+                        StudentKind::BcRnn => pol,
+                        _ => pol.with_noise(self.ctx.noise),
+                    };
                     let cfg = pol.meta().env.clone();
                     eval_one(self.ctx, &mut StudentController(pol), &cfg, s, &bar)
                 })
@@ -868,7 +890,13 @@ fn fmt_cell(v: &MethodEval) -> (String, String) {
 }
 
 /// `results.md` in Table II layout, ours beside the paper's.
-fn results_md(preset: Preset, results: &Results, log: &[String], backend: &str) -> String {
+fn results_md(
+    preset: Preset,
+    results: &Results,
+    log: &[String],
+    backend: &str,
+    noise_scale: f32,
+) -> String {
     let tasks = [TaskKind::Coverage, TaskKind::Pursuit, TaskKind::BoxPushing];
     let mut s = String::new();
     s.push_str(&format!(
@@ -879,7 +907,12 @@ fn results_md(preset: Preset, results: &Results, log: &[String], backend: &str) 
     if preset == Preset::Demo {
         s.push_str("\n**Demo budgets**: a few minutes of training per stage. These numbers show that the flow runs end to end; they are not a reproduction of the paper (use `--preset cpu`).\n");
     }
-    s.push_str("\nEach cell: ours (mean ± std across seeds) / paper. Metric: coverage rate, capture rate, success rate (%); collisions per episode (inter-robot + obstacle).\n\n");
+    s.push_str("\nEach cell: ours (mean ± std across seeds) / paper. Metric: coverage rate, capture rate, success rate (%); collisions per episode (inter-robot + obstacle).");
+    s.push_str(&if noise_scale == 1.0 {
+        " The diffusion students sample with the paper's sampler (noise scale 1).\n\n".to_string()
+    } else {
+        format!(" The diffusion students sample with their initial noise scaled by {noise_scale} (budget `noise_scale`; the paper's sampler is 1).\n\n")
+    });
     s.push_str("| Method | Coverage % | Collisions | Pursuit capture % | Collisions | Box success % | Collisions |\n|---|---|---|---|---|---|---|\n");
     for method in Method::ALL {
         s.push_str(&format!("| {} |", method.display()));
@@ -1045,6 +1078,8 @@ impl Pipeline {
             budget.student_seeds >= 1 && budget.eval_seeds >= 1 && budget.eval_episodes >= 1,
             "--budget: student_seeds, eval_seeds and eval_episodes must be at least 1"
         );
+        let noise = NoiseSpec::new(NoiseMode::PerStep, budget.noise_scale)
+            .map_err(|e| anyhow::anyhow!("--budget: noise_scale: {e}"))?;
         let backend = Backend::new(&self.server, self.server_token.clone())?;
         let names: Vec<&str> = tasks.iter().map(|t| t.name()).collect();
         println!(
@@ -1059,6 +1094,7 @@ impl Pipeline {
         let ctx = Ctx {
             budget,
             backend: &backend,
+            noise,
         };
         let mut log = Vec::new();
         let t0 = Instant::now();
@@ -1078,7 +1114,13 @@ impl Pipeline {
             results: all,
         };
         std::fs::write(&results_path, serde_json::to_vec_pretty(&file)?)?;
-        let md = results_md(self.preset, &file.results, &log, &backend.describe());
+        let md = results_md(
+            self.preset,
+            &file.results,
+            &log,
+            &backend.describe(),
+            budget.noise_scale,
+        );
         std::fs::write(self.out.join("results.md"), &md)?;
         println!("\n{md}");
         println!(

@@ -113,7 +113,41 @@ fn pipeline_runs_every_stage_and_resumes() {
     assert!(reran[0].contains("evaluation"), "{third}");
 
     library_run(&dir);
+
+    // A lower noise scale for the diffusion students: only the evaluation
+    // reruns, and results.md says which sampler the table used.
+    let low = budget
+        .replace(r#""eval_episodes": 4"#, r#""eval_episodes": 6"#)
+        .replace('}', r#", "noise_scale": 0.5}"#);
+    let fourth = pipeline(&dir, &low);
+    let reran: Vec<&str> = fourth
+        .lines()
+        .filter(|l| l.starts_with("[pursuit") && l.contains("done in"))
+        .collect();
+    assert!(
+        reran.len() == 1 && reran[0].contains("evaluation"),
+        "{fourth}"
+    );
+    let md = std::fs::read_to_string(dir.join("results.md")).unwrap();
+    assert!(md.contains("initial noise scaled by 0.5"), "{md}");
     std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn a_bad_noise_scale_is_refused_before_any_stage() {
+    let dir = std::env::temp_dir().join(format!("codimad-pipeline-noise-{}", std::process::id()));
+    let o = Command::new(env!("CARGO_BIN_EXE_codimad"))
+        .args([
+            "pipeline", "--task", "pursuit", "--preset", "demo", "--budget",
+        ])
+        .arg(r#"{"noise_scale": -1}"#)
+        .arg("--out")
+        .arg(&dir)
+        .output()
+        .expect("run codimad pipeline");
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && err.contains("noise_scale"), "{err}");
+    assert!(!dir.exists(), "a refused pipeline wrote nothing");
 }
 
 /// Every stage's record, to see that nothing reran.

@@ -74,16 +74,14 @@ pub fn run(a: RecordArgs) -> Result<()> {
             );
             let env_cfg =
                 dataset::student_env(&codimad_sim::EnvConfig::new(task), a.sensing_radius)?;
-            dataset::record_scripted(
-                &env_cfg,
-                a.keep,
-                a.episodes,
-                a.seed,
-                a.envs,
-                a.episodes_per_shard,
-                &a.out,
-                &mut progress,
-            )?
+            let run = dataset::Recording {
+                keep: a.keep,
+                episodes: a.episodes,
+                seed: a.seed,
+                num_envs: a.envs,
+                episodes_per_shard: a.episodes_per_shard,
+            };
+            dataset::record_scripted(&env_cfg, &run, &a.out, &mut progress)?
         }
         (None, None) => anyhow::bail!("give --oracle PATH or --scripted TASK"),
     };

@@ -310,7 +310,7 @@ fn enough_episodes_give_a_held_out_loss_and_its_blank_velocity_twin() {
 
 #[test]
 fn the_scripted_team_records_its_clipped_commands_reproducibly() {
-    use codimad_policies::student::dataset::{record_scripted, SCRIPTED_TEACHER};
+    use codimad_policies::student::dataset::{record_scripted, Recording, SCRIPTED_TEACHER};
     use codimad_sim::{ScriptedTeam, Team};
     // Short coverage episodes that count as successes, so every
     // collision-free one is kept.
@@ -322,17 +322,14 @@ fn the_scripted_team_records_its_clipped_commands_reproducibly() {
     let base = std::env::temp_dir().join(format!("codimad-scripted-{}", std::process::id()));
     let rec = |name: &str| {
         let out = base.join(name);
-        let m = record_scripted(
-            &env,
-            Keep::CutAtCollision,
-            5,
-            11,
-            2,
-            2,
-            &out,
-            &mut |_, _| {},
-        )
-        .unwrap();
+        let run = Recording {
+            keep: Keep::CutAtCollision,
+            episodes: 5,
+            seed: 11,
+            num_envs: 2,
+            episodes_per_shard: 2,
+        };
+        let m = record_scripted(&env, &run, &out, &mut |_, _| {}).unwrap();
         (m, Dataset::load(&out).unwrap())
     };
     let (m, a) = rec("a");

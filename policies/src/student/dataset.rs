@@ -314,18 +314,20 @@ pub const SCRIPTED_TEACHER: &str = "scripted";
 /// in-process batch of `env_cfg`, keeping them as [`record_on`] keeps the
 /// oracle's. The actions are its commands norm-clipped to `max_speed`, as
 /// the env executes them; the manifest names the teacher [`SCRIPTED_TEACHER`].
-#[allow(clippy::too_many_arguments)]
 pub fn record_scripted(
     env_cfg: &EnvConfig,
-    keep: Keep,
-    episodes: usize,
-    seed: u64,
-    num_envs: usize,
-    episodes_per_shard: usize,
+    run: &Recording,
     out: &Path,
     progress: &mut dyn FnMut(usize, usize),
 ) -> PolicyResult<Manifest> {
     env_cfg.validate()?;
+    let &Recording {
+        keep,
+        episodes,
+        seed,
+        num_envs,
+        episodes_per_shard,
+    } = run;
     let m = num_envs.min(episodes).max(1);
     let mut env = local_env(env_cfg.clone(), m, seed, ViewSet::of(&[View::Student]))?;
     let vmax = env_cfg.common.max_speed;
@@ -355,6 +357,23 @@ pub fn record_scripted(
         })
     })?;
     commit(rec, &teacher, env_cfg, seed, out)
+}
+
+/// What a recording runs: which episodes it keeps, how many it rolls out
+/// (seeds `seed + i`, in rounds of `num_envs`), and how many kept ones go
+/// in a shard file.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Recording {
+    /// The filter.
+    pub keep: Keep,
+    /// Episodes rolled out.
+    pub episodes: usize,
+    /// First episode seed.
+    pub seed: u64,
+    /// Envs rolled out together.
+    pub num_envs: usize,
+    /// Kept episodes per shard file.
+    pub episodes_per_shard: usize,
 }
 
 /// Who the recorded actions come from, as the manifest names it.

@@ -51,20 +51,26 @@ make_venv() {
 }
 # Every Python install goes through uv (pinned, bootstrapped with pip into
 # the client's venv): it unpacks each wheel once into a cache inside the
-# checkout and hardlinks the venvs' files to it, so the three venvs that
-# carry torch (client, RLlib, BenchMARL) hold one copy of its ~5 GB instead
-# of three, plus a pip cache. A CI run once died of a full disk installing
-# the second one (README, "The two commands"). UV_CACHE_DIR and UV_LINK_MODE may be set
-# by the caller.
+# checkout (.uv-cache, git-ignored, about 6.5 GB with the trainers) and
+# hardlinks the venvs' files to it, so the three venvs that carry torch
+# (client, RLlib, BenchMARL) hold one copy of it instead of three, plus a
+# pip cache: a CI run once died of a full disk installing the second one.
+# Venvs that pip filled before keep their own copies (remove
+# client-py/.venv* once to share). UV_CACHE_DIR and UV_LINK_MODE may be set
+# by the caller; a pip index set in PIP_INDEX_URL is uv's too.
 UV_VERSION=0.13.15
 export UV_CACHE_DIR="${UV_CACHE_DIR:-$PWD/.uv-cache}"
 export UV_LINK_MODE="${UV_LINK_MODE:-hardlink}"
+if [[ -n "${PIP_INDEX_URL:-}" ]]; then
+    export UV_DEFAULT_INDEX="${UV_DEFAULT_INDEX:-$PIP_INDEX_URL}"
+fi
 # usage: venv_install VENV PIP-ARGS...
 venv_install() {
     local venv=$1
     shift
-    local uv=client-py/.venv/bin/uv
-    if [[ ! -x "$uv" ]]; then
+    local uv=client-py/.venv/bin/uv have=""
+    if [[ -x "$uv" ]]; then have="$("$uv" --version 2>/dev/null || true)"; fi
+    if [[ "$have" != "uv $UV_VERSION"* ]]; then
         make_venv client-py/.venv
         client-py/.venv/bin/python -m pip install --quiet --disable-pip-version-check "uv==$UV_VERSION"
     fi
@@ -124,6 +130,8 @@ python_stage() {
     # nothing is compiled again (a plain `cargo build -p codimad` resolves
     # the dependencies' features without the dev-dependencies' and rebuilt
     # zenoh and candle a second time: 3 min 45 s and its own copy on disk).
+    # So the Python tests run the binary with the features the workspace's
+    # tests unify, which may be a superset of what `cargo build` gives.
     cargo test --release --workspace --no-run
     local venv=client-py/.venv
     make_venv "$venv"

@@ -515,6 +515,15 @@ fn eval_one(
     Ok(RolloutSummary::from_infos(&infos))
 }
 
+/// The sentence of results.md that says how the diffusion students sampled.
+fn sampler_note(noise_scale: f32) -> String {
+    if noise_scale == paper_noise_scale() {
+        " The diffusion students sample with the paper's sampler (noise scale 1).\n\n".into()
+    } else {
+        format!(" The diffusion students sample with their initial noise scaled by {noise_scale} (budget `noise_scale`; the paper's sampler is 1).\n\n")
+    }
+}
+
 /// One task through every stage; returns its evaluation.
 fn run_task(
     ctx: Ctx<'_>,
@@ -770,7 +779,12 @@ impl<'a> TaskRun<'a> {
     ) -> Result<TaskEval> {
         let b = self.budget;
         let dir = self.tdir.join("eval");
-        let inputs = serde_json::json!({"stage": "eval", "oracle": oracle.hash, "local": local.hash, "students": students, "seeds": b.eval_seeds, "episodes": b.eval_episodes, "noise_scale": b.noise_scale});
+        let mut inputs = serde_json::json!({"stage": "eval", "oracle": oracle.hash, "local": local.hash, "students": students, "seeds": b.eval_seeds, "episodes": b.eval_episodes});
+        // (only when it is not the paper's sampler, so that the records of
+        // runs from before the field existed stay up to date)
+        if b.noise_scale != paper_noise_scale() {
+            inputs["noise_scale"] = b.noise_scale.into();
+        }
         let label = self.label(5, "evaluation");
         let work = |_: &Path, _: bool| Ok(serde_json::to_value(self.evaluate(oracle, local)?)?);
         let (_, eval) = stage(log, &label, &dir, inputs.clone(), work)?;
@@ -811,7 +825,9 @@ impl<'a> TaskRun<'a> {
                     let pol = StudentPolicy::load(&dir, s as u64)?;
                     let pol = match kind {
                         StudentKind::BcRnn => pol,
-                        _ => pol.with_noise(self.ctx.noise),
+                        StudentKind::Codimad | StudentKind::CodimadNoRnn => {
+                            pol.with_noise(self.ctx.noise)
+                        }
                     };
                     let cfg = pol.meta().env.clone();
                     eval_one(self.ctx, &mut StudentController(pol), &cfg, s, &bar)
@@ -908,11 +924,7 @@ fn results_md(
         s.push_str("\n**Demo budgets**: a few minutes of training per stage. These numbers show that the flow runs end to end; they are not a reproduction of the paper (use `--preset cpu`).\n");
     }
     s.push_str("\nEach cell: ours (mean ± std across seeds) / paper. Metric: coverage rate, capture rate, success rate (%); collisions per episode (inter-robot + obstacle).");
-    s.push_str(&if noise_scale == 1.0 {
-        " The diffusion students sample with the paper's sampler (noise scale 1).\n\n".to_string()
-    } else {
-        format!(" The diffusion students sample with their initial noise scaled by {noise_scale} (budget `noise_scale`; the paper's sampler is 1).\n\n")
-    });
+    s.push_str(&sampler_note(noise_scale));
     s.push_str("| Method | Coverage % | Collisions | Pursuit capture % | Collisions | Box success % | Collisions |\n|---|---|---|---|---|---|---|\n");
     for method in Method::ALL {
         s.push_str(&format!("| {} |", method.display()));

@@ -65,12 +65,16 @@ pub fn run(a: RecordArgs) -> Result<()> {
         bar.set_position(done as u64);
         bar.set_message(format!("kept {kept}"));
     };
-    let m = match (&a.oracle, a.scripted) {
+    let (m, saved) = match (&a.oracle, a.scripted) {
         (Some(oracle), _) => record_oracle(&a, oracle, &mut progress)?,
         (None, Some(task)) => {
             anyhow::ensure!(
-                a.server.is_in_process() && a.save.save_episodes.is_none(),
-                "--scripted reads the simulation's state: use it with --server in-process and without --save-episodes"
+                a.server.is_in_process(),
+                "--scripted reads the simulation's state: use it with --server in-process"
+            );
+            anyhow::ensure!(
+                a.save.save_episodes.is_none(),
+                "--save-episodes records an oracle's episodes, not --scripted ones"
             );
             let env_cfg =
                 dataset::student_env(&codimad_sim::EnvConfig::new(task), a.sensing_radius)?;
@@ -81,7 +85,10 @@ pub fn run(a: RecordArgs) -> Result<()> {
                 num_envs: a.envs,
                 episodes_per_shard: a.episodes_per_shard,
             };
-            dataset::record_scripted(&env_cfg, &run, &a.out, &mut progress)?
+            (
+                dataset::record_scripted(&env_cfg, &run, &a.out, &mut progress)?,
+                None,
+            )
         }
         (None, None) => anyhow::bail!("give --oracle PATH or --scripted TASK"),
     };
@@ -100,15 +107,19 @@ pub fn run(a: RecordArgs) -> Result<()> {
         m.action_stats.std,
         a.out.display()
     );
+    if let (Some(n), Some(dir)) = (saved, &a.save.save_episodes) {
+        println!("saved {n} episodes to {}", dir.display());
+    }
     Ok(())
 }
 
-/// Records the oracle at `oracle` on the backend `--server` names.
+/// Records the oracle at `oracle` on the backend `--server` names; with
+/// `--save-episodes`, also how many episodes were saved.
 fn record_oracle(
     a: &RecordArgs,
     oracle: &std::path::Path,
     progress: &mut dyn FnMut(usize, usize),
-) -> Result<dataset::Manifest> {
+) -> Result<(dataset::Manifest, Option<usize>)> {
     let policy = format!("oracle:{}", oracle.display());
     let mut saver = a.save.saver("codimad record", &policy)?;
     anyhow::ensure!(
@@ -141,10 +152,7 @@ fn record_oracle(
     )?;
     // (the recording env borrows the saver)
     drop(env);
-    if let (Some(sv), Some(dir)) = (&saver, &a.save.save_episodes) {
-        println!("saved {} episodes to {}", sv.saved().len(), dir.display());
-    }
-    Ok(manifest)
+    Ok((manifest, saver.map(|sv| sv.saved().len())))
 }
 
 /// Arguments of `codimad dataset-stats`.

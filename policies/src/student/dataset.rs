@@ -1,6 +1,8 @@
 //! Stage 2: the oracle dataset. `record` rolls the frozen oracle out
 //! deterministically and keeps (student observation, oracle action, done)
-//! of the episodes that succeed without collision; `Dataset::load` reads it.
+//! of the episodes that succeed without collision; `record_scripted` does
+//! the same with the sim's scripted team as the teacher; `Dataset::load`
+//! reads either.
 //!
 //! Format (`docs/dataset.md`): a folder with `manifest.json` and safetensors
 //! shards. Rows are robot-steps, grouped by sequence (one robot of one kept
@@ -13,11 +15,10 @@ use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
 use candle_core::{DType, Device, Tensor};
-use codimad_sim::{EnvConfig, EpisodeInfo, View, ViewSet, CELLS, GRID};
+use codimad_sim::{EnvConfig, EpisodeInfo, ScriptedTeam, Team, View, ViewSet, CELLS, GRID};
 use serde::{Deserialize, Serialize};
 
 use codimad_client::EnvBatch;
-use codimad_sim::{ScriptedTeam, Team};
 
 use crate::envs::{local_env, ClientEnv, LocalEnv, WorkerEnv};
 use crate::error::{io_err, PolicyError, PolicyResult};
@@ -508,6 +509,13 @@ fn roll_round<B: EnvBatch + ?Sized>(
     while finished[..this].iter().any(Option::is_none) {
         let a = act(env)?;
         let student = env.view(View::Student);
+        if student.len() != m * n * 4 * CELLS || a.len() != m * n * 2 {
+            return Err(PolicyError::Env(format!(
+                "{} student-view values and {} commands for {m} envs of {n} robots",
+                student.len(),
+                a.len()
+            )));
+        }
         for e in (0..this).filter(|&e| finished[e].is_none()) {
             for r in 0..n {
                 let i = e * n + r;
@@ -522,7 +530,7 @@ fn roll_round<B: EnvBatch + ?Sized>(
                     // The row just pushed holds the action that collided.
                     clean_rows[e] = Some(cur[e].act[0].len() - 1);
                 }
-                finished[e] = env.final_info()[e];
+                finished[e] = env.final_info().get(e).copied().flatten();
             }
         }
     }

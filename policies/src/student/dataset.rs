@@ -15,7 +15,9 @@ use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
 use candle_core::{DType, Device, Tensor};
-use codimad_sim::{EnvConfig, EpisodeInfo, ScriptedTeam, Team, View, ViewSet, CELLS, GRID};
+use codimad_sim::{
+    clip_command, EnvConfig, EpisodeInfo, ScriptedTeam, Team, Vec2, View, ViewSet, CELLS, GRID,
+};
 use serde::{Deserialize, Serialize};
 
 use codimad_client::EnvBatch;
@@ -290,15 +292,9 @@ pub fn record_on(
     let teacher = Teacher {
         name: oracle_dir.display().to_string(),
         hash: file_hash(&oracle_dir.join("actor.safetensors"))?,
-        env: &meta.env,
     };
     let mut rec = Recorder::new(out, env.n_robots(), keep, episodes_per_shard)?;
-    let mut round = Rounds {
-        episodes,
-        seed,
-        progress,
-    };
-    round.run(env, &mut rec, || {
+    run_rounds(env, &mut rec, episodes, seed, progress, || {
         let mut actor = OracleActor::new(&model, vmax, rows)?;
         Ok(move |env: &WorkerEnv<'_>| actor.act(env))
     })?;
@@ -321,7 +317,6 @@ pub fn record_scripted(
     out: &Path,
     progress: &mut dyn FnMut(usize, usize),
 ) -> PolicyResult<Manifest> {
-    env_cfg.validate()?;
     let &Recording {
         keep,
         episodes,
@@ -335,15 +330,9 @@ pub fn record_scripted(
     let teacher = Teacher {
         name: SCRIPTED_TEACHER.into(),
         hash: SCRIPTED_TEACHER.into(),
-        env: env_cfg,
     };
     let mut rec = Recorder::new(out, env.n_robots(), keep, episodes_per_shard.max(1))?;
-    let mut round = Rounds {
-        episodes,
-        seed,
-        progress,
-    };
-    round.run(&mut env, &mut rec, || {
+    run_rounds(&mut env, &mut rec, episodes, seed, progress, || {
         Ok(|env: &LocalEnv| {
             let vec = env.batch().vec_env();
             let mut act = vec![0.0f32; vec.num_envs() * vec.n_robots() * 2];
@@ -378,56 +367,48 @@ pub struct Recording {
 }
 
 /// Who the recorded actions come from, as the manifest names it.
-struct Teacher<'a> {
+struct Teacher {
     /// The oracle's checkpoint folder as given, or [`SCRIPTED_TEACHER`].
     name: String,
     /// [`file_hash`] of the oracle's actor, or [`SCRIPTED_TEACHER`].
     hash: String,
-    /// The config the teacher acts on (the oracle's own).
-    env: &'a EnvConfig,
 }
 
-/// The rounds of a recording: the batch reset with consecutive seeds,
-/// round after round, until `episodes` episodes have ended.
-struct Rounds<'p> {
+/// The rounds of a recording on `env` into `rec`: the batch reset with
+/// consecutive seeds, round after round, until `episodes` episodes have
+/// ended; `actor()` gives the actor of one round (a fresh memory for the
+/// freshly reset batch).
+fn run_rounds<B, A>(
+    env: &mut ClientEnv<B>,
+    rec: &mut Recorder<'_>,
     episodes: usize,
     seed: u64,
-    progress: &'p mut dyn FnMut(usize, usize),
-}
-
-impl Rounds<'_> {
-    /// Runs the rounds on `env` into `rec`; `actor()` gives the actor of
-    /// one round (a fresh memory for the freshly reset batch).
-    fn run<B, A>(
-        &mut self,
-        env: &mut ClientEnv<B>,
-        rec: &mut Recorder<'_>,
-        mut actor: impl FnMut() -> PolicyResult<A>,
-    ) -> PolicyResult<()>
-    where
-        B: EnvBatch + ?Sized,
-        A: FnMut(&ClientEnv<B>) -> PolicyResult<Vec<f32>>,
-    {
-        let m = env.num_envs();
-        let mut round = 0u64;
-        while rec.run < self.episodes {
-            let this = m.min(self.episodes - rec.run);
-            env.reset(self.seed.wrapping_add(round * m as u64))?;
-            for (ep, info, clean_rows) in roll_round(env, this, &mut actor()?)? {
-                rec.add(ep, info, clean_rows)?;
-                (self.progress)(rec.run, rec.kept);
-            }
-            round += 1;
+    progress: &mut dyn FnMut(usize, usize),
+    mut actor: impl FnMut() -> PolicyResult<A>,
+) -> PolicyResult<()>
+where
+    B: EnvBatch + ?Sized,
+    A: FnMut(&ClientEnv<B>) -> PolicyResult<Vec<f32>>,
+{
+    let m = env.num_envs();
+    let mut round = 0u64;
+    while rec.run < episodes {
+        let this = m.min(episodes - rec.run);
+        env.reset(seed.wrapping_add(round * m as u64))?;
+        for (ep, info, clean_rows) in roll_round(env, this, &mut actor()?)? {
+            rec.add(ep, info, clean_rows)?;
+            progress(rec.run, rec.kept);
         }
-        Ok(())
+        round += 1;
     }
+    Ok(())
 }
 
 /// Writes the recorder's last shard and the manifest (the commit point),
 /// then removes what an old manifest listed (and orphans).
 fn commit(
     rec: Recorder<'_>,
-    teacher: &Teacher<'_>,
+    teacher: &Teacher,
     env_cfg: &EnvConfig,
     seed: u64,
     out: &Path,
@@ -551,16 +532,12 @@ fn executed(mean: &[f32], vmax: f32) -> Vec<f32> {
     clip_norm(mean.iter().map(|u| u * vmax).collect(), vmax)
 }
 
-/// Commands in arena units, each `[vx, vy]` norm-clipped to `vmax` as the
-/// env does.
+/// Commands in arena units, each `[vx, vy]` as the env executes it
+/// ([`clip_command`]).
 fn clip_norm(mut act: Vec<f32>, vmax: f32) -> Vec<f32> {
     for a in act.chunks_exact_mut(2) {
-        let s = (a[0] * a[0] + a[1] * a[1]).sqrt();
-        if s > vmax {
-            let f = vmax / s;
-            a[0] *= f;
-            a[1] *= f;
-        }
+        let v = clip_command(Vec2::new(a[0], a[1]), vmax);
+        (a[0], a[1]) = (v.x, v.y);
     }
     act
 }
@@ -668,7 +645,7 @@ impl<'a> Recorder<'a> {
     /// The last shard and the manifest.
     fn finish(
         mut self,
-        teacher: &Teacher<'_>,
+        teacher: &Teacher,
         env_cfg: &EnvConfig,
         seed: u64,
     ) -> PolicyResult<Manifest> {
@@ -684,7 +661,7 @@ impl<'a> Recorder<'a> {
         ];
         Ok(Manifest {
             format: FORMAT.into(),
-            task: teacher.env.kind().name().into(),
+            task: env_cfg.kind().name().into(),
             env: env_cfg.clone(),
             oracle: teacher.name.clone(),
             oracle_hash: teacher.hash.clone(),

@@ -220,17 +220,7 @@ impl Env {
         let vmax = c.max_speed;
         let mut commands = [Vec2::ZERO; crate::config::MAX_ROBOTS];
         for (i, cmd) in commands.iter_mut().enumerate().take(self.robot_pos.len()) {
-            let mut v = Vec2::new(actions[2 * i], actions[2 * i + 1]);
-            let s = v.length();
-            if !s.is_finite() {
-                // vx² + vy² overflowed (components of about 1.8e19 or more):
-                // the direction from the components scaled by the larger one.
-                let u = v / v.x.abs().max(v.y.abs());
-                v = u * (vmax / u.length());
-            } else if s > vmax {
-                v *= vmax / s;
-            }
-            *cmd = v;
+            *cmd = clip_command(Vec2::new(actions[2 * i], actions[2 * i + 1]), vmax);
         }
         let commands = &commands[..self.robot_pos.len()];
         let sub_dt = c.dt / c.substeps as f32;
@@ -497,4 +487,20 @@ impl Env {
     pub fn task(&self) -> &TaskState {
         &self.task
     }
+}
+
+/// A finite velocity command as the env executes it: scaled down to
+/// `vmax` when it is faster, keeping its direction (also when vx² + vy²
+/// overflows f32).
+pub fn clip_command(mut v: Vec2, vmax: f32) -> Vec2 {
+    let s = v.length();
+    if !s.is_finite() {
+        // vx² + vy² overflowed (components of about 1.8e19 or more):
+        // the direction from the components scaled by the larger one.
+        let u = v / v.x.abs().max(v.y.abs());
+        v = u * (vmax / u.length());
+    } else if s > vmax {
+        v *= vmax / s;
+    }
+    v
 }

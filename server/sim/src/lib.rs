@@ -52,7 +52,7 @@ pub use config::{
     BoxConfig, CommonConfig, CoverageConfig, EnvConfig, PursuitConfig, PushNormal, TaskKind,
     TaskParams, MAX_ROBOTS,
 };
-pub use env::{Env, EpisodeInfo, StepOutcome};
+pub use env::{clip_command, Env, EpisodeInfo, StepOutcome};
 pub use error::{SimError, SimResult};
 /// The array crate of [`VecEnv::obs_array`], re-exported so that users
 /// name the same version.

@@ -22,7 +22,9 @@ use codimad_policies::eval::{
     evaluate_on, Controller, MappoController, MeanStd, StudentController,
 };
 use codimad_policies::mappo::{self, ActorKind, MappoConfig, ObsLayout};
-use codimad_policies::student::dataset::{record_on, record_views, student_env, Dataset, Keep};
+use codimad_policies::student::dataset::{
+    record_on, record_views, student_env, Dataset, Keep, Recording,
+};
 use codimad_policies::student::{
     train_student, NoiseMode, NoiseSpec, StudentConfig, StudentKind, StudentPolicy,
 };
@@ -711,11 +713,9 @@ impl<'a> TaskRun<'a> {
         let m = record_on(
             env.as_mut(),
             rec_cfg,
-            self.budget.keep,
             oracle_dir,
-            episodes,
-            2_000_000,
-            50,
+            &Recording::new(self.budget.keep, episodes, 2_000_000),
+            None,
             out,
             &mut |done, kept| {
                 b.set_position(done as u64);

@@ -19,7 +19,7 @@ pub struct RecordArgs {
     /// task's default config; in-process only.
     #[arg(long, conflicts_with = "oracle")]
     scripted: Option<codimad_sim::TaskKind>,
-    /// Episodes to roll out (only successful collision-free ones are kept).
+    /// Episodes to roll out (--keep says which are kept).
     #[arg(long, default_value_t = 200)]
     episodes: usize,
     /// Output dataset folder.
@@ -31,10 +31,26 @@ pub struct RecordArgs {
     #[arg(long)]
     sensing_radius: Option<f32>,
     /// Which episodes to keep: `clean` (the paper's: successful and
-    /// collision-free) or `cut-at-collision` (also successful episodes with
-    /// collisions, cut before the action that led to the first).
+    /// collision-free), `cut-at-collision` (also successful episodes with
+    /// collisions, cut before the action that led to the first) or `all`
+    /// (every episode in full: DAgger's, with --driver).
     #[arg(long, default_value = "clean")]
     keep: dataset::Keep,
+    /// DAgger: this policy (KIND:PATH, a student or a MAPPO checkpoint
+    /// trained on the recording's config) steers the envs, and the teacher
+    /// (--oracle or --scripted) only labels the states it visits
+    /// (docs/dataset.md, "DAgger"). Use with --keep all and --append.
+    #[arg(long)]
+    driver: Option<String>,
+    /// The initial DDIM noise scale of a diffusion --driver (1: the paper's
+    /// sampler; docs/student.md, "Sampling temperature").
+    #[arg(long, default_value_t = 1.0)]
+    driver_noise_scale: f32,
+    /// Add the kept episodes to the dataset already in --out (same teacher,
+    /// same config; DAgger's aggregation) instead of replacing it. Give new
+    /// --seed values, so that no episode is recorded twice.
+    #[arg(long)]
+    append: bool,
     /// First episode seed.
     #[arg(long, default_value_t = 2_000_000)]
     seed: u64,
@@ -65,8 +81,16 @@ pub fn run(a: RecordArgs) -> Result<()> {
         bar.set_position(done as u64);
         bar.set_message(format!("kept {kept}"));
     };
+    let run = dataset::Recording {
+        keep: a.keep,
+        episodes: a.episodes,
+        seed: a.seed,
+        num_envs: a.envs,
+        episodes_per_shard: a.episodes_per_shard,
+        append: a.append,
+    };
     let (m, saved) = match (&a.oracle, a.scripted) {
-        (Some(oracle), _) => record_oracle(&a, oracle, &mut progress)?,
+        (Some(oracle), _) => record_oracle(&a, oracle, &run, &mut progress)?,
         (None, Some(task)) => {
             anyhow::ensure!(
                 a.server.is_in_process(),
@@ -78,21 +102,27 @@ pub fn run(a: RecordArgs) -> Result<()> {
             );
             let env_cfg =
                 dataset::student_env(&codimad_sim::EnvConfig::new(task), a.sensing_radius)?;
-            let run = dataset::Recording {
-                keep: a.keep,
-                episodes: a.episodes,
-                seed: a.seed,
-                num_envs: a.envs,
-                episodes_per_shard: a.episodes_per_shard,
-            };
+            let mut driver = load_driver(&a, task)?;
+            let drive = as_driver(&mut driver, &env_cfg)?;
             (
-                dataset::record_scripted(&env_cfg, &run, &a.out, &mut progress)?,
+                dataset::record_scripted(&env_cfg, &run, drive, &a.out, &mut progress)?,
                 None,
             )
         }
         (None, None) => anyhow::bail!("give --oracle PATH or --scripted TASK"),
     };
     bar.finish_and_clear();
+    if let Some(p) = m.parts.last().filter(|_| m.parts.len() > 1) {
+        println!(
+            "added {} of {} episodes ({} rows, driver {}) to the {} parts in {}",
+            p.episodes_kept,
+            p.episodes_run,
+            p.rows,
+            p.driver,
+            m.parts.len() - 1,
+            a.out.display()
+        );
+    }
     println!(
         "{}: {} episodes, kept {} ({} of them cut before a collision; {} failed, {} successful with collisions), {} rows in {} shards; action mean {:?} std {:?} -> {}",
         m.task,
@@ -118,6 +148,7 @@ pub fn run(a: RecordArgs) -> Result<()> {
 fn record_oracle(
     a: &RecordArgs,
     oracle: &std::path::Path,
+    run: &dataset::Recording,
     progress: &mut dyn FnMut(usize, usize),
 ) -> Result<(dataset::Manifest, Option<usize>)> {
     let policy = format!("oracle:{}", oracle.display());
@@ -130,8 +161,14 @@ fn record_oracle(
     let (model, meta) = codimad_policies::mappo::MappoModel::load(oracle)
         .with_context(|| format!("loading {}", oracle.display()))?;
     let m = a.envs.min(a.episodes).max(1);
-    let views = dataset::record_views(&model);
     let env_cfg = dataset::student_env(&meta.env, a.sensing_radius)?;
+    let mut loaded = load_driver(a, env_cfg.kind())?;
+    let driver = as_driver(&mut loaded, &env_cfg)?;
+    anyhow::ensure!(
+        saver.is_none() || driver.is_none(),
+        "--save-episodes saves the oracle's own episodes, not a --driver's"
+    );
+    let views = dataset::record_views(&model).union(dataset::driver_views(&driver));
     let backend = crate::backend::Backend::new(&a.server, a.server_token.clone())?;
     let mut env: Box<codimad_policies::envs::WorkerEnv<'_>> = match saver.as_mut() {
         None => backend.env(&env_cfg, m, a.seed, views)?,
@@ -142,17 +179,57 @@ fn record_oracle(
     let manifest = dataset::record_on(
         env.as_mut(),
         &env_cfg,
-        a.keep,
         oracle,
-        a.episodes,
-        a.seed,
-        a.episodes_per_shard.max(1),
+        run,
+        driver,
         &a.out,
         progress,
     )?;
     // (the recording env borrows the saver)
     drop(env);
     Ok((manifest, saver.map(|sv| sv.saved().len())))
+}
+
+/// The `--driver` policy (none without one), loaded for `task` on the fused
+/// inference path with its noise seeded by `--seed`, and its name.
+fn load_driver(
+    a: &RecordArgs,
+    task: codimad_sim::TaskKind,
+) -> Result<Option<(crate::policy::Loaded, String)>> {
+    let Some(spec) = a.driver.as_deref() else {
+        return Ok(None);
+    };
+    let parsed: crate::policy::PolicySpec = spec.parse()?;
+    let diffusion = matches!(parsed, crate::policy::PolicySpec::Student(k, _) if k.diffusion());
+    let noise = crate::policy::student_noise(
+        diffusion,
+        spec,
+        codimad_policies::student::NoiseMode::PerStep,
+        a.driver_noise_scale,
+    )?;
+    let loaded = parsed
+        .load_as(task, a.seed, true, noise)?
+        .context("--driver takes a learned policy (KIND:PATH), not a scripted or random team")?;
+    Ok(Some((loaded, spec.to_string())))
+}
+
+/// The recorder's view of a loaded driver, refused if it was trained on
+/// another config than the recording's.
+fn as_driver<'a>(
+    loaded: &'a mut Option<(crate::policy::Loaded, String)>,
+    env_cfg: &codimad_sim::EnvConfig,
+) -> Result<Option<dataset::Driver<'a>>> {
+    let Some((d, name)) = loaded else {
+        return Ok(None);
+    };
+    anyhow::ensure!(
+        &d.env == env_cfg,
+        "--driver {name} was trained on another config than the recording's (its sensing radius or task parameters differ)"
+    );
+    Ok(Some(dataset::Driver {
+        controller: d.controller.as_mut(),
+        name: name.clone(),
+    }))
 }
 
 /// Arguments of `codimad dataset-stats`.

@@ -208,6 +208,79 @@ fn eval_takes_a_first_seed_and_a_noise_mode() {
     assert!(String::from_utf8_lossy(&bad.stderr).contains("--first-seed"));
 }
 
+/// `record --driver` (DAgger): a shipped student steers, the scripted team
+/// labels, and `--append` adds the part to the dataset; a driver of another
+/// task or a team as driver is refused.
+#[test]
+fn record_with_a_driver_appends_a_labelled_part() {
+    let dir = std::env::temp_dir().join(format!("codimad-rec-dagger-{}", std::process::id()));
+    let out = dir.to_str().unwrap();
+    let ckpt = |p: &str| format!("{}/../checkpoints/{p}", env!("CARGO_MANIFEST_DIR"));
+    let driver = format!("bc-rnn:{}", ckpt("coverage/bc-rnn-s0"));
+    let rec = |extra: &[&str]| {
+        let mut args = vec!["record", "--scripted", "coverage", "--episodes", "2"];
+        args.extend_from_slice(&["--envs", "2", "--out", out]);
+        args.extend_from_slice(extra);
+        codimad(&args)
+    };
+    let first = rec(&[]);
+    assert!(
+        first.status.success(),
+        "{}",
+        String::from_utf8_lossy(&first.stderr)
+    );
+    let dagger = rec(&[
+        "--driver", &driver, "--keep", "all", "--append", "--seed", "9",
+    ]);
+    assert!(
+        dagger.status.success(),
+        "{}",
+        String::from_utf8_lossy(&dagger.stderr)
+    );
+    let said = String::from_utf8_lossy(&dagger.stdout);
+    assert!(said.starts_with("added 2 of 2 episodes"), "{said}");
+    let m: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(dir.join("manifest.json")).unwrap()).unwrap();
+    let parts = m["parts"].as_array().unwrap();
+    assert_eq!(parts.len(), 2);
+    assert_eq!(parts[0]["driver"], "teacher");
+    assert_eq!(parts[1]["driver"], driver.as_str());
+    assert_eq!(
+        (
+            parts[1]["keep"].as_str(),
+            parts[1]["episodes_kept"].as_u64()
+        ),
+        (Some("all"), Some(2))
+    );
+    assert_eq!(
+        m["rows"].as_u64(),
+        Some(parts[0]["rows"].as_u64().unwrap() + parts[1]["rows"].as_u64().unwrap())
+    );
+    let pursuit = format!("bc-rnn:{}", ckpt("pursuit/bc-rnn-s0"));
+    for (extra, says) in [
+        (
+            vec!["--driver", pursuit.as_str(), "--append"],
+            "not `coverage`",
+        ),
+        (vec!["--driver", "scripted", "--append"], "learned policy"),
+        (
+            vec!["--driver", "bc-rnn:/nonexistent", "--append"],
+            "/nonexistent",
+        ),
+    ] {
+        let bad = rec(&extra);
+        let err = String::from_utf8_lossy(&bad.stderr);
+        assert!(
+            !bad.status.success() && err.contains(says),
+            "{extra:?}: {err}"
+        );
+    }
+    let again: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(dir.join("manifest.json")).unwrap()).unwrap();
+    assert_eq!(again, m, "a refused recording changed nothing");
+    std::fs::remove_dir_all(&dir).ok();
+}
+
 #[test]
 fn record_scripted_writes_a_dataset_and_refuses_what_it_cannot_do() {
     let dir = std::env::temp_dir().join(format!("codimad-rec-scripted-{}", std::process::id()));

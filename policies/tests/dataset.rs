@@ -3,7 +3,7 @@
 
 use codimad_policies::mappo::model::ModelMeta;
 use codimad_policies::mappo::{ActorKind, MappoConfig, MappoModel};
-use codimad_policies::student::dataset::{record, view_stats, Dataset, Keep, FORMAT};
+use codimad_policies::student::dataset::{record, view_stats, Dataset, Keep, Recording, FORMAT};
 use codimad_sim::{EnvConfig, TaskKind, CELLS};
 
 fn oracle(dir: &std::path::Path, success_fraction: f64) {
@@ -32,6 +32,16 @@ fn oracle(dir: &std::path::Path, success_fraction: f64) {
         .unwrap();
 }
 
+/// A recording of `episodes` episodes from `seed`, `envs` at a time,
+/// `per_shard` kept ones per shard, kept by the paper's filter.
+fn run(episodes: usize, seed: u64, envs: usize, per_shard: usize) -> Recording {
+    Recording {
+        num_envs: envs,
+        episodes_per_shard: per_shard,
+        ..Recording::new(Keep::Clean, episodes, seed)
+    }
+}
+
 /// An oracle under `base` and the dataset of `episodes` episodes (seeds
 /// from 7) it recorded into `base/data`.
 fn recorded(base: &std::path::Path, episodes: usize) -> (std::path::PathBuf, Dataset) {
@@ -41,11 +51,8 @@ fn recorded(base: &std::path::Path, episodes: usize) -> (std::path::PathBuf, Dat
     record(
         &ck,
         None,
-        Keep::Clean,
-        episodes,
-        7,
-        4,
-        10,
+        &run(episodes, 7, 4, 10),
+        None,
         &data_dir,
         &mut |_, _| {},
     )
@@ -61,7 +68,7 @@ fn record_filters_and_writes_a_loadable_dataset() {
     oracle(&ck, 0.01);
     let out = base.join("data");
     let mut calls = 0;
-    let m = record(&ck, None, Keep::Clean, 6, 100, 4, 2, &out, &mut |_, _| {
+    let m = record(&ck, None, &run(6, 100, 4, 2), None, &out, &mut |_, _| {
         calls += 1
     })
     .unwrap();
@@ -89,7 +96,7 @@ fn record_filters_and_writes_a_loadable_dataset() {
 
     // Re-record with an impossible success bar: nothing kept, the old shards go.
     oracle(&ck, 1.0);
-    let m2 = record(&ck, None, Keep::Clean, 4, 100, 4, 2, &out, &mut |_, _| {}).unwrap();
+    let m2 = record(&ck, None, &run(4, 100, 4, 2), None, &out, &mut |_, _| {}).unwrap();
     assert_eq!((m2.episodes_kept, m2.discarded_failed), (0, 4));
     let files: Vec<String> = std::fs::read_dir(&out)
         .unwrap()
@@ -155,11 +162,8 @@ fn a_wider_student_view_records_the_same_episodes_and_stores_its_config() {
     let narrow = record(
         &ck,
         None,
-        Keep::Clean,
-        4,
-        3,
-        4,
-        10,
+        &run(4, 3, 4, 10),
+        None,
         &base.join("a"),
         &mut |_, _| {},
     )
@@ -167,11 +171,8 @@ fn a_wider_student_view_records_the_same_episodes_and_stores_its_config() {
     let wide = record(
         &ck,
         Some(90.0),
-        Keep::Clean,
-        4,
-        3,
-        4,
-        10,
+        &run(4, 3, 4, 10),
+        None,
         &base.join("b"),
         &mut |_, _| {},
     )
@@ -192,11 +193,8 @@ fn a_wider_student_view_records_the_same_episodes_and_stores_its_config() {
     assert!(record(
         &ck,
         Some(-1.0),
-        Keep::Clean,
-        4,
-        3,
-        4,
-        10,
+        &run(4, 3, 4, 10),
+        None,
         &base.join("c"),
         &mut |_, _| {}
     )
@@ -310,7 +308,7 @@ fn enough_episodes_give_a_held_out_loss_and_its_blank_velocity_twin() {
 
 #[test]
 fn the_scripted_team_records_its_clipped_commands_reproducibly() {
-    use codimad_policies::student::dataset::{record_scripted, Recording, SCRIPTED_TEACHER};
+    use codimad_policies::student::dataset::{record_scripted, SCRIPTED_TEACHER};
     use codimad_sim::{ScriptedTeam, Team};
     // Short coverage episodes that count as successes, so every
     // collision-free one is kept.
@@ -323,13 +321,11 @@ fn the_scripted_team_records_its_clipped_commands_reproducibly() {
     let rec = |name: &str| {
         let out = base.join(name);
         let run = Recording {
-            keep: Keep::CutAtCollision,
-            episodes: 5,
-            seed: 11,
             num_envs: 2,
             episodes_per_shard: 2,
+            ..Recording::new(Keep::CutAtCollision, 5, 11)
         };
-        let m = record_scripted(&env, &run, &out, &mut |_, _| {}).unwrap();
+        let m = record_scripted(&env, &run, None, &out, &mut |_, _| {}).unwrap();
         (m, Dataset::load(&out).unwrap())
     };
     let (m, a) = rec("a");
@@ -364,5 +360,110 @@ fn the_scripted_team_records_its_clipped_commands_reproducibly() {
         first_seed.is_some(),
         "no episode's first command matches row 0"
     );
+    std::fs::remove_dir_all(base).ok();
+}
+
+/// A driver that holds every robot still.
+struct StandStill;
+
+impl codimad_policies::eval::Controller for StandStill {
+    fn views(&self) -> codimad_sim::ViewSet {
+        codimad_sim::ViewSet::of(&[codimad_sim::View::Student])
+    }
+    fn act(
+        &mut self,
+        env: &codimad_policies::envs::WorkerEnv<'_>,
+        reset: &[bool],
+    ) -> codimad_policies::PolicyResult<Vec<f32>> {
+        assert_eq!(reset.len(), env.num_envs() * env.n_robots());
+        Ok(vec![0.0; 2 * reset.len()])
+    }
+}
+
+#[test]
+fn dagger_labels_the_drivers_states_and_appends_to_the_dataset() {
+    use codimad_policies::student::dataset::{
+        record_scripted, Driver, SCRIPTED_TEACHER, TEACHER_DRIVES,
+    };
+    let env = EnvConfig::with_overrides(
+        TaskKind::Coverage,
+        &serde_json::json!({"common": {"horizon": 20}, "task": {"success_fraction": 0.01}}),
+    )
+    .unwrap();
+    let base = std::env::temp_dir().join(format!("codimad-dagger-{}", std::process::id()));
+    let out = base.join("data");
+    let first = Recording {
+        num_envs: 2,
+        episodes_per_shard: 2,
+        ..Recording::new(Keep::Clean, 3, 11)
+    };
+    let m0 = record_scripted(&env, &first, None, &out, &mut |_, _| {}).unwrap();
+    assert_eq!(m0.parts.len(), 1);
+    assert_eq!(m0.parts[0].driver, TEACHER_DRIVES);
+    let d0 = Dataset::load(&out).unwrap();
+
+    // The second part: the robots stand still, the scripted team labels.
+    let mut still = StandStill;
+    let driver = Driver {
+        controller: &mut still,
+        name: "stand-still".into(),
+    };
+    let dagger = Recording {
+        keep: Keep::All,
+        seed: 500,
+        append: true,
+        ..first
+    };
+    let mut seen = 0;
+    let m = record_scripted(&env, &dagger, Some(driver), &out, &mut |done, _| {
+        seen = done
+    })
+    .unwrap();
+    assert_eq!(seen, 3, "progress counts this part's episodes");
+    assert_eq!(m.oracle, SCRIPTED_TEACHER);
+    assert_eq!(m.parts.len(), 2);
+    let p = &m.parts[1];
+    assert_eq!(
+        (p.driver.as_str(), p.keep, p.seed),
+        ("stand-still", Keep::All, 500)
+    );
+    // Keep::All keeps every episode in full: 3 episodes, 3 robots, 20 steps.
+    assert_eq!(
+        (p.episodes_run, p.episodes_kept, p.rows),
+        (3, 3, 3 * 3 * 20)
+    );
+    assert_eq!(m.episodes_run, m0.episodes_run + 3);
+    assert_eq!(m.rows, m0.rows + p.rows);
+    assert_eq!((m.keep, m.seed), (Keep::Clean, 11), "the first part's");
+    let d = Dataset::load(&out).unwrap();
+    assert_eq!(d.rows(), m.rows);
+    // The first part's rows are unchanged, the new sequences follow them.
+    assert_eq!(&d.action[..d0.action.len()], &d0.action[..]);
+    assert_eq!(d.seq[d0.rows()], d0.seq[d0.rows() - 1] + 1);
+    // The robots stood still (their velocity channel stays zero), yet the
+    // labels are the team's moving commands.
+    let vmax = env.common.max_speed;
+    let new = d0.rows()..d.rows();
+    assert!(new.clone().all(|r| {
+        let vel = &d.obs[r * 4 * CELLS + CELLS..r * 4 * CELLS + 2 * CELLS];
+        let v = codimad_sim::read_velocity(vel, vmax);
+        v[0].abs() + v[1].abs() < 1e-3
+    }));
+    assert!(new
+        .clone()
+        .any(|r| d.action[2 * r].abs() + d.action[2 * r + 1].abs() > 1.0));
+    // The statistics are those of all rows.
+    let mean0 = d.action.iter().step_by(2).map(|&x| x as f64).sum::<f64>() / d.rows() as f64;
+    assert!((m.action_stats.mean[0] as f64 - mean0).abs() < 1e-3 * vmax as f64);
+
+    // Appending another teacher's or another config's labels is refused.
+    let other = EnvConfig::with_overrides(
+        TaskKind::Coverage,
+        &serde_json::json!({"common": {"horizon": 21}, "task": {"success_fraction": 0.01}}),
+    )
+    .unwrap();
+    let err = record_scripted(&other, &dagger, None, &out, &mut |_, _| {}).unwrap_err();
+    assert!(err.to_string().contains("another config"), "{err}");
+    assert_eq!(Dataset::load(&out).unwrap().rows(), m.rows, "nothing lost");
     std::fs::remove_dir_all(base).ok();
 }

@@ -2,7 +2,11 @@
 //! deterministically and keeps (student observation, oracle action, done)
 //! of the episodes that succeed without collision; `record_scripted` does
 //! the same with the sim's scripted team as the teacher; `Dataset::load`
-//! reads either.
+//! reads either. With a [`Driver`] (DAgger), a policy steers the envs and
+//! the teacher only labels the states it drives into; with
+//! [`Recording::append`] a recording adds its episodes to an existing
+//! dataset (DAgger's aggregation), each addition listed in the manifest's
+//! `parts`.
 //!
 //! Format (`docs/dataset.md`): a folder with `manifest.json` and safetensors
 //! shards. Rows are robot-steps, grouped by sequence (one robot of one kept
@@ -24,6 +28,7 @@ use codimad_client::EnvBatch;
 
 use crate::envs::{local_env, ClientEnv, LocalEnv, WorkerEnv};
 use crate::error::{io_err, PolicyError, PolicyResult};
+use crate::eval::Controller;
 use crate::files::{write_atomic, write_json_atomic};
 use crate::mappo::model::MappoModel;
 
@@ -89,9 +94,36 @@ pub struct Manifest {
     pub shards: Vec<ShardInfo>,
     /// Action statistics of the kept rows.
     pub action_stats: ActionStats,
+    /// First episode seed (of the first part).
+    pub seed: u64,
+    /// The recordings this dataset was made of, in order: one for a plain
+    /// recording, one more for each [`Recording::append`]. The totals above
+    /// are over all of them; `keep` and `seed` are the first one's. Empty in
+    /// datasets written before parts existed (one part, the totals).
+    #[serde(default)]
+    pub parts: Vec<Part>,
+}
+
+/// One recording of a dataset ([`Manifest::parts`]).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Part {
+    /// Who steered the envs: [`TEACHER_DRIVES`], or the driver's name
+    /// (`KIND:PATH` of a policy; DAgger).
+    pub driver: String,
+    /// The filter.
+    pub keep: Keep,
     /// First episode seed.
     pub seed: u64,
+    /// Episodes rolled out.
+    pub episodes_run: usize,
+    /// Episodes kept.
+    pub episodes_kept: usize,
+    /// Rows kept.
+    pub rows: usize,
 }
+
+/// [`Part::driver`] of a recording in which the teacher steers (the paper's).
+pub const TEACHER_DRIVES: &str = "teacher";
 
 /// Which oracle episodes the recorder keeps.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
@@ -103,6 +135,10 @@ pub enum Keep {
     /// Also successful episodes with collisions, cut before the step whose
     /// action led to the first one (at least [`MIN_CUT_ROWS`] steps kept).
     CutAtCollision,
+    /// Every episode in full, failed or colliding: DAgger's rule, where a
+    /// [`Driver`] steers and the teacher labels every state it visits. (With
+    /// the teacher steering it would teach its failures.)
+    All,
 }
 
 impl Keep {
@@ -116,6 +152,7 @@ impl Keep {
         first_collision: Option<usize>,
     ) -> Option<Option<usize>> {
         match (success, collisions, self, first_collision) {
+            (_, _, Keep::All, _) => Some(None),
             (false, _, _, _) => None,
             (true, 0, _, _) => Some(None),
             (true, _, Keep::CutAtCollision, Some(k)) if k >= MIN_CUT_ROWS => Some(Some(k)),
@@ -130,8 +167,9 @@ impl std::str::FromStr for Keep {
         match s {
             "clean" => Ok(Self::Clean),
             "cut-at-collision" => Ok(Self::CutAtCollision),
+            "all" => Ok(Self::All),
             o => Err(PolicyError::Config(format!(
-                "unknown filter `{o}` (clean, cut-at-collision)"
+                "unknown filter `{o}` (clean, cut-at-collision, all)"
             ))),
         }
     }
@@ -226,37 +264,25 @@ fn same_but_sensing(env: &EnvConfig, oracle_env: &EnvConfig) -> bool {
     &e == oracle_env
 }
 
-/// Records `episodes` deterministic oracle episodes (seeds `seed + i`, in
-/// rounds of `num_envs`) into `out`, keeping the successful collision-free
-/// ones, with the student view at `sensing_radius` (default: the task's,
-/// [`student_env`]). `progress(done, kept)` is called after every finished episode.
-#[allow(clippy::too_many_arguments)]
+/// Records `run.episodes` deterministic oracle episodes (seeds `run.seed +
+/// i`, in rounds of `run.num_envs`) into `out`, keeping those `run.keep`
+/// keeps, with the student view at `sensing_radius` (default: the task's,
+/// [`student_env`]); with a `driver`, the driver steers and the oracle
+/// labels. `progress(done, kept)` is called after every finished episode.
 pub fn record(
     oracle_dir: &Path,
     sensing_radius: Option<f32>,
-    keep: Keep,
-    episodes: usize,
-    seed: u64,
-    num_envs: usize,
-    episodes_per_shard: usize,
+    run: &Recording,
+    driver: Option<Driver<'_>>,
     out: &Path,
     progress: &mut dyn FnMut(usize, usize),
 ) -> PolicyResult<Manifest> {
     let (model, meta) = MappoModel::load(oracle_dir)?;
-    let m = num_envs.min(episodes).max(1);
+    let m = run.num_envs.min(run.episodes).max(1);
     let env_cfg = student_env(&meta.env, sensing_radius)?;
-    let mut env = local_env(env_cfg.clone(), m, seed, record_views(&model))?;
-    record_on(
-        &mut env,
-        &env_cfg,
-        keep,
-        oracle_dir,
-        episodes,
-        seed,
-        episodes_per_shard,
-        out,
-        progress,
-    )
+    let views = record_views(&model).union(driver_views(&driver));
+    let mut env = local_env(env_cfg.clone(), m, run.seed, views)?;
+    record_on(&mut env, &env_cfg, oracle_dir, run, driver, out, progress)
 }
 
 /// The views a recording batch must render for the oracle in `model`.
@@ -264,19 +290,23 @@ pub fn record_views(model: &MappoModel) -> ViewSet {
     model.layout.views().union(ViewSet::of(&[View::Student]))
 }
 
+/// The views a driver needs (none without one).
+pub fn driver_views(driver: &Option<Driver<'_>>) -> ViewSet {
+    driver
+        .as_ref()
+        .map_or(ViewSet::of(&[]), |d| d.controller.views())
+}
+
 /// [`record`] on a given batch (in-process or remote, SameStep autoreset,
-/// rendering [`record_views`] of the oracle) that runs `env_cfg`: the
-/// oracle's config, or [`student_env`] of it. The manifest stores `env_cfg`,
-/// and the students are evaluated on it.
-#[allow(clippy::too_many_arguments)]
+/// rendering [`record_views`] of the oracle and [`driver_views`]) that runs
+/// `env_cfg`: the oracle's config, or [`student_env`] of it. The manifest
+/// stores `env_cfg`, and the students are evaluated on it.
 pub fn record_on(
     env: &mut WorkerEnv<'_>,
     env_cfg: &EnvConfig,
-    keep: Keep,
     oracle_dir: &Path,
-    episodes: usize,
-    seed: u64,
-    episodes_per_shard: usize,
+    run: &Recording,
+    driver: Option<Driver<'_>>,
     out: &Path,
     progress: &mut dyn FnMut(usize, usize),
 ) -> PolicyResult<Manifest> {
@@ -293,46 +323,44 @@ pub fn record_on(
         name: oracle_dir.display().to_string(),
         hash: file_hash(&oracle_dir.join("actor.safetensors"))?,
     };
-    let mut rec = Recorder::new(out, env.n_robots(), keep, episodes_per_shard)?;
-    run_rounds(env, &mut rec, episodes, seed, progress, || {
+    let mut rec = Recorder::open(out, env.n_robots(), run, &driver, &teacher, env_cfg)?;
+    let mut driver = driver;
+    run_rounds(env, &mut rec, run, &mut driver, progress, || {
         let mut actor = OracleActor::new(&model, vmax, rows)?;
         Ok(move |env: &WorkerEnv<'_>| actor.act(env))
     })?;
-    commit(rec, &teacher, env_cfg, seed, out)
+    commit(rec, &teacher, env_cfg, out)
 }
 
 /// The name [`record_scripted`] gives its teacher in the manifest (as
 /// `oracle` and `oracle_hash`).
 pub const SCRIPTED_TEACHER: &str = "scripted";
 
-/// Records `episodes` episodes of the task's scripted team
+/// Records `run.episodes` episodes of the task's scripted team
 /// (`codimad_sim::ScriptedTeam`: greedy frontier coverage, encirclement,
 /// get-behind-and-push; it reads the privileged simulation state) on an
 /// in-process batch of `env_cfg`, keeping them as [`record_on`] keeps the
-/// oracle's. The actions are its commands norm-clipped to `max_speed`, as
-/// the env executes them; the manifest names the teacher [`SCRIPTED_TEACHER`].
+/// oracle's (with a `driver`, the driver steers and the team labels). The
+/// actions are its commands norm-clipped to `max_speed`, as the env
+/// executes them; the manifest names the teacher [`SCRIPTED_TEACHER`].
 pub fn record_scripted(
     env_cfg: &EnvConfig,
     run: &Recording,
+    driver: Option<Driver<'_>>,
     out: &Path,
     progress: &mut dyn FnMut(usize, usize),
 ) -> PolicyResult<Manifest> {
-    let &Recording {
-        keep,
-        episodes,
-        seed,
-        num_envs,
-        episodes_per_shard,
-    } = run;
-    let m = num_envs.min(episodes).max(1);
-    let mut env = local_env(env_cfg.clone(), m, seed, ViewSet::of(&[View::Student]))?;
+    let m = run.num_envs.min(run.episodes).max(1);
+    let views = ViewSet::of(&[View::Student]).union(driver_views(&driver));
+    let mut env = local_env(env_cfg.clone(), m, run.seed, views)?;
     let vmax = env_cfg.common.max_speed;
     let teacher = Teacher {
         name: SCRIPTED_TEACHER.into(),
         hash: SCRIPTED_TEACHER.into(),
     };
-    let mut rec = Recorder::new(out, env.n_robots(), keep, episodes_per_shard.max(1))?;
-    run_rounds(&mut env, &mut rec, episodes, seed, progress, || {
+    let mut rec = Recorder::open(out, env.n_robots(), run, &driver, &teacher, env_cfg)?;
+    let mut driver = driver;
+    run_rounds(&mut env, &mut rec, run, &mut driver, progress, || {
         Ok(|env: &LocalEnv| {
             let vec = env.batch().vec_env();
             let mut act = vec![0.0f32; vec.num_envs() * vec.n_robots() * 2];
@@ -346,12 +374,12 @@ pub fn record_scripted(
             Ok(clip_norm(act, vmax))
         })
     })?;
-    commit(rec, &teacher, env_cfg, seed, out)
+    commit(rec, &teacher, env_cfg, out)
 }
 
 /// What a recording runs: which episodes it keeps, how many it rolls out
-/// (seeds `seed + i`, in rounds of `num_envs`), and how many kept ones go
-/// in a shard file.
+/// (seeds `seed + i`, in rounds of `num_envs`), how many kept ones go in a
+/// shard file, and whether it adds to the dataset already in its folder.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Recording {
     /// The filter.
@@ -364,6 +392,34 @@ pub struct Recording {
     pub num_envs: usize,
     /// Kept episodes per shard file.
     pub episodes_per_shard: usize,
+    /// Add the kept episodes to the dataset already in the output folder
+    /// (same teacher, same config) instead of replacing it: DAgger's
+    /// aggregation. Without a dataset there, a new one is written.
+    pub append: bool,
+}
+
+impl Recording {
+    /// `episodes` from `seed` kept by `keep`, 32 envs at a time, 50 kept
+    /// episodes per shard, into a new dataset.
+    pub fn new(keep: Keep, episodes: usize, seed: u64) -> Self {
+        Self {
+            keep,
+            episodes,
+            seed,
+            num_envs: 32,
+            episodes_per_shard: 50,
+            append: false,
+        }
+    }
+}
+
+/// A policy that steers the envs while the teacher labels (DAgger): the
+/// recorded actions are the teacher's for the states the driver visits.
+pub struct Driver<'a> {
+    /// The policy (it must be trained on the recording's config).
+    pub controller: &'a mut dyn Controller,
+    /// Its name in the manifest's [`Part::driver`] (`KIND:PATH`).
+    pub name: String,
 }
 
 /// Who the recorded actions come from, as the manifest names it.
@@ -374,30 +430,49 @@ struct Teacher {
     hash: String,
 }
 
+/// A batch the recorder can hand to a [`Driver`] (which acts on any
+/// [`WorkerEnv`]).
+trait AsWorker {
+    fn as_worker(&self) -> &WorkerEnv<'_>;
+}
+
+impl AsWorker for WorkerEnv<'_> {
+    fn as_worker(&self) -> &WorkerEnv<'_> {
+        self
+    }
+}
+
+impl AsWorker for LocalEnv {
+    fn as_worker(&self) -> &WorkerEnv<'_> {
+        self
+    }
+}
+
 /// The rounds of a recording on `env` into `rec`: the batch reset with
-/// consecutive seeds, round after round, until `episodes` episodes have
-/// ended; `actor()` gives the actor of one round (a fresh memory for the
-/// freshly reset batch).
+/// consecutive seeds, round after round, until `run.episodes` episodes have
+/// ended; `actor()` gives the teacher of one round (a fresh memory for the
+/// freshly reset batch); a `driver` steers instead of the teacher.
 fn run_rounds<B, A>(
     env: &mut ClientEnv<B>,
     rec: &mut Recorder<'_>,
-    episodes: usize,
-    seed: u64,
+    run: &Recording,
+    driver: &mut Option<Driver<'_>>,
     progress: &mut dyn FnMut(usize, usize),
     mut actor: impl FnMut() -> PolicyResult<A>,
 ) -> PolicyResult<()>
 where
     B: EnvBatch + ?Sized,
+    ClientEnv<B>: AsWorker,
     A: FnMut(&ClientEnv<B>) -> PolicyResult<Vec<f32>>,
 {
     let m = env.num_envs();
-    let mut round = 0u64;
-    while rec.run < episodes {
-        let this = m.min(episodes - rec.run);
-        env.reset(seed.wrapping_add(round * m as u64))?;
-        for (ep, info, clean_rows) in roll_round(env, this, &mut actor()?)? {
+    let (mut round, start) = (0u64, rec.run);
+    while rec.run - start < run.episodes {
+        let this = m.min(run.episodes - (rec.run - start));
+        env.reset(run.seed.wrapping_add(round * m as u64))?;
+        for (ep, info, clean_rows) in roll_round(env, this, &mut actor()?, driver)? {
             rec.add(ep, info, clean_rows)?;
-            progress(rec.run, rec.kept);
+            progress(rec.run - start, rec.kept - rec.kept_before);
         }
         round += 1;
     }
@@ -410,10 +485,9 @@ fn commit(
     rec: Recorder<'_>,
     teacher: &Teacher,
     env_cfg: &EnvConfig,
-    seed: u64,
     out: &Path,
 ) -> PolicyResult<Manifest> {
-    let manifest = rec.finish(teacher, env_cfg, seed)?;
+    let manifest = rec.finish(teacher, env_cfg)?;
     write_json_atomic(&out.join("manifest.json"), &manifest)?;
     let listed: Vec<&str> = manifest.shards.iter().map(|s| s.file.as_str()).collect();
     if let Ok(rd) = std::fs::read_dir(out) {
@@ -469,14 +543,20 @@ impl<'m> OracleActor<'m> {
     }
 }
 
-/// One round on a freshly reset batch: `act` drives every env until each
-/// of the first `this` has ended its episode. Returns those episodes with
-/// their infos and the rows before each one's first collision.
-fn roll_round<B: EnvBatch + ?Sized>(
+/// One round on a freshly reset batch: `act` labels (and, without a
+/// `driver`, drives) every env until each of the first `this` has ended its
+/// episode. Returns those episodes with their infos and the rows before
+/// each one's first collision.
+fn roll_round<B>(
     env: &mut ClientEnv<B>,
     this: usize,
     act: &mut dyn FnMut(&ClientEnv<B>) -> PolicyResult<Vec<f32>>,
-) -> PolicyResult<Vec<(Episode, EpisodeInfo, Option<usize>)>> {
+    driver: &mut Option<Driver<'_>>,
+) -> PolicyResult<Vec<(Episode, EpisodeInfo, Option<usize>)>>
+where
+    B: EnvBatch + ?Sized,
+    ClientEnv<B>: AsWorker,
+{
     let (m, n) = (env.num_envs(), env.n_robots());
     let mut cur: Vec<Episode> = (0..m)
         .map(|_| Episode {
@@ -487,14 +567,21 @@ fn roll_round<B: EnvBatch + ?Sized>(
     let mut finished: Vec<Option<EpisodeInfo>> = vec![None; m];
     // Rows before the first collision of each env's episode.
     let mut clean_rows: Vec<Option<usize>> = vec![None; m];
+    // Robots whose episode has just started (for the driver's memory).
+    let mut reset = vec![true; m * n];
     while finished[..this].iter().any(Option::is_none) {
         let a = act(env)?;
+        let exec = match driver.as_mut() {
+            Some(d) => d.controller.act(env.as_worker(), &reset)?,
+            None => a.clone(),
+        };
         let student = env.view(View::Student);
-        if student.len() != m * n * 4 * CELLS || a.len() != m * n * 2 {
+        if student.len() != m * n * 4 * CELLS || a.len() != m * n * 2 || exec.len() != a.len() {
             return Err(PolicyError::Env(format!(
-                "{} student-view values and {} commands for {m} envs of {n} robots",
+                "{} student-view values, {} labels and {} commands for {m} envs of {n} robots",
                 student.len(),
-                a.len()
+                a.len(),
+                exec.len()
             )));
         }
         for e in (0..this).filter(|&e| finished[e].is_none()) {
@@ -504,7 +591,11 @@ fn roll_round<B: EnvBatch + ?Sized>(
                 cur[e].act[r].push([a[2 * i], a[2 * i + 1]]);
             }
         }
-        env.step(&a)?;
+        env.step(&exec)?;
+        for e in 0..m {
+            let ended = env.terminated()[e] || env.truncated()[e];
+            reset[e * n..(e + 1) * n].fill(ended);
+        }
         for e in 0..this {
             if finished[e].is_none() {
                 if clean_rows[e].is_none() && env.collisions().get(e).is_some_and(|&c| c > 0) {
@@ -543,7 +634,8 @@ fn clip_norm(mut act: Vec<f32>, vmax: f32) -> Vec<f32> {
 }
 
 /// The recording's bookkeeping: what was kept and why not, the action
-/// statistics, and the shards written so far.
+/// statistics, and the shards written so far (with
+/// [`Recording::append`], those of the dataset it adds to).
 struct Recorder<'a> {
     out: &'a Path,
     n: usize,
@@ -562,11 +654,28 @@ struct Recorder<'a> {
     sum: [f64; 2],
     sq: [f64; 2],
     count: f64,
+    /// The parts before this recording, and this one's.
+    parts: Vec<Part>,
+    part: Part,
+    /// `kept` and `count` before this recording.
+    kept_before: usize,
+    rows_before: usize,
+    /// The first part's filter and seed (the manifest's `keep` and `seed`).
+    first: (Keep, u64),
 }
 
 impl<'a> Recorder<'a> {
-    /// A recorder writing into `out`, which it creates.
-    fn new(out: &'a Path, n: usize, keep: Keep, per_shard: usize) -> PolicyResult<Self> {
+    /// A recorder for `run` into `out`: empty, or with `run.append` and a
+    /// dataset in `out`, holding that dataset, which must have the same
+    /// teacher, config and team size.
+    fn open(
+        out: &'a Path,
+        n: usize,
+        run: &Recording,
+        driver: &Option<Driver<'_>>,
+        teacher: &Teacher,
+        env_cfg: &EnvConfig,
+    ) -> PolicyResult<Self> {
         std::fs::create_dir_all(out).map_err(io_err(out))?;
         let tag = format!(
             "{:x}",
@@ -575,11 +684,21 @@ impl<'a> Recorder<'a> {
                 .map(|d| d.as_nanos())
                 .unwrap_or(0)
         );
-        Ok(Self {
+        let part = Part {
+            driver: driver
+                .as_ref()
+                .map_or(TEACHER_DRIVES.to_string(), |d| d.name.clone()),
+            keep: run.keep,
+            seed: run.seed,
+            episodes_run: 0,
+            episodes_kept: 0,
+            rows: 0,
+        };
+        let mut rec = Self {
             out,
             n,
-            keep,
-            per_shard,
+            keep: run.keep,
+            per_shard: run.episodes_per_shard.max(1),
             tag,
             shards: Vec::new(),
             pending: Vec::new(),
@@ -592,10 +711,82 @@ impl<'a> Recorder<'a> {
             sum: [0.0; 2],
             sq: [0.0; 2],
             count: 0.0,
-        })
+            parts: Vec::new(),
+            part,
+            kept_before: 0,
+            rows_before: 0,
+            first: (run.keep, run.seed),
+        };
+        let mp = out.join("manifest.json");
+        if run.append && mp.exists() {
+            rec.continue_from(&Dataset::read_manifest(&mp)?, teacher, env_cfg)?;
+        }
+        Ok(rec)
     }
 
-    /// Counts a finished episode and keeps it (maybe cut) if the filter says so.
+    /// Takes over the counts, shards and statistics of the dataset `old`
+    /// adds to, refusing one of another teacher, config or team size.
+    fn continue_from(
+        &mut self,
+        old: &Manifest,
+        teacher: &Teacher,
+        env_cfg: &EnvConfig,
+    ) -> PolicyResult<()> {
+        let refuse = |what: &str| {
+            Err(PolicyError::Config(format!(
+                "--append: the dataset in {} has another {what}; a dataset holds one teacher's labels on one config",
+                self.out.display()
+            )))
+        };
+        if old.oracle_hash != teacher.hash || old.oracle != teacher.name {
+            return refuse("teacher");
+        }
+        if &old.env != env_cfg {
+            return refuse("config");
+        }
+        if old.n_robots != self.n {
+            return refuse("team size");
+        }
+        self.shards = old.shards.clone();
+        self.seq = old
+            .shards
+            .iter()
+            .map(|s| s.episodes * self.n)
+            .sum::<usize>() as u32;
+        self.run = old.episodes_run;
+        self.kept = old.episodes_kept;
+        self.kept_cut = old.kept_cut;
+        self.failed = old.discarded_failed;
+        self.collided = old.discarded_collision;
+        // The sums back from the statistics (exact but for the std floor).
+        let rows = old.rows as f64;
+        for d in 0..2 {
+            let (mu, sd) = (
+                old.action_stats.mean[d] as f64,
+                old.action_stats.std[d] as f64,
+            );
+            self.sum[d] = mu * rows;
+            self.sq[d] = (sd * sd + mu * mu) * rows;
+        }
+        self.count = rows;
+        self.parts = if old.parts.is_empty() {
+            vec![Part {
+                driver: TEACHER_DRIVES.into(),
+                keep: old.keep,
+                seed: old.seed,
+                episodes_run: old.episodes_run,
+                episodes_kept: old.episodes_kept,
+                rows: old.rows,
+            }]
+        } else {
+            old.parts.clone()
+        };
+        self.kept_before = old.episodes_kept;
+        self.rows_before = old.rows;
+        self.first = (old.keep, old.seed);
+        Ok(())
+    }
+
     fn add(
         &mut self,
         mut ep: Episode,
@@ -603,16 +794,17 @@ impl<'a> Recorder<'a> {
         clean_rows: Option<usize>,
     ) -> PolicyResult<()> {
         self.run += 1;
-        let rows = self.keep.rows(info.success, info.collisions, clean_rows);
-        if !info.success {
-            self.failed += 1;
-            return Ok(());
-        }
-        let Some(cut) = rows else {
-            self.collided += 1;
+        self.part.episodes_run += 1;
+        let Some(cut) = self.keep.rows(info.success, info.collisions, clean_rows) else {
+            if info.success {
+                self.collided += 1;
+            } else {
+                self.failed += 1;
+            }
             return Ok(());
         };
         self.kept += 1;
+        self.part.episodes_kept += 1;
         if let Some(k) = cut {
             self.kept_cut += 1;
             ep.obs.iter_mut().for_each(|o| o.truncate(k));
@@ -632,7 +824,6 @@ impl<'a> Recorder<'a> {
         Ok(())
     }
 
-    /// Writes the pending episodes as the next shard.
     fn flush(&mut self) -> PolicyResult<()> {
         let name = format!("shard-{}-{:05}.safetensors", self.tag, self.shards.len());
         self.shards
@@ -642,13 +833,7 @@ impl<'a> Recorder<'a> {
         Ok(())
     }
 
-    /// The last shard and the manifest.
-    fn finish(
-        mut self,
-        teacher: &Teacher,
-        env_cfg: &EnvConfig,
-        seed: u64,
-    ) -> PolicyResult<Manifest> {
+    fn finish(mut self, teacher: &Teacher, env_cfg: &EnvConfig) -> PolicyResult<Manifest> {
         if !self.pending.is_empty() {
             self.flush()?;
         }
@@ -659,6 +844,9 @@ impl<'a> Recorder<'a> {
             ((sq[0] / c - (sum[0] / c).powi(2)).max(0.0).sqrt() as f32).max(1e-3),
             ((sq[1] / c - (sum[1] / c).powi(2)).max(0.0).sqrt() as f32).max(1e-3),
         ];
+        let rows: usize = self.shards.iter().map(|s| s.rows).sum();
+        self.part.rows = rows - self.rows_before;
+        self.parts.push(self.part);
         Ok(Manifest {
             format: FORMAT.into(),
             task: env_cfg.kind().name().into(),
@@ -669,13 +857,14 @@ impl<'a> Recorder<'a> {
             episodes_kept: self.kept,
             discarded_failed: self.failed,
             discarded_collision: self.collided,
-            keep: self.keep,
+            keep: self.first.0,
             kept_cut: self.kept_cut,
             n_robots: self.n,
-            rows: self.shards.iter().map(|s| s.rows).sum(),
+            rows,
             shards: self.shards,
             action_stats: ActionStats { mean, std },
-            seed,
+            seed: self.first.1,
+            parts: self.parts,
         })
     }
 }
@@ -695,20 +884,26 @@ pub struct Dataset {
 }
 
 impl Dataset {
-    /// Reads `dir/manifest.json` and its shards; checks the format and counts.
-    pub fn load(dir: &Path) -> PolicyResult<Self> {
-        let mp = dir.join("manifest.json");
-        let text = std::fs::read_to_string(&mp).map_err(io_err(&mp))?;
+    /// Reads and checks a `manifest.json`.
+    pub fn read_manifest(mp: &Path) -> PolicyResult<Manifest> {
+        let text = std::fs::read_to_string(mp).map_err(io_err(mp))?;
         let manifest: Manifest = serde_json::from_str(&text).map_err(|e| PolicyError::BadFile {
-            path: mp.clone(),
+            path: mp.to_path_buf(),
             reason: e.to_string(),
         })?;
         if manifest.format != FORMAT {
             return Err(PolicyError::BadFile {
-                path: mp,
+                path: mp.to_path_buf(),
                 reason: format!("format `{}`, expected `{FORMAT}`", manifest.format),
             });
         }
+        Ok(manifest)
+    }
+
+    /// Reads `dir/manifest.json` and its shards; checks the format and counts.
+    pub fn load(dir: &Path) -> PolicyResult<Self> {
+        let mp = dir.join("manifest.json");
+        let manifest = Self::read_manifest(&mp)?;
         let (mut obs, mut action, mut done, mut seq) =
             (Vec::new(), Vec::new(), Vec::new(), Vec::new());
         for s in &manifest.shards {

@@ -81,6 +81,15 @@ pub fn run(a: RecordArgs) -> Result<()> {
         bar.set_position(done as u64);
         bar.set_message(format!("kept {kept}"));
     };
+    anyhow::ensure!(
+        !a.append || a.out.join("manifest.json").exists(),
+        "--append adds to a dataset, and {} holds none (no manifest.json); leave --append out to record a new one",
+        a.out.display()
+    );
+    anyhow::ensure!(
+        a.driver.is_some() || a.driver_noise_scale == 1.0,
+        "--driver-noise-scale scales a --driver's noise; give --driver KIND:PATH"
+    );
     let run = dataset::Recording {
         keep: a.keep,
         episodes: a.episodes,

@@ -267,6 +267,10 @@ fn record_with_a_driver_appends_a_labelled_part() {
             vec!["--driver", "bc-rnn:/nonexistent", "--append"],
             "/nonexistent",
         ),
+        (
+            vec!["--driver-noise-scale", "0.5", "--append"],
+            "give --driver",
+        ),
     ] {
         let bad = rec(&extra);
         let err = String::from_utf8_lossy(&bad.stderr);
@@ -279,6 +283,14 @@ fn record_with_a_driver_appends_a_labelled_part() {
         serde_json::from_slice(&std::fs::read(dir.join("manifest.json")).unwrap()).unwrap();
     assert_eq!(again, m, "a refused recording changed nothing");
     std::fs::remove_dir_all(&dir).ok();
+    // --append without a dataset to add to is refused, and writes nothing.
+    let none = rec(&["--driver", &driver, "--append"]);
+    let err = String::from_utf8_lossy(&none.stderr);
+    assert!(
+        !none.status.success() && err.contains("holds none"),
+        "{err}"
+    );
+    assert!(!dir.exists());
 }
 
 #[test]

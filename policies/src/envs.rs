@@ -121,6 +121,21 @@ impl<B: EnvBatch + ?Sized> ClientEnv<B> {
     /// Steps with `[M, N, 2]` velocity commands.
     pub fn step(&mut self, actions: &[f32]) -> PolicyResult<()> {
         let mut out = self.batch.step(actions).map_err(client_err)?;
+        // Every per-env vector has M entries, so that the workers may index
+        // them by env (a remote server that answers otherwise is refused).
+        let m = self.batch.num_envs();
+        let lens = [
+            out.reward.len(),
+            out.terminated.len(),
+            out.truncated.len(),
+            out.collisions.len(),
+            out.final_info.len(),
+        ];
+        if lens.iter().any(|&l| l != m) {
+            return Err(PolicyError::Env(format!(
+                "a step answer for {m} envs has per-env vectors of lengths {lens:?} (reward, terminated, truncated, collisions, final_info)"
+            )));
+        }
         self.obs = std::mem::take(&mut out.obs);
         self.last = out;
         Ok(())

@@ -72,7 +72,8 @@ pub struct Manifest {
     pub oracle_hash: String,
     /// Episodes rolled out.
     pub episodes_run: usize,
-    /// Episodes kept (success and no collision).
+    /// Episodes kept (by the paper's filter: successful and without a
+    /// collision; see [`Keep`] and [`Manifest::parts`]).
     pub episodes_kept: usize,
     /// Episodes dropped because they failed.
     pub discarded_failed: usize,
@@ -593,7 +594,8 @@ where
         }
         env.step(&exec)?;
         for e in 0..m {
-            let ended = env.terminated()[e] || env.truncated()[e];
+            let ended = env.terminated().get(e).copied().unwrap_or(false)
+                || env.truncated().get(e).copied().unwrap_or(false);
             reset[e * n..(e + 1) * n].fill(ended);
         }
         for e in 0..this {
@@ -732,27 +734,42 @@ impl<'a> Recorder<'a> {
         teacher: &Teacher,
         env_cfg: &EnvConfig,
     ) -> PolicyResult<()> {
-        let refuse = |what: &str| {
+        let refuse = |what: &str, was: String, now: String| {
             Err(PolicyError::Config(format!(
-                "--append: the dataset in {} has another {what}; a dataset holds one teacher's labels on one config",
+                "--append: the dataset in {} has another {what} ({was}; this recording: {now}); a dataset holds one teacher's labels on one config",
                 self.out.display()
             )))
         };
-        if old.oracle_hash != teacher.hash || old.oracle != teacher.name {
-            return refuse("teacher");
+        if old.oracle_hash != teacher.hash {
+            return refuse(
+                "teacher",
+                format!("{} {}", old.oracle, old.oracle_hash),
+                format!("{} {}", teacher.name, teacher.hash),
+            );
         }
         if &old.env != env_cfg {
-            return refuse("config");
+            let json = |e: &EnvConfig| serde_json::to_string(e).unwrap_or_default();
+            return refuse("config", json(&old.env), json(env_cfg));
         }
         if old.n_robots != self.n {
-            return refuse("team size");
+            return refuse("team size", old.n_robots.to_string(), self.n.to_string());
         }
+        let bad = |reason: &str| {
+            Err(PolicyError::BadFile {
+                path: self.out.join("manifest.json"),
+                reason: format!("{reason}; not appending to it"),
+            })
+        };
+        let shard_rows: usize = old.shards.iter().map(|s| s.rows).sum();
+        let shard_eps: usize = old.shards.iter().map(|s| s.episodes).sum();
+        if shard_rows != old.rows || shard_eps != old.episodes_kept {
+            return bad("its totals differ from its shards'");
+        }
+        let Ok(seq) = u32::try_from(shard_eps * self.n) else {
+            return bad("too many sequences for u32 ids");
+        };
         self.shards = old.shards.clone();
-        self.seq = old
-            .shards
-            .iter()
-            .map(|s| s.episodes * self.n)
-            .sum::<usize>() as u32;
+        self.seq = seq;
         self.run = old.episodes_run;
         self.kept = old.episodes_kept;
         self.kept_cut = old.kept_cut;
@@ -845,7 +862,7 @@ impl<'a> Recorder<'a> {
             ((sq[1] / c - (sum[1] / c).powi(2)).max(0.0).sqrt() as f32).max(1e-3),
         ];
         let rows: usize = self.shards.iter().map(|s| s.rows).sum();
-        self.part.rows = rows - self.rows_before;
+        self.part.rows = rows.saturating_sub(self.rows_before);
         self.parts.push(self.part);
         Ok(Manifest {
             format: FORMAT.into(),

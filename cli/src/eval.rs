@@ -93,7 +93,7 @@ pub fn seed_base(s: usize) -> u64 {
 /// Runs `codimad eval`.
 pub fn run(a: EvalArgs) -> Result<()> {
     let spec: PolicySpec = a.policy.parse()?;
-    let diffusion = matches!(spec, PolicySpec::Student(k, _) if k.diffusion());
+    let diffusion = spec.is_diffusion();
     let mode = NoiseMode::from(a.student_noise);
     let noise = crate::policy::student_noise(diffusion, &a.policy, mode, a.noise_scale)?;
     let bar = ProgressBar::new((a.seeds * a.episodes) as u64);

@@ -62,6 +62,11 @@ pub struct Loaded {
 }
 
 impl PolicySpec {
+    /// Whether it names a diffusion student (one with sampling noise).
+    pub fn is_diffusion(&self) -> bool {
+        matches!(self, PolicySpec::Student(k, _) if k.diffusion())
+    }
+
     /// Loads a learned policy, checking that it was trained on `task`;
     /// `seed` seeds a student's sampling noise. `None` for a team.
     pub fn load(&self, task: TaskKind, seed: u64) -> Result<Option<Loaded>> {

@@ -209,9 +209,8 @@ fn load_driver(
         return Ok(None);
     };
     let parsed: crate::policy::PolicySpec = spec.parse()?;
-    let diffusion = matches!(parsed, crate::policy::PolicySpec::Student(k, _) if k.diffusion());
     let noise = crate::policy::student_noise(
-        diffusion,
+        parsed.is_diffusion(),
         spec,
         codimad_policies::student::NoiseMode::PerStep,
         a.driver_noise_scale,

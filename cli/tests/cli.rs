@@ -208,6 +208,15 @@ fn eval_takes_a_first_seed_and_a_noise_mode() {
     assert!(String::from_utf8_lossy(&bad.stderr).contains("--first-seed"));
 }
 
+/// Asserts that the command given `args` failed and said `says`.
+fn assert_refused(out: &std::process::Output, says: &str, args: &[&str]) {
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success() && err.contains(says),
+        "{args:?}: {err}"
+    );
+}
+
 /// `record --driver` (DAgger): a shipped student steers, the scripted team
 /// labels, and `--append` adds the part to the dataset; a driver of another
 /// task or a team as driver is refused.
@@ -272,24 +281,15 @@ fn record_with_a_driver_appends_a_labelled_part() {
             "give --driver",
         ),
     ] {
-        let bad = rec(&extra);
-        let err = String::from_utf8_lossy(&bad.stderr);
-        assert!(
-            !bad.status.success() && err.contains(says),
-            "{extra:?}: {err}"
-        );
+        assert_refused(&rec(&extra), says, &extra);
     }
     let again: serde_json::Value =
         serde_json::from_slice(&std::fs::read(dir.join("manifest.json")).unwrap()).unwrap();
     assert_eq!(again, m, "a refused recording changed nothing");
     std::fs::remove_dir_all(&dir).ok();
     // --append without a dataset to add to is refused, and writes nothing.
-    let none = rec(&["--driver", &driver, "--append"]);
-    let err = String::from_utf8_lossy(&none.stderr);
-    assert!(
-        !none.status.success() && err.contains("holds none"),
-        "{err}"
-    );
+    let args = ["--driver", &driver, "--append"];
+    assert_refused(&rec(&args), "holds none", &args);
     assert!(!dir.exists());
 }
 
@@ -344,12 +344,7 @@ fn record_scripted_writes_a_dataset_and_refuses_what_it_cannot_do() {
             "soccer",
         ),
     ] {
-        let bad = codimad(&args);
-        let err = String::from_utf8_lossy(&bad.stderr);
-        assert!(
-            !bad.status.success() && err.contains(says),
-            "{args:?}: {err}"
-        );
+        assert_refused(&codimad(&args), says, &args);
     }
     assert!(!dir.exists(), "a refused recording wrote nothing");
 }

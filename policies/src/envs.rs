@@ -154,6 +154,12 @@ impl<B: EnvBatch + ?Sized> ClientEnv<B> {
     pub fn reward(&self) -> &[f32] {
         &self.last.reward
     }
+    /// Whether env `e`'s episode ended at the last step (terminated or
+    /// truncated; false before the first step and for an env out of range).
+    pub fn ended(&self, e: usize) -> bool {
+        self.last.terminated.get(e).copied().unwrap_or(false)
+            || self.last.truncated.get(e).copied().unwrap_or(false)
+    }
     /// `[M]` termination flags of the last step.
     pub fn terminated(&self) -> &[bool] {
         &self.last.terminated

@@ -132,10 +132,7 @@ pub fn evaluate_on(
             }
             env.step(&act)?;
             for e in 0..m {
-                let ended = env.terminated()[e] || env.truncated()[e];
-                reset[e * n..(e + 1) * n]
-                    .iter_mut()
-                    .for_each(|r| *r = ended);
+                reset[e * n..(e + 1) * n].fill(env.ended(e));
                 if e < this && got[e].is_none() {
                     if let Some(i) = env.final_info()[e] {
                         got[e] = Some(i);

@@ -307,7 +307,7 @@ pub fn record_on(
     env_cfg: &EnvConfig,
     oracle_dir: &Path,
     run: &Recording,
-    driver: Option<Driver<'_>>,
+    mut driver: Option<Driver<'_>>,
     out: &Path,
     progress: &mut dyn FnMut(usize, usize),
 ) -> PolicyResult<Manifest> {
@@ -325,7 +325,6 @@ pub fn record_on(
         hash: file_hash(&oracle_dir.join("actor.safetensors"))?,
     };
     let mut rec = Recorder::open(out, env.n_robots(), run, &driver, &teacher, env_cfg)?;
-    let mut driver = driver;
     run_rounds(env, &mut rec, run, &mut driver, progress, || {
         let mut actor = OracleActor::new(&model, vmax, rows)?;
         Ok(move |env: &WorkerEnv<'_>| actor.act(env))
@@ -347,7 +346,7 @@ pub const SCRIPTED_TEACHER: &str = "scripted";
 pub fn record_scripted(
     env_cfg: &EnvConfig,
     run: &Recording,
-    driver: Option<Driver<'_>>,
+    mut driver: Option<Driver<'_>>,
     out: &Path,
     progress: &mut dyn FnMut(usize, usize),
 ) -> PolicyResult<Manifest> {
@@ -360,7 +359,6 @@ pub fn record_scripted(
         hash: SCRIPTED_TEACHER.into(),
     };
     let mut rec = Recorder::open(out, env.n_robots(), run, &driver, &teacher, env_cfg)?;
-    let mut driver = driver;
     run_rounds(&mut env, &mut rec, run, &mut driver, progress, || {
         Ok(|env: &LocalEnv| {
             let vec = env.batch().vec_env();
@@ -467,13 +465,13 @@ where
     A: FnMut(&ClientEnv<B>) -> PolicyResult<Vec<f32>>,
 {
     let m = env.num_envs();
-    let (mut round, start) = (0u64, rec.run);
-    while rec.run - start < run.episodes {
-        let this = m.min(run.episodes - (rec.run - start));
+    let mut round = 0u64;
+    while rec.part.episodes_run < run.episodes {
+        let this = m.min(run.episodes - rec.part.episodes_run);
         env.reset(run.seed.wrapping_add(round * m as u64))?;
         for (ep, info, clean_rows) in roll_round(env, this, &mut actor()?, driver)? {
             rec.add(ep, info, clean_rows)?;
-            progress(rec.run - start, rec.kept - rec.kept_before);
+            progress(rec.part.episodes_run, rec.part.episodes_kept);
         }
         round += 1;
     }
@@ -527,12 +525,8 @@ impl<'m> OracleActor<'m> {
         let (m, n) = (env.num_envs(), env.n_robots());
         let dev = Device::Cpu;
         // (no flags before the first step of a round; the memory is zero then)
-        let ended = |e: usize| {
-            env.terminated().get(e).copied().unwrap_or(false)
-                || env.truncated().get(e).copied().unwrap_or(false)
-        };
         let mask: Vec<f32> = (0..m * n)
-            .map(|i| if ended(i / n) { 0.0 } else { 1.0 })
+            .map(|i| if env.ended(i / n) { 0.0 } else { 1.0 })
             .collect();
         let layout = self.model.layout;
         layout.assemble(env, &mut self.obs);
@@ -572,10 +566,11 @@ where
     let mut reset = vec![true; m * n];
     while finished[..this].iter().any(Option::is_none) {
         let a = act(env)?;
-        let exec = match driver.as_mut() {
-            Some(d) => d.controller.act(env.as_worker(), &reset)?,
-            None => a.clone(),
+        let steered = match driver.as_mut() {
+            Some(d) => Some(d.controller.act(env.as_worker(), &reset)?),
+            None => None,
         };
+        let exec = steered.as_deref().unwrap_or(&a);
         let student = env.view(View::Student);
         if student.len() != m * n * 4 * CELLS || a.len() != m * n * 2 || exec.len() != a.len() {
             return Err(PolicyError::Env(format!(
@@ -592,11 +587,9 @@ where
                 cur[e].act[r].push([a[2 * i], a[2 * i + 1]]);
             }
         }
-        env.step(&exec)?;
+        env.step(exec)?;
         for e in 0..m {
-            let ended = env.terminated().get(e).copied().unwrap_or(false)
-                || env.truncated().get(e).copied().unwrap_or(false);
-            reset[e * n..(e + 1) * n].fill(ended);
+            reset[e * n..(e + 1) * n].fill(env.ended(e));
         }
         for e in 0..this {
             if finished[e].is_none() {
@@ -641,7 +634,6 @@ fn clip_norm(mut act: Vec<f32>, vmax: f32) -> Vec<f32> {
 struct Recorder<'a> {
     out: &'a Path,
     n: usize,
-    keep: Keep,
     per_shard: usize,
     /// Names the shard files of this recording.
     tag: String,
@@ -656,14 +648,10 @@ struct Recorder<'a> {
     sum: [f64; 2],
     sq: [f64; 2],
     count: f64,
-    /// The parts before this recording, and this one's.
+    /// The parts before this recording (the dataset it adds to).
     parts: Vec<Part>,
+    /// This recording: its filter, seed and counts.
     part: Part,
-    /// `kept` and `count` before this recording.
-    kept_before: usize,
-    rows_before: usize,
-    /// The first part's filter and seed (the manifest's `keep` and `seed`).
-    first: (Keep, u64),
 }
 
 impl<'a> Recorder<'a> {
@@ -699,7 +687,6 @@ impl<'a> Recorder<'a> {
         let mut rec = Self {
             out,
             n,
-            keep: run.keep,
             per_shard: run.episodes_per_shard.max(1),
             tag,
             shards: Vec::new(),
@@ -715,9 +702,6 @@ impl<'a> Recorder<'a> {
             count: 0.0,
             parts: Vec::new(),
             part,
-            kept_before: 0,
-            rows_before: 0,
-            first: (run.keep, run.seed),
         };
         let mp = out.join("manifest.json");
         if run.append && mp.exists() {
@@ -798,9 +782,6 @@ impl<'a> Recorder<'a> {
         } else {
             old.parts.clone()
         };
-        self.kept_before = old.episodes_kept;
-        self.rows_before = old.rows;
-        self.first = (old.keep, old.seed);
         Ok(())
     }
 
@@ -812,7 +793,11 @@ impl<'a> Recorder<'a> {
     ) -> PolicyResult<()> {
         self.run += 1;
         self.part.episodes_run += 1;
-        let Some(cut) = self.keep.rows(info.success, info.collisions, clean_rows) else {
+        let Some(cut) = self
+            .part
+            .keep
+            .rows(info.success, info.collisions, clean_rows)
+        else {
             if info.success {
                 self.collided += 1;
             } else {
@@ -827,6 +812,7 @@ impl<'a> Recorder<'a> {
             ep.obs.iter_mut().for_each(|o| o.truncate(k));
             ep.act.iter_mut().for_each(|a| a.truncate(k));
         }
+        self.part.rows += ep.act.iter().map(Vec::len).sum::<usize>();
         for a in ep.act.iter().flatten() {
             for (d, &x) in a.iter().enumerate() {
                 self.sum[d] += x as f64;
@@ -862,7 +848,9 @@ impl<'a> Recorder<'a> {
             ((sq[1] / c - (sum[1] / c).powi(2)).max(0.0).sqrt() as f32).max(1e-3),
         ];
         let rows: usize = self.shards.iter().map(|s| s.rows).sum();
-        self.part.rows = rows.saturating_sub(self.rows_before);
+        // The manifest's filter and seed are the first part's.
+        let first = self.parts.first().unwrap_or(&self.part);
+        let (keep, seed) = (first.keep, first.seed);
         self.parts.push(self.part);
         Ok(Manifest {
             format: FORMAT.into(),
@@ -874,13 +862,13 @@ impl<'a> Recorder<'a> {
             episodes_kept: self.kept,
             discarded_failed: self.failed,
             discarded_collision: self.collided,
-            keep: self.first.0,
+            keep,
             kept_cut: self.kept_cut,
             n_robots: self.n,
             rows,
             shards: self.shards,
             action_stats: ActionStats { mean, std },
-            seed: self.first.1,
+            seed,
             parts: self.parts,
         })
     }

@@ -28,7 +28,11 @@ round (the machine's speed drifts between rounds). Rows, per transport:
   ``benchmarl-env``, the env a :class:`codimad.benchmarl.CodimadTask` builds
   (channel-last), in the ``TransformedEnv`` BenchMARL's experiment wraps it
   in for collection (the task's transforms and BenchMARL's ``RewardSum``),
-  ``step_and_maybe_reset`` with fixed actions.
+  ``step_and_maybe_reset`` with fixed actions; ``benchmarl-replayed``, the
+  same env answered without requests (the adapter's own time), and
+  ``raw-busy``, raw stepping with that much busy Python between requests;
+  ``replayed-interleaved``, the replayed env's steps timed alone with a raw
+  request before each.
 
 Each row gives env-steps/s (one env-step moves N robots) and its share of ``raw``.
 """
@@ -159,7 +163,18 @@ def rllib_rows(url: str, task: str, steps: int, stack: ExitStack) -> Measures:
 
 
 def benchmarl_rows(url: str, task: str, m: int, steps: int, stack: ExitStack) -> Measures:
-    """The ``benchmarl`` extra's rows: the task family's env as BenchMARL builds it."""
+    """The ``benchmarl`` extra's rows: the task family's env as BenchMARL builds it.
+
+    Besides ``raw`` and ``benchmarl-env``, two rows that split the env's
+    cost: ``benchmarl-replayed``, a second such env whose session answers
+    every step with one recorded answer (no request: the adapter's own
+    time), and ``raw-busy``, raw stepping with that much busy Python
+    between requests (what any client doing the adapter's work between
+    requests gets: the server idles meanwhile, and a request after an idle
+    gap takes longer). ``replayed-interleaved`` times the replayed env's
+    steps alone with a raw request before each: the adapter's own time
+    when the request has just run in the same process and on the server.
+    """
     from torchrl.envs import Compose, TransformedEnv
 
     from codimad.benchmarl import CodimadTask
@@ -170,24 +185,56 @@ def benchmarl_rows(url: str, task: str, m: int, steps: int, stack: ExitStack) ->
     )
     scaled = actions * raw.max_speed
     family = CodimadTask[task.upper()].get_task({"url": url})
-    base = family.get_env_fun(m, True, 0, "cpu")()
-    # What BenchMARL's experiment builds for collection: the task's
-    # transforms, then the episode-return sum it adds.
-    transforms = [*family.get_env_transforms(base), family.get_reward_sum_transform(base)]
-    env = TransformedEnv(base, Compose(*transforms))
-    stack.callback(env.close)
-    td = env.reset()
-    td["robots", "action"] = torch.from_numpy(actions)
 
-    def step() -> None:
-        nonlocal td
-        _, nxt = env.step_and_maybe_reset(td)
-        nxt["robots", "action"] = td["robots", "action"]
-        td = nxt
+    def stepper() -> tuple[Any, Callable[[], None]]:
+        base = family.get_env_fun(m, True, 0, "cpu")()
+        # What BenchMARL's experiment builds for collection: the task's
+        # transforms, then the episode-return sum it adds.
+        transforms = [*family.get_env_transforms(base), family.get_reward_sum_transform(base)]
+        env = TransformedEnv(base, Compose(*transforms))
+        stack.callback(env.close)
+        td = env.reset()
+        td["robots", "action"] = torch.from_numpy(actions)
+
+        def step() -> None:
+            nonlocal td
+            _, nxt = env.step_and_maybe_reset(td)
+            nxt["robots", "action"] = td["robots", "action"]
+            td = nxt
+
+        return base, step
+
+    _, step = stepper()
+    replayed, replay_step = stepper()
+    # The first step's answer, again and again: no episode ends, no request.
+    answer = replayed.batch.step(scaled)
+    replayed.batch.step = lambda _actions: answer
+    busy_s = 1 / _rate(replay_step, steps)
+    print(f"benchmarl-replayed: {busy_s * 1e6:.0f} us a step (raw-busy spins as long)")
+
+    def raw_busy() -> None:
+        end = time.perf_counter() + busy_s
+        while time.perf_counter() < end:
+            pass
+        raw.step(scaled)
+
+    def replay_between_requests() -> float:
+        # The replayed step alone is timed; a raw request runs before each.
+        spent = 0.0
+        for i in range(20 + steps):
+            raw.step(scaled)
+            t0 = time.perf_counter()
+            replay_step()
+            if i >= 20:
+                spent += time.perf_counter() - t0
+        return m * steps / spent
 
     return {
         "raw": lambda: m * _rate(lambda: raw.step(scaled), steps),
+        "raw-busy": lambda: m * _rate(raw_busy, steps),
+        "replayed-interleaved": replay_between_requests,
         "benchmarl-env": lambda: m * _rate(step, steps),
+        "benchmarl-replayed": lambda: m * _rate(replay_step, steps),
     }
 
 
@@ -202,7 +249,7 @@ def bench(rows: Measures, kind: str, m: int, repeats: int) -> list[dict[str, Any
         rate = float(np.median(rs))
         share = float(np.median([r / b for r, b in zip(rs, rates["raw"], strict=True)]))
         print(
-            f"{kind:<6} {name:<18} M={m:<3} {rate:>8.0f} env-steps/s  {share:6.1%} of raw  "
+            f"{kind:<6} {name:<20} M={m:<3} {rate:>8.0f} env-steps/s  {share:6.1%} of raw  "
             f"(median of {repeats}: {min(rs):.0f} to {max(rs):.0f})"
         )
         out.append(

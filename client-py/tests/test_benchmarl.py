@@ -196,3 +196,22 @@ def test_benchmarl_experiment_runs(
     runs = json.loads(record.read_text())["codimad"][task_name][algorithm]
     assert "absolute_metrics" in runs["seed_0"]
     assert [k for k in runs["seed_0"] if k.startswith("step_")] == ["step_1", "step_2"]
+
+
+def test_bench_trainers_benchmarl_rows(server_url: str) -> None:
+    bench = Path(__file__).resolve().parents[1] / "benchmarks" / "bench_trainers.py"
+    args = ["--url", server_url, "--transports", "http", "--adapters", "benchmarl", "--steps", "20"]
+    p = subprocess.run(
+        [sys.executable, str(bench), *args, "--envs", "2", "--repeats", "2", "--json"],
+        check=True,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    rows = {r["adapter"]: r for r in json.loads(p.stdout.strip().splitlines()[-1])["results"]}
+    names = ["raw", "raw-busy", "replayed-interleaved", "benchmarl-env", "benchmarl-replayed"]
+    assert list(rows) == names
+    assert all(r["envs"] == 2 and r["steps_per_s"] > 0 for r in rows.values())
+    # Without requests the env steps faster than the same env with them.
+    assert rows["benchmarl-replayed"]["steps_per_s"] > rows["benchmarl-env"]["steps_per_s"]
+    assert "us a step (raw-busy spins as long)" in p.stdout

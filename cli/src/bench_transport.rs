@@ -47,6 +47,11 @@ pub struct TransportBenchArgs {
     /// shared machine does not fall on one transport only).
     #[arg(long, default_value_t = 5, value_parser = clap::value_parser!(u32).range(1..))]
     rounds: u32,
+    /// How long the `in-process-idle` row sleeps before each timed step, in
+    /// µs (about the bare round trip of a packed 64-env answer over a
+    /// 1 Gbit/s, 0.25 ms link: the time a server idles between two steps).
+    #[arg(long, default_value_t = 1000, value_parser = clap::value_parser!(u64).range(1..=1_000_000))]
+    idle_us: u64,
     /// Print one JSON object `{"results": [...]}` as the last line.
     #[arg(long)]
     json: bool,
@@ -57,6 +62,9 @@ pub struct TransportBenchArgs {
 enum Transport {
     /// `LocalBatch`: no transport at all.
     InProcess,
+    /// `LocalBatch` stepped after an idle gap (`--idle-us`, not timed): the
+    /// step as a server runs it when each request comes after a round trip.
+    InProcessIdle,
     /// HTTP with JSON bodies.
     HttpJson,
     /// HTTP with safetensors bodies, `f32` views.
@@ -80,6 +88,7 @@ impl Transport {
     fn name(self) -> &'static str {
         match self {
             Transport::InProcess => "in-process",
+            Transport::InProcessIdle => "in-process-idle",
             Transport::HttpJson => "http-json",
             Transport::HttpBinary => "http-binary",
             Transport::HttpPacked => "http-packed",
@@ -167,6 +176,8 @@ struct Run {
     m: usize,
     stepper: Stepper,
     steps: usize,
+    /// Slept before each timed step, outside the timing.
+    idle: Duration,
     lat_us: Vec<f64>,
     secs: f64,
 }
@@ -196,20 +207,24 @@ impl Run {
             m,
             stepper,
             steps,
+            idle: Duration::ZERO,
             lat_us: Vec::with_capacity(steps),
             secs: 0.0,
         })
     }
 
-    /// Times `n` more steps.
+    /// Times `n` more steps (the rate counts the steps' own time only).
     fn time(&mut self, n: usize) -> Result<()> {
-        let t0 = Instant::now();
         for _ in 0..n {
+            if !self.idle.is_zero() {
+                std::thread::sleep(self.idle);
+            }
             let t = Instant::now();
             self.stepper.step()?;
-            self.lat_us.push(t.elapsed().as_secs_f64() * 1e6);
+            let secs = t.elapsed().as_secs_f64();
+            self.secs += secs;
+            self.lat_us.push(secs * 1e6);
         }
-        self.secs += t0.elapsed().as_secs_f64();
         Ok(())
     }
 
@@ -301,8 +316,9 @@ impl Clients {
         })
     }
 
-    /// The row of `t` for batches of `req`, `n` timed steps.
-    fn run(&self, t: Transport, req: &CreateBatch, n: usize) -> Result<Run> {
+    /// The row of `t` for batches of `req`, `n` timed steps, `idle` before
+    /// each step of the `in-process-idle` row.
+    fn run(&self, t: Transport, req: &CreateBatch, n: usize, idle: Duration) -> Result<Run> {
         let packed = CreateBatch {
             obs_encoding: ObsEncoding::Packed,
             ..req.clone()
@@ -310,6 +326,11 @@ impl Clients {
         let st = Format::Safetensors;
         let batch: Box<dyn EnvBatch> = match t {
             Transport::InProcess => Box::new(LocalBatch::new(req.clone())?),
+            Transport::InProcessIdle => {
+                let mut run = Run::batch(t.name(), Box::new(LocalBatch::new(req.clone())?), n)?;
+                run.idle = idle;
+                return Ok(run);
+            }
             Transport::HttpJson => Box::new(self.http.create(req, Format::Json)?),
             Transport::HttpBinary => Box::new(self.http.create(req, st)?),
             Transport::HttpPacked => Box::new(self.http.create(&packed, st)?),
@@ -375,7 +396,7 @@ pub fn run(a: TransportBenchArgs) -> Result<()> {
             } else {
                 steps
             };
-            runs.push(clients.run(t, &req, n)?);
+            runs.push(clients.run(t, &req, n, Duration::from_micros(a.idle_us))?);
         }
         // Interleaved: every transport gets a slice of every round, so a
         // slow spell of the machine falls on all of them alike.

@@ -52,6 +52,51 @@ fn rollout_json_reports_the_metric() {
 }
 
 #[test]
+fn bench_transport_rows_include_the_idle_step_and_refuse_a_zero_gap() {
+    let args = [
+        "bench",
+        "transport",
+        "--task",
+        "pursuit",
+        "--envs",
+        "2",
+        "--steps",
+        "20",
+        "--rounds",
+        "2",
+        "--only",
+        "in-process,in-process-idle,tcp-floor",
+        "--idle-us",
+        "300",
+        "--json",
+    ];
+    let v = last_json(&codimad(&args));
+    let rows = v["results"].as_array().expect("results");
+    let names: Vec<&str> = rows
+        .iter()
+        .filter_map(|r| r["transport"].as_str())
+        .collect();
+    assert_eq!(names, ["in-process", "in-process-idle", "tcp-floor"]);
+    for r in rows {
+        assert_eq!(r["envs"], 2);
+        let (p50, p99) = (r["p50_us"].as_f64().unwrap(), r["p99_us"].as_f64().unwrap());
+        assert!(
+            r["steps_per_s"].as_f64().unwrap() > 0.0 && p50 > 0.0 && p99 >= p50,
+            "{r}"
+        );
+    }
+    // The idle row times the step alone: the 300 µs sleeps are not in it
+    // (a 2-env step takes far less than 300 µs, so a timed sleep would show).
+    let idle = &rows[1];
+    assert!(idle["p50_us"].as_f64().unwrap() < 300.0, "{idle}");
+    let mut zero = args.to_vec();
+    zero[13] = "0";
+    let out = codimad(&zero);
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("--idle-us"));
+}
+
+#[test]
 fn bench_env_json_has_the_documented_keys() {
     let v = last_json(&codimad(&[
         "bench", "env", "--task", "pursuit", "--envs", "4", "--steps", "20", "--json",

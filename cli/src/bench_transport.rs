@@ -316,20 +316,16 @@ impl Clients {
         })
     }
 
-    /// The row of `t` for batches of `req`, `n` timed steps, `idle` before
-    /// each step of the `in-process-idle` row.
-    fn run(&self, t: Transport, req: &CreateBatch, n: usize, idle: Duration) -> Result<Run> {
+    /// The row of `t` for batches of `req`, `n` timed steps.
+    fn run(&self, t: Transport, req: &CreateBatch, n: usize) -> Result<Run> {
         let packed = CreateBatch {
             obs_encoding: ObsEncoding::Packed,
             ..req.clone()
         };
         let st = Format::Safetensors;
         let batch: Box<dyn EnvBatch> = match t {
-            Transport::InProcess => Box::new(LocalBatch::new(req.clone())?),
-            Transport::InProcessIdle => {
-                let mut run = Run::batch(t.name(), Box::new(LocalBatch::new(req.clone())?), n)?;
-                run.idle = idle;
-                return Ok(run);
+            Transport::InProcess | Transport::InProcessIdle => {
+                Box::new(LocalBatch::new(req.clone())?)
             }
             Transport::HttpJson => Box::new(self.http.create(req, Format::Json)?),
             Transport::HttpBinary => Box::new(self.http.create(req, st)?),
@@ -367,6 +363,7 @@ pub fn run(a: TransportBenchArgs) -> Result<()> {
         "task {}, student view, server in this process ({link}), RAYON_NUM_THREADS={threads}",
         a.task
     );
+    let idle = Duration::from_micros(a.idle_us);
     let mut results = Vec::new();
     for m in sizes {
         // A shaped link is slow per step: fewer steps by default.
@@ -396,7 +393,11 @@ pub fn run(a: TransportBenchArgs) -> Result<()> {
             } else {
                 steps
             };
-            runs.push(clients.run(t, &req, n, Duration::from_micros(a.idle_us))?);
+            let mut run = clients.run(t, &req, n)?;
+            if t == Transport::InProcessIdle {
+                run.idle = idle;
+            }
+            runs.push(run);
         }
         // Interleaved: every transport gets a slice of every round, so a
         // slow spell of the machine falls on all of them alike.

@@ -63,6 +63,8 @@ pub struct EvalArgs {
     server_token: Option<String>,
     #[command(flatten)]
     save: crate::replay::SaveArgs,
+    #[command(flatten)]
+    scripted: crate::policy::ScriptedArgs,
 }
 
 /// `--student-noise`: [`NoiseMode`] by its command-line names.
@@ -93,6 +95,7 @@ pub fn seed_base(s: usize) -> u64 {
 /// Runs `codimad eval`.
 pub fn run(a: EvalArgs) -> Result<()> {
     let spec: PolicySpec = a.policy.parse()?;
+    a.scripted.team(matches!(spec, PolicySpec::Team(_)))?;
     let diffusion = spec.is_diffusion();
     let mode = NoiseMode::from(a.student_noise);
     let noise = crate::policy::student_noise(diffusion, &a.policy, mode, a.noise_scale)?;
@@ -117,19 +120,20 @@ pub fn run(a: EvalArgs) -> Result<()> {
     for s in seeds {
         let loaded = spec.load_as(a.task, s as u64, a.fused, noise)?;
         let infos = match (&spec, loaded) {
-            (PolicySpec::Team(team), _) => {
+            (PolicySpec::Team(kind), _) => {
                 anyhow::ensure!(
                     a.server.is_in_process(),
-                    "the {team:?} team reads the simulation's state: use it with --server in-process"
+                    "the {kind:?} team reads the simulation's state: use it with --server in-process"
                 );
+                let team = a.scripted.spec(*kind)?;
                 let cfg = EnvConfig::new(a.task);
                 let progress = |k: usize| bar.inc(k as u64);
                 let (m, seed) = (a.episodes, seed_base(s));
                 match saver.as_mut() {
                     Some(sv) => crate::replay::rollout_team_saving(
-                        &cfg, *team, m, seed, a.envs, sv, progress,
+                        &cfg, team, m, seed, a.envs, sv, progress,
                     )?,
-                    None => rollout_team(&cfg, *team, m, seed, a.envs, progress)?,
+                    None => rollout_team(&cfg, team, m, seed, a.envs, progress)?,
                 }
             }
             (_, Some(mut l)) => run_ctrl(

@@ -133,7 +133,7 @@ pub fn run(a: RenderObsArgs) -> Result<()> {
             if vec.envs()[0].is_done() {
                 break;
             }
-            ScriptedTeam.act(&vec.envs()[0], &mut act);
+            ScriptedTeam::default().act(&vec.envs()[0], &mut act);
             vec.step(&act)?;
         }
         let b = vec.buffers();

@@ -6,7 +6,7 @@ use std::path::PathBuf;
 use anyhow::{bail, Context, Result};
 use codimad_policies::eval::{Controller, MappoController, StudentController};
 use codimad_policies::student::{FusedStudent, NoiseMode, NoiseSpec, StudentKind, StudentPolicy};
-use codimad_sim::{EnvConfig, TaskKind, TeamKind};
+use codimad_sim::{EnvConfig, ScriptedTeam, TaskKind, TeamKind, TeamSpec};
 
 /// The kinds `--policy` takes, for help and errors.
 pub const POLICY_HELP: &str =
@@ -49,6 +49,40 @@ impl std::str::FromStr for PolicySpec {
                 }
                 _ => bail!("unknown policy kind `{k}` ({POLICY_HELP})"),
             },
+        })
+    }
+}
+
+/// The scripted team's settings, parsed in one place for the subcommands
+/// that can run it (`rollout`, `eval`, `record`).
+#[derive(clap::Args, Clone, Copy, Debug)]
+pub struct ScriptedArgs {
+    /// The scripted team's clearance, in arena units: how far beyond
+    /// contact it keeps from obstacles, walls and teammates over its
+    /// look-ahead (docs/tasks.md, "The scripted team's clearance"; 0.5 is the
+    /// team as written). Only with the scripted team.
+    #[arg(long, default_value_t = ScriptedTeam::DEFAULT_CLEARANCE)]
+    pub clearance: f32,
+}
+
+impl ScriptedArgs {
+    /// The scripted team, or why the clearance is refused. `scripted` says
+    /// whether the subcommand runs it: a clearance other than the default
+    /// is refused where it does not, since it would change nothing.
+    pub fn team(&self, scripted: bool) -> Result<ScriptedTeam> {
+        let team = ScriptedTeam::new(self.clearance)?;
+        anyhow::ensure!(
+            scripted || team == ScriptedTeam::default(),
+            "--clearance sets the scripted team's clearance; this run has no scripted team"
+        );
+        Ok(team)
+    }
+
+    /// `kind` with these settings.
+    pub fn spec(&self, kind: TeamKind) -> Result<TeamSpec> {
+        Ok(TeamSpec {
+            kind,
+            scripted: self.team(kind == TeamKind::Scripted)?,
         })
     }
 }

@@ -69,6 +69,8 @@ pub struct RecordArgs {
     server_token: Option<String>,
     #[command(flatten)]
     save: crate::replay::SaveArgs,
+    #[command(flatten)]
+    scripted_team: crate::policy::ScriptedArgs,
 }
 
 /// Runs `codimad record`.
@@ -98,6 +100,7 @@ pub fn run(a: RecordArgs) -> Result<()> {
         episodes_per_shard: a.episodes_per_shard,
         append: a.append,
     };
+    let team = a.scripted_team.team(a.scripted.is_some())?;
     let (m, saved) = match (&a.oracle, a.scripted) {
         (Some(oracle), _) => record_oracle(&a, oracle, &run, &mut progress)?,
         (None, Some(task)) => {
@@ -114,7 +117,7 @@ pub fn run(a: RecordArgs) -> Result<()> {
             let mut driver = load_driver(&a, task)?;
             let drive = as_driver(&mut driver, &env_cfg)?;
             (
-                dataset::record_scripted(&env_cfg, &run, drive, &a.out, &mut progress)?,
+                dataset::record_scripted(team, &env_cfg, &run, drive, &a.out, &mut progress)?,
                 None,
             )
         }

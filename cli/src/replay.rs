@@ -22,8 +22,7 @@ use codimad_server::http::viewer::replay::{
     self, ReplayFrame, ReplayHeader, REPLAY_FORMAT, REPLAY_SUFFIX, REPLAY_VERSION,
 };
 use codimad_sim::{
-    AutoresetMode, BatchConfig, EnvConfig, EpisodeInfo, RandomTeam, ScriptedTeam, Team, TeamKind,
-    VecEnv, View, ViewSet,
+    AutoresetMode, BatchConfig, EnvConfig, EpisodeInfo, Team, TeamSpec, VecEnv, View, ViewSet,
 };
 
 /// The grid views a saved episode carries for the inspector.
@@ -317,7 +316,7 @@ impl EnvBatch for RecordingBatch<'_> {
 /// that also saves the first episode of the lowest-seeded envs.
 pub fn rollout_team_saving(
     env: &EnvConfig,
-    team: TeamKind,
+    team: TeamSpec,
     episodes: usize,
     seed: u64,
     batch: usize,
@@ -337,12 +336,7 @@ pub fn rollout_team_saving(
             autoreset: AutoresetMode::Disabled,
         })?;
         let mut teams: Vec<Box<dyn Team>> = (0..m as u64)
-            .map(|i| -> Box<dyn Team> {
-                match team {
-                    TeamKind::Scripted => Box::new(ScriptedTeam),
-                    TeamKind::Random => Box::new(RandomTeam::new(first.wrapping_add(i))),
-                }
-            })
+            .map(|i| team.team(first.wrapping_add(i)))
             .collect();
         let n = vec.n_robots();
         let k = m.min(saver.remaining());

@@ -32,17 +32,20 @@ pub struct RolloutArgs {
     /// Print one JSON object as the last line.
     #[arg(long)]
     json: bool,
+    #[command(flatten)]
+    scripted: crate::policy::ScriptedArgs,
 }
 
 /// Runs `codimad rollout`.
 pub fn run(a: RolloutArgs) -> Result<()> {
     let cfg = crate::env_config(a.task, a.n_robots, a.config.as_deref())?;
+    let team = a.scripted.spec(a.policy)?;
     let bar = ProgressBar::new(a.episodes as u64);
     bar.set_style(ProgressStyle::with_template(
         "{msg} [{bar:30}] {pos}/{len} episodes, eta {eta}",
     )?);
     bar.set_message(format!("{} {:?}", a.task, a.policy));
-    let infos = rollout_team(&cfg, a.policy, a.episodes, a.seed, a.envs, |k| {
+    let infos = rollout_team(&cfg, team, a.episodes, a.seed, a.envs, |k| {
         bar.inc(k as u64)
     })?;
     bar.finish_and_clear();
@@ -66,6 +69,9 @@ pub fn run(a: RolloutArgs) -> Result<()> {
         v["task"] = serde_json::json!(a.task.name());
         v["policy"] = serde_json::json!(a.policy);
         v["n_robots"] = serde_json::json!(cfg.common.n_robots);
+        if a.policy == TeamKind::Scripted {
+            v["clearance"] = serde_json::json!(team.scripted.clearance());
+        }
         v["metric"] = serde_json::json!(a.task.metric_name());
         println!("{}", serde_json::to_string(&v)?);
     }

@@ -16,9 +16,7 @@ use codimad_policies::envs::ClientEnv;
 use codimad_policies::eval::Controller;
 use codimad_server::http::{BackgroundOptions, BackgroundServer, ViewerOptions};
 use codimad_server::{codec, CreateBatch, Limits, ResetRequest, Service};
-use codimad_sim::{
-    AutoresetMode, EnvConfig, EpisodeInfo, RandomTeam, ScriptedTeam, TaskKind, Team, TeamKind,
-};
+use codimad_sim::{AutoresetMode, EnvConfig, EpisodeInfo, TaskKind, Team, TeamSpec};
 
 /// Arguments of `codimad watch`.
 #[derive(Args)]
@@ -83,13 +81,9 @@ fn load_driver(a: &WatchArgs) -> Result<(Driver, EnvConfig)> {
     let spec: crate::policy::PolicySpec = a.policy.parse()?;
     Ok(match (&spec, spec.load(a.task, a.seed)?) {
         (crate::policy::PolicySpec::Team(kind), _) => {
+            let team = TeamSpec::from(*kind);
             let teams = (0..a.envs as u64)
-                .map(|i| -> Box<dyn Team> {
-                    match kind {
-                        TeamKind::Scripted => Box::new(ScriptedTeam),
-                        TeamKind::Random => Box::new(RandomTeam::new(a.seed.wrapping_add(i))),
-                    }
-                })
+                .map(|i| team.team(a.seed.wrapping_add(i)))
                 .collect();
             (Driver::Teams(teams), EnvConfig::new(a.task))
         }

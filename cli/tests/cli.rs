@@ -52,6 +52,110 @@ fn rollout_json_reports_the_metric() {
 }
 
 #[test]
+fn the_scripted_teams_clearance_is_set_reported_and_checked() {
+    let roll = |extra: &[&str]| {
+        let mut args = vec![
+            "rollout",
+            "--task",
+            "coverage",
+            "--episodes",
+            "6",
+            "--envs",
+            "6",
+            "--json",
+        ];
+        args.extend_from_slice(extra);
+        codimad(&args)
+    };
+    let default = last_json(&roll(&[]));
+    let same = last_json(&roll(&["--clearance", "0.5"]));
+    assert_eq!(default, same, "0.5 is the team as written");
+    assert_eq!(default["clearance"], 0.5);
+    let wide = last_json(&roll(&["--clearance", "6"]));
+    assert_eq!(wide["clearance"], 6.0);
+    assert_ne!(
+        (
+            &wide["metric_mean"],
+            &wide["length_mean"],
+            &wide["return_mean"]
+        ),
+        (
+            &default["metric_mean"],
+            &default["length_mean"],
+            &default["return_mean"]
+        ),
+        "a wider clearance steers differently"
+    );
+    for bad in ["-1", "NaN", "inf"] {
+        let out = roll(&[&format!("--clearance={bad}")]);
+        assert!(!out.status.success(), "--clearance {bad} accepted");
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(err.contains("scripted.clearance"), "{err}");
+    }
+    // Where no scripted team runs, a clearance is refused, not ignored.
+    let out = codimad(&[
+        "rollout",
+        "--task",
+        "coverage",
+        "--policy",
+        "random",
+        "--episodes",
+        "2",
+        "--clearance",
+        "3",
+    ]);
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("no scripted team"));
+    let out = codimad(&[
+        "eval",
+        "--task",
+        "coverage",
+        "--policy",
+        "random",
+        "--seeds",
+        "1",
+        "--episodes",
+        "2",
+        "--clearance",
+        "3",
+    ]);
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("no scripted team"));
+    // eval runs the same team on its own seeds.
+    let ev = last_json(&codimad(&[
+        "eval",
+        "--task",
+        "coverage",
+        "--policy",
+        "scripted",
+        "--seeds",
+        "1",
+        "--episodes",
+        "6",
+        "--envs",
+        "6",
+        "--clearance",
+        "6",
+        "--json",
+    ]));
+    let ev0 = last_json(&codimad(&[
+        "eval",
+        "--task",
+        "coverage",
+        "--policy",
+        "scripted",
+        "--seeds",
+        "1",
+        "--episodes",
+        "6",
+        "--envs",
+        "6",
+        "--json",
+    ]));
+    assert_ne!(ev, ev0);
+}
+
+#[test]
 fn bench_transport_rows_include_the_idle_step_and_refuse_a_zero_gap() {
     let args = [
         "bench",
@@ -67,7 +171,7 @@ fn bench_transport_rows_include_the_idle_step_and_refuse_a_zero_gap() {
         "--only",
         "in-process,in-process-idle,tcp-floor",
         "--idle-us",
-        "300",
+        "20000",
         "--json",
     ];
     let v = last_json(&codimad(&args));
@@ -85,10 +189,11 @@ fn bench_transport_rows_include_the_idle_step_and_refuse_a_zero_gap() {
             "{r}"
         );
     }
-    // The idle row times the step alone: the 300 µs sleeps are not in it
-    // (a 2-env step takes far less than 300 µs, so a timed sleep would show).
+    // The idle row times the step alone: the 20 ms sleeps are not in it (a
+    // 2-env step takes well under a millisecond, so a timed sleep would
+    // show; the gap is wide so that a loaded CI machine cannot reach it).
     let idle = &rows[1];
-    assert!(idle["p50_us"].as_f64().unwrap() < 300.0, "{idle}");
+    assert!(idle["p50_us"].as_f64().unwrap() < 20_000.0, "{idle}");
     let mut zero = args.to_vec();
     zero[13] = "0";
     let out = codimad(&zero);
@@ -366,6 +471,29 @@ fn record_scripted_writes_a_dataset_and_refuses_what_it_cannot_do() {
         (Some("scripted"), Some("pursuit"))
     );
     std::fs::remove_dir_all(&dir).ok();
+    // Another clearance is another teacher, and the manifest says which.
+    let wide = codimad(&[
+        "record",
+        "--scripted",
+        "pursuit",
+        "--clearance",
+        "4",
+        "--episodes",
+        "2",
+        "--envs",
+        "2",
+        "--out",
+        out,
+    ]);
+    assert!(
+        wide.status.success(),
+        "{}",
+        String::from_utf8_lossy(&wide.stderr)
+    );
+    let m: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(dir.join("manifest.json")).unwrap()).unwrap();
+    assert_eq!(m["oracle"].as_str(), Some("scripted:clearance=4"));
+    std::fs::remove_dir_all(&dir).ok();
     for (args, says) in [
         (
             vec![
@@ -387,6 +515,21 @@ fn record_scripted_writes_a_dataset_and_refuses_what_it_cannot_do() {
         (
             vec!["record", "--scripted", "soccer", "--out", out],
             "soccer",
+        ),
+        (
+            vec!["record", "--oracle", "x", "--clearance", "3", "--out", out],
+            "no scripted team",
+        ),
+        (
+            vec![
+                "record",
+                "--scripted",
+                "box",
+                "--clearance=-2",
+                "--out",
+                out,
+            ],
+            "scripted.clearance",
         ),
     ] {
         assert_refused(&codimad(&args), says, &args);

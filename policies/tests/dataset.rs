@@ -325,7 +325,15 @@ fn the_scripted_team_records_its_clipped_commands_reproducibly() {
             episodes_per_shard: 2,
             ..Recording::new(Keep::CutAtCollision, 5, 11)
         };
-        let m = record_scripted(&env, &run, None, &out, &mut |_, _| {}).unwrap();
+        let m = record_scripted(
+            ScriptedTeam::default(),
+            &env,
+            &run,
+            None,
+            &out,
+            &mut |_, _| {},
+        )
+        .unwrap();
         (m, Dataset::load(&out).unwrap())
     };
     let (m, a) = rec("a");
@@ -351,7 +359,7 @@ fn the_scripted_team_records_its_clipped_commands_reproducibly() {
     let first_seed = (11..16u64).find(|&s| {
         let e = codimad_sim::Env::new(std::sync::Arc::new(env.clone()), s);
         let mut cmd = vec![0.0f32; 2 * env.common.n_robots];
-        ScriptedTeam.act(&e, &mut cmd);
+        ScriptedTeam::default().act(&e, &mut cmd);
         let norm = (cmd[0] * cmd[0] + cmd[1] * cmd[1]).sqrt();
         let f = if norm > vmax { vmax / norm } else { 1.0 };
         [cmd[0] * f, cmd[1] * f] == a.action[..2]
@@ -385,6 +393,7 @@ fn dagger_labels_the_drivers_states_and_appends_to_the_dataset() {
     use codimad_policies::student::dataset::{
         record_scripted, Driver, SCRIPTED_TEACHER, TEACHER_DRIVES,
     };
+    use codimad_sim::ScriptedTeam;
     let env = EnvConfig::with_overrides(
         TaskKind::Coverage,
         &serde_json::json!({"common": {"horizon": 20}, "task": {"success_fraction": 0.01}}),
@@ -397,7 +406,15 @@ fn dagger_labels_the_drivers_states_and_appends_to_the_dataset() {
         episodes_per_shard: 2,
         ..Recording::new(Keep::Clean, 3, 11)
     };
-    let m0 = record_scripted(&env, &first, None, &out, &mut |_, _| {}).unwrap();
+    let m0 = record_scripted(
+        ScriptedTeam::default(),
+        &env,
+        &first,
+        None,
+        &out,
+        &mut |_, _| {},
+    )
+    .unwrap();
     assert_eq!(m0.parts.len(), 1);
     assert_eq!(m0.parts[0].driver, TEACHER_DRIVES);
     let d0 = Dataset::load(&out).unwrap();
@@ -415,9 +432,14 @@ fn dagger_labels_the_drivers_states_and_appends_to_the_dataset() {
         ..first
     };
     let mut seen = 0;
-    let m = record_scripted(&env, &dagger, Some(driver), &out, &mut |done, _| {
-        seen = done
-    })
+    let m = record_scripted(
+        ScriptedTeam::default(),
+        &env,
+        &dagger,
+        Some(driver),
+        &out,
+        &mut |done, _| seen = done,
+    )
     .unwrap();
     assert_eq!(seen, 3, "progress counts this part's episodes");
     assert_eq!(m.oracle, SCRIPTED_TEACHER);
@@ -462,8 +484,24 @@ fn dagger_labels_the_drivers_states_and_appends_to_the_dataset() {
         &serde_json::json!({"common": {"horizon": 21}, "task": {"success_fraction": 0.01}}),
     )
     .unwrap();
-    let err = record_scripted(&other, &dagger, None, &out, &mut |_, _| {}).unwrap_err();
+    let err = record_scripted(
+        ScriptedTeam::default(),
+        &other,
+        &dagger,
+        None,
+        &out,
+        &mut |_, _| {},
+    )
+    .unwrap_err();
     assert!(err.to_string().contains("another config"), "{err}");
+    // So is a scripted team with another clearance: it is another teacher,
+    // and the manifest names it.
+    let wide = ScriptedTeam::new(3.0).unwrap();
+    let err = record_scripted(wide, &env, &dagger, None, &out, &mut |_, _| {}).unwrap_err();
+    assert!(
+        err.to_string().contains("another teacher") && err.to_string().contains("clearance=3"),
+        "{err}"
+    );
     assert_eq!(Dataset::load(&out).unwrap().rows(), m.rows, "nothing lost");
     std::fs::remove_dir_all(base).ok();
 }

@@ -336,14 +336,16 @@ pub fn record_on(
 /// `oracle` and `oracle_hash`).
 pub const SCRIPTED_TEACHER: &str = "scripted";
 
-/// Records `run.episodes` episodes of the task's scripted team
+/// Records `run.episodes` episodes of the task's scripted team `team`
 /// (`codimad_sim::ScriptedTeam`: greedy frontier coverage, encirclement,
 /// get-behind-and-push; it reads the privileged simulation state) on an
 /// in-process batch of `env_cfg`, keeping them as [`record_on`] keeps the
 /// oracle's (with a `driver`, the driver steers and the team labels). The
 /// actions are its commands norm-clipped to `max_speed`, as the env
-/// executes them; the manifest names the teacher [`SCRIPTED_TEACHER`].
+/// executes them; the manifest names the teacher [`SCRIPTED_TEACHER`], or
+/// `scripted:clearance=C` for a clearance other than the default.
 pub fn record_scripted(
+    team: ScriptedTeam,
     env_cfg: &EnvConfig,
     run: &Recording,
     mut driver: Option<Driver<'_>>,
@@ -354,9 +356,14 @@ pub fn record_scripted(
     let views = ViewSet::of(&[View::Student]).union(driver_views(&driver));
     let mut env = local_env(env_cfg.clone(), m, run.seed, views)?;
     let vmax = env_cfg.common.max_speed;
+    let name = if team == ScriptedTeam::default() {
+        SCRIPTED_TEACHER.to_string()
+    } else {
+        format!("{SCRIPTED_TEACHER}:clearance={}", team.clearance())
+    };
     let teacher = Teacher {
-        name: SCRIPTED_TEACHER.into(),
-        hash: SCRIPTED_TEACHER.into(),
+        name: name.clone(),
+        hash: name,
     };
     let mut rec = Recorder::open(out, env.n_robots(), run, &driver, &teacher, env_cfg)?;
     run_rounds(&mut env, &mut rec, run, &mut driver, progress, || {
@@ -368,7 +375,9 @@ pub fn record_scripted(
                 .iter()
                 .zip(act.chunks_exact_mut(vec.n_robots() * 2))
             {
-                ScriptedTeam.act(e, out);
+                // Copy: the scripted team keeps no state between steps.
+                let mut t = team;
+                t.act(e, out);
             }
             Ok(clip_norm(act, vmax))
         })

@@ -191,6 +191,16 @@ impl Arena {
             .is_some_and(|w| (w >> (k % 64)) & 1 != 0)
     }
 
+    /// The distance from `c` to the nearest wall or obstacle (negative
+    /// outside the walls).
+    pub(crate) fn free_distance(&self, c: Vec2) -> f32 {
+        let walls = c.x.min(c.y).min(self.size - c.x).min(self.size - c.y);
+        self.obstacles
+            .iter()
+            .map(|o| o.distance(c))
+            .fold(walls, f32::min)
+    }
+
     /// Whether a disc fits in the arena without touching any obstacle, with `gap` to spare.
     pub(crate) fn disc_is_free(&self, c: Vec2, rad: f32, gap: f32) -> bool {
         let m = rad + gap;

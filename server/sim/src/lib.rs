@@ -58,6 +58,6 @@ pub use error::{SimError, SimResult};
 /// name the same version.
 pub use ndarray;
 pub use obs::{read_velocity, View, ViewSet, CELLS, GRID};
-pub use rollout::{rollout_team, RolloutSummary, TeamKind};
+pub use rollout::{rollout_team, RolloutSummary, TeamKind, TeamSpec};
 pub use scripted::{RandomTeam, ScriptedTeam, Team};
 pub use tasks::TaskState;

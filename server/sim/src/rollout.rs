@@ -21,6 +21,36 @@ pub enum TeamKind {
     Random,
 }
 
+/// A hand-written team with its settings: what [`rollout_team`] runs.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TeamSpec {
+    /// Which team.
+    pub kind: TeamKind,
+    /// The scripted team's settings (used when `kind` is
+    /// [`TeamKind::Scripted`]).
+    pub scripted: ScriptedTeam,
+}
+
+impl TeamSpec {
+    /// The team for the env seeded `seed` (the random team's own seed).
+    pub fn team(self, seed: u64) -> Box<dyn Team> {
+        match self.kind {
+            TeamKind::Scripted => Box::new(self.scripted),
+            TeamKind::Random => Box::new(RandomTeam::new(seed)),
+        }
+    }
+}
+
+impl From<TeamKind> for TeamSpec {
+    /// The team of that kind with the default settings.
+    fn from(kind: TeamKind) -> Self {
+        Self {
+            kind,
+            scripted: ScriptedTeam::default(),
+        }
+    }
+}
+
 impl std::str::FromStr for TeamKind {
     type Err = crate::SimError;
     fn from_str(s: &str) -> Result<Self, crate::SimError> {
@@ -74,11 +104,11 @@ impl RolloutSummary {
     }
 }
 
-/// Runs `episodes` episodes (seeds `seed`, `seed + 1`, ...) in batches of up
-/// to `batch` envs; returns one info per episode in seed order.
+/// Runs `episodes` episodes (seeds `seed`, `seed + 1`, ...) of `team` in
+/// batches of up to `batch` envs; returns one info per episode in seed order.
 pub fn rollout_team(
     env: &EnvConfig,
-    team: TeamKind,
+    team: TeamSpec,
     episodes: usize,
     seed: u64,
     batch: usize,
@@ -97,12 +127,7 @@ pub fn rollout_team(
             autoreset: AutoresetMode::Disabled,
         })?;
         let mut teams: Vec<Box<dyn Team>> = (0..m as u64)
-            .map(|i| -> Box<dyn Team> {
-                match team {
-                    TeamKind::Scripted => Box::new(ScriptedTeam),
-                    TeamKind::Random => Box::new(RandomTeam::new(first.wrapping_add(i))),
-                }
-            })
+            .map(|i| team.team(first.wrapping_add(i)))
             .collect();
         let n = vec.n_robots();
         let mut actions = vec![0.0f32; m * n * 2];

@@ -3,9 +3,9 @@
 //! privileged state of an [`Env`] and show that each task is solvable and
 //! not trivial (`docs/tasks.md`).
 
-use crate::arena::Arena;
 use crate::config::PushNormal;
 use crate::env::Env;
+use crate::error::{SimError, SimResult};
 use crate::rng::SimRng;
 use crate::tasks::TaskState;
 use crate::Vec2;
@@ -44,19 +44,53 @@ impl Team for RandomTeam {
 }
 
 /// The heuristic team of each task.
-#[derive(Debug, Clone, Default)]
-pub struct ScriptedTeam;
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ScriptedTeam {
+    clearance: f32,
+}
+
+impl ScriptedTeam {
+    /// The clearance the team was written with (docs/tasks.md, "The
+    /// scripted team's clearance").
+    pub const DEFAULT_CLEARANCE: f32 = 0.5;
+
+    /// A team that steers `clearance` units clear of obstacles, walls and
+    /// teammates (beyond contact) over its look-ahead; refuses a clearance
+    /// that is negative or not finite.
+    pub fn new(clearance: f32) -> SimResult<Self> {
+        if !(clearance.is_finite() && clearance >= 0.0) {
+            return Err(SimError::InvalidConfig {
+                field: "scripted.clearance".into(),
+                reason: format!("a finite number of units >= 0, not {clearance}"),
+            });
+        }
+        Ok(Self { clearance })
+    }
+
+    /// Its clearance, in arena units.
+    pub fn clearance(&self) -> f32 {
+        self.clearance
+    }
+}
+
+impl Default for ScriptedTeam {
+    fn default() -> Self {
+        Self {
+            clearance: Self::DEFAULT_CLEARANCE,
+        }
+    }
+}
 
 impl Team for ScriptedTeam {
     fn act(&mut self, env: &Env, out: &mut [f32]) {
         let targets: Vec<(Vec2, f32)> = match env.task() {
             TaskState::Coverage(c) => coverage_targets(env, c),
             TaskState::Pursuit(p) => pursuit_targets(env, p),
-            TaskState::BoxPushing(b) => return box_commands(env, b, out),
+            TaskState::BoxPushing(b) => return box_commands(env, b, self.clearance, out),
         };
         let vmax = env.config().common.max_speed;
         for (i, (t, speed)) in targets.into_iter().enumerate() {
-            let v = steer(env, i, t) * vmax * speed;
+            let v = steer(env, i, t, self.clearance) * vmax * speed;
             out[2 * i] = v.x;
             out[2 * i + 1] = v.y;
         }
@@ -64,9 +98,9 @@ impl Team for ScriptedTeam {
 }
 
 /// Direction from robot `i` toward `target`, turned aside when the straight
-/// line would run into an obstacle, a wall or a teammate within a short
-/// look-ahead.
-fn steer(env: &Env, i: usize, target: Vec2) -> Vec2 {
+/// line would come within `clearance` of an obstacle, a wall or a teammate
+/// within a short look-ahead.
+fn steer(env: &Env, i: usize, target: Vec2, clearance: f32) -> Vec2 {
     let p = env.robot_positions()[i];
     let to = target - p;
     if to.length() < 1e-3 {
@@ -75,13 +109,24 @@ fn steer(env: &Env, i: usize, target: Vec2) -> Vec2 {
     let d = to.normalize();
     let r = env.config().common.robot_radius;
     let look = (env.config().common.max_speed * env.config().common.dt * 2.0).min(to.length());
+    // Inside a margin wider than the team as written, a look-ahead point
+    // that gets no closer to the nearest wall or obstacle is also free, so
+    // that a robot near an obstacle steers along or away from it instead of
+    // finding no free direction (the default keeps its original rule, bit
+    // for bit: docs/tasks.md, "The scripted team's clearance").
+    let arena = env.arena();
+    let here = (clearance > ScriptedTeam::DEFAULT_CLEARANCE).then(|| arena.free_distance(p));
     let free = |dir: Vec2| {
         (1..=3).all(|k| {
             let q = p + dir * look * k as f32 / 3.0;
-            blocked_free(env.arena(), q, r)
+            (arena.disc_is_free(q, r, clearance)
+                || here.is_some_and(|h| {
+                    let d = arena.free_distance(q);
+                    d >= h && d > r
+                }))
                 && env.robot_positions().iter().enumerate().all(|(j, &o)| {
                     j == i
-                        || (o - q).length() > 2.0 * r + 0.5
+                        || (o - q).length() > 2.0 * r + clearance
                         || (o - p).length() < (o - q).length()
                 })
         })
@@ -101,10 +146,6 @@ fn steer(env: &Env, i: usize, target: Vec2) -> Vec2 {
         }
     }
     d
-}
-
-fn blocked_free(arena: &Arena, q: Vec2, r: f32) -> bool {
-    arena.disc_is_free(q, r, 0.5)
 }
 
 fn coverage_targets(env: &Env, c: &crate::tasks::Coverage) -> Vec<(Vec2, f32)> {
@@ -163,7 +204,7 @@ fn pursuit_targets(env: &Env, p: &crate::tasks::Pursuit) -> Vec<(Vec2, f32)> {
     out
 }
 
-fn box_commands(env: &Env, b: &crate::tasks::BoxPushing, out: &mut [f32]) {
+fn box_commands(env: &Env, b: &crate::tasks::BoxPushing, clearance: f32, out: &mut [f32]) {
     let c = &env.config().common;
     let rect = b.box_rect();
     let bp = rect.center;
@@ -204,12 +245,12 @@ fn box_commands(env: &Env, b: &crate::tasks::BoxPushing, out: &mut [f32]) {
             // In position: push, while holding the lateral slot.
             (dir + perp * err.dot(perp).clamp(-1.0, 1.0)).normalize_or_zero()
         } else if behind {
-            steer(env, i, spot) * arrive(err.length())
+            steer(env, i, spot, clearance) * arrive(err.length())
         } else {
             // Go round the side the robot is on, clear of the box.
             let side = if rel.dot(perp) >= 0.0 { 1.0 } else { -1.0 };
             let waypoint = bp + perp * side * (half + 2.0 * r + 3.0) - dir * (half + 2.0 * r);
-            steer(env, i, waypoint)
+            steer(env, i, waypoint, clearance)
         };
         out[2 * i] = v.x * c.max_speed;
         out[2 * i + 1] = v.y * c.max_speed;

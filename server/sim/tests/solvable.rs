@@ -6,7 +6,7 @@ use codimad_sim::*;
 fn summary(task: TaskKind, team: TeamKind, n: usize) -> RolloutSummary {
     let cfg =
         EnvConfig::with_overrides(task, &serde_json::json!({"common": {"n_robots": n}})).unwrap();
-    RolloutSummary::from_infos(&rollout_team(&cfg, team, 200, 1000, 64, |_| {}).unwrap())
+    RolloutSummary::from_infos(&rollout_team(&cfg, team.into(), 200, 1000, 64, |_| {}).unwrap())
 }
 
 #[test]

@@ -53,106 +53,48 @@ fn rollout_json_reports_the_metric() {
 
 #[test]
 fn the_scripted_teams_clearance_is_set_reported_and_checked() {
-    let roll = |extra: &[&str]| {
-        let mut args = vec![
-            "rollout",
-            "--task",
-            "coverage",
-            "--episodes",
-            "6",
-            "--envs",
-            "6",
-            "--json",
-        ];
-        args.extend_from_slice(extra);
-        codimad(&args)
+    let run = |cmd: &str| codimad(&cmd.split_whitespace().collect::<Vec<_>>());
+    let roll = |extra: &str| {
+        run(&format!(
+            "rollout --task coverage --episodes 6 --envs 6 --json {extra}"
+        ))
     };
-    let default = last_json(&roll(&[]));
-    let same = last_json(&roll(&["--clearance", "0.5"]));
+    let default = last_json(&roll(""));
+    let same = last_json(&roll("--clearance 0.5"));
     assert_eq!(default, same, "0.5 is the team as written");
     assert_eq!(default["clearance"], 0.5);
-    let wide = last_json(&roll(&["--clearance", "6"]));
+    let wide = last_json(&roll("--clearance 6"));
     assert_eq!(wide["clearance"], 6.0);
+    let key = |v: &serde_json::Value| {
+        ["metric_mean", "length_mean", "return_mean"].map(|k| v[k].as_f64().unwrap())
+    };
     assert_ne!(
-        (
-            &wide["metric_mean"],
-            &wide["length_mean"],
-            &wide["return_mean"]
-        ),
-        (
-            &default["metric_mean"],
-            &default["length_mean"],
-            &default["return_mean"]
-        ),
+        key(&wide),
+        key(&default),
         "a wider clearance steers differently"
     );
     for bad in ["-1", "NaN", "inf"] {
-        let out = roll(&[&format!("--clearance={bad}")]);
+        let out = roll(&format!("--clearance={bad}"));
         assert!(!out.status.success(), "--clearance {bad} accepted");
         let err = String::from_utf8_lossy(&out.stderr);
         assert!(err.contains("scripted.clearance"), "{err}");
     }
     // Where no scripted team runs, a clearance is refused, not ignored.
-    let out = codimad(&[
-        "rollout",
-        "--task",
-        "coverage",
-        "--policy",
-        "random",
-        "--episodes",
-        "2",
-        "--clearance",
-        "3",
-    ]);
-    assert!(!out.status.success());
-    assert!(String::from_utf8_lossy(&out.stderr).contains("no scripted team"));
-    let out = codimad(&[
-        "eval",
-        "--task",
-        "coverage",
-        "--policy",
-        "random",
-        "--seeds",
-        "1",
-        "--episodes",
-        "2",
-        "--clearance",
-        "3",
-    ]);
-    assert!(!out.status.success());
-    assert!(String::from_utf8_lossy(&out.stderr).contains("no scripted team"));
+    for cmd in [
+        "rollout --task coverage --policy random --episodes 2 --clearance 3",
+        "eval --task coverage --policy random --seeds 1 --episodes 2 --clearance 3",
+    ] {
+        let out = run(cmd);
+        assert!(!out.status.success(), "{cmd}");
+        assert!(String::from_utf8_lossy(&out.stderr).contains("no scripted team"));
+    }
     // eval runs the same team on its own seeds.
-    let ev = last_json(&codimad(&[
-        "eval",
-        "--task",
-        "coverage",
-        "--policy",
-        "scripted",
-        "--seeds",
-        "1",
-        "--episodes",
-        "6",
-        "--envs",
-        "6",
-        "--clearance",
-        "6",
-        "--json",
-    ]));
-    let ev0 = last_json(&codimad(&[
-        "eval",
-        "--task",
-        "coverage",
-        "--policy",
-        "scripted",
-        "--seeds",
-        "1",
-        "--episodes",
-        "6",
-        "--envs",
-        "6",
-        "--json",
-    ]));
-    assert_ne!(ev, ev0);
+    let ev = |extra: &str| {
+        last_json(&run(&format!(
+            "eval --task coverage --policy scripted --seeds 1 --episodes 6 --envs 6 --json {extra}"
+        )))
+    };
+    assert_ne!(ev("--clearance 6"), ev(""));
 }
 
 #[test]
@@ -447,53 +389,40 @@ fn record_with_a_driver_appends_a_labelled_part() {
 fn record_scripted_writes_a_dataset_and_refuses_what_it_cannot_do() {
     let dir = std::env::temp_dir().join(format!("codimad-rec-scripted-{}", std::process::id()));
     let out = dir.to_str().unwrap();
-    let ok = codimad(&[
-        "record",
-        "--scripted",
-        "pursuit",
-        "--episodes",
-        "4",
-        "--envs",
-        "2",
-        "--out",
-        out,
-    ]);
-    assert!(
-        ok.status.success(),
-        "{}",
-        String::from_utf8_lossy(&ok.stderr)
-    );
-    assert!(String::from_utf8_lossy(&ok.stdout).starts_with("pursuit: 4 episodes, kept "));
-    let m: serde_json::Value =
-        serde_json::from_slice(&std::fs::read(dir.join("manifest.json")).unwrap()).unwrap();
-    assert_eq!(
-        (m["oracle"].as_str(), m["task"].as_str()),
-        (Some("scripted"), Some("pursuit"))
-    );
-    std::fs::remove_dir_all(&dir).ok();
+    // Records with the team (default, or at `clearance`) and returns the
+    // teacher its manifest names.
+    let record = |extra: &[&str]| {
+        let mut args = vec![
+            "record",
+            "--scripted",
+            "pursuit",
+            "--episodes",
+            "4",
+            "--envs",
+            "2",
+            "--out",
+            out,
+        ];
+        args.extend_from_slice(extra);
+        let ok = codimad(&args);
+        assert!(
+            ok.status.success(),
+            "{}",
+            String::from_utf8_lossy(&ok.stderr)
+        );
+        assert!(String::from_utf8_lossy(&ok.stdout).starts_with("pursuit: 4 episodes, kept "));
+        let m: serde_json::Value =
+            serde_json::from_slice(&std::fs::read(dir.join("manifest.json")).unwrap()).unwrap();
+        assert_eq!(m["task"].as_str(), Some("pursuit"));
+        std::fs::remove_dir_all(&dir).ok();
+        m["oracle"].as_str().map(String::from)
+    };
+    assert_eq!(record(&[]).as_deref(), Some("scripted"));
     // Another clearance is another teacher, and the manifest says which.
-    let wide = codimad(&[
-        "record",
-        "--scripted",
-        "pursuit",
-        "--clearance",
-        "4",
-        "--episodes",
-        "2",
-        "--envs",
-        "2",
-        "--out",
-        out,
-    ]);
-    assert!(
-        wide.status.success(),
-        "{}",
-        String::from_utf8_lossy(&wide.stderr)
+    assert_eq!(
+        record(&["--clearance", "4"]).as_deref(),
+        Some("scripted:clearance=4")
     );
-    let m: serde_json::Value =
-        serde_json::from_slice(&std::fs::read(dir.join("manifest.json")).unwrap()).unwrap();
-    assert_eq!(m["oracle"].as_str(), Some("scripted:clearance=4"));
-    std::fs::remove_dir_all(&dir).ok();
     for (args, says) in [
         (
             vec![

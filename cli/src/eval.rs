@@ -4,7 +4,7 @@ use anyhow::{bail, Result};
 use clap::{Args, ValueEnum};
 use codimad_policies::eval::{evaluate_on, Controller};
 use codimad_policies::student::NoiseMode;
-use codimad_sim::{rollout_team, EnvConfig, EpisodeInfo, RolloutSummary, TaskKind};
+use codimad_sim::{rollout_team, EnvConfig, EpisodeInfo, RolloutSummary, TaskKind, TeamSpec};
 use indicatif::{ProgressBar, ProgressStyle};
 
 use crate::backend::{Backend, ServerSpec};
@@ -95,7 +95,12 @@ pub fn seed_base(s: usize) -> u64 {
 /// Runs `codimad eval`.
 pub fn run(a: EvalArgs) -> Result<()> {
     let spec: PolicySpec = a.policy.parse()?;
-    a.scripted.team(matches!(spec, PolicySpec::Team(_)))?;
+    // The team (with its settings) of `--policy scripted|random`; a
+    // clearance without a scripted team is refused here, once.
+    let team = match &spec {
+        PolicySpec::Team(kind) => Some(a.scripted.spec(*kind)?),
+        _ => a.scripted.team(false).map(|_| None)?,
+    };
     let diffusion = spec.is_diffusion();
     let mode = NoiseMode::from(a.student_noise);
     let noise = crate::policy::student_noise(diffusion, &a.policy, mode, a.noise_scale)?;
@@ -125,7 +130,7 @@ pub fn run(a: EvalArgs) -> Result<()> {
                     a.server.is_in_process(),
                     "the {kind:?} team reads the simulation's state: use it with --server in-process"
                 );
-                let team = a.scripted.spec(*kind)?;
+                let team = team.unwrap_or_else(|| TeamSpec::from(*kind));
                 let cfg = EnvConfig::new(a.task);
                 let progress = |k: usize| bar.inc(k as u64);
                 let (m, seed) = (a.episodes, seed_base(s));

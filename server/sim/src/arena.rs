@@ -200,16 +200,6 @@ impl Arena {
             .map(|o| o.distance(c))
             .fold(walls, f32::min)
     }
-
-    /// Whether a disc fits in the arena without touching any obstacle, with `gap` to spare.
-    pub(crate) fn disc_is_free(&self, c: Vec2, rad: f32, gap: f32) -> bool {
-        let m = rad + gap;
-        c.x >= m
-            && c.y >= m
-            && c.x <= self.size - m
-            && c.y <= self.size - m
-            && self.obstacles.iter().all(|o| o.distance(c) >= m)
-    }
 }
 
 #[cfg(test)]

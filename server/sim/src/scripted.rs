@@ -119,11 +119,8 @@ fn steer(env: &Env, i: usize, target: Vec2, clearance: f32) -> Vec2 {
     let free = |dir: Vec2| {
         (1..=3).all(|k| {
             let q = p + dir * look * k as f32 / 3.0;
-            (arena.disc_is_free(q, r, clearance)
-                || here.is_some_and(|h| {
-                    let d = arena.free_distance(q);
-                    d >= h && d > r
-                }))
+            let gap = arena.free_distance(q);
+            (gap >= r + clearance || here.is_some_and(|h| gap >= h && gap > r))
                 && env.robot_positions().iter().enumerate().all(|(j, &o)| {
                     j == i
                         || (o - q).length() > 2.0 * r + clearance

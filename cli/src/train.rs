@@ -77,8 +77,9 @@ pub fn run(a: TrainArgs) -> Result<()> {
     let metric = a.task.metric_name();
     let mut on_iter = |s: &mappo::IterStats| {
         bar.set_position(s.iteration as u64);
+        let phase = if s.demo { "warm start: " } else { "" };
         bar.set_message(format!(
-            "{:.0} steps/s, {metric} {:.1}, ret {:.1}",
+            "{phase}{:.0} steps/s, {metric} {:.1}, ret {:.1}",
             s.steps_per_s, s.metric_mean, s.mean_return
         ));
         if let Some(e) = &s.eval {

@@ -154,4 +154,11 @@ pub trait EnvBatch {
     fn observation_spaces(&self) -> &[ViewSpec] {
         &self.spec().views
     }
+
+    /// The simulation behind the batch when it runs in this process
+    /// ([`LocalBatch`]), for teachers that read the privileged state (the
+    /// scripted team); `None` over the network.
+    fn simulation(&self) -> Option<&codimad_sim::VecEnv> {
+        None
+    }
 }

@@ -55,6 +55,10 @@ impl EnvBatch for LocalBatch {
         &self.info
     }
 
+    fn simulation(&self) -> Option<&VecEnv> {
+        Some(&self.env)
+    }
+
     fn reset(&mut self, seeds: Option<&[u64]>, mask: Option<&[bool]>) -> ClientResult<Observation> {
         self.env.reset(seeds, mask)?;
         Ok(codec::observation(&self.env))

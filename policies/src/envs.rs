@@ -13,9 +13,14 @@
 //! - [`WorkerEnv`]: the type-erased `ClientEnv<dyn EnvBatch>` the workers
 //!   take (a `&mut ClientEnv<B>` coerces to it).
 //! - [`local_env`]: the in-process one.
+//! - [`scripted_commands`]: the scripted team's commands for an in-process
+//!   batch (the recorder's scripted teacher, MAPPO's warm start).
 
 use codimad_client::{EnvBatch, LocalBatch, Observation, StepOutput};
-use codimad_sim::{AutoresetMode, BatchConfig, EnvConfig, EpisodeInfo, View, ViewSet};
+use codimad_sim::{
+    clip_command, AutoresetMode, BatchConfig, EnvConfig, EpisodeInfo, ScriptedTeam, Team, Vec2,
+    View, ViewSet,
+};
 
 use crate::error::{PolicyError, PolicyResult};
 
@@ -176,4 +181,31 @@ impl<B: EnvBatch + ?Sized> ClientEnv<B> {
     pub fn final_info(&self) -> &[Option<EpisodeInfo>] {
         &self.last.final_info
     }
+}
+
+/// The commands of the scripted team `team` for every env of `env` now,
+/// `[M, N, 2]` in world units, norm-clipped to each env's `max_speed` as the
+/// env executes them ([`clip_command`]). The team reads the privileged
+/// simulation state, so `env` must run in this process.
+pub fn scripted_commands(env: &WorkerEnv<'_>, team: ScriptedTeam) -> PolicyResult<Vec<f32>> {
+    let vec = env.batch().simulation().ok_or_else(|| {
+        PolicyError::Config(
+            "the scripted team reads the simulation, so it needs the in-process backend, \
+             not a server"
+                .into(),
+        )
+    })?;
+    let n2 = vec.n_robots() * 2;
+    let mut act = vec![0.0f32; vec.num_envs() * n2];
+    for (e, out) in vec.envs().iter().zip(act.chunks_exact_mut(n2)) {
+        // Copy: the scripted team keeps no state between steps.
+        let mut t = team;
+        t.act(e, out);
+        let vmax = e.config().common.max_speed;
+        for a in out.chunks_exact_mut(2) {
+            let v = clip_command(Vec2::new(a[0], a[1]), vmax);
+            (a[0], a[1]) = (v.x, v.y);
+        }
+    }
+    Ok(act)
 }

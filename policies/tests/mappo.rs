@@ -285,3 +285,145 @@ fn a_resumed_run_ends_bitwise_equal_to_an_uninterrupted_one() {
         .any(|w| w[0]["policy_loss"] != w[1]["policy_loss"]));
     std::fs::remove_dir_all(&base).ok();
 }
+
+/// The warm start: the first `demo_iterations` follow the scripted team and
+/// say so in `metrics.jsonl`, the actor's regression loss on the team's
+/// actions falls across them (each iteration's rollout is new data), the
+/// cloned actor is evaluated at their end, and PPO takes over after.
+#[test]
+fn the_warm_start_clones_the_scripted_team_then_hands_over_to_ppo() {
+    let env_cfg = EnvConfig::new(TaskKind::Coverage);
+    let cfg = MappoConfig {
+        num_envs: 4,
+        rollout_len: 20,
+        total_env_steps: 4 * 20 * 10,
+        demo_iterations: 8,
+        eval_every: 0,
+        eval_episodes: 2,
+        checkpoint_every: 1000,
+        ..MappoConfig::default()
+    };
+    let views = ObsLayout::new(ActorKind::Oracle).views();
+    let mut env = local_env(env_cfg.clone(), cfg.num_envs, 0, views).unwrap();
+    let mut eval_env = local_env(env_cfg.clone(), 2, 0, views).unwrap();
+    let dir = std::env::temp_dir().join(format!("codimad-mappo-demo-{}", std::process::id()));
+    let spec = mappo::RunSpec {
+        env_cfg: &env_cfg,
+        kind: ActorKind::Oracle,
+        cfg: &cfg,
+        seed: 5,
+        out_dir: &dir,
+        resume: false,
+    };
+    let mut stats = Vec::new();
+    mappo::train(&mut env, &mut eval_env, &spec, &mut |s| {
+        stats.push(s.clone())
+    })
+    .unwrap();
+    assert_eq!(stats.len(), 10);
+    let demo: Vec<bool> = stats.iter().map(|s| s.demo).collect();
+    assert_eq!(demo, [[true; 8].as_slice(), &[false; 2]].concat());
+    let loss: Vec<f64> = stats.iter().map(|s| s.policy_loss).collect();
+    eprintln!("regression losses of the warm start: {:?}", &loss[..8]);
+    assert!(
+        loss[7] < 0.5 * loss[0],
+        "the regression loss did not halve: {loss:?}"
+    );
+    let evals: Vec<usize> = stats
+        .iter()
+        .filter(|s| s.eval.is_some())
+        .map(|s| s.iteration)
+        .collect();
+    assert_eq!(
+        evals,
+        [8, 10],
+        "evaluated at the warm start's end and the run's"
+    );
+    // The metrics lines carry the flag on the warm-start lines only.
+    let lines = std::fs::read_to_string(dir.join("metrics.jsonl")).unwrap();
+    let flagged = lines
+        .lines()
+        .filter(|l| l.contains("\"demo\":true"))
+        .count();
+    assert_eq!(flagged, 8);
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+/// A batch that is not in this process (here: an in-process one that
+/// hides its simulation, as the network batches do).
+struct Remote(codimad_client::LocalBatch);
+
+impl codimad_client::EnvBatch for Remote {
+    fn spec(&self) -> &codimad_client::BatchInfo {
+        self.0.spec()
+    }
+    fn reset(
+        &mut self,
+        seeds: Option<&[u64]>,
+        mask: Option<&[bool]>,
+    ) -> codimad_client::ClientResult<codimad_client::Observation> {
+        self.0.reset(seeds, mask)
+    }
+    fn step(
+        &mut self,
+        actions: &[f32],
+    ) -> codimad_client::ClientResult<codimad_client::StepOutput> {
+        self.0.step(actions)
+    }
+}
+
+#[test]
+fn the_warm_start_is_refused_without_the_simulation_and_with_a_bad_clearance() {
+    use codimad_client::EnvBatch;
+    let env_cfg = EnvConfig::new(TaskKind::Coverage);
+    let views = ObsLayout::new(ActorKind::Oracle).views();
+    let remote = |seed| {
+        let env = local_env(env_cfg.clone(), 2, seed, views).unwrap();
+        let batch = codimad_client::LocalBatch::from_config(codimad_sim::BatchConfig {
+            env: env_cfg.clone(),
+            num_envs: 2,
+            seed,
+            views,
+            autoreset: codimad_sim::AutoresetMode::SameStep,
+        })
+        .unwrap();
+        assert!(env.batch().simulation().is_some());
+        codimad_policies::envs::ClientEnv::new(Remote(batch)).unwrap()
+    };
+    let (mut env, mut eval_env) = (remote(0), remote(1));
+    assert!(env.batch().simulation().is_none());
+    let dir =
+        std::env::temp_dir().join(format!("codimad-mappo-demo-refused-{}", std::process::id()));
+    let cfg = MappoConfig {
+        demo_iterations: 1,
+        ..small_cfg()
+    };
+    let spec = mappo::RunSpec {
+        env_cfg: &env_cfg,
+        kind: ActorKind::Oracle,
+        cfg: &cfg,
+        seed: 0,
+        out_dir: &dir,
+        resume: false,
+    };
+    let err = mappo::train(&mut env, &mut eval_env, &spec, &mut |_| {})
+        .err()
+        .expect("a warm start without the simulation must be refused")
+        .to_string();
+    assert!(err.contains("in-process"), "{err}");
+    for clearance in [-1.0, f32::NAN] {
+        let bad = MappoConfig {
+            demo_clearance: clearance,
+            ..cfg.clone()
+        };
+        let err = bad.validate().unwrap_err().to_string();
+        assert!(err.contains("demo_clearance"), "{err}");
+        // Without a warm start the clearance is not used, and not checked.
+        let unused = MappoConfig {
+            demo_iterations: 0,
+            ..bad
+        };
+        assert!(unused.validate().is_ok());
+    }
+    std::fs::remove_dir_all(&dir).ok();
+}

@@ -81,6 +81,21 @@ pub struct MappoConfig {
     /// written before it existed load without it.
     #[serde(default)]
     pub state_input: bool,
+    /// Warm start: the first this many iterations follow the task's
+    /// scripted team (`codimad_sim::ScriptedTeam`, which reads the
+    /// privileged simulation state) instead of sampling the actor. The
+    /// actor learns the team's actions by regression (the mean squared
+    /// error of its Gaussian mean; its log standard deviation is left
+    /// alone), the critic learns the team's returns, and PPO takes over
+    /// from there (docs/mappo.md, "Warm start from the scripted team").
+    /// They count in `total_env_steps`. 0 (every preset): no warm start.
+    /// Needs the in-process backend.
+    #[serde(default)]
+    pub demo_iterations: usize,
+    /// The scripted team's clearance during the warm start
+    /// (`ScriptedTeam::new`; the team's default 0.5 unless set).
+    #[serde(default = "default_demo_clearance")]
+    pub demo_clearance: f32,
     /// GRU width.
     pub gru_hidden: usize,
     /// Critic MLP width.
@@ -117,6 +132,8 @@ impl Default for MappoConfig {
             encoder: EncoderConfig::default(),
             ego_global: true,
             state_input: false,
+            demo_iterations: 0,
+            demo_clearance: default_demo_clearance(),
             gru_hidden: 128,
             critic_hidden: 128,
             eval_every: 50,
@@ -126,7 +143,23 @@ impl Default for MappoConfig {
     }
 }
 
+fn default_demo_clearance() -> f32 {
+    codimad_sim::ScriptedTeam::DEFAULT_CLEARANCE
+}
+
 impl MappoConfig {
+    /// The scripted team of the warm start, when there is one
+    /// (`demo_iterations > 0`); refuses a clearance `ScriptedTeam::new`
+    /// refuses.
+    pub fn demo_team(&self) -> Result<Option<codimad_sim::ScriptedTeam>, crate::PolicyError> {
+        if self.demo_iterations == 0 {
+            return Ok(None);
+        }
+        codimad_sim::ScriptedTeam::new(self.demo_clearance)
+            .map(Some)
+            .map_err(|e| crate::PolicyError::Config(format!("demo_clearance: {e}")))
+    }
+
     /// A named preset: `cpu` (the default, about 1M env steps), `demo`
     /// (a few minutes), `paper` (5M env steps, the paper's budget).
     pub fn preset(name: &str) -> Result<Self, crate::PolicyError> {
@@ -162,7 +195,8 @@ impl MappoConfig {
 
     /// Checks the values that would make training ill-defined.
     pub fn validate(&self) -> Result<(), crate::PolicyError> {
-        self.problems().map_err(crate::PolicyError::Config)
+        self.problems().map_err(crate::PolicyError::Config)?;
+        self.demo_team().map(drop)
     }
 
     fn problems(&self) -> Result<(), String> {

@@ -1,5 +1,7 @@
 //! Collection, the recurrent PPO update, deterministic evaluation, metrics
-//! and checkpoints.
+//! and checkpoints, and the optional warm start from the scripted team
+//! (`MappoConfig::demo_iterations`: the team acts, the actor regresses on
+//! its actions).
 
 use std::io::Write;
 use std::path::Path;
@@ -7,10 +9,10 @@ use std::time::Instant;
 
 use candle_core::{DType, Device, Tensor, Var};
 use codimad_sim::rng::SimRng;
-use codimad_sim::{EnvConfig, EpisodeInfo, View, CELLS};
+use codimad_sim::{EnvConfig, EpisodeInfo, ScriptedTeam, View, CELLS};
 use serde::{Deserialize, Serialize};
 
-use crate::envs::WorkerEnv;
+use crate::envs::{scripted_commands, WorkerEnv};
 use crate::error::{io_err, PolicyError, PolicyResult};
 use crate::files::{write_atomic, write_json_atomic};
 use crate::mappo::config::{ActorKind, MappoConfig};
@@ -56,6 +58,10 @@ impl EvalSummary {
 pub struct IterStats {
     /// Iteration (1-based).
     pub iteration: usize,
+    /// A warm-start iteration: the scripted team acted, the episode figures
+    /// are its, and `policy_loss` is the actor's regression loss.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub demo: bool,
     /// Env steps so far.
     pub env_steps: u64,
     /// Env steps per second of this iteration (collection + update).
@@ -281,6 +287,8 @@ struct TrainRun<'a> {
     metrics_path: std::path::PathBuf,
     ckpt: std::path::PathBuf,
     rng: SimRng,
+    /// The warm start's scripted team, if the config asks for one.
+    demo: Option<ScriptedTeam>,
     /// (M, N, state length).
     dims: (usize, usize, usize),
     h: Vec<f32>,
@@ -296,6 +304,14 @@ impl<'a> TrainRun<'a> {
     fn open(env: &WorkerEnv<'_>, spec: &RunSpec<'a>) -> PolicyResult<Self> {
         let cfg = spec.cfg;
         cfg.validate()?;
+        let demo = cfg.demo_team()?;
+        if demo.is_some() && env.batch().simulation().is_none() {
+            return Err(PolicyError::Config(
+                "the warm start (demo_iterations > 0) follows the scripted team, which reads \
+                 the simulation: train in-process (no --server), or set demo_iterations to 0"
+                    .into(),
+            ));
+        }
         let (m, n, s) = (env.num_envs(), env.n_robots(), env.state_dim());
         let ckpt = spec.out_dir.join("checkpoint");
         std::fs::create_dir_all(spec.out_dir).map_err(io_err(spec.out_dir))?;
@@ -357,6 +373,7 @@ impl<'a> TrainRun<'a> {
             metrics_path,
             ckpt,
             rng,
+            demo,
             dims: (m, n, s),
             h: vec![0.0f32; k * hdim],
             mask: vec![0.0f32; k],
@@ -383,6 +400,13 @@ impl<'a> TrainRun<'a> {
         Ok(())
     }
 
+    /// The scripted team while the warm start lasts (the iteration being
+    /// run is one of the first `demo_iterations`).
+    fn demo_now(&self) -> Option<ScriptedTeam> {
+        self.demo
+            .filter(|_| self.state.iteration < self.cfg.demo_iterations)
+    }
+
     /// The critic's values of the (state, robot id) rows in `ci`.
     fn values(&self, ci: &[f32]) -> PolicyResult<Vec<f32>> {
         let k = ci.len() / self.model.critic_in;
@@ -390,8 +414,9 @@ impl<'a> TrainRun<'a> {
         Ok(self.model.critic.forward(&x)?.to_vec1::<f32>()?)
     }
 
-    /// Collects one rollout of `rollout_len` steps, sampling the actor; also
-    /// returns the infos of the episodes that ended.
+    /// Collects one rollout of `rollout_len` steps, sampling the actor (or,
+    /// in the warm start, taking the scripted team's actions, normalised by
+    /// `max_speed`); also returns the infos of the episodes that ended.
     fn collect(&mut self, env: &mut WorkerEnv<'_>) -> PolicyResult<(Rollout, Vec<EpisodeInfo>)> {
         let dev = Device::Cpu;
         let (m, n, s) = self.dims;
@@ -423,7 +448,18 @@ impl<'a> TrainRun<'a> {
             let (mean, h2) = self.model.actor.step(&x, &ht, &mk)?;
             let v = self.values(&self.buf_ci)?;
             let mean = mean.flatten_all()?.to_vec1::<f32>()?;
-            let (u, lp) = self.sample(&mean, &std, &log_std);
+            let (u, lp) = match self.demo_now() {
+                Some(team) => {
+                    let vmax = self.model.max_speed;
+                    let u: Vec<f32> = scripted_commands(env, team)?
+                        .iter()
+                        .map(|a| a / vmax)
+                        .collect();
+                    let lp = log_density(&u, &mean, &log_std);
+                    (u, lp)
+                }
+                None => self.sample(&mean, &std, &log_std),
+            };
             ro.obs.extend_from_slice(&self.buf_obs);
             ro.h0.extend_from_slice(&self.h);
             ro.masks.extend_from_slice(&self.mask);
@@ -642,10 +678,17 @@ impl<'a> TrainRun<'a> {
         let old_lp = Tensor::from_vec(g_lp, rows, &dev)?;
         let advt = Tensor::from_vec(g_adv, rows, &dev)?;
         let lp = gaussian_log_prob(&act, &mean, &self.model.actor.log_std)?;
-        let (policy_loss, ratio) = ppo_policy_loss(&lp, &old_lp, &advt, cfg.clip)?;
-        let ent_const = 2.0 * (0.5 + 0.5 * (2.0 * std::f64::consts::PI).ln());
-        let entropy = (self.model.actor.log_std.sum_all()? + ent_const)?;
-        let actor_loss = (&policy_loss - (&entropy * cfg.entropy_coef as f64)?)?;
+        let (ppo_loss, ratio) = ppo_policy_loss(&lp, &old_lp, &advt, cfg.clip)?;
+        let (policy_loss, actor_loss) = if self.demo_now().is_some() {
+            // The warm start: regress the mean on the team's actions.
+            let bc = (&mean - &act)?.sqr()?.mean_all()?;
+            (bc.clone(), bc)
+        } else {
+            let ent_const = 2.0 * (0.5 + 0.5 * (2.0 * std::f64::consts::PI).ln());
+            let entropy = (self.model.actor.log_std.sum_all()? + ent_const)?;
+            let loss = (&ppo_loss - (&entropy * cfg.entropy_coef as f64)?)?;
+            (ppo_loss, loss)
+        };
         let mut ga = actor_loss.backward()?;
         let grad_norm = clip_grad_norm(&mut ga, &self.actor_vars, cfg.max_grad_norm)?;
         self.opt_a.step(&ga)?;
@@ -688,6 +731,7 @@ impl<'a> TrainRun<'a> {
     ) -> PolicyResult<bool> {
         let cfg = self.cfg;
         let steps = (self.dims.0 * cfg.rollout_len) as u64;
+        let demo = self.demo_now().is_some();
         self.state.iteration += 1;
         self.state.env_steps += steps;
         self.state.wall_s = self.run_start.elapsed().as_secs_f64();
@@ -695,7 +739,10 @@ impl<'a> TrainRun<'a> {
         let nan_if_none = |x: f64| if ended.is_empty() { f64::NAN } else { x };
         let it = self.state.iteration;
         let is_last = it == self.total_iters;
-        let eval = if is_last || (cfg.eval_every > 0 && it.is_multiple_of(cfg.eval_every)) {
+        // The end of the warm start is measured too: the cloned actor alone.
+        let due_eval = cfg.eval_every > 0 && it.is_multiple_of(cfg.eval_every);
+        let demo_end = demo && it == cfg.demo_iterations;
+        let eval = if is_last || due_eval || demo_end {
             let seed = EVAL_SEED_SALT ^ self.spec.seed;
             let infos = evaluate(&self.model, eval_env, cfg.eval_episodes, seed)?;
             Some(EvalSummary::from_infos(&infos))
@@ -704,6 +751,7 @@ impl<'a> TrainRun<'a> {
         };
         let stats = IterStats {
             iteration: it,
+            demo,
             env_steps: self.state.env_steps,
             steps_per_s: steps as f64 / times.iteration.elapsed().as_secs_f64(),
             episodes: ended.len(),
@@ -757,6 +805,23 @@ fn load_state(ckpt: &Path) -> PolicyResult<TrainState> {
         path: p.clone(),
         reason: e.to_string(),
     })
+}
+
+/// The Gaussian log-density of the actions `u` (`[K, 2]`) under the means
+/// `mean` and the per-dimension log standard deviations `log_std`.
+fn log_density(u: &[f32], mean: &[f32], log_std: &[f32]) -> Vec<f32> {
+    let half_ln2pi = 0.5 * (2.0 * std::f32::consts::PI).ln();
+    u.chunks_exact(2)
+        .zip(mean.chunks_exact(2))
+        .map(|(u, mu)| {
+            (0..2)
+                .map(|d| {
+                    let z = (u[d] - mu[d]) / log_std[d].exp();
+                    -0.5 * z * z - log_std[d] - half_ln2pi
+                })
+                .sum()
+        })
+        .collect()
 }
 
 fn ent_of(model: &MappoModel) -> PolicyResult<f64> {

@@ -20,13 +20,13 @@ use std::path::{Path, PathBuf};
 
 use candle_core::{DType, Device, Tensor};
 use codimad_sim::{
-    clip_command, EnvConfig, EpisodeInfo, ScriptedTeam, Team, Vec2, View, ViewSet, CELLS, GRID,
+    clip_command, EnvConfig, EpisodeInfo, ScriptedTeam, Vec2, View, ViewSet, CELLS, GRID,
 };
 use serde::{Deserialize, Serialize};
 
 use codimad_client::EnvBatch;
 
-use crate::envs::{local_env, ClientEnv, LocalEnv, WorkerEnv};
+use crate::envs::{local_env, scripted_commands, ClientEnv, LocalEnv, WorkerEnv};
 use crate::error::{io_err, PolicyError, PolicyResult};
 use crate::eval::Controller;
 use crate::files::{write_atomic, write_json_atomic};
@@ -355,7 +355,6 @@ pub fn record_scripted(
     let m = run.num_envs.min(run.episodes).max(1);
     let views = ViewSet::of(&[View::Student]).union(driver_views(&driver));
     let mut env = local_env(env_cfg.clone(), m, run.seed, views)?;
-    let vmax = env_cfg.common.max_speed;
     let name = if team == ScriptedTeam::default() {
         SCRIPTED_TEACHER.to_string()
     } else {
@@ -367,20 +366,7 @@ pub fn record_scripted(
     };
     let mut rec = Recorder::open(out, env.n_robots(), run, &driver, &teacher, env_cfg)?;
     run_rounds(&mut env, &mut rec, run, &mut driver, progress, || {
-        Ok(|env: &LocalEnv| {
-            let vec = env.batch().vec_env();
-            let mut act = vec![0.0f32; vec.num_envs() * vec.n_robots() * 2];
-            for (e, out) in vec
-                .envs()
-                .iter()
-                .zip(act.chunks_exact_mut(vec.n_robots() * 2))
-            {
-                // Copy: the scripted team keeps no state between steps.
-                let mut t = team;
-                t.act(e, out);
-            }
-            Ok(clip_norm(act, vmax))
-        })
+        Ok(|env: &LocalEnv| scripted_commands(env, team))
     })?;
     commit(rec, &teacher, env_cfg, out)
 }

@@ -234,18 +234,33 @@ fn metric_lines(dir: &std::path::Path) -> Vec<serde_json::Value> {
 /// every metrics line (the training losses included).
 #[test]
 fn a_resumed_run_ends_bitwise_equal_to_an_uninterrupted_one() {
+    resumed_equals_uninterrupted(0, "plain");
+}
+
+/// The same with a warm start of 3 iterations: the stops at 2 and 4 fall
+/// inside and after it.
+#[test]
+fn a_run_resumed_across_the_warm_start_ends_bitwise_equal_to_an_uninterrupted_one() {
+    resumed_equals_uninterrupted(3, "warm");
+}
+
+fn resumed_equals_uninterrupted(demo_iterations: usize, name: &str) {
     let env_cfg = EnvConfig::new(TaskKind::Pursuit);
     let cfg = |iters: u64| MappoConfig {
         num_envs: 2,
         rollout_len: 20,
         total_env_steps: 2 * 20 * iters,
+        demo_iterations,
         eval_every: 0,
         eval_episodes: 2,
         checkpoint_every: 2,
         ..MappoConfig::default()
     };
     let views = ObsLayout::new(ActorKind::Local).views();
-    let base = std::env::temp_dir().join(format!("codimad-mappo-resume-{}", std::process::id()));
+    let base = std::env::temp_dir().join(format!(
+        "codimad-mappo-resume-{name}-{}",
+        std::process::id()
+    ));
     let run = |dir: &std::path::Path, iters: u64, resume: bool| {
         let mut env = local_env(env_cfg.clone(), 2, 0, views).unwrap();
         let mut eval_env = local_env(env_cfg.clone(), 2, 0, views).unwrap();
@@ -279,6 +294,8 @@ fn a_resumed_run_ends_bitwise_equal_to_an_uninterrupted_one() {
     let (a, b) = (metric_lines(&whole), metric_lines(&parts));
     assert_eq!(a.len(), 5);
     assert_eq!(a, b);
+    let flagged = a.iter().filter(|l| l["demo"] == true).count();
+    assert_eq!(flagged, demo_iterations);
     // (and training did something: the losses are not all equal)
     assert!(a
         .windows(2)
@@ -323,6 +340,9 @@ fn the_warm_start_clones_the_scripted_team_then_hands_over_to_ppo() {
     assert_eq!(stats.len(), 10);
     let demo: Vec<bool> = stats.iter().map(|s| s.demo).collect();
     assert_eq!(demo, [[true; 8].as_slice(), &[false; 2]].concat());
+    // No PPO ratio in the warm start, one after it.
+    let kl: Vec<bool> = stats.iter().map(|s| s.approx_kl.is_finite()).collect();
+    assert_eq!(kl, [[false; 8].as_slice(), &[true; 2]].concat());
     let loss: Vec<f64> = stats.iter().map(|s| s.policy_loss).collect();
     eprintln!("regression losses of the warm start: {:?}", &loss[..8]);
     assert!(
@@ -410,7 +430,29 @@ fn the_warm_start_is_refused_without_the_simulation_and_with_a_bad_clearance() {
         .err()
         .expect("a warm start without the simulation must be refused")
         .to_string();
-    assert!(err.contains("in-process"), "{err}");
+    // Refused up front, before the run folder is made.
+    assert!(err.contains("set demo_iterations to 0"), "{err}");
+    assert!(!dir.exists());
+    // Once the warm start is done (here in-process), the run may go on
+    // without the simulation.
+    let one = |iters: u64| MappoConfig {
+        total_env_steps: 2 * 10 * iters,
+        eval_episodes: 2,
+        ..cfg.clone()
+    };
+    let (c1, c2) = (one(1), one(2));
+    let mut local = local_env(env_cfg.clone(), 2, 0, views).unwrap();
+    let mut local_eval = local_env(env_cfg.clone(), 2, 1, views).unwrap();
+    let first = mappo::RunSpec { cfg: &c1, ..spec };
+    mappo::train(&mut local, &mut local_eval, &first, &mut |_| {}).unwrap();
+    let rest = mappo::RunSpec {
+        cfg: &c2,
+        resume: true,
+        ..spec
+    };
+    let mut demo = Vec::new();
+    mappo::train(&mut env, &mut eval_env, &rest, &mut |s| demo.push(s.demo)).unwrap();
+    assert_eq!(demo, [false]);
     for clearance in [-1.0, f32::NAN] {
         let bad = MappoConfig {
             demo_clearance: clearance,

@@ -2,6 +2,13 @@
 //! and checkpoints, and the optional warm start from the scripted team
 //! (`MappoConfig::demo_iterations`: the team acts, the actor regresses on
 //! its actions).
+//!
+//! # Layout
+//! - [`train`]: the loop (collect, advantages, update, log), over a
+//!   private `TrainRun` that holds the model, optimisers and carried state.
+//! - [`evaluate`]: deterministic episodes of an actor.
+//! - [`ppo_policy_loss`], [`clipped_value_loss`], [`huber`]: the losses.
+//! - [`IterStats`], [`EvalSummary`]: the lines of `metrics.jsonl`.
 
 use std::io::Write;
 use std::path::Path;
@@ -264,6 +271,16 @@ struct UpdateStats {
     actor_grad_norm: f64,
 }
 
+/// The actor's loss on one mini-batch, what `metrics.jsonl` reports of it
+/// (`policy_loss`: the surrogate without the entropy bonus, or the warm
+/// start's regression loss) and, after the warm start, PPO's new
+/// log-densities and ratios.
+struct ActorLoss {
+    loss: Tensor,
+    reported: Tensor,
+    ppo: Option<(Tensor, Tensor)>,
+}
+
 /// When an iteration began and how long its two halves took.
 struct Times {
     iteration: Instant,
@@ -305,15 +322,22 @@ impl<'a> TrainRun<'a> {
         let cfg = spec.cfg;
         cfg.validate()?;
         let demo = cfg.demo_team()?;
-        if demo.is_some() && env.batch().simulation().is_none() {
+        let (m, n, s) = (env.num_envs(), env.n_robots(), env.state_dim());
+        let ckpt = spec.out_dir.join("checkpoint");
+        let resuming = spec.resume && ckpt.join("model.json").exists();
+        let done_iters = if resuming {
+            load_state(&ckpt)?.iteration
+        } else {
+            0
+        };
+        if demo.is_some() && done_iters < cfg.demo_iterations && env.batch().simulation().is_none()
+        {
             return Err(PolicyError::Config(
                 "the warm start (demo_iterations > 0) follows the scripted team, which reads \
-                 the simulation: train in-process (no --server), or set demo_iterations to 0"
+                 the simulation: train it in-process (no --server), or set demo_iterations to 0"
                     .into(),
             ));
         }
-        let (m, n, s) = (env.num_envs(), env.n_robots(), env.state_dim());
-        let ckpt = spec.out_dir.join("checkpoint");
         std::fs::create_dir_all(spec.out_dir).map_err(io_err(spec.out_dir))?;
         let meta = ModelMeta {
             kind: spec.kind,
@@ -322,7 +346,7 @@ impl<'a> TrainRun<'a> {
             n_robots: n,
             env: spec.env_cfg.clone(),
         };
-        let (mut model, state) = if spec.resume && ckpt.join("model.json").exists() {
+        let (mut model, state) = if resuming {
             (MappoModel::load(&ckpt)?.0, load_state(&ckpt)?)
         } else {
             let model = MappoModel::new(spec.kind, cfg, s, n, spec.seed)?;
@@ -677,19 +701,8 @@ impl<'a> TrainRun<'a> {
         let act = Tensor::from_vec(g_act, (rows, 2), &dev)?;
         let old_lp = Tensor::from_vec(g_lp, rows, &dev)?;
         let advt = Tensor::from_vec(g_adv, rows, &dev)?;
-        let lp = gaussian_log_prob(&act, &mean, &self.model.actor.log_std)?;
-        let (ppo_loss, ratio) = ppo_policy_loss(&lp, &old_lp, &advt, cfg.clip)?;
-        let (policy_loss, actor_loss) = if self.demo_now().is_some() {
-            // The warm start: regress the mean on the team's actions.
-            let bc = (&mean - &act)?.sqr()?.mean_all()?;
-            (bc.clone(), bc)
-        } else {
-            let ent_const = 2.0 * (0.5 + 0.5 * (2.0 * std::f64::consts::PI).ln());
-            let entropy = (self.model.actor.log_std.sum_all()? + ent_const)?;
-            let loss = (&ppo_loss - (&entropy * cfg.entropy_coef as f64)?)?;
-            (ppo_loss, loss)
-        };
-        let mut ga = actor_loss.backward()?;
+        let actor = self.actor_loss(&mean, &act, &old_lp, &advt)?;
+        let mut ga = actor.loss.backward()?;
         let grad_norm = clip_grad_norm(&mut ga, &self.actor_vars, cfg.max_grad_norm)?;
         self.opt_a.step(&ga)?;
 
@@ -707,16 +720,54 @@ impl<'a> TrainRun<'a> {
         if !figures {
             return Ok((None, grad_norm));
         }
-        let clipped = ((&ratio - 1.0)?.abs()?.gt(cfg.clip as f64)?)
-            .to_dtype(DType::F32)?
-            .mean_all()?;
+        let (kl, clip_frac) = match actor.ppo {
+            Some((lp, ratio)) => {
+                let clipped = ((&ratio - 1.0)?.abs()?.gt(cfg.clip as f64)?)
+                    .to_dtype(DType::F32)?
+                    .mean_all()?;
+                (scalar(&(&old_lp - &lp)?.mean_all()?)?, scalar(&clipped)?)
+            }
+            // The warm start has no PPO ratio.
+            None => (f64::NAN, f64::NAN),
+        };
         let figures = [
-            scalar(&policy_loss)?,
+            scalar(&actor.reported)?,
             scalar(&value_loss)?,
-            scalar(&(&old_lp - &lp)?.mean_all()?)?,
-            scalar(&clipped)?,
+            kl,
+            clip_frac,
         ];
         Ok((Some(figures), grad_norm))
+    }
+
+    /// The actor's loss on a mini-batch of Gaussian means `mean` and stored
+    /// actions `act`: in the warm start, the mean squared error of the means
+    /// on the team's actions; after it, PPO's clipped surrogate minus the
+    /// entropy bonus.
+    fn actor_loss(
+        &self,
+        mean: &Tensor,
+        act: &Tensor,
+        old_lp: &Tensor,
+        adv: &Tensor,
+    ) -> PolicyResult<ActorLoss> {
+        if self.demo_now().is_some() {
+            let mse = (mean - act)?.sqr()?.mean_all()?;
+            return Ok(ActorLoss {
+                loss: mse.clone(),
+                reported: mse,
+                ppo: None,
+            });
+        }
+        let cfg = self.cfg;
+        let lp = gaussian_log_prob(act, mean, &self.model.actor.log_std)?;
+        let (policy_loss, ratio) = ppo_policy_loss(&lp, old_lp, adv, cfg.clip)?;
+        let ent_const = 2.0 * (0.5 + 0.5 * (2.0 * std::f64::consts::PI).ln());
+        let entropy = (self.model.actor.log_std.sum_all()? + ent_const)?;
+        Ok(ActorLoss {
+            loss: (&policy_loss - (&entropy * cfg.entropy_coef as f64)?)?,
+            reported: policy_loss,
+            ppo: Some((lp, ratio)),
+        })
     }
 
     /// Ends an iteration: the evaluation when due, the metrics line, the
@@ -773,7 +824,8 @@ impl<'a> TrainRun<'a> {
         let line = serde_json::to_string(&stats).map_err(|e| PolicyError::Config(e.to_string()))?;
         writeln!(self.metrics, "{line}").map_err(io_err(&self.metrics_path))?;
         on_iter(&stats);
-        let due = is_last || it.is_multiple_of(cfg.checkpoint_every.max(1));
+        // The cloned actor of the warm start's end is kept too.
+        let due = is_last || demo_end || it.is_multiple_of(cfg.checkpoint_every.max(1));
         if due {
             self.model.save(&self.ckpt, &self.meta)?;
             for (opt, name) in [(&self.opt_a, ADAM_ACTOR), (&self.opt_c, ADAM_CRITIC)] {

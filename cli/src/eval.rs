@@ -4,7 +4,7 @@ use anyhow::{bail, Result};
 use clap::{Args, ValueEnum};
 use codimad_policies::eval::{evaluate_on, Controller};
 use codimad_policies::student::NoiseMode;
-use codimad_sim::{rollout_team, EnvConfig, EpisodeInfo, RolloutSummary, TaskKind, TeamSpec};
+use codimad_sim::{rollout_team, EnvConfig, EpisodeInfo, RolloutSummary, TaskKind};
 use indicatif::{ProgressBar, ProgressStyle};
 
 use crate::backend::{Backend, ServerSpec};
@@ -124,13 +124,13 @@ pub fn run(a: EvalArgs) -> Result<()> {
     );
     for s in seeds {
         let loaded = spec.load_as(a.task, s as u64, a.fused, noise)?;
-        let infos = match (&spec, loaded) {
-            (PolicySpec::Team(kind), _) => {
+        let infos = match (team, loaded) {
+            (Some(team), _) => {
                 anyhow::ensure!(
                     a.server.is_in_process(),
-                    "the {kind:?} team reads the simulation's state: use it with --server in-process"
+                    "the {:?} team reads the simulation's state: use it with --server in-process",
+                    team.kind
                 );
-                let team = team.unwrap_or_else(|| TeamSpec::from(*kind));
                 let cfg = EnvConfig::new(a.task);
                 let progress = |k: usize| bar.inc(k as u64);
                 let (m, seed) = (a.episodes, seed_base(s));

@@ -184,9 +184,9 @@ impl<B: EnvBatch + ?Sized> ClientEnv<B> {
 }
 
 /// The commands of the scripted team `team` for every env of `env` now,
-/// `[M, N, 2]` in world units, norm-clipped to each env's `max_speed` as the
-/// env executes them ([`clip_command`]). The team reads the privileged
-/// simulation state, so `env` must run in this process.
+/// `[M, N, 2]` in world units, norm-clipped to `max_speed` as the env
+/// executes them ([`clip_command`]). The team reads the privileged simulation
+/// state, so `env` must run in this process.
 pub fn scripted_commands(env: &WorkerEnv<'_>, team: ScriptedTeam) -> PolicyResult<Vec<f32>> {
     let vec = env.batch().simulation().ok_or_else(|| {
         PolicyError::Config(
@@ -201,11 +201,16 @@ pub fn scripted_commands(env: &WorkerEnv<'_>, team: ScriptedTeam) -> PolicyResul
         // Copy: the scripted team keeps no state between steps.
         let mut t = team;
         t.act(e, out);
-        let vmax = e.config().common.max_speed;
-        for a in out.chunks_exact_mut(2) {
-            let v = clip_command(Vec2::new(a[0], a[1]), vmax);
-            (a[0], a[1]) = (v.x, v.y);
-        }
     }
-    Ok(act)
+    Ok(clip_norm(act, vec.config().env.common.max_speed))
+}
+
+/// Commands in arena units, each `[vx, vy]` as the env executes it
+/// ([`clip_command`]).
+pub(crate) fn clip_norm(mut act: Vec<f32>, vmax: f32) -> Vec<f32> {
+    for a in act.chunks_exact_mut(2) {
+        let v = clip_command(Vec2::new(a[0], a[1]), vmax);
+        (a[0], a[1]) = (v.x, v.y);
+    }
+    act
 }

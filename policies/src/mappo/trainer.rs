@@ -324,12 +324,12 @@ impl<'a> TrainRun<'a> {
         let demo = cfg.demo_team()?;
         let (m, n, s) = (env.num_envs(), env.n_robots(), env.state_dim());
         let ckpt = spec.out_dir.join("checkpoint");
-        let resuming = spec.resume && ckpt.join("model.json").exists();
-        let done_iters = if resuming {
-            load_state(&ckpt)?.iteration
+        let resumed = if spec.resume && ckpt.join("model.json").exists() {
+            Some(load_state(&ckpt)?)
         } else {
-            0
+            None
         };
+        let done_iters = resumed.as_ref().map_or(0, |s| s.iteration);
         if demo.is_some() && done_iters < cfg.demo_iterations && env.batch().simulation().is_none()
         {
             return Err(PolicyError::Config(
@@ -346,11 +346,12 @@ impl<'a> TrainRun<'a> {
             n_robots: n,
             env: spec.env_cfg.clone(),
         };
-        let (mut model, state) = if resuming {
-            (MappoModel::load(&ckpt)?.0, load_state(&ckpt)?)
-        } else {
-            let model = MappoModel::new(spec.kind, cfg, s, n, spec.seed)?;
-            (model, TrainState::new(spec.seed))
+        let (mut model, state) = match resumed {
+            Some(state) => (MappoModel::load(&ckpt)?.0, state),
+            None => {
+                let model = MappoModel::new(spec.kind, cfg, s, n, spec.seed)?;
+                (model, TrainState::new(spec.seed))
+            }
         };
         model.max_speed = spec.env_cfg.common.max_speed;
         let adam = |lr: f64| AdamParams {
@@ -479,8 +480,8 @@ impl<'a> TrainRun<'a> {
                         .iter()
                         .map(|a| a / vmax)
                         .collect();
-                    let lp = log_density(&u, &mean, &log_std);
-                    (u, lp)
+                    // The warm start's update reads no log-density.
+                    (u, vec![f32::NAN; k])
                 }
                 None => self.sample(&mean, &std, &log_std),
             };
@@ -857,23 +858,6 @@ fn load_state(ckpt: &Path) -> PolicyResult<TrainState> {
         path: p.clone(),
         reason: e.to_string(),
     })
-}
-
-/// The Gaussian log-density of the actions `u` (`[K, 2]`) under the means
-/// `mean` and the per-dimension log standard deviations `log_std`.
-fn log_density(u: &[f32], mean: &[f32], log_std: &[f32]) -> Vec<f32> {
-    let half_ln2pi = 0.5 * (2.0 * std::f32::consts::PI).ln();
-    u.chunks_exact(2)
-        .zip(mean.chunks_exact(2))
-        .map(|(u, mu)| {
-            (0..2)
-                .map(|d| {
-                    let z = (u[d] - mu[d]) / log_std[d].exp();
-                    -0.5 * z * z - log_std[d] - half_ln2pi
-                })
-                .sum()
-        })
-        .collect()
 }
 
 fn ent_of(model: &MappoModel) -> PolicyResult<f64> {

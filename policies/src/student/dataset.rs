@@ -19,14 +19,12 @@ use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
 use candle_core::{DType, Device, Tensor};
-use codimad_sim::{
-    clip_command, EnvConfig, EpisodeInfo, ScriptedTeam, Vec2, View, ViewSet, CELLS, GRID,
-};
+use codimad_sim::{EnvConfig, EpisodeInfo, ScriptedTeam, View, ViewSet, CELLS, GRID};
 use serde::{Deserialize, Serialize};
 
 use codimad_client::EnvBatch;
 
-use crate::envs::{local_env, scripted_commands, ClientEnv, LocalEnv, WorkerEnv};
+use crate::envs::{clip_norm, local_env, scripted_commands, ClientEnv, LocalEnv, WorkerEnv};
 use crate::error::{io_err, PolicyError, PolicyResult};
 use crate::eval::Controller;
 use crate::files::{write_atomic, write_json_atomic};
@@ -611,16 +609,6 @@ where
 /// to `vmax` as the env does.
 fn executed(mean: &[f32], vmax: f32) -> Vec<f32> {
     clip_norm(mean.iter().map(|u| u * vmax).collect(), vmax)
-}
-
-/// Commands in arena units, each `[vx, vy]` as the env executes it
-/// ([`clip_command`]).
-fn clip_norm(mut act: Vec<f32>, vmax: f32) -> Vec<f32> {
-    for a in act.chunks_exact_mut(2) {
-        let v = clip_command(Vec2::new(a[0], a[1]), vmax);
-        (a[0], a[1]) = (v.x, v.y);
-    }
-    act
 }
 
 /// The recording's bookkeeping: what was kept and why not, the action

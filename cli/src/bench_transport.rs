@@ -4,8 +4,11 @@
 //! embedded in this process (loopback, its own runtime), so client and
 //! server share the machine's cores as on one host. With `--link
 //! RATE[,DELAY]` the network transports go through a shaping proxy on
-//! loopback ([`crate::link`]), as across a real link.
+//! loopback ([`crate::link`]), as across a real link. The `*-inflight`
+//! rows split the M envs into `--in-flight` K sessions of M / K, stepped
+//! with their requests in flight together ([`codimad_client::InFlight`]).
 
+use std::collections::BTreeMap;
 use std::io::{Read, Write};
 use std::net::{TcpListener, TcpStream};
 use std::time::{Duration, Instant};
@@ -13,7 +16,9 @@ use std::time::{Duration, Instant};
 use anyhow::{Context, Result};
 use clap::Args;
 use clap::ValueEnum;
-use codimad_client::{EnvBatch, Format, HttpClient, LocalBatch, ObsEncoding, ZenohClient};
+use codimad_client::{
+    EnvBatch, Format, HttpClient, InFlight, LocalBatch, ObsEncoding, SendBatch, ZenohClient,
+};
 use codimad_server::http::{BackgroundOptions, BackgroundServer};
 use codimad_server::zenoh::NetConfig;
 use codimad_server::CreateBatch;
@@ -52,6 +57,17 @@ pub struct TransportBenchArgs {
     /// 1 Gbit/s, 0.25 ms link: the time a server idles between two steps).
     #[arg(long, default_value_t = 1000, value_parser = clap::value_parser!(u64).range(1..=1_000_000))]
     idle_us: u64,
+    /// K of the `*-inflight` rows: the M envs are K sessions of M / K
+    /// (M must be a multiple of K), each with one step request in flight
+    /// while the others' answers are read. Those rows are left out at an M
+    /// that K does not divide (M = 1 for K > 1).
+    #[arg(long, default_value_t = 2, value_parser = clap::value_parser!(u32).range(1..=64))]
+    in_flight: u32,
+    /// Print each row's CPU per env-step by thread (rayon's pool `codimad`,
+    /// the clients' `main`, the shaping proxy's `link-*`, zenoh's and the
+    /// HTTP server's threads): where the time goes.
+    #[arg(long)]
+    threads: bool,
     /// Print one JSON object `{"results": [...]}` as the last line.
     #[arg(long)]
     json: bool,
@@ -77,6 +93,10 @@ enum Transport {
     ZenohPacked,
     /// zenoh with JSON bodies.
     ZenohJson,
+    /// HTTP, `packed` views, K sessions of M / K in flight together.
+    HttpPackedInflight,
+    /// zenoh, `packed` views, K sessions of M / K in flight together.
+    ZenohPackedInflight,
     /// A bare TCP round trip of the `f32` step answer's size: the floor of
     /// any TCP transport.
     TcpFloor,
@@ -95,6 +115,8 @@ impl Transport {
             Transport::Zenoh => "zenoh",
             Transport::ZenohPacked => "zenoh-packed",
             Transport::ZenohJson => "zenoh-json",
+            Transport::HttpPackedInflight => "http-packed-inflight",
+            Transport::ZenohPackedInflight => "zenoh-packed-inflight",
             Transport::TcpFloor => "tcp-floor",
             Transport::TcpFloorPacked => "tcp-floor-packed",
         }
@@ -102,6 +124,13 @@ impl Transport {
 
     fn is_json(self) -> bool {
         matches!(self, Transport::HttpJson | Transport::ZenohJson)
+    }
+
+    fn is_inflight(self) -> bool {
+        matches!(
+            self,
+            Transport::HttpPackedInflight | Transport::ZenohPackedInflight
+        )
     }
 }
 
@@ -155,16 +184,38 @@ fn percentile(sorted: &[f64], p: f64) -> f64 {
     sorted[i.min(sorted.len() - 1)]
 }
 
-/// What a run steps: a batch through one back end, or the TCP floor.
+/// What a run steps: a batch through one back end, K batches in flight,
+/// or the TCP floor.
 enum Stepper {
     Batch(Box<dyn EnvBatch>, Vec<f32>),
+    /// The pool, each batch's actions, the batch whose answer comes next.
+    InFlight(InFlight, Vec<Vec<f32>>, usize),
     Floor(TcpFloor),
 }
 
 impl Stepper {
+    /// K batches in flight: every one primed with its first request.
+    fn in_flight(batches: Vec<SendBatch>) -> Result<Self> {
+        let actions: Vec<Vec<f32>> = batches.iter().map(|b| bench_actions(b.as_ref())).collect();
+        let mut pool = InFlight::new(batches)?;
+        for (k, a) in actions.iter().enumerate() {
+            pool.send(k, a.clone())?;
+        }
+        Ok(Stepper::InFlight(pool, actions, 0))
+    }
+
+    /// One step: of the batch, of the next batch of the pool (its answer,
+    /// then its next request), or a floor round trip.
     fn step(&mut self) -> Result<()> {
         match self {
             Stepper::Batch(b, actions) => b.step(actions).map(|_| ()).context("step"),
+            Stepper::InFlight(pool, actions, next) => {
+                let k = *next;
+                pool.recv(k).context("in-flight step")?;
+                pool.send(k, actions[k].clone())?;
+                *next = (k + 1) % pool.len();
+                Ok(())
+            }
             Stepper::Floor(f) => f.round_trip().context("tcp-floor round trip"),
         }
     }
@@ -174,16 +225,67 @@ impl Stepper {
 struct Run {
     name: &'static str,
     m: usize,
+    /// Env-steps of one timed step: M, or M / K for the in-flight rows.
+    per_step: usize,
     stepper: Stepper,
     steps: usize,
     /// Slept before each timed step, outside the timing.
     idle: Duration,
     lat_us: Vec<f64>,
     secs: f64,
+    /// CPU seconds of the whole process (server, proxy, client) during the
+    /// timed steps; `None` where `/proc/self/stat` cannot be read.
+    cpu_s: Option<f64>,
+    /// The same per thread name (see [`thread_cpu`]).
+    threads: BTreeMap<String, f64>,
+}
+
+/// CPU seconds so far of each thread of this process, summed by name with
+/// trailing numbers cut (`link-up-tx`, `rx`, ...); threads without a name of
+/// their own carry the process's (`codimad`: rayon's pool, which steps
+/// and packs), and the calling thread (the clients) is `main`.
+fn thread_cpu() -> BTreeMap<String, f64> {
+    let mut out = BTreeMap::new();
+    let me = std::process::id().to_string();
+    let Ok(dir) = std::fs::read_dir("/proc/self/task") else {
+        return out;
+    };
+    for e in dir.flatten() {
+        let tid = e.file_name().to_string_lossy().into_owned();
+        let Ok(stat) = std::fs::read_to_string(e.path().join("stat")) else {
+            continue;
+        };
+        let (Some(l), Some(r)) = (stat.find('('), stat.rfind(')')) else {
+            continue;
+        };
+        let name = if tid == me {
+            "main".to_string()
+        } else {
+            stat[l + 1..r]
+                .trim_end_matches(|c: char| c.is_ascii_digit() || c == '-' || c == '_')
+                .to_string()
+        };
+        let f: Vec<&str> = stat[r + 1..].split_whitespace().collect();
+        let ticks = |i: usize| f.get(i).and_then(|v| v.parse::<u64>().ok()).unwrap_or(0);
+        *out.entry(name).or_insert(0.0) += (ticks(11) + ticks(12)) as f64 / 100.0;
+    }
+    out
+}
+
+/// CPU time (user + system) of this process so far, in seconds, from
+/// `/proc/self/stat` (in ticks of 1/100 s, Linux's `USER_HZ`).
+fn process_cpu_s() -> Option<f64> {
+    let stat = std::fs::read_to_string("/proc/self/stat").ok()?;
+    // The fields after the command name (which may hold spaces): state is
+    // the first, utime and stime the 12th and 13th.
+    let rest = &stat[stat.rfind(')')? + 1..];
+    let f: Vec<&str> = rest.split_whitespace().collect();
+    let ticks = f.get(11)?.parse::<u64>().ok()? + f.get(12)?.parse::<u64>().ok()?;
+    Some(ticks as f64 / 100.0)
 }
 
 /// The commands every row steps with.
-fn bench_actions(batch: &dyn EnvBatch) -> Vec<f32> {
+fn bench_actions(batch: &(dyn EnvBatch + '_)) -> Vec<f32> {
     let len = batch.num_envs() * batch.n_robots() * 2;
     let max = batch.action_space().high;
     (0..len)
@@ -198,6 +300,19 @@ impl Run {
         Self::new(name, m, Stepper::Batch(batch, actions), steps)
     }
 
+    /// A row of K batches of `m / K` envs in flight.
+    fn in_flight(
+        name: &'static str,
+        m: usize,
+        batches: Vec<SendBatch>,
+        steps: usize,
+    ) -> Result<Self> {
+        let k = batches.len();
+        let mut run = Self::new(name, m, Stepper::in_flight(batches)?, steps * k)?;
+        run.per_step = m / k;
+        Ok(run)
+    }
+
     fn new(name: &'static str, m: usize, mut stepper: Stepper, steps: usize) -> Result<Self> {
         for _ in 0..steps / 10 + 5 {
             stepper.step().context("warm-up")?;
@@ -205,16 +320,20 @@ impl Run {
         Ok(Self {
             name,
             m,
+            per_step: m,
             stepper,
             steps,
             idle: Duration::ZERO,
             lat_us: Vec::with_capacity(steps),
             secs: 0.0,
+            cpu_s: Some(0.0),
+            threads: BTreeMap::new(),
         })
     }
 
     /// Times `n` more steps (the rate counts the steps' own time only).
     fn time(&mut self, n: usize) -> Result<()> {
+        let (cpu0, threads0) = (process_cpu_s(), thread_cpu());
         for _ in 0..n {
             if !self.idle.is_zero() {
                 std::thread::sleep(self.idle);
@@ -225,18 +344,35 @@ impl Run {
             self.secs += secs;
             self.lat_us.push(secs * 1e6);
         }
+        self.cpu_s = match (self.cpu_s, cpu0, process_cpu_s()) {
+            (Some(total), Some(a), Some(b)) => Some(total + (b - a)),
+            _ => None,
+        };
+        for (name, secs) in thread_cpu() {
+            let before = threads0.get(&name).copied().unwrap_or(0.0);
+            *self.threads.entry(name).or_insert(0.0) += secs - before;
+        }
         Ok(())
     }
 
     fn result(mut self) -> serde_json::Value {
         self.lat_us.sort_by(f64::total_cmp);
-        let sps = (self.lat_us.len() * self.m) as f64 / self.secs;
+        let env_steps = (self.lat_us.len() * self.per_step) as f64;
+        let sps = env_steps / self.secs;
+        // Idle sleeps (in-process-idle) fall outside `time`'s steps but
+        // inside its CPU window; a sleep costs no CPU.
+        let cpu_us = self.cpu_s.map(|c| c * 1e6 / env_steps);
         let (p50, p99) = (
             percentile(&self.lat_us, 0.5),
             percentile(&self.lat_us, 0.99),
         );
         serde_json::json!({
-            "transport": self.name, "envs": self.m, "steps_per_s": sps, "p50_us": p50, "p99_us": p99,
+            "transport": self.name, "envs": self.m, "envs_per_request": self.per_step, "steps_per_s": sps, "p50_us": p50, "p99_us": p99,
+            "cpu_us_per_env_step": cpu_us,
+            "cpu_us_per_env_step_by_thread": self.threads.iter()
+                .filter(|(_, s)| **s > 0.0)
+                .map(|(n, s)| (n.clone(), serde_json::json!(s * 1e6 / env_steps)))
+                .collect::<serde_json::Map<_, _>>(),
         })
     }
 }
@@ -316,8 +452,9 @@ impl Clients {
         })
     }
 
-    /// The row of `t` for batches of `req`, `n` timed steps.
-    fn run(&self, t: Transport, req: &CreateBatch, n: usize) -> Result<Run> {
+    /// The row of `t` for batches of `req`, `n` timed steps (`k` sessions
+    /// in flight for the in-flight rows).
+    fn run(&self, t: Transport, req: &CreateBatch, n: usize, k: usize) -> Result<Run> {
         let packed = CreateBatch {
             obs_encoding: ObsEncoding::Packed,
             ..req.clone()
@@ -333,6 +470,21 @@ impl Clients {
             Transport::Zenoh => Box::new(self.zenoh.create(req, st)?),
             Transport::ZenohPacked => Box::new(self.zenoh.create(&packed, st)?),
             Transport::ZenohJson => Box::new(self.zenoh.create(req, Format::Json)?),
+            Transport::HttpPackedInflight | Transport::ZenohPackedInflight => {
+                let part = CreateBatch {
+                    num_envs: req.num_envs / k,
+                    ..packed
+                };
+                let batches = (0..k)
+                    .map(|_| -> Result<SendBatch> {
+                        Ok(match t {
+                            Transport::HttpPackedInflight => Box::new(self.http.create(&part, st)?),
+                            _ => Box::new(self.zenoh.create(&part, st)?),
+                        })
+                    })
+                    .collect::<Result<Vec<_>>>()?;
+                return Run::in_flight(t.name(), req.num_envs, batches, n);
+            }
             Transport::TcpFloor | Transport::TcpFloorPacked => {
                 let enc = match t {
                     Transport::TcpFloor => ObsEncoding::F32,
@@ -364,6 +516,7 @@ pub fn run(a: TransportBenchArgs) -> Result<()> {
         a.task
     );
     let idle = Duration::from_micros(a.idle_us);
+    let k = a.in_flight as usize;
     let mut results = Vec::new();
     for m in sizes {
         // A shaped link is slow per step: fewer steps by default.
@@ -388,12 +541,19 @@ pub fn run(a: TransportBenchArgs) -> Result<()> {
             .copied()
             .filter(|t| wanted(*t))
         {
+            if t.is_inflight() && m % k != 0 {
+                println!(
+                    "{}: left out at M={m} (not a multiple of --in-flight {k})",
+                    t.name()
+                );
+                continue;
+            }
             let n = if t.is_json() {
                 (steps / 4).max(20)
             } else {
                 steps
             };
-            let mut run = clients.run(t, &req, n)?;
+            let mut run = clients.run(t, &req, n, k)?;
             if t == Transport::InProcessIdle {
                 run.idle = idle;
             }
@@ -411,12 +571,16 @@ pub fn run(a: TransportBenchArgs) -> Result<()> {
         for r in runs {
             let r = r.result();
             println!(
-                "{:<12} M={m:<4} {:>10.0} env-steps/s  p50 {:>8.0} us  p99 {:>8.0} us",
+                "{:<12} M={m:<4} {:>10.0} env-steps/s  p50 {:>8.0} us  p99 {:>8.0} us  cpu {:>6.1} us/env-step",
                 r["transport"].as_str().unwrap_or(""),
                 r["steps_per_s"].as_f64().unwrap_or(0.0),
                 r["p50_us"].as_f64().unwrap_or(0.0),
                 r["p99_us"].as_f64().unwrap_or(0.0),
+                r["cpu_us_per_env_step"].as_f64().unwrap_or(f64::NAN),
             );
+            if a.threads {
+                print_threads(&r);
+            }
             results.push(r);
         }
         print_ratios(&results, m);
@@ -430,6 +594,21 @@ pub fn run(a: TransportBenchArgs) -> Result<()> {
     Ok(())
 }
 
+/// One row's CPU by thread, largest first, in µs per env-step.
+fn print_threads(r: &serde_json::Value) {
+    let mut by: Vec<(String, f64)> = r["cpu_us_per_env_step_by_thread"]
+        .as_object()
+        .map(|m| {
+            m.iter()
+                .map(|(k, v)| (k.clone(), v.as_f64().unwrap_or(0.0)))
+                .collect()
+        })
+        .unwrap_or_default();
+    by.sort_by(|a, b| b.1.total_cmp(&a.1));
+    let parts: Vec<String> = by.iter().map(|(k, v)| format!("{k} {v:.1}")).collect();
+    println!("    cpu by thread (us/env-step): {}", parts.join(", "));
+}
+
 /// How each transport compares with in-process at M = `m`, and the most a
 /// TCP transport could reach (the bare TCP floor).
 fn print_ratios(results: &[serde_json::Value], m: usize) {
@@ -437,12 +616,25 @@ fn print_ratios(results: &[serde_json::Value], m: usize) {
         .iter()
         .find(|r| r["transport"] == "in-process" && r["envs"] == m)
         .and_then(|r| r["steps_per_s"].as_f64());
+    let base_cpu = results
+        .iter()
+        .find(|r| r["transport"] == "in-process" && r["envs"] == m)
+        .and_then(|r| r["cpu_us_per_env_step"].as_f64());
     if let Some(base) = base {
         for r in results.iter().filter(|r| {
             r["envs"] == m && r["transport"] != "in-process" && r["transport"] != "tcp-floor"
         }) {
+            // With server, link and client on this host's cores, a row
+            // whose env-step costs c CPU reaches at most base_cpu / c of
+            // in-process (which keeps the cores busy with the step alone).
+            let cpu = match (base_cpu, r["cpu_us_per_env_step"].as_f64()) {
+                (Some(b), Some(c)) if c > 0.0 => {
+                    format!(" (CPU {c:.1} us/env-step, {:.2}x in-process's)", c / b)
+                }
+                _ => String::new(),
+            };
             println!(
-                "  {:<12} {:>5.1} % of in-process at M={m}",
+                "  {:<12} {:>5.1} % of in-process at M={m}{cpu}",
                 r["transport"].as_str().unwrap_or(""),
                 100.0 * r["steps_per_s"].as_f64().unwrap_or(0.0) / base
             );

@@ -144,6 +144,63 @@ fn bench_transport_rows_include_the_idle_step_and_refuse_a_zero_gap() {
 }
 
 #[test]
+fn bench_transport_in_flight_rows_step_m_envs_as_k_sessions() {
+    let args = [
+        "bench",
+        "transport",
+        "--task",
+        "coverage",
+        "--envs",
+        "4",
+        "--steps",
+        "10",
+        "--rounds",
+        "1",
+        "--in-flight",
+        "2",
+        "--only",
+        "in-process,http-packed-inflight,zenoh-packed-inflight",
+        "--threads",
+        "--json",
+    ];
+    let out = codimad(&args);
+    let text = String::from_utf8_lossy(&out.stdout).into_owned();
+    assert!(text.contains("cpu by thread"), "{text}");
+    let v = last_json(&out);
+    let rows = v["results"].as_array().expect("results");
+    let names: Vec<&str> = rows
+        .iter()
+        .filter_map(|r| r["transport"].as_str())
+        .collect();
+    assert_eq!(
+        names,
+        [
+            "in-process",
+            "http-packed-inflight",
+            "zenoh-packed-inflight"
+        ]
+    );
+    for r in rows {
+        assert_eq!(r["envs"], 4, "{r}");
+        assert!(r["steps_per_s"].as_f64().unwrap() > 0.0, "{r}");
+        assert!(r["cpu_us_per_env_step"].as_f64().unwrap() >= 0.0, "{r}");
+        assert!(r["cpu_us_per_env_step_by_thread"].is_object(), "{r}");
+    }
+    assert_eq!(rows[0]["envs_per_request"], 4);
+    assert_eq!(rows[1]["envs_per_request"], 2);
+    assert_eq!(rows[2]["envs_per_request"], 2);
+    // An M that K does not divide leaves the rows out, and says so.
+    let mut odd = args.to_vec();
+    odd[5] = "3";
+    let out = codimad(&odd);
+    assert!(out.status.success());
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(text.contains("left out at M=3"), "{text}");
+    let v = last_json(&out);
+    assert_eq!(v["results"].as_array().map(Vec::len), Some(1), "{v}");
+}
+
+#[test]
 fn bench_env_json_has_the_documented_keys() {
     let v = last_json(&codimad(&[
         "bench", "env", "--task", "pursuit", "--envs", "4", "--steps", "20", "--json",

@@ -23,12 +23,15 @@
 //! - [`zenoh`] (feature `zenoh`, on by default): [`ZenohClient`] and
 //!   [`ZenohBatch`], the zenoh back end, and [`discover`] for the servers of
 //!   a zenoh network.
+//! - [`inflight`]: [`InFlight`], several batches with their step requests
+//!   in flight together (double-buffered stepping across a link).
 //! - [`ClientError`]: every failure, with the server's code and message.
 //!
 //! The protocol (wire types, codec, error codes) is the `codimad-proto`
 //! crate, which the server shares; this crate does not depend on the server.
 
 pub mod http;
+pub mod inflight;
 pub mod local;
 #[cfg(feature = "zenoh")]
 pub mod zenoh;
@@ -44,6 +47,7 @@ pub use codimad_proto::{
     StepOutput, Tensor, ViewSpec,
 };
 pub use http::{HttpBatch, HttpClient};
+pub use inflight::{InFlight, SendBatch};
 pub use local::LocalBatch;
 
 /// Everything a client call can fail with.
@@ -67,6 +71,10 @@ pub enum ClientError {
     /// The answer could not be read.
     #[error("protocol error: {0}")]
     Protocol(String),
+    /// The call does not fit the state of the object it was made on (a
+    /// receive with no request in flight, a batch index out of range).
+    #[error("usage error: {0}")]
+    Usage(String),
     /// A local file operation of a batch failed (a decorator saving
     /// episodes, for example).
     #[error("i/o error: {0}")]

@@ -166,3 +166,60 @@ fn creation_equals_reset_with_the_creation_seeds() {
         assert_eq!(fresh.step(&a).unwrap(), reset.step(&a).unwrap(), "step {t}");
     }
 }
+
+/// Remote batches with their requests in flight together (`InFlight`, as
+/// the `*-inflight` rows of `bench transport` step them): the answers are
+/// the in-process batch's, over HTTP and zenoh, `f32` and `packed`.
+#[test]
+fn batches_in_flight_over_http_and_zenoh_are_bitwise_equal() {
+    use codimad_client::{InFlight, SendBatch};
+    let server = start_dual_server();
+    let client = HttpClient::new(&server.url());
+    let zclient = zenoh_client(&server, None);
+    let mut req = CreateBatch::new(TaskKind::BoxPushing, 2);
+    req.seed = 9;
+    req.autoreset = AutoresetMode::SameStep;
+    let packed = CreateBatch {
+        obs_encoding: ObsEncoding::Packed,
+        ..req.clone()
+    };
+    let batches: Vec<SendBatch> = vec![
+        Box::new(client.create(&packed, Format::Safetensors).unwrap()),
+        Box::new(zclient.create(&packed, Format::Safetensors).unwrap()),
+        Box::new(zclient.create(&req, Format::Safetensors).unwrap()),
+        Box::new(client.create(&req, Format::Safetensors).unwrap()),
+    ];
+    let k = batches.len();
+    let mut pool = InFlight::new(batches).unwrap();
+    let mut local = LocalBatch::new(req.clone()).unwrap();
+    let seeds = [5, 6];
+    let first = local.reset(Some(&seeds), None).unwrap();
+    let len = 2 * local.n_robots() * 2;
+    let max = local.action_space().high;
+    let mut rng = Mix(9);
+    let plan: Vec<Vec<f32>> = (0..STEPS).map(|_| rng.actions(len, max * 1.2)).collect();
+    let mut want = Vec::new();
+    for a in &plan {
+        want.push(local.step(a).unwrap());
+    }
+    for j in 0..k {
+        assert_eq!(pool.reset(j, Some(&seeds), None).unwrap(), first);
+        pool.send(j, plan[0].clone()).unwrap();
+    }
+    for t in 0..STEPS {
+        for j in 0..k {
+            let got = pool.recv(j).unwrap();
+            assert_eq!(bits(&got), bits(&want[t]), "step {t}, batch {j}");
+            assert_eq!(got, want[t], "step {t}, batch {j}");
+            if t + 1 < STEPS {
+                pool.send(j, plan[t + 1].clone()).unwrap();
+            }
+        }
+    }
+    assert!(
+        want.iter().any(|o| !o.final_obs.is_empty()),
+        "the run must cross an episode end"
+    );
+    drop(pool);
+    assert_eq!(server.service.session_count(), 0, "dropped batches close");
+}

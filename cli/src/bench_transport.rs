@@ -64,8 +64,9 @@ pub struct TransportBenchArgs {
     #[arg(long, default_value_t = 2, value_parser = clap::value_parser!(u32).range(1..=64))]
     in_flight: u32,
     /// Print each row's CPU per env-step by thread (rayon's pool `codimad`,
-    /// the clients' `main`, the shaping proxy's `link-*`, zenoh's and the
-    /// HTTP server's threads): where the time goes.
+    /// the clients' `main`, the in-flight workers `inflight`, the shaping
+    /// proxy's `link-*`, zenoh's and the HTTP server's threads): where the
+    /// time goes.
     #[arg(long)]
     threads: bool,
     /// Print one JSON object `{"results": [...]}` as the last line.
@@ -188,34 +189,79 @@ fn percentile(sorted: &[f64], p: f64) -> f64 {
 /// or the TCP floor.
 enum Stepper {
     Batch(Box<dyn EnvBatch>, Vec<f32>),
-    /// The pool, each batch's actions, the batch whose answer comes next.
-    InFlight(InFlight, Vec<Vec<f32>>, usize),
+    InFlight(Pipeline),
     Floor(TcpFloor),
 }
 
-impl Stepper {
-    /// K batches in flight: every one primed with its first request.
-    fn in_flight(batches: Vec<SendBatch>) -> Result<Self> {
-        let actions: Vec<Vec<f32>> = batches.iter().map(|b| bench_actions(b.as_ref())).collect();
-        let mut pool = InFlight::new(batches)?;
-        for (k, a) in actions.iter().enumerate() {
-            pool.send(k, a.clone())?;
+/// K batches in flight: each batch's actions, the batch whose answer comes
+/// next, and how many requests the current turn still sends.
+struct Pipeline {
+    pool: InFlight,
+    actions: Vec<Vec<f32>>,
+    next: usize,
+    to_send: usize,
+}
+
+impl Pipeline {
+    /// Primes up to K batches for a turn of `n` answers; the turn sends
+    /// exactly `n` requests, so its `n` answers leave nothing in flight
+    /// (the next turn, or another row's, is not charged for them).
+    fn begin(&mut self, n: usize) -> Result<()> {
+        let k = self.pool.len();
+        self.to_send = n;
+        for j in 0..k.min(n) {
+            self.send((self.next + j) % k)?;
         }
-        Ok(Stepper::InFlight(pool, actions, 0))
+        Ok(())
     }
 
-    /// One step: of the batch, of the next batch of the pool (its answer,
-    /// then its next request), or a floor round trip.
+    fn send(&mut self, k: usize) -> Result<()> {
+        let a = self.actions.get(k).cloned().unwrap_or_default();
+        self.pool.send(k, a)?;
+        self.to_send = self.to_send.saturating_sub(1);
+        Ok(())
+    }
+
+    /// The next batch's answer, and its next request while the turn has any.
+    fn step(&mut self) -> Result<()> {
+        let k = self.next;
+        self.pool.recv(k).context("in-flight step")?;
+        if self.to_send > 0 {
+            self.send(k)?;
+        }
+        self.next = (k + 1) % self.pool.len();
+        Ok(())
+    }
+}
+
+impl Stepper {
+    /// K batches in flight, batch k stepping its slice of the `[M, N, 2]`
+    /// `actions`, nothing sent yet.
+    fn in_flight(batches: Vec<SendBatch>, actions: &[f32]) -> Result<Self> {
+        let per = actions.len() / batches.len().max(1);
+        let actions = actions.chunks(per.max(1)).map(<[f32]>::to_vec).collect();
+        Ok(Stepper::InFlight(Pipeline {
+            pool: InFlight::new(batches)?,
+            actions,
+            next: 0,
+            to_send: 0,
+        }))
+    }
+
+    /// Before a turn of `n` steps (the in-flight rows prime their batches).
+    fn begin(&mut self, n: usize) -> Result<()> {
+        match self {
+            Stepper::InFlight(p) => p.begin(n),
+            Stepper::Batch(..) | Stepper::Floor(_) => Ok(()),
+        }
+    }
+
+    /// One step: of the batch, of the next batch of the pool, or a floor
+    /// round trip.
     fn step(&mut self) -> Result<()> {
         match self {
             Stepper::Batch(b, actions) => b.step(actions).map(|_| ()).context("step"),
-            Stepper::InFlight(pool, actions, next) => {
-                let k = *next;
-                pool.recv(k).context("in-flight step")?;
-                pool.send(k, actions[k].clone())?;
-                *next = (k + 1) % pool.len();
-                Ok(())
-            }
+            Stepper::InFlight(p) => p.step(),
             Stepper::Floor(f) => f.round_trip().context("tcp-floor round trip"),
         }
     }
@@ -243,7 +289,8 @@ struct Run {
 /// CPU seconds so far of each thread of this process, summed by name with
 /// trailing numbers cut (`link-up-tx`, `rx`, ...); threads without a name of
 /// their own carry the process's (`codimad`: rayon's pool, which steps
-/// and packs), and the calling thread (the clients) is `main`.
+/// and packs), the calling thread (the clients) is `main`, the in-flight
+/// pool's workers `inflight`.
 fn thread_cpu() -> BTreeMap<String, f64> {
     let mut out = BTreeMap::new();
     let me = std::process::id().to_string();
@@ -261,11 +308,12 @@ fn thread_cpu() -> BTreeMap<String, f64> {
         let name = if tid == me {
             "main".to_string()
         } else {
-            stat[l + 1..r]
+            stat.get(l + 1..r)
+                .unwrap_or("")
                 .trim_end_matches(|c: char| c.is_ascii_digit() || c == '-' || c == '_')
                 .to_string()
         };
-        let f: Vec<&str> = stat[r + 1..].split_whitespace().collect();
+        let f: Vec<&str> = stat.get(r + 1..).unwrap_or("").split_whitespace().collect();
         let ticks = |i: usize| f.get(i).and_then(|v| v.parse::<u64>().ok()).unwrap_or(0);
         *out.entry(name).or_insert(0.0) += (ticks(11) + ticks(12)) as f64 / 100.0;
     }
@@ -278,7 +326,7 @@ fn process_cpu_s() -> Option<f64> {
     let stat = std::fs::read_to_string("/proc/self/stat").ok()?;
     // The fields after the command name (which may hold spaces): state is
     // the first, utime and stime the 12th and 13th.
-    let rest = &stat[stat.rfind(')')? + 1..];
+    let rest = stat.get(stat.rfind(')')? + 1..)?;
     let f: Vec<&str> = rest.split_whitespace().collect();
     let ticks = f.get(11)?.parse::<u64>().ok()? + f.get(12)?.parse::<u64>().ok()?;
     Some(ticks as f64 / 100.0)
@@ -286,9 +334,15 @@ fn process_cpu_s() -> Option<f64> {
 
 /// The commands every row steps with.
 fn bench_actions(batch: &(dyn EnvBatch + '_)) -> Vec<f32> {
-    let len = batch.num_envs() * batch.n_robots() * 2;
-    let max = batch.action_space().high;
-    (0..len)
+    actions_for(
+        batch.num_envs() * batch.n_robots(),
+        batch.action_space().high,
+    )
+}
+
+/// The bench's commands for `robots` robots in all (M × N) at `max` speed.
+fn actions_for(robots: usize, max: f32) -> Vec<f32> {
+    (0..robots * 2)
         .map(|i| ((i % 7) as f32 - 3.0) / 3.0 * max)
         .collect()
 }
@@ -300,21 +354,28 @@ impl Run {
         Self::new(name, m, Stepper::Batch(batch, actions), steps)
     }
 
-    /// A row of K batches of `m / K` envs in flight.
+    /// A row of K batches of `m / K` envs in flight, stepping the slices
+    /// of the lockstep rows' actions for the same M envs.
     fn in_flight(
         name: &'static str,
         m: usize,
         batches: Vec<SendBatch>,
         steps: usize,
     ) -> Result<Self> {
-        let k = batches.len();
-        let mut run = Self::new(name, m, Stepper::in_flight(batches)?, steps * k)?;
+        let k = batches.len().max(1);
+        let (n, max) = batches
+            .first()
+            .map_or((0, 0.0), |b| (b.n_robots(), b.action_space().high));
+        let stepper = Stepper::in_flight(batches, &actions_for(m * n, max))?;
+        let mut run = Self::new(name, m, stepper, steps * k)?;
         run.per_step = m / k;
         Ok(run)
     }
 
     fn new(name: &'static str, m: usize, mut stepper: Stepper, steps: usize) -> Result<Self> {
-        for _ in 0..steps / 10 + 5 {
+        let warm = steps / 10 + 5;
+        stepper.begin(warm).context("warm-up")?;
+        for _ in 0..warm {
             stepper.step().context("warm-up")?;
         }
         Ok(Self {
@@ -334,6 +395,10 @@ impl Run {
     /// Times `n` more steps (the rate counts the steps' own time only).
     fn time(&mut self, n: usize) -> Result<()> {
         let (cpu0, threads0) = (process_cpu_s(), thread_cpu());
+        // Priming counts in the rate (not in a step's latency).
+        let t = Instant::now();
+        self.stepper.begin(n)?;
+        self.secs += t.elapsed().as_secs_f64();
         for _ in 0..n {
             if !self.idle.is_zero() {
                 std::thread::sleep(self.idle);
@@ -452,6 +517,27 @@ impl Clients {
         })
     }
 
+    /// The M envs of `req` as `k` sessions of M / k over `t`'s transport:
+    /// session j holds envs j·M/k.. of the lockstep batch (its seeds start
+    /// there), so the in-flight rows play the same episodes as the others.
+    fn parts(&self, t: Transport, req: &CreateBatch, k: usize) -> Result<Vec<SendBatch>> {
+        let per = req.num_envs / k.max(1);
+        (0..k)
+            .map(|j| -> Result<SendBatch> {
+                let part = CreateBatch {
+                    num_envs: per,
+                    seed: req.seed.wrapping_add((j * per) as u64),
+                    ..req.clone()
+                };
+                let st = Format::Safetensors;
+                Ok(match t {
+                    Transport::HttpPackedInflight => Box::new(self.http.create(&part, st)?),
+                    _ => Box::new(self.zenoh.create(&part, st)?),
+                })
+            })
+            .collect()
+    }
+
     /// The row of `t` for batches of `req`, `n` timed steps (`k` sessions
     /// in flight for the in-flight rows).
     fn run(&self, t: Transport, req: &CreateBatch, n: usize, k: usize) -> Result<Run> {
@@ -471,18 +557,7 @@ impl Clients {
             Transport::ZenohPacked => Box::new(self.zenoh.create(&packed, st)?),
             Transport::ZenohJson => Box::new(self.zenoh.create(req, Format::Json)?),
             Transport::HttpPackedInflight | Transport::ZenohPackedInflight => {
-                let part = CreateBatch {
-                    num_envs: req.num_envs / k,
-                    ..packed
-                };
-                let batches = (0..k)
-                    .map(|_| -> Result<SendBatch> {
-                        Ok(match t {
-                            Transport::HttpPackedInflight => Box::new(self.http.create(&part, st)?),
-                            _ => Box::new(self.zenoh.create(&part, st)?),
-                        })
-                    })
-                    .collect::<Result<Vec<_>>>()?;
+                let batches = self.parts(t, &packed, k)?;
                 return Run::in_flight(t.name(), req.num_envs, batches, n);
             }
             Transport::TcpFloor | Transport::TcpFloorPacked => {
@@ -500,12 +575,14 @@ impl Clients {
 
 /// Runs the benchmark.
 pub fn run(a: TransportBenchArgs) -> Result<()> {
-    let wanted = |t: Transport| a.only.is_empty() || a.only.contains(&t);
     let sizes = match a.envs {
         Some(0) => anyhow::bail!("--envs must be at least 1"),
         Some(m) => vec![m],
         None => vec![1, 64],
     };
+    if a.steps == Some(0) {
+        anyhow::bail!("--steps must be at least 1");
+    }
     let clients = Clients::connect(a.link)?;
     let threads = std::env::var("RAYON_NUM_THREADS").unwrap_or_default();
     let link = a.link.map_or("loopback, no shaping".to_string(), |l| {
@@ -515,15 +592,8 @@ pub fn run(a: TransportBenchArgs) -> Result<()> {
         "task {}, student view, server in this process ({link}), RAYON_NUM_THREADS={threads}",
         a.task
     );
-    let idle = Duration::from_micros(a.idle_us);
-    let k = a.in_flight as usize;
     let mut results = Vec::new();
     for m in sizes {
-        // A shaped link is slow per step: fewer steps by default.
-        let default = if a.link.is_some() { 1000 } else { 3000 };
-        let steps = a
-            .steps
-            .unwrap_or((default / m.max(1)).clamp(default / 10, default));
         let req = CreateBatch::new(a.task, m);
         let (f32_bytes, packed_bytes) = (
             answer_bytes(&req, ObsEncoding::F32)?,
@@ -535,43 +605,9 @@ pub fn run(a: TransportBenchArgs) -> Result<()> {
             packed_bytes as f64 / m as f64,
             f32_bytes as f64 / packed_bytes as f64
         );
-        let mut runs = Vec::new();
-        for t in Transport::value_variants()
-            .iter()
-            .copied()
-            .filter(|t| wanted(*t))
-        {
-            if t.is_inflight() && m % k != 0 {
-                println!(
-                    "{}: left out at M={m} (not a multiple of --in-flight {k})",
-                    t.name()
-                );
-                continue;
-            }
-            let n = if t.is_json() {
-                (steps / 4).max(20)
-            } else {
-                steps
-            };
-            let mut run = clients.run(t, &req, n, k)?;
-            if t == Transport::InProcessIdle {
-                run.idle = idle;
-            }
-            runs.push(run);
-        }
-        // Interleaved: every transport gets a slice of every round, so a
-        // slow spell of the machine falls on all of them alike.
-        let rounds = a.rounds as usize;
-        for round in 0..rounds {
-            for r in &mut runs {
-                let done = r.steps * round / rounds;
-                r.time(r.steps * (round + 1) / rounds - done)?;
-            }
-        }
-        for r in runs {
-            let r = r.result();
+        for r in rows_at(&a, &clients, &req)? {
             println!(
-                "{:<12} M={m:<4} {:>10.0} env-steps/s  p50 {:>8.0} us  p99 {:>8.0} us  cpu {:>6.1} us/env-step",
+                "{:<22} M={m:<4} {:>10.0} env-steps/s  p50 {:>8.0} us  p99 {:>8.0} us  cpu {:>6.1} us/env-step",
                 r["transport"].as_str().unwrap_or(""),
                 r["steps_per_s"].as_f64().unwrap_or(0.0),
                 r["p50_us"].as_f64().unwrap_or(0.0),
@@ -592,6 +628,55 @@ pub fn run(a: TransportBenchArgs) -> Result<()> {
         );
     }
     Ok(())
+}
+
+/// Every wanted row at the M of `req`, timed in interleaved rounds.
+fn rows_at(
+    a: &TransportBenchArgs,
+    clients: &Clients,
+    req: &CreateBatch,
+) -> Result<Vec<serde_json::Value>> {
+    let m = req.num_envs;
+    let k = a.in_flight as usize;
+    // A shaped link is slow per step: fewer steps by default.
+    let default = if a.link.is_some() { 1000 } else { 3000 };
+    let steps = a
+        .steps
+        .unwrap_or((default / m.max(1)).clamp(default / 10, default));
+    let mut runs = Vec::new();
+    for t in Transport::value_variants()
+        .iter()
+        .copied()
+        .filter(|t| a.only.is_empty() || a.only.contains(t))
+    {
+        if t.is_inflight() && !m.is_multiple_of(k) {
+            println!(
+                "{}: left out at M={m} (not a multiple of --in-flight {k})",
+                t.name()
+            );
+            continue;
+        }
+        let n = if t.is_json() {
+            (steps / 4).max(20)
+        } else {
+            steps
+        };
+        let mut run = clients.run(t, req, n, k)?;
+        if t == Transport::InProcessIdle {
+            run.idle = Duration::from_micros(a.idle_us);
+        }
+        runs.push(run);
+    }
+    // Interleaved: every transport gets a slice of every round, so a
+    // slow spell of the machine falls on all of them alike.
+    let rounds = a.rounds as usize;
+    for round in 0..rounds {
+        for r in &mut runs {
+            let done = r.steps * round / rounds;
+            r.time(r.steps * (round + 1) / rounds - done)?;
+        }
+    }
+    Ok(runs.into_iter().map(Run::result).collect())
 }
 
 /// One row's CPU by thread, largest first, in µs per env-step.
@@ -634,7 +719,7 @@ fn print_ratios(results: &[serde_json::Value], m: usize) {
                 _ => String::new(),
             };
             println!(
-                "  {:<12} {:>5.1} % of in-process at M={m}{cpu}",
+                "  {:<22} {:>5.1} % of in-process at M={m}{cpu}",
                 r["transport"].as_str().unwrap_or(""),
                 100.0 * r["steps_per_s"].as_f64().unwrap_or(0.0) / base
             );
@@ -655,5 +740,46 @@ fn print_ratios(results: &[serde_json::Value], m: usize) {
                 t_tcp * 1e6
             );
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::sync::atomic::{AtomicBool, Ordering};
+    use std::sync::Arc;
+
+    /// A thread that keeps a core busy shows under its name, trailing
+    /// number cut, with about the CPU it used; the process total has it too.
+    #[test]
+    fn thread_cpu_names_a_busy_thread() {
+        let stop = Arc::new(AtomicBool::new(false));
+        let s = stop.clone();
+        let busy = std::thread::Builder::new()
+            .name("busy-7".into())
+            .spawn(move || {
+                let mut x = 0u64;
+                while !s.load(Ordering::Relaxed) {
+                    x = x.wrapping_mul(6364136223846793005).wrapping_add(1);
+                }
+                x
+            })
+            .unwrap();
+        let before = process_cpu_s().unwrap();
+        // Until the thread has used 50 ms of CPU (10 s at most: a loaded
+        // machine gives it less than a core).
+        let t = Instant::now();
+        let mut by = thread_cpu();
+        while by.get("busy").copied().unwrap_or(0.0) < 0.05 && t.elapsed().as_secs() < 10 {
+            std::thread::sleep(Duration::from_millis(50));
+            by = thread_cpu();
+        }
+        let after = process_cpu_s().unwrap();
+        stop.store(true, Ordering::Relaxed);
+        busy.join().unwrap();
+        let got = by.get("busy").copied().unwrap_or(0.0);
+        assert!(got >= 0.05, "busy thread: {got} s of CPU, threads {by:?}");
+        assert!(by.contains_key("main"), "{by:?}");
+        assert!(after - before >= 0.04, "process: {} s", after - before);
     }
 }

@@ -17,7 +17,7 @@
 use std::io::{Read, Write};
 use std::net::{Shutdown, SocketAddr, TcpListener, TcpStream};
 use std::str::FromStr;
-use std::sync::mpsc;
+use std::sync::{mpsc, Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context, Result};
@@ -95,7 +95,10 @@ impl FromStr for LinkSpec {
 }
 
 /// The proxy: accepts on 127.0.0.1 and forwards each connection to the
-/// upstream through two shaped pipes. It runs until the process ends.
+/// upstream through two shaped pipes. All the connections of one proxy
+/// share its link: one wire each way, so K connections in flight together
+/// (HTTP opens one per concurrent request) split the rate, as on a real
+/// link. It runs until the process ends.
 pub struct ShapedLink {
     addr: SocketAddr,
 }
@@ -108,11 +111,15 @@ impl ShapedLink {
         }
         let listener = TcpListener::bind("127.0.0.1:0").context("shaped link: bind")?;
         let addr = listener.local_addr()?;
+        let wires = Wires {
+            up: Arc::new(Mutex::new(Instant::now())),
+            down: Arc::new(Mutex::new(Instant::now())),
+        };
         std::thread::Builder::new()
             .name("link-accept".into())
             .spawn(move || {
                 for client in listener.incoming().flatten() {
-                    if let Err(e) = connect_pipes(client, upstream, spec) {
+                    if let Err(e) = connect_pipes(client, upstream, spec, &wires) {
                         tracing::warn!("shaped link: {e:#}");
                     }
                 }
@@ -126,36 +133,70 @@ impl ShapedLink {
     }
 }
 
-fn connect_pipes(client: TcpStream, upstream: SocketAddr, spec: LinkSpec) -> Result<()> {
+/// When each direction's wire is next free, shared by every connection of
+/// a proxy.
+#[derive(Clone)]
+struct Wires {
+    up: Arc<Mutex<Instant>>,
+    down: Arc<Mutex<Instant>>,
+}
+
+fn connect_pipes(
+    client: TcpStream,
+    upstream: SocketAddr,
+    spec: LinkSpec,
+    wires: &Wires,
+) -> Result<()> {
     let server = TcpStream::connect(upstream).context("connecting upstream")?;
     for s in [&client, &server] {
         s.set_nodelay(true)?;
     }
-    pipe("link-up", client.try_clone()?, server.try_clone()?, spec)?;
-    pipe("link-down", server, client, spec)?;
+    let w = wires.clone();
+    pipe(
+        "link-up",
+        client.try_clone()?,
+        server.try_clone()?,
+        spec,
+        w.up,
+    )?;
+    pipe("link-down", server, client, spec, w.down)?;
     Ok(())
+}
+
+/// Puts `n` bytes read `now` on the shared `wire` and returns when they
+/// arrive at the far end: after the bytes ahead of them have left, their
+/// own time on the wire, and the delay.
+fn arrival(wire: &Mutex<Instant>, now: Instant, n: usize, spec: LinkSpec) -> Instant {
+    let on_wire = Duration::from_secs_f64(8.0 * n as f64 / spec.rate_bps);
+    // A poisoned lock still holds a valid instant (a writer cannot leave it
+    // half-written).
+    let mut free = wire
+        .lock()
+        .unwrap_or_else(std::sync::PoisonError::into_inner);
+    *free = (*free).max(now) + on_wire;
+    *free + spec.delay
 }
 
 /// One direction: a reader thread that stamps each chunk with its arrival
 /// time at the far end, and a writer thread that delivers it then.
-fn pipe(name: &str, mut from: TcpStream, mut to: TcpStream, spec: LinkSpec) -> Result<()> {
+fn pipe(
+    name: &str,
+    mut from: TcpStream,
+    mut to: TcpStream,
+    spec: LinkSpec,
+    wire: Arc<Mutex<Instant>>,
+) -> Result<()> {
     let (tx, rx) = mpsc::channel::<(Instant, Vec<u8>)>();
     std::thread::Builder::new()
         .name(format!("{name}-rx"))
         .spawn(move || {
             let mut buf = vec![0u8; 64 * 1024];
-            let mut wire_free = Instant::now();
             while let Ok(n) = from.read(&mut buf) {
                 if n == 0 {
                     break;
                 }
-                let now = Instant::now();
-                let on_wire = Duration::from_secs_f64(8.0 * n as f64 / spec.rate_bps);
-                wire_free = wire_free.max(now) + on_wire;
-                if tx
-                    .send((wire_free + spec.delay, buf[..n].to_vec()))
-                    .is_err()
-                {
+                let at = arrival(&wire, Instant::now(), n, spec);
+                if tx.send((at, buf[..n].to_vec())).is_err() {
                     break;
                 }
             }
@@ -231,6 +272,24 @@ mod tests {
             wait_until(at);
             assert!(Instant::now() >= at, "returned before +{us} us");
         }
+    }
+
+    /// Chunks put on one wire at the same moment leave one after another,
+    /// whichever connection they come from: two 1 MB chunks at 80 Mbit/s
+    /// arrive 0.1 s apart, each after the delay.
+    #[test]
+    fn connections_share_the_wire() {
+        let spec: LinkSpec = "80mbit,1ms".parse().unwrap();
+        let wire = Mutex::new(Instant::now());
+        let now = Instant::now();
+        let a = arrival(&wire, now, 1_000_000, spec);
+        let b = arrival(&wire, now, 1_000_000, spec);
+        let gap = b.duration_since(a).as_secs_f64();
+        assert!((gap - 0.1).abs() < 1e-6, "gap {gap}");
+        assert!(
+            a >= now + Duration::from_millis(101),
+            "the first waits its own time and the delay"
+        );
     }
 
     /// The proxy delivers every byte, and a 1 MB answer at 80 Mbit/s takes

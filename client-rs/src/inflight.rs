@@ -1,7 +1,9 @@
-//! Several batches with their step requests in flight together, as
-//! EnvPool's asynchronous mode and Sample Factory's double-buffered sampling
-//! run them: while one batch's request crosses the link and its server
-//! steps, the caller acts on another batch's observations.
+//! Several batches with their step requests in flight together, as Sample
+//! Factory's double-buffered sampling runs them: while one batch's request
+//! crosses the link and its server steps, the caller acts on another
+//! batch's observations. The caller says which batch it waits for (there is
+//! no "whichever is ready" as in EnvPool's asynchronous mode), so a slow
+//! batch holds up the loop at its turn.
 //!
 //! Over a link, a lockstep batch waits a whole round trip (the wire, the
 //! delay both ways, the server's step) between two steps, and the server
@@ -34,8 +36,12 @@
 //! The answers are those of the batches stepped one after another: the
 //! overlap changes when a request is made, never what it returns.
 //!
+//! Dropping the pool waits for the requests still in flight (at most the
+//! batches' own timeouts) and closes every batch's session.
+//!
 //! # Layout
 //! - [`InFlight`]: the batches, `send` / `recv` per batch, `reset`.
+//! - [`UsageError`]: the calls that do not fit the pool's state.
 //! - `Worker`: one batch on its own thread, fed by a channel.
 
 use std::sync::mpsc::{sync_channel, Receiver, SyncSender};
@@ -74,7 +80,8 @@ impl Worker {
         let (jobs, job_rx) = sync_channel::<Job>(1);
         let (answer_tx, answers) = sync_channel::<Answer>(1);
         let thread = std::thread::Builder::new()
-            .name(format!("codimad-inflight-{k}"))
+            // Linux keeps 15 bytes of a thread's name.
+            .name(format!("inflight-{k}"))
             .spawn(move || {
                 // Ends when the pool drops its sender (or stops listening).
                 for job in job_rx {
@@ -98,15 +105,29 @@ impl Worker {
         })
     }
 
-    fn submit(&self, job: Job) -> ClientResult<()> {
-        self.jobs
-            .as_ref()
-            .and_then(|j| j.send(job).ok())
-            .ok_or_else(worker_gone)
+    fn submit(&mut self, job: Job) -> ClientResult<()> {
+        match self.jobs.as_ref().map(|j| j.send(job)) {
+            Some(Ok(())) => Ok(()),
+            _ => Err(self.gone()),
+        }
     }
 
-    fn answer(&self) -> ClientResult<Answer> {
-        self.answers.recv().map_err(|_| worker_gone())
+    fn answer(&mut self) -> ClientResult<Answer> {
+        self.answers.recv().map_err(|_| self.gone())
+    }
+
+    /// The error of a worker that has ended: its panic's message when its
+    /// batch panicked.
+    fn gone(&mut self) -> ClientError {
+        let why = match self.thread.take().map(JoinHandle::join) {
+            Some(Err(p)) => p
+                .downcast_ref::<&str>()
+                .map(|s| s.to_string())
+                .or_else(|| p.downcast_ref::<String>().cloned())
+                .unwrap_or_else(|| "a panic without a message".into()),
+            _ => "it has ended".into(),
+        };
+        ClientError::Transport(format!("the batch's worker thread stopped: {why}"))
     }
 }
 
@@ -121,12 +142,35 @@ impl Drop for Worker {
     }
 }
 
-fn worker_gone() -> ClientError {
-    ClientError::Transport("the batch's worker thread has ended".into())
+/// A call that does not fit the state of an [`InFlight`] pool; the call
+/// is refused and nothing in flight is lost.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[non_exhaustive]
+pub enum UsageError {
+    /// A pool needs at least one batch.
+    #[error("InFlight needs at least one batch")]
+    NoBatches,
+    /// The batch index is out of range.
+    #[error("batch {k} does not exist (the pool has {len})")]
+    NoSuchBatch {
+        /// The index asked for.
+        k: usize,
+        /// K, the pool's number of batches.
+        len: usize,
+    },
+    /// `send` while the batch's last step is not received yet.
+    #[error("batch {0} already has a step in flight: recv it first")]
+    AlreadyInFlight(usize),
+    /// `recv` with no step of the batch in flight.
+    #[error("batch {0} has no step in flight")]
+    NothingInFlight(usize),
+    /// `reset` while a step of the batch is in flight.
+    #[error("batch {0} has a step in flight: recv it before a reset")]
+    ResetInFlight(usize),
 }
 
-fn usage(msg: String) -> ClientError {
-    ClientError::Usage(msg)
+fn usage(e: UsageError) -> ClientError {
+    ClientError::Usage(e)
 }
 
 /// K batches, each stepped by its own worker thread, with at most one step
@@ -139,7 +183,7 @@ impl InFlight {
     /// Starts one worker per batch (at least one batch).
     pub fn new(batches: Vec<SendBatch>) -> ClientResult<Self> {
         if batches.is_empty() {
-            return Err(usage("InFlight needs at least one batch".into()));
+            return Err(usage(UsageError::NoBatches));
         }
         let workers = batches
             .into_iter()
@@ -171,14 +215,12 @@ impl InFlight {
 
     /// Sends batch `k` its `[M_k, N, 2]` actions and returns at once; its
     /// answer comes from [`InFlight::recv`]. Refused while a request of
-    /// `k` is in flight. A bad action (shape, NaN) is refused by the batch
-    /// and comes back from `recv`.
+    /// `k` is in flight (the refused actions are dropped). A bad action
+    /// (shape, NaN) is refused by the batch and comes back from `recv`.
     pub fn send(&mut self, k: usize, actions: Vec<f32>) -> ClientResult<()> {
         let w = self.worker_mut(k)?;
         if w.pending {
-            return Err(usage(format!(
-                "batch {k} already has a step in flight: recv it first"
-            )));
+            return Err(usage(UsageError::AlreadyInFlight(k)));
         }
         w.submit(Job::Step(actions))?;
         w.pending = true;
@@ -189,7 +231,7 @@ impl InFlight {
     pub fn recv(&mut self, k: usize) -> ClientResult<StepOutput> {
         let w = self.worker_mut(k)?;
         if !w.pending {
-            return Err(usage(format!("batch {k} has no step in flight")));
+            return Err(usage(UsageError::NothingInFlight(k)));
         }
         w.pending = false;
         match w.answer()? {
@@ -210,9 +252,7 @@ impl InFlight {
     ) -> ClientResult<Observation> {
         let w = self.worker_mut(k)?;
         if w.pending {
-            return Err(usage(format!(
-                "batch {k} has a step in flight: recv it before a reset"
-            )));
+            return Err(usage(UsageError::ResetInFlight(k)));
         }
         w.submit(Job::Reset(
             seeds.map(<[u64]>::to_vec),
@@ -227,16 +267,16 @@ impl InFlight {
     }
 
     fn worker(&self, k: usize) -> ClientResult<&Worker> {
-        let n = self.workers.len();
+        let len = self.workers.len();
         self.workers
             .get(k)
-            .ok_or_else(|| usage(format!("batch {k} does not exist (the pool has {n})")))
+            .ok_or_else(|| usage(UsageError::NoSuchBatch { k, len }))
     }
 
     fn worker_mut(&mut self, k: usize) -> ClientResult<&mut Worker> {
-        let n = self.workers.len();
+        let len = self.workers.len();
         self.workers
             .get_mut(k)
-            .ok_or_else(|| usage(format!("batch {k} does not exist (the pool has {n})")))
+            .ok_or_else(|| usage(UsageError::NoSuchBatch { k, len }))
     }
 }

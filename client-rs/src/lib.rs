@@ -47,7 +47,7 @@ pub use codimad_proto::{
     StepOutput, Tensor, ViewSpec,
 };
 pub use http::{HttpBatch, HttpClient};
-pub use inflight::{InFlight, SendBatch};
+pub use inflight::{InFlight, SendBatch, UsageError};
 pub use local::LocalBatch;
 
 /// Everything a client call can fail with.
@@ -74,9 +74,9 @@ pub enum ClientError {
     /// The call does not fit the state of the object it was made on (a
     /// receive with no request in flight, a batch index out of range).
     #[error("usage error: {0}")]
-    Usage(String),
-    /// A local file operation of a batch failed (a decorator saving
-    /// episodes, for example).
+    Usage(#[from] UsageError),
+    /// A local operation failed: a file of a decorator that saves
+    /// episodes, the start of a worker thread.
     #[error("i/o error: {0}")]
     Io(#[from] std::io::Error),
 }

@@ -2,8 +2,12 @@
 //! the same batches stepped one after another, and every misuse is a
 //! `Usage` error, not a panic or a lost answer.
 
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+
 use codimad_client::{
-    ClientError, CreateBatch, EnvBatch, InFlight, LocalBatch, SendBatch, StepOutput,
+    BatchInfo, ClientError, ClientResult, CreateBatch, EnvBatch, InFlight, LocalBatch, Observation,
+    SendBatch, StepOutput, UsageError,
 };
 use codimad_sim::{AutoresetMode, TaskKind};
 
@@ -21,8 +25,48 @@ fn actions(k: usize, t: usize, len: usize, max: f32) -> Vec<f32> {
         .collect()
 }
 
-fn is_usage(e: &ClientError) -> bool {
-    matches!(e, ClientError::Usage(_))
+fn usage(e: ClientError) -> UsageError {
+    match e {
+        ClientError::Usage(u) => u,
+        other => panic!("not a usage error: {other}"),
+    }
+}
+
+/// A local batch that says when it is dropped, and panics when stepped
+/// with a NaN in its first action.
+struct Watched {
+    inner: LocalBatch,
+    dropped: Arc<AtomicBool>,
+}
+
+impl EnvBatch for Watched {
+    fn spec(&self) -> &BatchInfo {
+        self.inner.spec()
+    }
+    fn reset(&mut self, seeds: Option<&[u64]>, mask: Option<&[bool]>) -> ClientResult<Observation> {
+        self.inner.reset(seeds, mask)
+    }
+    fn step(&mut self, actions: &[f32]) -> ClientResult<StepOutput> {
+        if actions.first().is_some_and(|a| a.is_nan()) {
+            panic!("the watched batch was told to panic");
+        }
+        self.inner.step(actions)
+    }
+}
+
+impl Drop for Watched {
+    fn drop(&mut self) {
+        self.dropped.store(true, Ordering::SeqCst);
+    }
+}
+
+fn watched(seed: u64) -> (SendBatch, Arc<AtomicBool>) {
+    let dropped = Arc::new(AtomicBool::new(false));
+    let b = Watched {
+        inner: LocalBatch::new(req(seed)).unwrap(),
+        dropped: dropped.clone(),
+    };
+    (Box::new(b), dropped)
 }
 
 #[test]
@@ -70,21 +114,27 @@ fn misuse_is_a_usage_error_and_loses_no_answer() {
         .collect();
     let mut pool = InFlight::new(batches).unwrap();
     let len = 3 * 3 * 2;
-    assert!(is_usage(&pool.recv(0).unwrap_err()), "nothing in flight");
-    assert!(
-        is_usage(&pool.send(2, vec![0.0; len]).unwrap_err()),
-        "no batch 2"
+    assert_eq!(
+        usage(pool.recv(0).unwrap_err()),
+        UsageError::NothingInFlight(0)
     );
-    assert!(is_usage(&pool.spec(5).unwrap_err()));
+    assert_eq!(
+        usage(pool.send(2, vec![0.0; len]).unwrap_err()),
+        UsageError::NoSuchBatch { k: 2, len: 2 }
+    );
+    assert_eq!(
+        usage(pool.spec(5).unwrap_err()),
+        UsageError::NoSuchBatch { k: 5, len: 2 }
+    );
     pool.send(0, vec![0.0; len]).unwrap();
     assert!(pool.is_pending(0).unwrap());
-    assert!(
-        is_usage(&pool.send(0, vec![0.0; len]).unwrap_err()),
-        "twice"
+    assert_eq!(
+        usage(pool.send(0, vec![0.0; len]).unwrap_err()),
+        UsageError::AlreadyInFlight(0)
     );
-    assert!(
-        is_usage(&pool.reset(0, None, None).unwrap_err()),
-        "reset mid-step"
+    assert_eq!(
+        usage(pool.reset(0, None, None).unwrap_err()),
+        UsageError::ResetInFlight(0)
     );
     // The refusals above lost nothing: the first request's answer is there.
     let out = pool.recv(0).unwrap();
@@ -96,18 +146,50 @@ fn misuse_is_a_usage_error_and_loses_no_answer() {
     assert!(e.is(codimad_client::ErrorCode::ShapeMismatch), "{e}");
     pool.send(1, vec![0.0; len]).unwrap();
     assert_eq!(pool.recv(1).unwrap().reward.len(), 3);
-    assert!(
-        is_usage(&InFlight::new(Vec::new()).err().unwrap()),
-        "empty pool"
+    assert_eq!(
+        usage(InFlight::new(Vec::new()).err().unwrap()),
+        UsageError::NoBatches
     );
 }
 
-/// Dropping a pool with a request in flight ends its workers (the test
-/// would hang otherwise) and drops their batches.
+/// Dropping a pool with a request in flight ends its workers and drops
+/// their batches (so remote batches close their sessions) before `drop`
+/// returns.
 #[test]
-fn a_pool_dropped_mid_flight_ends() {
-    let b: SendBatch = Box::new(LocalBatch::new(req(1)).unwrap());
-    let mut pool = InFlight::new(vec![b]).unwrap();
+fn a_pool_dropped_mid_flight_drops_its_batches() {
+    let (a, a_dropped) = watched(1);
+    let (b, b_dropped) = watched(2);
+    let mut pool = InFlight::new(vec![a, b]).unwrap();
     pool.send(0, vec![0.0; 18]).unwrap();
+    assert!(!a_dropped.load(Ordering::SeqCst));
     drop(pool);
+    assert!(
+        a_dropped.load(Ordering::SeqCst),
+        "the batch with a step in flight"
+    );
+    assert!(b_dropped.load(Ordering::SeqCst), "the idle batch");
+}
+
+/// A batch that panics on its worker is an error with the panic's
+/// message, from `recv` and from every later call on that batch; the
+/// other batches go on.
+#[test]
+fn a_panicking_batch_is_an_error_with_its_message() {
+    let (a, _) = watched(1);
+    let (b, _) = watched(2);
+    let mut pool = InFlight::new(vec![a, b]).unwrap();
+    let mut bad = vec![0.0; 18];
+    bad[0] = f32::NAN;
+    pool.send(0, bad).unwrap();
+    let e = pool.recv(0).unwrap_err();
+    assert!(
+        matches!(&e, ClientError::Transport(m) if m.contains("told to panic")),
+        "{e}"
+    );
+    assert!(matches!(
+        pool.send(0, vec![0.0; 18]),
+        Err(ClientError::Transport(_))
+    ));
+    pool.send(1, vec![0.0; 18]).unwrap();
+    assert_eq!(pool.recv(1).unwrap().reward.len(), 3);
 }

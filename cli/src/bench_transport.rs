@@ -286,6 +286,17 @@ struct Run {
     threads: BTreeMap<String, f64>,
 }
 
+/// The command name and the CPU seconds (user + system) of one
+/// `/proc/.../stat` line, whose utime and stime are the 12th and 13th
+/// fields after the name (which may hold spaces), in ticks of 1/100 s
+/// (Linux's `USER_HZ`).
+fn parse_stat(stat: &str) -> Option<(&str, f64)> {
+    let (l, r) = (stat.find('(')?, stat.rfind(')')?);
+    let f: Vec<&str> = stat.get(r + 1..)?.split_whitespace().collect();
+    let ticks = f.get(11)?.parse::<u64>().ok()? + f.get(12)?.parse::<u64>().ok()?;
+    Some((stat.get(l + 1..r)?, ticks as f64 / 100.0))
+}
+
 /// CPU seconds so far of each thread of this process, summed by name with
 /// trailing numbers cut (`link-up-tx`, `rx`, ...); threads without a name of
 /// their own carry the process's (`codimad`: rayon's pool, which steps
@@ -298,38 +309,27 @@ fn thread_cpu() -> BTreeMap<String, f64> {
         return out;
     };
     for e in dir.flatten() {
-        let tid = e.file_name().to_string_lossy().into_owned();
         let Ok(stat) = std::fs::read_to_string(e.path().join("stat")) else {
             continue;
         };
-        let (Some(l), Some(r)) = (stat.find('('), stat.rfind(')')) else {
+        let Some((comm, secs)) = parse_stat(&stat) else {
             continue;
         };
-        let name = if tid == me {
-            "main".to_string()
+        let name = if e.file_name().to_string_lossy() == me {
+            "main"
         } else {
-            stat.get(l + 1..r)
-                .unwrap_or("")
-                .trim_end_matches(|c: char| c.is_ascii_digit() || c == '-' || c == '_')
-                .to_string()
+            comm.trim_end_matches(|c: char| c.is_ascii_digit() || c == '-' || c == '_')
         };
-        let f: Vec<&str> = stat.get(r + 1..).unwrap_or("").split_whitespace().collect();
-        let ticks = |i: usize| f.get(i).and_then(|v| v.parse::<u64>().ok()).unwrap_or(0);
-        *out.entry(name).or_insert(0.0) += (ticks(11) + ticks(12)) as f64 / 100.0;
+        *out.entry(name.to_string()).or_insert(0.0) += secs;
     }
     out
 }
 
-/// CPU time (user + system) of this process so far, in seconds, from
-/// `/proc/self/stat` (in ticks of 1/100 s, Linux's `USER_HZ`).
+/// CPU time (user + system) of this process so far, in seconds, exited
+/// threads included.
 fn process_cpu_s() -> Option<f64> {
     let stat = std::fs::read_to_string("/proc/self/stat").ok()?;
-    // The fields after the command name (which may hold spaces): state is
-    // the first, utime and stime the 12th and 13th.
-    let rest = stat.get(stat.rfind(')')? + 1..)?;
-    let f: Vec<&str> = rest.split_whitespace().collect();
-    let ticks = f.get(11)?.parse::<u64>().ok()? + f.get(12)?.parse::<u64>().ok()?;
-    Some(ticks as f64 / 100.0)
+    parse_stat(&stat).map(|(_, secs)| secs)
 }
 
 /// The commands every row steps with.

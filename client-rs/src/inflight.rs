@@ -169,10 +169,6 @@ pub enum UsageError {
     ResetInFlight(usize),
 }
 
-fn usage(e: UsageError) -> ClientError {
-    ClientError::Usage(e)
-}
-
 /// K batches, each stepped by its own worker thread, with at most one step
 /// request of each in flight.
 pub struct InFlight {
@@ -183,7 +179,7 @@ impl InFlight {
     /// Starts one worker per batch (at least one batch).
     pub fn new(batches: Vec<SendBatch>) -> ClientResult<Self> {
         if batches.is_empty() {
-            return Err(usage(UsageError::NoBatches));
+            return Err(UsageError::NoBatches.into());
         }
         let workers = batches
             .into_iter()
@@ -220,7 +216,7 @@ impl InFlight {
     pub fn send(&mut self, k: usize, actions: Vec<f32>) -> ClientResult<()> {
         let w = self.worker_mut(k)?;
         if w.pending {
-            return Err(usage(UsageError::AlreadyInFlight(k)));
+            return Err(UsageError::AlreadyInFlight(k).into());
         }
         w.submit(Job::Step(actions))?;
         w.pending = true;
@@ -231,7 +227,7 @@ impl InFlight {
     pub fn recv(&mut self, k: usize) -> ClientResult<StepOutput> {
         let w = self.worker_mut(k)?;
         if !w.pending {
-            return Err(usage(UsageError::NothingInFlight(k)));
+            return Err(UsageError::NothingInFlight(k).into());
         }
         w.pending = false;
         match w.answer()? {
@@ -252,7 +248,7 @@ impl InFlight {
     ) -> ClientResult<Observation> {
         let w = self.worker_mut(k)?;
         if w.pending {
-            return Err(usage(UsageError::ResetInFlight(k)));
+            return Err(UsageError::ResetInFlight(k).into());
         }
         w.submit(Job::Reset(
             seeds.map(<[u64]>::to_vec),
@@ -270,13 +266,13 @@ impl InFlight {
         let len = self.workers.len();
         self.workers
             .get(k)
-            .ok_or_else(|| usage(UsageError::NoSuchBatch { k, len }))
+            .ok_or_else(|| UsageError::NoSuchBatch { k, len }.into())
     }
 
     fn worker_mut(&mut self, k: usize) -> ClientResult<&mut Worker> {
         let len = self.workers.len();
         self.workers
             .get_mut(k)
-            .ok_or_else(|| usage(UsageError::NoSuchBatch { k, len }))
+            .ok_or_else(|| UsageError::NoSuchBatch { k, len }.into())
     }
 }

@@ -713,7 +713,7 @@ fn print_ratios(results: &[serde_json::Value], m: usize) {
             // whose env-step costs c CPU reaches at most base_cpu / c of
             // in-process (which keeps the cores busy with the step alone).
             let cpu = match (base_cpu, r["cpu_us_per_env_step"].as_f64()) {
-                (Some(b), Some(c)) if c > 0.0 => {
+                (Some(b), Some(c)) if b > 0.0 && c > 0.0 => {
                     format!(" (CPU {c:.1} us/env-step, {:.2}x in-process's)", c / b)
                 }
                 _ => String::new(),

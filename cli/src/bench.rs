@@ -5,7 +5,8 @@ use std::time::Instant;
 use anyhow::Result;
 use clap::{Args, Subcommand};
 use codimad_sim::{
-    AutoresetMode, BatchConfig, EnvConfig, RandomTeam, TaskKind, Team, VecEnv, ViewSet,
+    AutoresetMode, BatchConfig, EnvConfig, RandomTeam, StudentForm, TaskKind, Team, VecEnv, View,
+    ViewSet,
 };
 
 /// Benchmarks.
@@ -91,6 +92,9 @@ pub struct EnvBenchArgs {
     /// Team size N.
     #[arg(long)]
     n_robots: Option<usize>,
+    /// Task config overrides as JSON, e.g. '{"common": {"sensing_radius": 96}}'.
+    #[arg(long)]
+    config: Option<String>,
     /// Print one JSON object as the last line.
     #[arg(long)]
     json: bool,
@@ -137,19 +141,49 @@ fn value_name(v: impl clap::ValueEnum) -> String {
 pub enum BenchEncoding {
     /// The rendered `f32` grids, as a session with `obs_encoding: f32` sends them.
     F32,
-    /// The grids packed as for `obs_encoding: packed` (docs/protocol.md).
+    /// The student view rendered straight into bits (`StudentForm::Bits`),
+    /// not packed: the simulation's own rate, to set beside `f32`.
+    Bits,
+    /// The grids packed as for `obs_encoding: packed` (docs/protocol.md),
+    /// the way the server does it: the student view rendered into bits and
+    /// packed from them, the other views packed from their `f32` grids.
     Packed,
+    /// The grids rendered in `f32` and then packed (the server's path before
+    /// the student view was rendered into bits), for comparison.
+    PackedFromF32,
 }
 
-/// Packs every grid view of `vec` as the server's codec does; returns the
-/// bytes a packed session sends for them: codes and planes of the grids,
-/// and the state (which has no planes) as its `f32`s.
+impl BenchEncoding {
+    /// How the batch holds its student view.
+    fn form(self) -> StudentForm {
+        match self {
+            Self::Bits | Self::Packed => StudentForm::Bits,
+            Self::F32 | Self::PackedFromF32 => StudentForm::F32,
+        }
+    }
+
+    /// Whether every step's views are packed too.
+    fn packs(self) -> bool {
+        matches!(self, Self::Packed | Self::PackedFromF32)
+    }
+}
+
+/// Packs every grid view of `vec` as the server's codec does (a student
+/// view held in bits from its bits); returns the bytes a packed session
+/// sends for them: codes and planes of the grids, and the state (which has
+/// no planes) as its `f32`s.
 fn pack_views(vec: &VecEnv, views: ViewSet) -> usize {
     let hints = codimad_proto::pack::velocity_hints(vec);
+    let b = vec.buffers();
     views
         .iter()
         .map(|v| {
-            let data = vec.buffers().view(v);
+            if let (View::Student, Some(bits)) = (v, b.student_bits()) {
+                let (codes, bytes) =
+                    codimad_proto::pack::pack_student_bits(bits, vec.n_robots(), None);
+                return codes.len() + bytes.len();
+            }
+            let data = b.view(v);
             if v.channels() == 0 {
                 return std::mem::size_of_val(data);
             }
@@ -233,20 +267,31 @@ fn mappo_bench(a: MappoBenchArgs) -> Result<()> {
 
 fn env_bench(a: EnvBenchArgs) -> Result<()> {
     let views = a.view.views();
-    let packed = a.encoding == BenchEncoding::Packed;
+    let packed = a.encoding.packs();
+    anyhow::ensure!(
+        a.encoding != BenchEncoding::Bits || views.contains(View::Student),
+        "--encoding bits renders the student view in bits: pick --view student or all"
+    );
     anyhow::ensure!(
         !(packed && a.view == BenchView::None),
-        "--encoding packed needs a view to pack: pick --view student, oracle or all"
+        "--encoding {} needs a view to pack: pick --view student, oracle or all",
+        value_name(a.encoding)
     );
     let steps = a.steps as usize;
-    let cfg = crate::env_config(a.task, a.n_robots, None)?;
-    let mut vec = VecEnv::new(BatchConfig {
+    let cfg = crate::env_config(a.task, a.n_robots, a.config.as_deref())?;
+    let form = if views.contains(View::Student) {
+        a.encoding.form()
+    } else {
+        StudentForm::F32
+    };
+    let batch = BatchConfig {
         env: cfg,
         num_envs: a.envs,
         seed: 0,
         views,
         autoreset: AutoresetMode::NextStep,
-    })?;
+    };
+    let mut vec = VecEnv::with_student_form(batch, form)?;
     let n = vec.n_robots();
     // Pre-draw the actions so the timing is the environment's alone.
     let mut team = RandomTeam::new(1);
@@ -274,9 +319,12 @@ fn env_bench(a: EnvBenchArgs) -> Result<()> {
         .map(|n| n.get())
         .unwrap_or(1);
     let encoding = if packed {
-        format!("packed ({packed_per_env_step:.0} bytes per env-step)")
+        format!(
+            "{} ({packed_per_env_step:.0} bytes per env-step)",
+            value_name(a.encoding)
+        )
     } else {
-        "f32".to_string()
+        value_name(a.encoding)
     };
     println!(
         "task {} envs {} view {} robots {} encoding {encoding}: {:.0} env-steps/s, {:.0} agent-steps/s ({:.1} us per batch step, {} threads)",

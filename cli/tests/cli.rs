@@ -239,6 +239,35 @@ fn bench_env_json_has_the_documented_keys() {
         bytes > 0.0 && bytes < 4915.0,
         "{bytes} packed bytes per env-step"
     );
+    // The student view rendered into bits packs to the bytes of the f32
+    // view packed afterwards (the same envs and actions), on every task;
+    // `bits` renders without packing.
+    for task in ["coverage", "pursuit", "box"] {
+        let run = |enc: &str| {
+            last_json(&codimad(&[
+                "bench",
+                "env",
+                "--task",
+                task,
+                "--envs",
+                "4",
+                "--steps",
+                "20",
+                "--encoding",
+                enc,
+                "--json",
+            ]))
+        };
+        let (direct, after) = (run("packed"), run("packed-from-f32"));
+        assert_eq!(
+            direct["packed_bytes_per_env_step"], after["packed_bytes_per_env_step"],
+            "{task}"
+        );
+        let bits = run("bits");
+        assert_eq!(bits["encoding"], "bits");
+        assert!(bits["packed_bytes_per_env_step"].is_null());
+        assert!(bits["env_steps_per_s"].as_f64().unwrap() > 0.0);
+    }
 }
 
 #[test]
@@ -285,6 +314,29 @@ fn bad_flags_fail_with_a_message() {
     let out = bench(&["--view", "none", "--encoding", "packed"]);
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("needs a view to pack"));
+    let out = bench(&["--view", "oracle", "--encoding", "bits"]);
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("pick --view student or all"));
+    // Coverage on a student grid coarser than its coverage cells draws
+    // shares, which bits cannot hold.
+    let out = codimad(&[
+        "bench",
+        "env",
+        "--task",
+        "coverage",
+        "--envs",
+        "2",
+        "--encoding",
+        "bits",
+        "--config",
+        "{\"common\": {\"sensing_radius\": 120}}",
+    ]);
+    assert!(!out.status.success());
+    assert!(
+        String::from_utf8_lossy(&out.stderr).contains("not exact in bits"),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     let out = bench(&["--steps", "0"]);
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("--steps"));

@@ -9,7 +9,7 @@ use std::borrow::Cow;
 use std::collections::{BTreeMap, HashSet};
 use std::ops::DerefMut;
 
-use codimad_sim::{AutoresetMode, EpisodeInfo, VecEnv, View};
+use codimad_sim::{AutoresetMode, EpisodeInfo, StudentBits, VecEnv, View, CELLS};
 use safetensors::{Dtype, SafeTensors};
 use serde::ser::{SerializeMap, Serializer};
 use serde::{Deserialize, Serialize};
@@ -537,8 +537,41 @@ fn json_bytes<T: Serialize + ?Sized>(v: &T) -> ApiResult<Vec<u8>> {
 // ---------------------------------------------------------------------------
 // Responses: reset and step
 
-/// One view's array: name, shape, data (borrowed from a batch or owned).
-type ObsItem<'a> = (View, Vec<usize>, Cow<'a, [f32]>);
+/// One view's array: name, shape, cells.
+type ObsItem<'a> = (View, Vec<usize>, Cells<'a>);
+
+/// A view's cells: `f32` (borrowed from a batch or owned), or the student
+/// view of a batch that holds it in bits, for the `packed` encoding, with
+/// the envs whose rows are sent (final observations: the others are zero).
+enum Cells<'a> {
+    F32(Cow<'a, [f32]>),
+    Bits {
+        bits: &'a [StudentBits],
+        n: usize,
+        rows: Option<Vec<bool>>,
+    },
+}
+
+impl Cells<'_> {
+    /// The `f32` cells (decoded from bits, unsent rows zero).
+    fn f32(&self) -> Cow<'_, [f32]> {
+        match self {
+            Cells::F32(d) => Cow::Borrowed(d.as_ref()),
+            Cells::Bits { bits, n, rows } => {
+                let mut d = codimad_sim::bits::decode_student(bits);
+                if let Some(rows) = rows {
+                    let per = 4 * CELLS * n;
+                    for (row, keep) in d.chunks_mut(per.max(1)).zip(rows) {
+                        if !keep {
+                            row.fill(0.0);
+                        }
+                    }
+                }
+                Cow::Owned(d)
+            }
+        }
+    }
+}
 
 /// A borrowed view of a step's results, from a live `VecEnv` or a
 /// [`StepOutput`], so one encoder serves both.
@@ -566,28 +599,50 @@ fn shape_of(env: &VecEnv, view: View) -> Vec<usize> {
     }
 }
 
-fn env_obs(env: &VecEnv) -> Vec<ObsItem<'_>> {
+/// The observations of a batch; with `bits`, a student view held in bits
+/// stays in bits (for the `packed` encoding).
+fn env_obs(env: &VecEnv, bits: bool) -> Vec<ObsItem<'_>> {
     let b = env.buffers();
+    let n = env.n_robots();
     env.config()
         .views
         .iter()
-        .map(|v| (v, shape_of(env, v), Cow::Borrowed(b.view(v))))
+        .map(|v| {
+            let cells = match b.student_bits() {
+                Some(sb) if bits && v == View::Student => Cells::Bits {
+                    bits: sb,
+                    n,
+                    rows: None,
+                },
+                _ => Cells::F32(Cow::Borrowed(b.view(v))),
+            };
+            (v, shape_of(env, v), cells)
+        })
         .collect()
 }
 
 /// `same_step` final observations, with rows of envs that did not end zeroed
 /// so that no stale data goes out and every transport sends the same bits.
-fn env_final_obs(env: &VecEnv) -> Vec<ObsItem<'_>> {
+fn env_final_obs(env: &VecEnv, bits: bool) -> Vec<ObsItem<'_>> {
     let ended: Vec<bool> = env.final_info().iter().map(Option::is_some).collect();
     if env.config().autoreset != AutoresetMode::SameStep || !ended.contains(&true) {
         return Vec::new();
     }
     let m = env.num_envs();
+    let fin = env.final_obs();
     env.config()
         .views
         .iter()
         .map(|v| {
-            let src = env.final_obs().view(v);
+            if let (Some(sb), true, View::Student) = (fin.student_bits(), bits, v) {
+                let cells = Cells::Bits {
+                    bits: sb,
+                    n: env.n_robots(),
+                    rows: Some(ended.clone()),
+                };
+                return (v, shape_of(env, v), cells);
+            }
+            let src = fin.view(v);
             let per = src.len() / m.max(1);
             let mut data = src.to_vec();
             for (row, e) in data.chunks_mut(per.max(1)).zip(&ended) {
@@ -595,28 +650,31 @@ fn env_final_obs(env: &VecEnv) -> Vec<ObsItem<'_>> {
                     row.fill(0.0);
                 }
             }
-            (v, shape_of(env, v), Cow::Owned(data))
+            (v, shape_of(env, v), Cells::F32(Cow::Owned(data)))
         })
         .collect()
 }
 
-fn env_out(env: &VecEnv) -> OutRef<'_> {
+fn env_out(env: &VecEnv, bits: bool) -> OutRef<'_> {
     let b = env.buffers();
     OutRef {
-        obs: env_obs(env),
+        obs: env_obs(env, bits),
         reward: &b.reward,
         terminated: &b.terminated,
         truncated: &b.truncated,
         collisions: &b.collisions,
         final_info: env.final_info(),
-        final_obs: env_final_obs(env),
+        final_obs: env_final_obs(env, bits),
     }
 }
 
 fn obs_ref(o: &Observation) -> Vec<ObsItem<'_>> {
     o.views
         .iter()
-        .map(|(v, t)| (*v, t.shape.clone(), Cow::Borrowed(t.data.as_slice())))
+        .map(|(v, t)| {
+            let cells = Cells::F32(Cow::Borrowed(t.data.as_slice()));
+            (*v, t.shape.clone(), cells)
+        })
         .collect()
 }
 
@@ -629,7 +687,10 @@ fn obs_owned(o: Vec<ObsItem<'_>>) -> Observation {
                     v,
                     Tensor {
                         shape,
-                        data: d.into_owned(),
+                        data: match d {
+                            Cells::F32(d) => d.into_owned(),
+                            bits => bits.f32().into_owned(),
+                        },
                     },
                 )
             })
@@ -642,15 +703,21 @@ fn velocity_hints(env: &VecEnv, enc: ObsEncoding) -> Option<Vec<[f32; 2]>> {
     (enc == ObsEncoding::Packed).then(|| pack::velocity_hints(env))
 }
 
+/// Whether a response in `fmt` and `enc` takes a student view held in bits
+/// as bits (packed safetensors; JSON carries `f32`).
+fn wants_bits(fmt: Format, enc: ObsEncoding) -> bool {
+    fmt == Format::Safetensors && enc == ObsEncoding::Packed
+}
+
 /// The observations of a batch, owned (what a reset returns in-process).
 pub fn observation(env: &VecEnv) -> Observation {
-    obs_owned(env_obs(env))
+    obs_owned(env_obs(env, false))
 }
 
 /// The results of the last step of a batch, owned (what a step returns
 /// in-process); identical to what the wire carries.
 pub fn step_output(env: &VecEnv) -> StepOutput {
-    let r = env_out(env);
+    let r = env_out(env, false);
     StepOutput {
         obs: obs_owned(r.obs),
         reward: r.reward.to_vec(),
@@ -665,7 +732,8 @@ pub fn step_output(env: &VecEnv) -> StepOutput {
 /// Encodes the observations of a batch (the reset response).
 pub fn encode_reset_response(env: &VecEnv, fmt: Format, enc: ObsEncoding) -> ApiResult<Vec<u8>> {
     let hints = velocity_hints(env, enc);
-    encode_obs_only_in(&env_obs(env), fmt, enc, hints.as_deref(), no_buffer).map(Body::into_vec)
+    let obs = env_obs(env, wants_bits(fmt, enc));
+    encode_obs_only_in(&obs, fmt, enc, hints.as_deref(), no_buffer).map(Body::into_vec)
 }
 
 /// [`encode_reset_response`], safetensors bodies written into the buffer
@@ -677,7 +745,8 @@ pub fn encode_reset_response_in<T: DerefMut<Target = [u8]>>(
     alloc: impl FnOnce(usize) -> Option<T>,
 ) -> ApiResult<Body<T>> {
     let hints = velocity_hints(env, enc);
-    encode_obs_only_in(&env_obs(env), fmt, enc, hints.as_deref(), alloc)
+    let obs = env_obs(env, wants_bits(fmt, enc));
+    encode_obs_only_in(&obs, fmt, enc, hints.as_deref(), alloc)
 }
 
 /// Encodes an owned observation (the reset response).
@@ -688,7 +757,8 @@ pub fn encode_observation(o: &Observation, fmt: Format, enc: ObsEncoding) -> Api
 /// Encodes the last step of a batch (the step response).
 pub fn encode_step_response(env: &VecEnv, fmt: Format, enc: ObsEncoding) -> ApiResult<Vec<u8>> {
     let hints = velocity_hints(env, enc);
-    encode_out_in(&env_out(env), fmt, enc, hints.as_deref(), no_buffer).map(Body::into_vec)
+    let out = env_out(env, wants_bits(fmt, enc));
+    encode_out_in(&out, fmt, enc, hints.as_deref(), no_buffer).map(Body::into_vec)
 }
 
 /// [`encode_step_response`], safetensors bodies written into the buffer
@@ -700,7 +770,8 @@ pub fn encode_step_response_in<T: DerefMut<Target = [u8]>>(
     alloc: impl FnOnce(usize) -> Option<T>,
 ) -> ApiResult<Body<T>> {
     let hints = velocity_hints(env, enc);
-    encode_out_in(&env_out(env), fmt, enc, hints.as_deref(), alloc)
+    let out = env_out(env, wants_bits(fmt, enc));
+    encode_out_in(&out, fmt, enc, hints.as_deref(), alloc)
 }
 
 /// Encodes an owned step output (the step response).
@@ -734,7 +805,8 @@ impl Serialize for ObsJson<'_, '_> {
             data: &'c [f32],
         }
         let mut map = s.serialize_map(Some(self.0.len()))?;
-        for (v, shape, data) in self.0 {
+        for (v, shape, cells) in self.0 {
+            let data = &cells.f32();
             map.serialize_entry(v.name(), &T { shape, data })?;
         }
         map.end()
@@ -779,36 +851,65 @@ fn push_views<'a>(
     enc: ObsEncoding,
     hints: Option<&[[f32; 2]]>,
 ) {
-    for (v, shape, d) in obs {
+    for (v, shape, cells) in obs {
         let g = codimad_sim::GRID;
-        let grid = shape.len() == 5 && shape[3] == g && shape[4] == g && d.len() % (g * g) == 0;
-        if enc == ObsEncoding::Packed && *v != View::State && grid {
+        let grid = shape.len() == 5 && shape[3] == g && shape[4] == g;
+        let name = format!("{prefix}{}", v.name());
+        let d = match cells {
+            Cells::Bits { bits, n, rows } if enc == ObsEncoding::Packed && grid => {
+                let (codes, bytes) = pack::pack_student_bits(bits, *n, rows.as_deref());
+                push_packed(t, &name, shape, codes, bytes);
+                continue;
+            }
+            Cells::Bits { .. } => {
+                let d = cells.f32();
+                let bytes = d.iter().flat_map(|x| x.to_le_bytes()).collect();
+                t.push((
+                    name,
+                    Owned {
+                        dtype: Dtype::F32,
+                        shape: shape.clone(),
+                        src: Src::Bytes(bytes),
+                    },
+                ));
+                continue;
+            }
+            Cells::F32(d) => d.as_ref(),
+        };
+        if enc == ObsEncoding::Packed && *v != View::State && grid && d.len() % (g * g) == 0 {
             let (codes, bytes) = pack::pack(d, shape[2], hints);
-            let name = format!("{prefix}{}", v.name());
-            let n = bytes.len();
-            t.push((
-                format!("{name}{CODES_SUFFIX}"),
-                Owned {
-                    dtype: Dtype::U8,
-                    shape: shape[..3].to_vec(),
-                    src: Src::Bytes(codes),
-                },
-            ));
-            t.push((
-                format!("{name}{PACKED_SUFFIX}"),
-                Owned {
-                    dtype: Dtype::U8,
-                    shape: vec![n],
-                    src: Src::Bytes(bytes),
-                },
-            ));
+            push_packed(t, &name, shape, codes, bytes);
         } else {
-            t.push((
-                format!("{prefix}{}", v.name()),
-                f32_tensor(shape.clone(), d),
-            ));
+            t.push((name, f32_tensor(shape.clone(), d)));
         }
     }
+}
+
+/// A packed grid view's two tensors, `{name}.codes` and `{name}.packed`.
+fn push_packed(
+    t: &mut Vec<(String, Owned<'_>)>,
+    name: &str,
+    shape: &[usize],
+    codes: Vec<u8>,
+    bytes: Vec<u8>,
+) {
+    let n = bytes.len();
+    t.push((
+        format!("{name}{CODES_SUFFIX}"),
+        Owned {
+            dtype: Dtype::U8,
+            shape: shape[..3].to_vec(),
+            src: Src::Bytes(codes),
+        },
+    ));
+    t.push((
+        format!("{name}{PACKED_SUFFIX}"),
+        Owned {
+            dtype: Dtype::U8,
+            shape: vec![n],
+            src: Src::Bytes(bytes),
+        },
+    ));
 }
 
 fn encode_out_in<T: DerefMut<Target = [u8]>>(

@@ -26,10 +26,12 @@
 //! - [`PlaneCode`]: the five forms.
 //! - [`pack`] / [`unpack`]: a whole view's planes (the encoder takes the
 //!   renderer's velocity parameters as hints, see [`pack`]).
+//! - [`pack_student_bits`]: the same planes from a student view the
+//!   simulation rendered straight into bits.
 //! - [`linear_plane`]: the field both sides compute.
 
 use codimad_sim::obs::{FIELD_U as U, FIELD_W as W};
-use codimad_sim::{VecEnv, CELLS, GRID};
+use codimad_sim::{BitPlane, StudentBits, VecEnv, CELLS, GRID};
 
 use crate::error::{ApiError, ApiResult, ErrorCode};
 
@@ -267,6 +269,118 @@ fn pack_block(
         codes.push(pack_plane(plane, hint, &mut bytes) as u8);
     }
     (codes, bytes)
+}
+
+/// Packs a student view held in bits ([`codimad_sim::bits`]): `bits`
+/// holds `[M * N]` robots, `n` robots per env, and `rows` (when given, one
+/// flag per env) the envs whose planes are sent; the others' planes are
+/// all zero, as in zeroed rows of final observations. The codes and bytes
+/// are [`pack`]'s of the decoded `f32` view with the robots' velocities as
+/// hints (`packed_bits_equal_packed_f32`), written with no `f32` plane in
+/// between: a bit plane's words are its bytes, a ternary plane's bytes
+/// interleave its two masks.
+pub fn pack_student_bits(
+    bits: &[StudentBits],
+    n: usize,
+    rows: Option<&[bool]>,
+) -> (Vec<u8>, Vec<u8>) {
+    use rayon::prelude::*;
+    let robots = PACK_BLOCK / 4;
+    if bits.len() <= robots {
+        return pack_bits_block(bits, 0, n, rows);
+    }
+    let blocks: Vec<(Vec<u8>, Vec<u8>)> = bits
+        .par_chunks(robots)
+        .enumerate()
+        .map(|(i, block)| pack_bits_block(block, i * robots, n, rows))
+        .collect();
+    let mut codes = Vec::with_capacity(bits.len() * 4);
+    let mut bytes = Vec::with_capacity(blocks.iter().map(|b| b.1.len()).sum());
+    for (c, b) in blocks {
+        codes.extend_from_slice(&c);
+        bytes.extend_from_slice(&b);
+    }
+    (codes, bytes)
+}
+
+/// [`pack_student_bits`] of the robots in `bits`, the first of which is
+/// robot `first` of the view (for its env's row flag).
+fn pack_bits_block(
+    bits: &[StudentBits],
+    first: usize,
+    n: usize,
+    rows: Option<&[bool]>,
+) -> (Vec<u8>, Vec<u8>) {
+    let mut codes = Vec::with_capacity(bits.len() * 4);
+    let mut bytes = Vec::with_capacity(bits.len() * 3 * CELLS / 8);
+    for (r, b) in bits.iter().enumerate() {
+        let env = (first + r) / n.max(1);
+        if rows.is_some_and(|k| !k.get(env).copied().unwrap_or(false)) {
+            codes.extend_from_slice(&[PlaneCode::Zero as u8; 4]);
+            continue;
+        }
+        codes.push(pack_bit_plane(&b.lidar, &mut bytes) as u8);
+        codes.push(pack_velocity(b.velocity, &mut bytes) as u8);
+        codes.push(pack_bit_plane(&b.team, &mut bytes) as u8);
+        codes.push(pack_bit_plane(&b.task, &mut bytes) as u8);
+    }
+    (codes, bytes)
+}
+
+/// [`pack_plane`] of a [`BitPlane`]'s cells: zero, bits (no cell at 0.5)
+/// or ternary.
+fn pack_bit_plane(p: &BitPlane, out: &mut Vec<u8>) -> PlaneCode {
+    if p.is_zero() {
+        return PlaneCode::Zero;
+    }
+    if !p.has_halves() {
+        for w in &p.one {
+            out.extend_from_slice(&w.to_le_bytes());
+        }
+        return PlaneCode::Bits;
+    }
+    for (&one, &half) in p.one.iter().zip(&p.half) {
+        let half = half & !one;
+        for nibble in 0..16 {
+            let o = ((one >> (4 * nibble)) & 15) as usize;
+            let h = ((half >> (4 * nibble)) & 15) as usize;
+            out.push((SPREAD[o] << 1) | SPREAD[h]);
+        }
+    }
+    PlaneCode::Ternary
+}
+
+/// Bit k of a nibble moved to bit 2k: a ternary byte's cells from four
+/// bits of one mask.
+const SPREAD: [u8; 16] = {
+    let mut t = [0u8; 16];
+    let mut x = 0;
+    while x < 16 {
+        let mut k = 0;
+        while k < 4 {
+            t[x] |= (((x >> k) & 1) as u8) << (2 * k);
+            k += 1;
+        }
+        x += 1;
+    }
+    t
+};
+
+/// [`pack_plane`] of the velocity field of (a, b) with (a, b) as its hint:
+/// linear, unless the field's cells are all 0, 0.5 or 1 (which its four
+/// corners rule out for every (a, b) but degenerate ones, such as values
+/// that underflow); then the plane itself is packed.
+fn pack_velocity([a, b]: [f32; 2], out: &mut Vec<u8>) -> PlaneCode {
+    let plain = |x: f32| matches!(x.to_bits(), 0 | ONE | HALF);
+    let corners = [(0, 0), (0, GRID - 1), (GRID - 1, 0), (GRID - 1, GRID - 1)];
+    if corners.iter().any(|&(r, c)| !plain(a * U[c] + b * W[r])) {
+        out.extend_from_slice(&a.to_le_bytes());
+        out.extend_from_slice(&b.to_le_bytes());
+        return PlaneCode::Linear;
+    }
+    let mut plane = vec![0.0f32; CELLS];
+    linear_plane(a, b, &mut plane);
+    pack_plane(&plane, Some([a, b]), out)
 }
 
 fn bad(msg: String) -> ApiError {
@@ -580,6 +694,116 @@ mod tests {
         assert_eq!(parallel, pack_block(data, 0, 4, Some(&hints)));
         // The hints reached every robot: no velocity plane went raw.
         assert!(parallel.0.iter().all(|&c| c != PlaneCode::Raw as u8));
+    }
+
+    /// A student view rendered into bits packs to the codes and bytes of
+    /// its `f32` view packed with the renderer's hints, on every task,
+    /// through autoresets, final observations (unsent rows zero) included,
+    /// in parallel blocks as in one.
+    #[test]
+    fn packed_bits_equal_packed_f32() {
+        use codimad_sim::{
+            AutoresetMode, BatchConfig, EnvConfig, StudentForm, TaskKind, VecEnv, View, ViewSet,
+        };
+        let mut seen = [0usize; 5];
+        for task in [TaskKind::Coverage, TaskKind::Pursuit, TaskKind::BoxPushing] {
+            let mut cfg = EnvConfig::new(task);
+            cfg.common.horizon = 30;
+            let make = |form| {
+                let bc = BatchConfig {
+                    env: cfg.clone(),
+                    num_envs: 9,
+                    seed: 21,
+                    views: ViewSet::student(),
+                    autoreset: AutoresetMode::SameStep,
+                };
+                VecEnv::with_student_form(bc, form).unwrap()
+            };
+            let (mut a, mut b) = (make(StudentForm::F32), make(StudentForm::Bits));
+            let n = a.n_robots();
+            // 27 robots: two parallel blocks, the row flags across both.
+            assert!(9 * n > PACK_BLOCK / 4);
+            for t in 0..70 {
+                let f32_view = a.buffers().view(View::Student);
+                let sb = b.buffers().student_bits().unwrap();
+                let want = pack(f32_view, 4, Some(&velocity_hints(&a)));
+                let got = pack_student_bits(sb, n, None);
+                assert_eq!(got, want, "{task:?} step {t}");
+                for &c in &got.0 {
+                    seen[usize::from(c)] += 1;
+                }
+                let ended: Vec<bool> = a.final_info().iter().map(Option::is_some).collect();
+                let fb = b.final_obs().student_bits().unwrap();
+                let mut fin = a.final_obs().view(View::Student).to_vec();
+                for (row, e) in fin.chunks_mut(n * 4 * CELLS).zip(&ended) {
+                    if !e {
+                        row.fill(0.0);
+                    }
+                }
+                let hints: Vec<[f32; 2]> = fb.iter().map(|r| r.velocity).collect();
+                let (codes, bytes) = pack_student_bits(fb, n, Some(&ended));
+                assert_eq!((codes.clone(), bytes.clone()), pack(&fin, 4, Some(&hints)));
+                assert!(
+                    bits_eq(&unpack(&codes, &bytes).unwrap(), &fin),
+                    "{task:?} final"
+                );
+                let actions: Vec<f32> = (0..9 * n * 2)
+                    .map(|i| (((i * 7 + t / 10 * 3) % 11) as f32 - 5.0) * 9.0)
+                    .collect();
+                a.step(&actions).unwrap();
+                b.step(&actions).unwrap();
+            }
+        }
+        let names = ["zero", "bits", "ternary", "linear", "raw"];
+        for (k, name) in names.iter().enumerate().take(4) {
+            assert!(seen[k] > 0, "no {name} plane: {seen:?}");
+        }
+        assert_eq!(seen[4], 0, "a raw plane from bits");
+    }
+
+    /// Random bit planes, with and without halves, pack as their decoded
+    /// cells do; the velocity field of degenerate (a, b) too.
+    #[test]
+    fn random_bit_planes_pack_as_their_cells() {
+        use codimad_sim::bits::{BitPlane, WORDS};
+        let mut x = 0x9e37_79b9_7f4a_7c15u64;
+        let mut next = || {
+            x ^= x << 13;
+            x ^= x >> 7;
+            x ^= x << 17;
+            x
+        };
+        for case in 0..200 {
+            let mut p = BitPlane::default();
+            for w in 0..WORDS {
+                p.one[w] = if case % 3 == 0 { 0 } else { next() & next() };
+                p.half[w] = if case % 2 == 0 { 0 } else { next() };
+            }
+            let mut cells = vec![0.0f32; CELLS];
+            p.decode(&mut cells);
+            let (mut a, mut b) = (Vec::new(), Vec::new());
+            let code_bits = pack_bit_plane(&p, &mut a);
+            let code_f32 = pack_plane(&cells, None, &mut b);
+            assert_eq!((code_bits, &a), (code_f32, &b), "case {case}");
+        }
+        let tiny = f32::from_bits(1);
+        for ab in [
+            [0.0, 0.0],
+            [-0.0, -0.0],
+            [tiny, 0.0],
+            [0.0, -tiny],
+            [3.0, -2.0],
+        ] {
+            let mut plane = vec![0.0f32; CELLS];
+            linear_plane(ab[0], ab[1], &mut plane);
+            let (mut a, mut b) = (Vec::new(), Vec::new());
+            let got = pack_velocity(ab, &mut a);
+            assert_eq!(
+                (got, &a),
+                (pack_plane(&plane, Some(ab), &mut b), &b),
+                "{ab:?}"
+            );
+        }
     }
 
     #[test]

@@ -11,7 +11,7 @@ use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex, MutexGuard, RwLock};
 use std::time::{Duration, Instant};
 
-use codimad_sim::{EnvConfig, TaskKind, VecEnv, View};
+use codimad_sim::{EnvConfig, StudentForm, TaskKind, VecEnv, View};
 
 use crate::error::{ApiError, ApiResult, ErrorCode};
 use crate::metrics::Metrics;
@@ -297,7 +297,16 @@ impl Service {
                 ),
             ));
         }
-        let env = VecEnv::new(batch_cfg)?;
+        // A packed session's student view is rendered straight into bits
+        // where that is exact (the wire is the same either way).
+        let form = if req.obs_encoding == ObsEncoding::Packed
+            && codimad_sim::Env::student_bits_exact(&batch_cfg.env)
+        {
+            StudentForm::Bits
+        } else {
+            StudentForm::F32
+        };
+        let env = VecEnv::with_student_form(batch_cfg, form)?;
         let c = self.inner.counter.fetch_add(1, Ordering::Relaxed);
         let id = format!("{:016x}{:04x}", random_u64(c), c & 0xffff);
         let mut info = BatchInfo::of(id.clone(), &env);
@@ -523,6 +532,30 @@ mod tests {
 
     fn small() -> CreateBatch {
         CreateBatch::new(TaskKind::Coverage, 2)
+    }
+
+    /// A packed session holds its student view in bits where that is exact
+    /// (and in `f32` where it is not, or the session is `f32`).
+    #[test]
+    fn packed_sessions_render_the_student_view_into_bits() {
+        let svc = Service::default();
+        let form = |req: CreateBatch| {
+            let id = svc.create(req).unwrap().session_id;
+            let f = svc.inspect(&id, |e| e.student_form()).unwrap();
+            svc.close(&id).unwrap();
+            f
+        };
+        let packed = CreateBatch {
+            obs_encoding: ObsEncoding::Packed,
+            ..small()
+        };
+        assert_eq!(form(packed.clone()), StudentForm::Bits);
+        assert_eq!(form(small()), StudentForm::F32);
+        let coarse = CreateBatch {
+            config: serde_json::json!({"common": {"sensing_radius": 120.0}}),
+            ..packed
+        };
+        assert_eq!(form(coarse), StudentForm::F32);
     }
 
     #[test]

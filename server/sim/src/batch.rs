@@ -1,12 +1,13 @@
 //! Batches of environments stepped together into preallocated buffers, on
 //! all cores, with the autoreset modes of Gymnasium 1.x vector envs.
 
-use std::sync::Arc;
+use std::sync::{Arc, OnceLock};
 
 use ndarray::{ArrayView5, ArrayViewD, Ix5, IxDyn};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
+use crate::bits::{decode_student, StudentBits, StudentForm};
 use crate::config::EnvConfig;
 use crate::env::{Env, EpisodeInfo};
 use crate::error::{SimError, SimResult};
@@ -72,8 +73,14 @@ pub struct Buffers {
     pub oracle_local: Vec<f32>,
     /// `[M, N, 3, 32, 32]` when rendered.
     pub oracle_global: Vec<f32>,
-    /// `[M, N, 4, 32, 32]` when rendered.
+    /// `[M, N, 4, 32, 32]` when rendered in [`StudentForm::F32`] (empty in
+    /// [`StudentForm::Bits`]: read it with [`Self::view`]).
     pub student: Vec<f32>,
+    /// `[M * N]` when the student view is rendered in [`StudentForm::Bits`].
+    pub student_bits: Vec<StudentBits>,
+    /// The `f32` student view decoded from `student_bits`, once something
+    /// asks for it after a reset or step.
+    student_decoded: OnceLock<Vec<f32>>,
     /// `[M, S]` when rendered.
     pub state: Vec<f32>,
     /// `[M]` team rewards of the last step.
@@ -87,12 +94,18 @@ pub struct Buffers {
 }
 
 impl Buffers {
-    fn new(m: usize, n: usize, s: usize, views: ViewSet) -> Self {
+    fn new(m: usize, n: usize, s: usize, views: ViewSet, form: StudentForm) -> Self {
         let size = |v: View, per: usize| if views.contains(v) { m * per } else { 0 };
+        let (student, bits) = match form {
+            StudentForm::F32 => (size(View::Student, n * 4 * CELLS), 0),
+            StudentForm::Bits => (0, size(View::Student, n)),
+        };
         Self {
             oracle_local: vec![0.0; size(View::OracleLocal, n * 2 * CELLS)],
             oracle_global: vec![0.0; size(View::OracleGlobal, n * 3 * CELLS)],
-            student: vec![0.0; size(View::Student, n * 4 * CELLS)],
+            student: vec![0.0; student],
+            student_bits: vec![StudentBits::default(); bits],
+            student_decoded: OnceLock::new(),
             state: vec![0.0; size(View::State, s)],
             reward: vec![0.0; m],
             terminated: vec![false; m],
@@ -101,14 +114,28 @@ impl Buffers {
         }
     }
 
-    /// The buffer of one view (empty when it is not rendered).
+    /// The buffer of one view (empty when it is not rendered). A student
+    /// view held in bits is decoded on the first call after a reset or step.
     pub fn view(&self, v: View) -> &[f32] {
         match v {
             View::OracleLocal => &self.oracle_local,
             View::OracleGlobal => &self.oracle_global,
+            View::Student if !self.student_bits.is_empty() => self
+                .student_decoded
+                .get_or_init(|| decode_student(&self.student_bits)),
             View::Student => &self.student,
             View::State => &self.state,
         }
+    }
+
+    /// The student view in bits, `[M * N]`, when the batch holds it so.
+    pub fn student_bits(&self) -> Option<&[StudentBits]> {
+        (!self.student_bits.is_empty()).then_some(self.student_bits.as_slice())
+    }
+
+    /// Forgets the decoded student view (before the bits are rewritten).
+    fn invalidate(&mut self) {
+        self.student_decoded.take();
     }
 }
 
@@ -123,6 +150,8 @@ pub struct VecEnv {
     out: Buffers,
     /// SameStep mode: the observation before the reset, where an episode ended.
     final_obs: Buffers,
+    /// How the student view is held.
+    form: StudentForm,
     /// Info of every episode that ended in the last step (all modes).
     final_info: Vec<Option<EpisodeInfo>>,
 }
@@ -132,12 +161,13 @@ struct Slot<'a> {
     ol: &'a mut [f32],
     og: &'a mut [f32],
     st: &'a mut [f32],
+    bits: &'a mut [StudentBits],
     state: &'a mut [f32],
 }
 
-fn split(buf: &mut [f32], m: usize) -> Vec<&mut [f32]> {
+fn split<T>(buf: &mut [T], m: usize) -> Vec<&mut [T]> {
     if buf.is_empty() {
-        (0..m).map(|_| <&mut [f32]>::default()).collect()
+        (0..m).map(|_| <&mut [T]>::default()).collect()
     } else {
         let per = buf.len() / m;
         buf.chunks_mut(per).collect()
@@ -145,19 +175,34 @@ fn split(buf: &mut [f32], m: usize) -> Vec<&mut [f32]> {
 }
 
 fn slots(b: &mut Buffers, m: usize) -> Vec<Slot<'_>> {
+    b.invalidate();
     let ol = split(&mut b.oracle_local, m);
     let og = split(&mut b.oracle_global, m);
     let st = split(&mut b.student, m);
+    let bits = split(&mut b.student_bits, m);
     let state = split(&mut b.state, m);
     ol.into_iter()
         .zip(og)
         .zip(st)
+        .zip(bits)
         .zip(state)
-        .map(|(((ol, og), st), state)| Slot { ol, og, st, state })
+        .map(|((((ol, og), st), bits), state)| Slot {
+            ol,
+            og,
+            st,
+            bits,
+            state,
+        })
         .collect()
 }
 
-fn render(env: &Env, views: ViewSet, slot: &mut Slot<'_>) {
+fn render(env: &Env, mut views: ViewSet, slot: &mut Slot<'_>) {
+    if views.contains(View::Student) && !slot.bits.is_empty() {
+        for (i, b) in slot.bits.iter_mut().enumerate() {
+            env.render_student_bits(i, b);
+        }
+        views = views.without(View::Student);
+    }
     let n = env.config().common.n_robots;
     for i in 0..n {
         let pick = |buf: &mut [f32], ch: usize| -> std::ops::Range<usize> {
@@ -193,7 +238,23 @@ type StepItem<'e, 's> = (
 impl VecEnv {
     /// Builds and resets a batch (env `i` with seed `seed + i`).
     pub fn new(cfg: BatchConfig) -> SimResult<Self> {
+        Self::with_student_form(cfg, StudentForm::F32)
+    }
+
+    /// [`Self::new`], holding the student view in `form`.
+    /// [`StudentForm::Bits`] is refused where it would not be exact
+    /// ([`Env::student_bits_exact`]: coverage on a student grid coarser
+    /// than its coverage cells).
+    pub fn with_student_form(cfg: BatchConfig, form: StudentForm) -> SimResult<Self> {
         cfg.env.validate()?;
+        if form == StudentForm::Bits && !Env::student_bits_exact(&cfg.env) {
+            return Err(SimError::InvalidConfig {
+                field: "student_form".into(),
+                reason: "the student view is not exact in bits here: its grid cells are \
+                         larger than the coverage cells, so the coverage map holds shares"
+                    .into(),
+            });
+        }
         if !(1..=MAX_ENVS).contains(&cfg.num_envs) {
             return Err(SimError::InvalidConfig {
                 field: "num_envs".into(),
@@ -214,8 +275,9 @@ impl VecEnv {
             ViewSet::NONE
         };
         let mut me = Self {
-            out: Buffers::new(m, n, state_dim, cfg.views),
-            final_obs: Buffers::new(m, n, state_dim, final_views),
+            out: Buffers::new(m, n, state_dim, cfg.views, form),
+            final_obs: Buffers::new(m, n, state_dim, final_views, form),
+            form,
             pending_reset: vec![false; m],
             final_info: vec![None; m],
             state_dim,
@@ -466,6 +528,11 @@ impl VecEnv {
     /// The batch config.
     pub fn config(&self) -> &BatchConfig {
         &self.cfg
+    }
+
+    /// How the student view is held.
+    pub fn student_form(&self) -> StudentForm {
+        self.form
     }
 
     /// M.

@@ -9,6 +9,7 @@ use std::sync::Arc;
 use serde::{Deserialize, Serialize};
 
 use crate::arena::{Arena, Footprint};
+use crate::bits::{Canvas, Level, StudentBits};
 use crate::config::{EnvConfig, TaskKind, TaskParams};
 use crate::obs::{velocity_field, GridMap, ViewSet, CELLS};
 use crate::physics::Physics;
@@ -347,25 +348,21 @@ impl Env {
         let p = self.robot_pos[i];
         if views.contains(View::Student) {
             let half = c.student_half_width();
-            self.render_local(i, half, &mut student[..2 * CELLS]);
+            let (local, rest) = student.split_at_mut(2 * CELLS);
+            self.render_local(i, half, local);
             if views.contains(View::OracleLocal) {
                 if half == c.lidar_range {
-                    oracle_local.copy_from_slice(&student[..2 * CELLS]);
+                    oracle_local.copy_from_slice(local);
                 } else {
                     self.render_local(i, c.lidar_range, oracle_local);
                 }
             }
-            let (team, task) = student[2 * CELLS..].split_at_mut(CELLS);
+            let (team, task) = rest.split_at_mut(CELLS);
             team.fill(0.0);
             task.fill(0.0);
-            let map = GridMap::local(p, half);
-            let rs = c.sensing_radius;
-            for (j, &q) in self.robot_pos.iter().enumerate() {
-                if j != i && (q - p).length() <= rs {
-                    map.stamp_disc(team, q, c.robot_radius, 1.0, None);
-                }
-            }
-            self.render_task(&map, false, Some((p, rs)), task);
+            self.draw_team(i, half, team);
+            let (map, clip) = self.student_map(i);
+            self.render_task(&map, false, clip, task);
         } else if views.contains(View::OracleLocal) {
             self.render_local(i, c.lidar_range, oracle_local);
         }
@@ -384,29 +381,94 @@ impl Env {
         }
     }
 
+    /// Robot `i`'s student view in bits (`render_robot`'s student view,
+    /// exactly, see [`StudentBits::decode`]). Only for configs where
+    /// [`Self::student_bits_exact`] holds.
+    pub(crate) fn render_student_bits(&self, i: usize, out: &mut StudentBits) {
+        let c = &self.cfg.common;
+        *out = StudentBits::default();
+        let half = c.student_half_width();
+        self.draw_lidar(i, half, &mut out.lidar);
+        let a = self.robot_vel[i] / c.max_speed;
+        out.velocity = [a.x, a.y];
+        self.draw_team(i, half, &mut out.team);
+        let (map, clip) = self.student_map(i);
+        match &self.task {
+            TaskState::Coverage(t) => t.render_fine(&map, clip, &mut out.task),
+            TaskState::Pursuit(t) => t.render_local(&map, clip, &mut out.task),
+            TaskState::BoxPushing(t) => t.render(&map, clip, &mut out.task),
+        }
+    }
+
+    /// Whether the student view of `cfg` can be held in bits: every
+    /// channel but the velocity field in {0, 0.5, 1}. Only coverage on a
+    /// student grid coarser than its coverage cells draws other values
+    /// (the uncovered share of a cell).
+    pub fn student_bits_exact(cfg: &EnvConfig) -> bool {
+        match &cfg.task {
+            TaskParams::Coverage(cov) => {
+                let map = GridMap::local(Vec2::ZERO, cfg.common.student_half_width());
+                map.cell() <= cov.cell_size
+            }
+            _ => true,
+        }
+    }
+
+    /// Robot `i`'s student grid and the disc its team and task channels
+    /// are clipped to (the sensing radius).
+    fn student_map(&self, i: usize) -> (GridMap, Option<(Vec2, f32)>) {
+        let c = &self.cfg.common;
+        let p = self.robot_pos[i];
+        (
+            GridMap::local(p, c.student_half_width()),
+            Some((p, c.sensing_radius)),
+        )
+    }
+
+    /// Teammates within the sensing radius of robot `i`, on its grid of
+    /// half-width `half`, into a cleared canvas.
+    fn draw_team<C: Canvas + ?Sized>(&self, i: usize, half: f32, out: &mut C) {
+        let c = &self.cfg.common;
+        let p = self.robot_pos[i];
+        let map = GridMap::local(p, half);
+        for (j, &q) in self.robot_pos.iter().enumerate() {
+            if j != i && (q - p).length() <= c.sensing_radius {
+                map.stamp_disc(out, q, c.robot_radius, Level::One, None);
+            }
+        }
+    }
+
     /// LiDAR occupancy (within `lidar_range`) and ego-velocity field of robot
     /// `i` on the egocentric grid of half-width `half` into `out` (2 channels).
     fn render_local(&self, i: usize, half: f32, out: &mut [f32]) {
         let c = &self.cfg.common;
-        let p = self.robot_pos[i];
         let (lidar, vel) = out.split_at_mut(CELLS);
+        lidar.fill(0.0);
+        self.draw_lidar(i, half, lidar);
+        velocity_field(vel, self.robot_vel[i], c.max_speed);
+    }
+
+    /// LiDAR occupancy (within `lidar_range`) of robot `i` on the egocentric
+    /// grid of half-width `half`, into a cleared canvas.
+    fn draw_lidar<C: Canvas + ?Sized>(&self, i: usize, half: f32, out: &mut C) {
+        let c = &self.cfg.common;
+        let p = self.robot_pos[i];
         let rl = c.lidar_range;
         let map = GridMap::local(p, half);
-        map.range_occupancy(lidar, p, rl, &self.arena);
+        map.range_occupancy(out, p, rl, &self.arena);
         let clip = Some((p, rl));
         for (j, &q) in self.robot_pos.iter().enumerate() {
             if j != i {
-                map.stamp_disc(lidar, q, c.robot_radius, 1.0, clip);
+                map.stamp_disc(out, q, c.robot_radius, Level::One, clip);
             }
         }
         match &self.task {
             TaskState::Coverage(_) => {}
             TaskState::Pursuit(t) => {
-                map.stamp_disc(lidar, t.evader(), t.evader_radius(), 1.0, clip)
+                map.stamp_disc(out, t.evader(), t.evader_radius(), Level::One, clip)
             }
-            TaskState::BoxPushing(t) => map.stamp_rect(lidar, &t.box_rect(), 1.0, clip),
+            TaskState::BoxPushing(t) => map.stamp_rect(out, &t.box_rect(), Level::One, clip),
         }
-        velocity_field(vel, self.robot_vel[i], c.max_speed);
     }
 
     fn render_task(&self, map: &GridMap, global: bool, clip: Option<(Vec2, f32)>, out: &mut [f32]) {

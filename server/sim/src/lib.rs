@@ -22,6 +22,7 @@
 //! - [`env`](mod@env): one environment (physics, reward, views of one episode).
 //! - [`batch`]: M environments stepped in parallel into preallocated buffers.
 //! - [`obs`]: the views and grid conventions.
+//! - [`bits`]: the student view rendered straight into its exact bit form.
 //! - [`tasks`]: coverage, pursuit-evasion, box pushing.
 //! - [`scripted`]: heuristic and random teams.
 //! - [`arena`], [`rng`]: obstacles, occupancy and the seedable generator.
@@ -32,6 +33,7 @@
 
 pub mod arena;
 pub mod batch;
+pub mod bits;
 pub mod config;
 pub mod env;
 pub mod error;
@@ -48,6 +50,7 @@ pub type Vec2 = rapier2d::math::Vector;
 
 pub use arena::{Arena, Rect};
 pub use batch::{AutoresetMode, BatchConfig, Buffers, VecEnv, MAX_ENVS};
+pub use bits::{BitPlane, StudentBits, StudentForm};
 pub use config::{
     BoxConfig, CommonConfig, CoverageConfig, EnvConfig, PursuitConfig, PushNormal, TaskKind,
     TaskParams, MAX_ROBOTS,

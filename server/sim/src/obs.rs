@@ -10,6 +10,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::arena::Arena;
 use crate::arena::Rect;
+use crate::bits::{Canvas, Level};
 use crate::Vec2;
 
 /// Side of every observation grid (paper: 32).
@@ -123,6 +124,11 @@ impl ViewSet {
     pub fn union(self, other: ViewSet) -> ViewSet {
         ViewSet(self.0 | other.0)
     }
+
+    /// The set without `v`.
+    pub fn without(self, v: View) -> ViewSet {
+        ViewSet(self.0 & !v.bit())
+    }
 }
 
 /// Maps grid cells to arena coordinates and stamps shapes into a channel.
@@ -197,19 +203,25 @@ impl GridMap {
         ))
     }
 
-    /// Writes 1 where a cell's centre lies within `range` of `p` and the
-    /// arena is occupied there, 0 elsewhere (the LiDAR channel's static part).
+    /// Raises to 1 the cells whose centre lies within `range` of `p` where
+    /// the arena is occupied (the LiDAR channel's static part), on a
+    /// cleared canvas.
     ///
     /// Only the cells that meet the range disc's bounding box, grown by one
     /// cell so that rounding cannot leave one out, are tested; every other
-    /// cell is farther than `range` and stays 0. Centres, distances and
+    /// cell is farther than `range`. Centres, distances and
     /// bitmap indices are separable (x by column, y by row), so each is
     /// computed once per column or row, with the arithmetic of
     /// [`Self::center`], `length_squared` and [`Arena::occupied`]. The result
     /// is the per-cell test's, bit for bit
     /// (`range_occupancy_equals_the_full_test`).
-    pub(crate) fn range_occupancy(&self, out: &mut [f32], p: Vec2, range: f32, arena: &Arena) {
-        out.fill(0.0);
+    pub(crate) fn range_occupancy<C: Canvas + ?Sized>(
+        &self,
+        out: &mut C,
+        p: Vec2,
+        range: f32,
+        arena: &Arena,
+    ) {
         let r2 = range * range;
         let reach = Vec2::splat(range + self.cell);
         let Some((r0, r1, c0, c1)) = self.span(p - reach, p + reach) else {
@@ -218,26 +230,27 @@ impl GridMap {
         let xs = self.xs();
         let dx2: [f32; GRID] = std::array::from_fn(|c| (xs[c] - p.x) * (xs[c] - p.x));
         let xi: [Option<usize>; GRID] = std::array::from_fn(|c| arena.axis_index(xs[c]));
-        for (row, cells) in out.chunks_exact_mut(GRID).enumerate().take(r1 + 1).skip(r0) {
+        for row in r0..=r1 {
             let y = self.row_y(row);
             let dy2 = (y - p.y) * (y - p.y);
             let yi = arena.axis_index(y);
             for col in c0..=c1 {
-                let hit = dx2[col] + dy2 <= r2 && arena.occupied_index(xi[col], yi);
-                cells[col] = hit as u8 as f32;
+                if dx2[col] + dy2 <= r2 && arena.occupied_index(xi[col], yi) {
+                    out.raise(row * GRID + col, Level::One);
+                }
             }
         }
     }
 
-    /// Sets cells whose centre lies within `radius` of `c` (at least the cell
-    /// holding `c`, so small bodies never vanish) to `max(cell, value)`.
+    /// Raises cells whose centre lies within `radius` of `c` (at least the
+    /// cell holding `c`, so small bodies never vanish) to `level`.
     /// When `clip` is given, only cells within that disc are touched.
-    pub(crate) fn stamp_disc(
+    pub(crate) fn stamp_disc<C: Canvas + ?Sized>(
         &self,
-        out: &mut [f32],
+        out: &mut C,
         c: Vec2,
         radius: f32,
-        value: f32,
+        level: Level,
         clip: Option<(Vec2, f32)>,
     ) {
         let r = radius.max(0.71 * self.cell);
@@ -255,8 +268,7 @@ impl GridMap {
                         continue;
                     }
                 }
-                let slot = &mut out[row * GRID + col];
-                *slot = slot.max(value);
+                out.raise(row * GRID + col, level);
             }
         }
     }
@@ -280,13 +292,13 @@ impl GridMap {
         }
     }
 
-    /// Sets cells whose centre is inside `rect` (at least the cell holding its
-    /// centre) to `max(cell, value)`, optionally clipped to a disc.
-    pub(crate) fn stamp_rect(
+    /// Raises cells whose centre is inside `rect` (at least the cell holding
+    /// its centre) to `level`, optionally clipped to a disc.
+    pub(crate) fn stamp_rect<C: Canvas + ?Sized>(
         &self,
-        out: &mut [f32],
+        out: &mut C,
         rect: &Rect,
-        value: f32,
+        level: Level,
         clip: Option<(Vec2, f32)>,
     ) {
         let grow = Vec2::splat(0.5 * self.cell);
@@ -309,8 +321,7 @@ impl GridMap {
                         continue;
                     }
                 }
-                let slot = &mut out[row * GRID + col];
-                *slot = slot.max(value);
+                out.raise(row * GRID + col, level);
             }
         }
     }
@@ -406,8 +417,8 @@ mod tests {
             let half = rng.range_f32(20.0, 130.0);
             let range = rng.range_f32(0.0, 1.5 * half);
             let map = GridMap::local(p, half);
-            let mut got = vec![f32::NAN; CELLS];
-            map.range_occupancy(&mut got, p, range, &arena);
+            let mut got = vec![0.0f32; CELLS];
+            map.range_occupancy(got.as_mut_slice(), p, range, &arena);
             let want: Vec<f32> = (0..CELLS)
                 .map(|k| {
                     let q = map.center(k / GRID, k % GRID);

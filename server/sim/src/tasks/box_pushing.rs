@@ -4,6 +4,7 @@
 use rapier2d::prelude::RigidBodyHandle;
 
 use crate::arena::Rect;
+use crate::bits::{Canvas, Level};
 use crate::config::{BoxConfig, CommonConfig, PushNormal};
 use crate::obs::GridMap;
 use crate::physics::Physics;
@@ -191,9 +192,14 @@ impl BoxPushing {
     }
 
     /// Box footprint = 1, goal zone = 0.5.
-    pub(crate) fn render(&self, map: &GridMap, clip: Option<(Vec2, f32)>, out: &mut [f32]) {
-        map.stamp_disc(out, self.goal, self.cfg.goal_radius, 0.5, clip);
-        map.stamp_rect(out, &self.box_rect(), 1.0, clip);
+    pub(crate) fn render<C: Canvas + ?Sized>(
+        &self,
+        map: &GridMap,
+        clip: Option<(Vec2, f32)>,
+        out: &mut C,
+    ) {
+        map.stamp_disc(out, self.goal, self.cfg.goal_radius, Level::Half, clip);
+        map.stamp_rect(out, &self.box_rect(), Level::One, clip);
     }
 
     pub(crate) fn state_dim() -> usize {

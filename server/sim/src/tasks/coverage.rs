@@ -1,6 +1,7 @@
 //! Cooperative coverage: visit the free space with a coverage radius r_c.
 
 use crate::arena::Arena;
+use crate::bits::{Canvas, Level};
 use crate::config::{CommonConfig, CoverageConfig};
 use crate::obs::{GridMap, GRID};
 use crate::tasks::{Ctx, TaskStep};
@@ -106,7 +107,9 @@ impl Coverage {
     /// 1 where a free cell is still uncovered, 0 where covered, blocked or outside.
     #[inline]
     pub fn uncovered_at(&self, p: Vec2) -> f32 {
-        self.uncovered_index(self.axis_cell(p.x), self.axis_cell(p.y))
+        f32::from(u8::from(
+            self.uncovered_index(self.axis_cell(p.x), self.axis_cell(p.y)),
+        ))
     }
 
     /// Centres of the free cells still uncovered (for scripted teams and plots).
@@ -135,7 +138,7 @@ impl Coverage {
     pub(crate) fn render(&self, map: &GridMap, clip: Option<(Vec2, f32)>, out: &mut [f32]) {
         // A cell is skipped only when it is outside the clip disc (so a NaN
         // distance writes, on both maps).
-        if map.cell() > self.cfg.cell_size {
+        if !self.is_fine(map) {
             for (k, slot) in out.iter_mut().enumerate() {
                 let p = map.center(k / GRID, k % GRID);
                 if !clip.is_some_and(|(c, r)| (p - c).length_squared() > r * r) {
@@ -144,7 +147,24 @@ impl Coverage {
             }
             return;
         }
-        // The fine map: centres, clip distances and coverage indices are
+        self.render_fine(map, clip, out);
+    }
+
+    /// Whether `map` is fine enough for [`Self::render_fine`]: its cells
+    /// are no larger than the coverage cells.
+    pub(crate) fn is_fine(&self, map: &GridMap) -> bool {
+        map.cell() <= self.cfg.cell_size
+    }
+
+    /// [`Self::render`] on a fine map (see [`Self::is_fine`]), into a
+    /// cleared canvas: the uncovered cells raised to 1.
+    pub(crate) fn render_fine<C: Canvas + ?Sized>(
+        &self,
+        map: &GridMap,
+        clip: Option<(Vec2, f32)>,
+        out: &mut C,
+    ) {
+        // Centres, clip distances and coverage indices are
         // separable (x by column, y by row), computed once per column and
         // row with the arithmetic of `map.center`, `length_squared` and
         // `uncovered_at`, so the channel is the per-cell one bit for bit.
@@ -153,14 +173,14 @@ impl Coverage {
         let (cx, cy, r2) = clip.map_or((0.0, 0.0, f32::INFINITY), |(c, r)| (c.x, c.y, r * r));
         let dx2: [f32; GRID] = std::array::from_fn(|c| (xs[c] - cx) * (xs[c] - cx));
         let gx: [Option<usize>; GRID] = std::array::from_fn(|c| self.axis_cell(xs[c]));
-        for (row, cells) in out.chunks_exact_mut(GRID).enumerate() {
+        for row in 0..GRID {
             let y = map.row_y(row);
             let dy2 = (y - cy) * (y - cy);
             let gy = self.axis_cell(y);
-            for (col, slot) in cells.iter_mut().enumerate() {
+            for col in 0..GRID {
                 let outside = dx2[col] + dy2 > r2;
-                if !outside {
-                    *slot = self.uncovered_index(gx[col], gy);
+                if !outside && self.uncovered_index(gx[col], gy) {
+                    out.raise(row * GRID + col, Level::One);
                 }
             }
         }
@@ -178,12 +198,12 @@ impl Coverage {
 
     /// 1 where coverage cell (gx, gy) is free and uncovered, else 0.
     #[inline]
-    fn uncovered_index(&self, gx: Option<usize>, gy: Option<usize>) -> f32 {
+    fn uncovered_index(&self, gx: Option<usize>, gy: Option<usize>) -> bool {
         let (Some(gx), Some(gy)) = (gx, gy) else {
-            return 0.0;
+            return false;
         };
         let i = gy * self.side + gx;
-        (self.free[i] && !self.covered[i]) as u8 as f32
+        self.free[i] && !self.covered[i]
     }
 
     /// Share of the square of side `side` centred on `p` that is free and

@@ -3,6 +3,7 @@
 
 use rapier2d::prelude::RigidBodyHandle;
 
+use crate::bits::{Canvas, Level};
 use crate::config::{CommonConfig, PursuitConfig};
 use crate::obs::GridMap;
 use crate::physics::Physics;
@@ -165,16 +166,28 @@ impl Pursuit {
         clip: Option<(Vec2, f32)>,
         out: &mut [f32],
     ) {
-        if let Some((c, r)) = clip {
-            if (self.pos - c).length() > r {
+        if global {
+            if clip.is_some_and(|(c, r)| (self.pos - c).length() > r) {
                 return;
             }
-        }
-        if global {
             map.stamp_gaussian(out, self.pos, map.cell());
         } else {
-            map.stamp_disc(out, self.pos, self.cfg.evader_radius, 1.0, None);
+            self.render_local(map, clip, out);
         }
+    }
+
+    /// The evader's disc on an egocentric map, when it is within the clip
+    /// disc (the student's task channel).
+    pub(crate) fn render_local<C: Canvas + ?Sized>(
+        &self,
+        map: &GridMap,
+        clip: Option<(Vec2, f32)>,
+        out: &mut C,
+    ) {
+        if clip.is_some_and(|(c, r)| (self.pos - c).length() > r) {
+            return;
+        }
+        map.stamp_disc(out, self.pos, self.cfg.evader_radius, Level::One, None);
     }
 
     pub(crate) fn state_dim() -> usize {

@@ -146,7 +146,8 @@ pub enum BenchEncoding {
     Bits,
     /// The grids packed as for `obs_encoding: packed` (docs/protocol.md),
     /// the way the server does it: the student view rendered into bits and
-    /// packed from them, the other views packed from their `f32` grids.
+    /// packed from them (from `f32` where bits would not be exact), the
+    /// other views packed from their `f32` grids.
     Packed,
     /// The grids rendered in `f32` and then packed (the server's path before
     /// the student view was rendered into bits), for comparison.
@@ -279,10 +280,13 @@ fn env_bench(a: EnvBenchArgs) -> Result<()> {
     );
     let steps = a.steps as usize;
     let cfg = crate::env_config(a.task, a.n_robots, a.config.as_deref())?;
-    let form = if views.contains(View::Student) {
-        a.encoding.form()
-    } else {
-        StudentForm::F32
+    // `packed` falls back to f32 where bits would not be exact, as the
+    // server does; `bits` refuses such a config.
+    let exact = codimad_sim::Env::student_bits_exact(&cfg);
+    let form = match a.encoding.form() {
+        StudentForm::Bits if !views.contains(View::Student) => StudentForm::F32,
+        StudentForm::Bits if a.encoding == BenchEncoding::Packed && !exact => StudentForm::F32,
+        f => f,
     };
     let batch = BatchConfig {
         env: cfg,

@@ -337,6 +337,26 @@ fn bad_flags_fail_with_a_message() {
         "{}",
         String::from_utf8_lossy(&out.stderr)
     );
+    // `packed` there packs the f32 view instead, as the server does.
+    let out = codimad(&[
+        "bench",
+        "env",
+        "--task",
+        "coverage",
+        "--envs",
+        "2",
+        "--steps",
+        "5",
+        "--encoding",
+        "packed",
+        "--config",
+        "{\"common\": {\"sensing_radius\": 120}}",
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     let out = bench(&["--steps", "0"]);
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("--steps"));

@@ -740,6 +740,10 @@ mod tests {
                         row.fill(0.0);
                     }
                 }
+                // With the renderer's pairs as hints: the f32 path has none
+                // for final observations (their states are gone), so its
+                // velocity planes may carry another pair or go raw; they
+                // decode to the same bits (the unpack below).
                 let hints: Vec<[f32; 2]> = fb.iter().map(|r| r.velocity).collect();
                 let (codes, bytes) = pack_student_bits(fb, n, Some(&ended));
                 assert_eq!((codes.clone(), bytes.clone()), pack(&fin, 4, Some(&hints)));

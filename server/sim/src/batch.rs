@@ -76,8 +76,9 @@ pub struct Buffers {
     /// `[M, N, 4, 32, 32]` when rendered in [`StudentForm::F32`] (empty in
     /// [`StudentForm::Bits`]: read it with [`Self::view`]).
     pub student: Vec<f32>,
-    /// `[M * N]` when the student view is rendered in [`StudentForm::Bits`].
-    pub student_bits: Vec<StudentBits>,
+    /// `[M * N]` when the student view is rendered in [`StudentForm::Bits`]
+    /// (read it with [`Self::student_bits`]).
+    student_bits: Vec<StudentBits>,
     /// The `f32` student view decoded from `student_bits`, once something
     /// asks for it after a reset or step.
     student_decoded: OnceLock<Vec<f32>>,
@@ -458,7 +459,9 @@ impl VecEnv {
     }
 
     /// SameStep mode: the final observations of the envs whose episode
-    /// ended in the last step (other rows hold stale data).
+    /// ended in the last step (other rows hold stale data, which differs
+    /// between the student forms: zeros in `f32`, the decoded empty bits
+    /// in [`StudentForm::Bits`]).
     pub fn final_obs(&self) -> &Buffers {
         &self.final_obs
     }

@@ -130,7 +130,7 @@ impl Coverage {
         self.cfg.coverage_radius
     }
 
-    /// Uncovered cells into `out`. A grid finer than the coverage cells (the
+    /// Uncovered cells into `out`, a cleared channel. A grid finer than the coverage cells (the
     /// student's, 3 units) samples the cell under each centre; a coarser one
     /// (the arena-scale global map, 6.25 units) takes the uncovered share of
     /// its area, since sampling at its centres would never show two of every

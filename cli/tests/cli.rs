@@ -318,40 +318,32 @@ fn bad_flags_fail_with_a_message() {
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("pick --view student or all"));
     // Coverage on a student grid coarser than its coverage cells draws
-    // shares, which bits cannot hold.
-    let out = codimad(&[
-        "bench",
-        "env",
-        "--task",
-        "coverage",
-        "--envs",
-        "2",
-        "--encoding",
-        "bits",
-        "--config",
-        "{\"common\": {\"sensing_radius\": 120}}",
-    ]);
-    assert!(!out.status.success());
+    // shares, which bits cannot hold; `packed` there packs the f32 view
+    // instead, as the server does.
+    let coarse = |encoding: &str| {
+        let config = "{\"common\": {\"sensing_radius\": 120}}";
+        codimad(&[
+            "bench",
+            "env",
+            "--task",
+            "coverage",
+            "--envs",
+            "2",
+            "--steps",
+            "5",
+            "--encoding",
+            encoding,
+            "--config",
+            config,
+        ])
+    };
+    let out = coarse("bits");
+    let err = String::from_utf8_lossy(&out.stderr);
     assert!(
-        String::from_utf8_lossy(&out.stderr).contains("not exact in bits"),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
+        !out.status.success() && err.contains("not exact in bits"),
+        "{err}"
     );
-    // `packed` there packs the f32 view instead, as the server does.
-    let out = codimad(&[
-        "bench",
-        "env",
-        "--task",
-        "coverage",
-        "--envs",
-        "2",
-        "--steps",
-        "5",
-        "--encoding",
-        "packed",
-        "--config",
-        "{\"common\": {\"sensing_radius\": 120}}",
-    ]);
+    let out = coarse("packed");
     assert!(
         out.status.success(),
         "{}",

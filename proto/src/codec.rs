@@ -560,12 +560,7 @@ impl Cells<'_> {
             Cells::Bits { bits, n, rows } => {
                 let mut d = codimad_sim::bits::decode_student(bits);
                 if let Some(rows) = rows {
-                    let per = 4 * CELLS * n;
-                    for (row, keep) in d.chunks_mut(per.max(1)).zip(rows) {
-                        if !keep {
-                            row.fill(0.0);
-                        }
-                    }
+                    zero_rows(&mut d, 4 * CELLS * n, rows);
                 }
                 Cow::Owned(d)
             }
@@ -621,6 +616,15 @@ fn env_obs(env: &VecEnv, bits: bool) -> Vec<ObsItem<'_>> {
         .collect()
 }
 
+/// Zeroes the rows (of `per` cells, one per env) not marked in `keep`.
+fn zero_rows(data: &mut [f32], per: usize, keep: &[bool]) {
+    for (row, k) in data.chunks_mut(per.max(1)).zip(keep) {
+        if !k {
+            row.fill(0.0);
+        }
+    }
+}
+
 /// `same_step` final observations, with rows of envs that did not end zeroed
 /// so that no stale data goes out and every transport sends the same bits.
 fn env_final_obs(env: &VecEnv, bits: bool) -> Vec<ObsItem<'_>> {
@@ -643,13 +647,8 @@ fn env_final_obs(env: &VecEnv, bits: bool) -> Vec<ObsItem<'_>> {
                 return (v, shape_of(env, v), cells);
             }
             let src = fin.view(v);
-            let per = src.len() / m.max(1);
             let mut data = src.to_vec();
-            for (row, e) in data.chunks_mut(per.max(1)).zip(&ended) {
-                if !e {
-                    row.fill(0.0);
-                }
-            }
+            zero_rows(&mut data, src.len() / m.max(1), &ended);
             (v, shape_of(env, v), Cells::F32(Cow::Owned(data)))
         })
         .collect()

@@ -241,6 +241,11 @@ pub fn pack(data: &[f32], channels: usize, hints: Option<&[[f32; 2]]>) -> (Vec<u
         .enumerate()
         .map(|(i, block)| pack_block(block, i * PACK_BLOCK, channels, hints))
         .collect();
+    join_blocks(blocks, planes)
+}
+
+/// The codes and bytes of packed blocks, joined in order.
+fn join_blocks(blocks: Vec<(Vec<u8>, Vec<u8>)>, planes: usize) -> (Vec<u8>, Vec<u8>) {
     let mut codes = Vec::with_capacity(planes);
     let mut bytes = Vec::with_capacity(blocks.iter().map(|b| b.1.len()).sum());
     for (c, b) in blocks {
@@ -294,13 +299,7 @@ pub fn pack_student_bits(
         .enumerate()
         .map(|(i, block)| pack_bits_block(block, i * robots, n, rows))
         .collect();
-    let mut codes = Vec::with_capacity(bits.len() * 4);
-    let mut bytes = Vec::with_capacity(blocks.iter().map(|b| b.1.len()).sum());
-    for (c, b) in blocks {
-        codes.extend_from_slice(&c);
-        bytes.extend_from_slice(&b);
-    }
-    (codes, bytes)
+    join_blocks(blocks, bits.len() * 4)
 }
 
 /// [`pack_student_bits`] of the robots in `bits`, the first of which is

@@ -360,8 +360,8 @@ impl Env {
             let (team, task) = rest.split_at_mut(CELLS);
             team.fill(0.0);
             task.fill(0.0);
-            self.draw_team(i, half, team);
             let (map, clip) = self.student_map(i);
+            self.draw_team(i, &map, team);
             self.render_task(&map, false, clip, task);
         } else if views.contains(View::OracleLocal) {
             self.render_local(i, c.lidar_range, oracle_local);
@@ -391,8 +391,8 @@ impl Env {
         self.draw_lidar(i, half, &mut out.lidar);
         let a = self.robot_vel[i] / c.max_speed;
         out.velocity = [a.x, a.y];
-        self.draw_team(i, half, &mut out.team);
         let (map, clip) = self.student_map(i);
+        self.draw_team(i, &map, &mut out.team);
         match &self.task {
             TaskState::Coverage(t) => t.render_fine(&map, clip, &mut out.task),
             TaskState::Pursuit(t) => t.render_local(&map, clip, &mut out.task),
@@ -425,12 +425,11 @@ impl Env {
         )
     }
 
-    /// Teammates within the sensing radius of robot `i`, on its grid of
-    /// half-width `half`, into a cleared canvas.
-    fn draw_team<C: Canvas + ?Sized>(&self, i: usize, half: f32, out: &mut C) {
+    /// Teammates within the sensing radius of robot `i`, on its student
+    /// grid `map`, into a cleared canvas.
+    fn draw_team<C: Canvas + ?Sized>(&self, i: usize, map: &GridMap, out: &mut C) {
         let c = &self.cfg.common;
         let p = self.robot_pos[i];
-        let map = GridMap::local(p, half);
         for (j, &q) in self.robot_pos.iter().enumerate() {
             if j != i && (q - p).length() <= c.sensing_radius {
                 map.stamp_disc(out, q, c.robot_radius, Level::One, None);

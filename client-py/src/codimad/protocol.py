@@ -128,6 +128,8 @@ class CommonConfig(TypedDict):
     sensing_radius: float
     collision_penalty: float
     contact_tolerance: float
+    proximity_penalty: float
+    proximity_margin: float
 
 
 class CoverageParams(TypedDict):

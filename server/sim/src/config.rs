@@ -110,6 +110,15 @@ pub struct CommonConfig {
     pub collision_penalty: f32,
     /// Distance under which two bodies count as touching.
     pub contact_tolerance: f32,
+    /// Shaping penalty per step for coming close to what a collision
+    /// counts (a teammate, a wall, an obstacle): each such pair within
+    /// `proximity_margin` of each other, surface to surface, costs
+    /// `proximity_penalty * (1 - gap / proximity_margin)` (docs/tasks.md,
+    /// "Proximity shaping"). 0 (the default) turns it off.
+    pub proximity_penalty: f32,
+    /// Gap (surface to surface) under which the proximity penalty applies;
+    /// the default, 5, is one step at the speed limit (`max_speed * dt`).
+    pub proximity_margin: f32,
 }
 
 impl CommonConfig {
@@ -141,6 +150,8 @@ impl Default for CommonConfig {
             sensing_radius: 48.0,
             collision_penalty: 1.0,
             contact_tolerance: 0.25,
+            proximity_penalty: 0.0,
+            proximity_margin: 5.0,
         }
     }
 }
@@ -469,6 +480,12 @@ fn validate_common(c: &CommonConfig) -> SimResult<()> {
     }
     if !nonneg(c.contact_tolerance) {
         return bad("common.contact_tolerance", "must be >= 0");
+    }
+    if !nonneg(c.proximity_penalty) {
+        return bad("common.proximity_penalty", "must be >= 0");
+    }
+    if !pos(c.proximity_margin) {
+        return bad("common.proximity_margin", "must be > 0");
     }
     Ok(())
 }

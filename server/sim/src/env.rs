@@ -267,7 +267,10 @@ impl Env {
             TaskState::Pursuit(t) => t.step(&ctx, &self.phys),
             TaskState::BoxPushing(t) => t.step(&ctx, &self.phys),
         };
-        let reward = reward - c.collision_penalty * collisions as f32;
+        let mut reward = reward - c.collision_penalty * collisions as f32;
+        if c.proximity_penalty > 0.0 {
+            reward -= c.proximity_penalty * self.proximity_cost();
+        }
         self.t += 1;
         let truncated = !terminated && self.t >= c.horizon;
         self.collisions += collisions;
@@ -313,6 +316,30 @@ impl Env {
             *slot = m;
         }
         out
+    }
+
+    /// The proximity shaping cost of the current positions (before
+    /// `proximity_penalty`): over every pair a collision would count (two
+    /// robots once, a robot and a wall, a robot and an obstacle), `1 - gap
+    /// / proximity_margin` where the surface-to-surface gap is below the
+    /// margin (a gap below 0, bodies pressed together, counts as 0).
+    pub fn proximity_cost(&self) -> f32 {
+        let c = &self.cfg.common;
+        let (r, l, margin) = (c.robot_radius, c.arena_size, c.proximity_margin);
+        let near = |gap: f32| (1.0 - gap.max(0.0) / margin).max(0.0);
+        let mut cost = 0.0;
+        for (i, &p) in self.robot_pos.iter().enumerate() {
+            for &q in &self.robot_pos[i + 1..] {
+                cost += near((q - p).length() - 2.0 * r);
+            }
+            for gap in [p.x - r, l - p.x - r, p.y - r, l - p.y - r] {
+                cost += near(gap);
+            }
+            for o in &self.arena.obstacles {
+                cost += near(o.distance(p) - r);
+            }
+        }
+        cost
     }
 
     /// Summary of the current episode (final once it is done).

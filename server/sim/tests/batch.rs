@@ -465,3 +465,75 @@ fn observations_are_zero_copy_arrays_in_numpy_order() {
         Some(vec![2, 3, 4, 32, 32])
     );
 }
+
+/// The proximity shaping term: with `proximity_penalty` p the reward is the
+/// unshaped reward less p · Σ (1 − gap / margin) over the walls within the
+/// margin of a lone robot (gaps surface to surface); nothing else changes.
+#[test]
+fn proximity_shaping_charges_closeness_to_walls() {
+    let mut cfg = EnvConfig::new(TaskKind::Coverage);
+    cfg.common.n_robots = 1;
+    cfg.common.obstacles_min = 0;
+    cfg.common.obstacles_max = 0;
+    let mut shaped_cfg = cfg.clone();
+    shaped_cfg.common.proximity_penalty = 2.0;
+    let make = |env: EnvConfig| {
+        VecEnv::new(BatchConfig {
+            env,
+            num_envs: 1,
+            seed: 1,
+            views: ViewSet::NONE,
+            autoreset: AutoresetMode::Disabled,
+        })
+        .unwrap()
+    };
+    let (mut plain, mut shaped) = (make(cfg.clone()), make(shaped_cfg));
+    let (r, l, margin) = (cfg.common.robot_radius, cfg.common.arena_size, 5.0);
+    let (mut far, mut near) = (0, 0);
+    for _ in 0..60 {
+        plain.step(&[-50.0, 0.0]).unwrap(); // into the left wall, and keep pushing
+        shaped.step(&[-50.0, 0.0]).unwrap();
+        let p = shaped.envs()[0].robot_positions()[0];
+        assert_eq!(p, plain.envs()[0].robot_positions()[0]);
+        assert_eq!(shaped.buffers().collisions, plain.buffers().collisions);
+        let cost: f32 = [p.x - r, l - p.x - r, p.y - r, l - p.y - r]
+            .iter()
+            .map(|&gap| (1.0 - gap.max(0.0) / margin).max(0.0))
+            .sum();
+        let got = shaped.buffers().reward[0] - plain.buffers().reward[0];
+        assert!(
+            (got + 2.0 * cost).abs() < 1e-4,
+            "x {}: {got} vs {}",
+            p.x,
+            -2.0 * cost
+        );
+        if cost == 0.0 {
+            far += 1;
+        } else {
+            near += 1;
+        }
+    }
+    assert!(
+        far > 0 && near > 0,
+        "the run passes both cases: {far} far, {near} near"
+    );
+    // Resting against the wall: the gap is about 0, the charge about p.
+    let got = shaped.buffers().reward[0] - plain.buffers().reward[0];
+    assert!((got + 2.0).abs() < 0.1, "{got}");
+}
+
+#[test]
+fn bad_proximity_settings_are_refused() {
+    for (pen, margin) in [
+        (-1.0, 5.0),
+        (f32::NAN, 5.0),
+        (1.0, 0.0),
+        (1.0, f32::INFINITY),
+    ] {
+        let mut cfg = EnvConfig::new(TaskKind::BoxPushing);
+        cfg.common.proximity_penalty = pen;
+        cfg.common.proximity_margin = margin;
+        let e = cfg.validate().unwrap_err().to_string();
+        assert!(e.contains("common.proximity_"), "{pen} {margin}: {e}");
+    }
+}

@@ -18,7 +18,12 @@ threshold may be classified differently from the simulation: the mismatch
 is reported, never hidden.
 
 It also reports the smallest gap between two robots per step (how close
-the team comes to a teammate without touching), as quantiles.
+the team comes to a teammate without touching), as quantiles; the
+proximity shaping cost of the frames by kind (docs/tasks.md, "Proximity
+shaping", at `--margin`); and the steps spent in contact by kind, with
+their ratio to the collision starts: how long a contact lasts, so that a
+team that brushes an obstacle again and again (many starts, short
+contacts) is told from one that rests against it.
 
 Standard library only.
 """
@@ -103,6 +108,7 @@ def episode_kinds(
     per-step smallest teammate gaps and the proximity cost by kind."""
     scene = header["scene"]
     counts = dict.fromkeys(KINDS, 0)
+    touching = dict.fromkeys(KINDS, 0)
     cost = dict.fromkeys(KINDS, 0.0)
     gaps: list[float] = []
     prev = contacts(frames[0]["state"]["positions"], scene, tol)
@@ -111,12 +117,21 @@ def episode_kinds(
         now = contacts(pos, scene, tol)
         for kind, _, _ in now - prev:
             counts[kind] += 1
+        for kind, _, _ in now:
+            touching[kind] += 1
         prev = now
         gaps.append(min_gap(pos, scene["robot_radius"]))
         for k, v in proximity(pos, scene, margin).items():
             cost[k] += v
     counted = frames[-1]["state"]["collisions"]
-    return {"kinds": counts, "counted": counted, "gaps": gaps, "cost": cost, "steps": len(frames) - 1}
+    return {
+        "kinds": counts,
+        "touching": touching,
+        "counted": counted,
+        "gaps": gaps,
+        "cost": cost,
+        "steps": len(frames) - 1,
+    }
 
 
 def quantile(xs: list[float], q: float) -> float:
@@ -138,6 +153,7 @@ def main() -> int:
         return 2
     totals = dict.fromkeys(KINDS, 0)
     cost = dict.fromkeys(KINDS, 0.0)
+    touching = dict.fromkeys(KINDS, 0)
     counted = steps = 0
     gaps: list[float] = []
     policy = ""
@@ -148,6 +164,7 @@ def main() -> int:
         for k in KINDS:
             totals[k] += ep["kinds"][k]
             cost[k] += ep["cost"][k]
+            touching[k] += ep["touching"][k]
         counted += ep["counted"]
         steps += ep["steps"]
         gaps.extend(ep["gaps"])
@@ -162,6 +179,8 @@ def main() -> int:
         "recomputed_minus_counted": found - counted,
         "steps_per_episode": steps / n,
         "proximity_cost_per_episode": {k: cost[k] / n for k in KINDS},
+        "contact_steps_per_episode": {k: touching[k] / n for k in KINDS},
+        "steps_per_collision": {k: (touching[k] / totals[k] if totals[k] else 0.0) for k in KINDS},
         "min_teammate_gap_quantiles": {str(q): quantile(gaps, q) for q in (0.01, 0.05, 0.1, 0.25, 0.5)},
         "steps_with_teammate_gap_below": {str(g): sum(x < g for x in gaps) / len(gaps) for g in (0.25, 1.0, 2.0, 4.0)},
     }
@@ -174,6 +193,8 @@ def main() -> int:
     print(f"  recomputed minus counted: {found - counted} (over all episodes)")
     per = {k: round(cost[k] / n, 2) for k in KINDS}
     print(f"  proximity cost per episode at margin {a.margin} ({steps / n:.1f} steps): {per}")
+    held = {k: round(out["steps_per_collision"][k], 2) for k in KINDS}
+    print(f"  steps in contact per episode: { {k: round(touching[k] / n, 2) for k in KINDS} }; per collision start: {held}")
     print("  smallest teammate gap per step, quantiles:", out["min_teammate_gap_quantiles"])
     print("  share of steps with a teammate gap below:", out["steps_with_teammate_gap_below"])
     return 0

@@ -380,20 +380,30 @@ fn student_local_channels_equal_oracle_local_and_velocity_reads_back() {
     }
 }
 
-#[test]
-fn driving_into_a_wall_counts_one_collision_start() {
+/// Coverage with one robot and no obstacles.
+fn lone_robot() -> EnvConfig {
     let mut cfg = EnvConfig::new(TaskKind::Coverage);
     cfg.common.n_robots = 1;
     cfg.common.obstacles_min = 0;
     cfg.common.obstacles_max = 0;
-    let mut v = VecEnv::new(BatchConfig {
-        env: cfg,
+    cfg
+}
+
+/// One env of `cfg` at seed 1, no views, no autoreset.
+fn lone_batch(env: EnvConfig) -> VecEnv {
+    VecEnv::new(BatchConfig {
+        env,
         num_envs: 1,
         seed: 1,
         views: ViewSet::NONE,
         autoreset: AutoresetMode::Disabled,
     })
-    .unwrap();
+    .unwrap()
+}
+
+#[test]
+fn driving_into_a_wall_counts_one_collision_start() {
+    let mut v = lone_batch(lone_robot());
     let mut total = 0;
     for _ in 0..60 {
         v.step(&[-50.0, 0.0]).unwrap(); // straight into the left wall, and keep pushing
@@ -471,23 +481,10 @@ fn observations_are_zero_copy_arrays_in_numpy_order() {
 /// margin of a lone robot (gaps surface to surface); nothing else changes.
 #[test]
 fn proximity_shaping_charges_closeness_to_walls() {
-    let mut cfg = EnvConfig::new(TaskKind::Coverage);
-    cfg.common.n_robots = 1;
-    cfg.common.obstacles_min = 0;
-    cfg.common.obstacles_max = 0;
+    let cfg = lone_robot();
     let mut shaped_cfg = cfg.clone();
     shaped_cfg.common.proximity_penalty = 2.0;
-    let make = |env: EnvConfig| {
-        VecEnv::new(BatchConfig {
-            env,
-            num_envs: 1,
-            seed: 1,
-            views: ViewSet::NONE,
-            autoreset: AutoresetMode::Disabled,
-        })
-        .unwrap()
-    };
-    let (mut plain, mut shaped) = (make(cfg.clone()), make(shaped_cfg));
+    let (mut plain, mut shaped) = (lone_batch(cfg.clone()), lone_batch(shaped_cfg));
     let (r, l, margin) = (cfg.common.robot_radius, cfg.common.arena_size, 5.0);
     let (mut far, mut near) = (0, 0);
     for _ in 0..60 {

@@ -285,37 +285,40 @@ impl Env {
         }
     }
 
-    /// Contact bitmask per robot: bits 0..8 teammates with a higher index,
-    /// 8..12 the four walls, 12.. obstacles.
-    fn contact_masks(&self) -> Vec<u32> {
+    /// Every pair a collision counts around robot `i`, as its contact bit
+    /// (bits 0..8 teammates with a higher index, 8..12 the four walls, 12..
+    /// obstacles) and its surface-to-surface gap, in that order.
+    fn for_each_gap(&self, i: usize, mut f: impl FnMut(u32, f32)) {
         let c = &self.cfg.common;
-        let r = c.robot_radius;
-        let tol = c.contact_tolerance;
-        let l = c.arena_size;
-        let n = self.robot_pos.len();
-        let mut out = vec![0u32; n];
-        for (i, slot) in out.iter_mut().enumerate() {
-            let p = self.robot_pos[i];
-            let mut m = 0u32;
-            for j in i + 1..n {
-                if (self.robot_pos[j] - p).length() <= 2.0 * r + tol {
-                    m |= 1 << j;
-                }
-            }
-            let walls = [p.x - r, l - p.x - r, p.y - r, l - p.y - r];
-            for (k, d) in walls.iter().enumerate() {
-                if *d <= tol {
-                    m |= 1 << (WALL_BIT + k as u32);
-                }
-            }
-            for (k, o) in self.arena.obstacles.iter().enumerate() {
-                if o.distance(p) - r <= tol {
-                    m |= 1 << (OBSTACLE_BIT + k as u32);
-                }
-            }
-            *slot = m;
+        let (r, l) = (c.robot_radius, c.arena_size);
+        let p = self.robot_pos[i];
+        for (j, &q) in self.robot_pos.iter().enumerate().skip(i + 1) {
+            f(j as u32, (q - p).length() - 2.0 * r);
         }
-        out
+        let walls = [p.x - r, l - p.x - r, p.y - r, l - p.y - r];
+        for (k, gap) in walls.into_iter().enumerate() {
+            f(WALL_BIT + k as u32, gap);
+        }
+        for (k, o) in self.arena.obstacles.iter().enumerate() {
+            f(OBSTACLE_BIT + k as u32, o.distance(p) - r);
+        }
+    }
+
+    /// Contact bitmask per robot: the bits of [`Self::for_each_gap`] whose
+    /// gap is at most `contact_tolerance`.
+    fn contact_masks(&self) -> Vec<u32> {
+        let tol = self.cfg.common.contact_tolerance;
+        (0..self.robot_pos.len())
+            .map(|i| {
+                let mut m = 0u32;
+                self.for_each_gap(i, |bit, gap| {
+                    if gap <= tol {
+                        m |= 1 << bit;
+                    }
+                });
+                m
+            })
+            .collect()
     }
 
     /// The proximity shaping cost of the current positions (before
@@ -324,20 +327,10 @@ impl Env {
     /// / proximity_margin` where the surface-to-surface gap is below the
     /// margin (a gap below 0, bodies pressed together, counts as 0).
     pub fn proximity_cost(&self) -> f32 {
-        let c = &self.cfg.common;
-        let (r, l, margin) = (c.robot_radius, c.arena_size, c.proximity_margin);
-        let near = |gap: f32| (1.0 - gap.max(0.0) / margin).max(0.0);
+        let margin = self.cfg.common.proximity_margin;
         let mut cost = 0.0;
-        for (i, &p) in self.robot_pos.iter().enumerate() {
-            for &q in &self.robot_pos[i + 1..] {
-                cost += near((q - p).length() - 2.0 * r);
-            }
-            for gap in [p.x - r, l - p.x - r, p.y - r, l - p.y - r] {
-                cost += near(gap);
-            }
-            for o in &self.arena.obstacles {
-                cost += near(o.distance(p) - r);
-            }
+        for i in 0..self.robot_pos.len() {
+            self.for_each_gap(i, |_, gap| cost += (1.0 - gap.max(0.0) / margin).max(0.0));
         }
         cost
     }

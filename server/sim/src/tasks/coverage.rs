@@ -130,11 +130,12 @@ impl Coverage {
         self.cfg.coverage_radius
     }
 
-    /// Uncovered cells into `out`, a cleared channel. A grid finer than the coverage cells (the
-    /// student's, 3 units) samples the cell under each centre; a coarser one
-    /// (the arena-scale global map, 6.25 units) takes the uncovered share of
-    /// its area, since sampling at its centres would never show two of every
-    /// eight coverage columns and rows (36 % of the cells).
+    /// Uncovered cells into `out`, a cleared channel. A grid finer than the
+    /// coverage cells (the student's, 3 units) samples the cell under each
+    /// centre; a coarser one (the arena-scale global map, 6.25 units) takes
+    /// the uncovered share of its area, since sampling at its centres would
+    /// never show two of every eight coverage columns and rows (36 % of the
+    /// cells).
     pub(crate) fn render(&self, map: &GridMap, clip: Option<(Vec2, f32)>, out: &mut [f32]) {
         // A cell is skipped only when it is outside the clip disc (so a NaN
         // distance writes, on both maps).

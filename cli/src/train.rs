@@ -2,7 +2,7 @@
 
 use std::path::PathBuf;
 
-use anyhow::Result;
+use anyhow::{Context, Result};
 use clap::Args;
 use codimad_policies::mappo::{self, ActorKind, MappoConfig, ObsLayout};
 use codimad_sim::TaskKind;
@@ -35,7 +35,10 @@ pub struct TrainArgs {
     /// Run folder: metrics.jsonl, checkpoint/.
     #[arg(long)]
     out: PathBuf,
-    /// Continue the run in --out from its last checkpoint.
+    /// Continue the run in --out from its last checkpoint: on the task config
+    /// of the checkpoint (its `model.json`) with --config on top, and on its
+    /// network (encoder, GRU and critic widths, `ego_global`, `state_input`);
+    /// the hyperparameters are this command's (--preset, --mappo, --steps).
     #[arg(long)]
     resume: bool,
     /// Where the envs run: in-process (default), embedded, http://HOST:PORT
@@ -49,7 +52,7 @@ pub struct TrainArgs {
 
 /// Runs `codimad train-mappo`.
 pub fn run(a: TrainArgs) -> Result<()> {
-    let env_cfg = crate::env_config(a.task, None, a.config.as_deref())?;
+    let env_cfg = run_env_config(&a)?;
     let mut cfg = MappoConfig::preset_for(a.preset.name(), a.task).map_err(anyhow::Error::msg)?;
     if let Some(s) = a.mappo.as_deref() {
         cfg = crate::patch_config(cfg, s, "--mappo")?;
@@ -102,4 +105,32 @@ pub fn run(a: TrainArgs) -> Result<()> {
     bar.finish();
     println!("checkpoint in {}", a.out.join("checkpoint").display());
     Ok(())
+}
+
+/// The run's task config: the task's defaults with --config on top, or, when
+/// resuming a checkpoint, the checkpoint's own config with --config on top
+/// (so that a run goes on with the task it was trained on, whatever this
+/// version's defaults are).
+fn run_env_config(a: &TrainArgs) -> Result<codimad_sim::EnvConfig> {
+    let meta_path = a.out.join("checkpoint").join("model.json");
+    if !(a.resume && meta_path.exists()) {
+        return crate::env_config(a.task, None, a.config.as_deref());
+    }
+    let text = std::fs::read_to_string(&meta_path)
+        .with_context(|| format!("reading {}", meta_path.display()))?;
+    let meta: mappo::model::ModelMeta = serde_json::from_str(&text)
+        .with_context(|| format!("{} is not a MAPPO model.json", meta_path.display()))?;
+    if meta.env.kind() != a.task {
+        anyhow::bail!(
+            "--resume: the checkpoint in {} was trained on {}, not {}",
+            meta_path.display(),
+            meta.env.kind(),
+            a.task
+        );
+    }
+    let overrides: serde_json::Value = match a.config.as_deref() {
+        Some(s) => serde_json::from_str(s).context("--config is not JSON")?,
+        None => serde_json::json!({}),
+    };
+    Ok(meta.env.merged(&overrides)?)
 }

@@ -586,3 +586,81 @@ fn record_scripted_writes_a_dataset_and_refuses_what_it_cannot_do() {
     }
     assert!(!dir.exists(), "a refused recording wrote nothing");
 }
+
+/// `train-mappo --resume` goes on with the checkpoint's task config (with
+/// `--config` on top), not this version's defaults, and refuses a
+/// checkpoint of another task.
+#[test]
+fn train_mappo_resume_keeps_the_checkpoint_task_config() {
+    let dir = std::env::temp_dir().join(format!("codimad-cli-resume-{}", std::process::id()));
+    let out = dir.to_str().unwrap();
+    let mappo = r#"{"num_envs": 2, "rollout_len": 10, "eval_episodes": 2, "eval_every": 0}"#;
+    let train = |steps: &str, config: Option<&str>, task: &str, resume: bool| {
+        let mut args = vec![
+            "train-mappo",
+            "--task",
+            task,
+            "--preset",
+            "demo",
+            "--steps",
+            steps,
+            "--mappo",
+            mappo,
+            "--out",
+            out,
+        ];
+        if let Some(c) = config {
+            args.extend(["--config", c]);
+        }
+        if resume {
+            args.push("--resume");
+        }
+        codimad(&args)
+    };
+    let env = || {
+        let text = std::fs::read_to_string(dir.join("checkpoint/model.json")).unwrap();
+        let meta: serde_json::Value = serde_json::from_str(&text).unwrap();
+        meta["env"]["common"].clone()
+    };
+    let first = train(
+        "20",
+        Some(r#"{"common": {"collision_penalty": 1.5}}"#),
+        "box",
+        false,
+    );
+    assert!(
+        first.status.success(),
+        "{}",
+        String::from_utf8_lossy(&first.stderr)
+    );
+    assert_eq!(env()["collision_penalty"], 1.5);
+    // Resumed without --config: the checkpoint's penalty, not the default 3.
+    let again = train("40", None, "box", true);
+    assert!(
+        again.status.success(),
+        "{}",
+        String::from_utf8_lossy(&again.stderr)
+    );
+    assert_eq!(env()["collision_penalty"], 1.5);
+    // With --config: merged on top of the checkpoint's.
+    let more = train(
+        "60",
+        Some(r#"{"common": {"proximity_penalty": 0.5}}"#),
+        "box",
+        true,
+    );
+    assert!(
+        more.status.success(),
+        "{}",
+        String::from_utf8_lossy(&more.stderr)
+    );
+    assert_eq!(env()["collision_penalty"], 1.5);
+    assert_eq!(env()["proximity_penalty"], 0.5);
+    let other = train("80", None, "pursuit", true);
+    assert_refused(
+        &other,
+        "was trained on box, not pursuit",
+        &["train-mappo", "--resume"],
+    );
+    std::fs::remove_dir_all(&dir).ok();
+}

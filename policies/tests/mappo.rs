@@ -469,3 +469,55 @@ fn the_warm_start_is_refused_without_the_simulation_and_with_a_bad_clearance() {
     }
     std::fs::remove_dir_all(&dir).ok();
 }
+
+/// A resumed run trains the checkpoint's network whatever the command's
+/// config says about its shape, and writes that shape into `model.json`
+/// (a checkpoint older than `ego_global` resumed with today's default
+/// wrote one its weights did not match); a checkpoint of the other actor
+/// kind is refused.
+#[test]
+fn a_resumed_run_keeps_the_checkpoint_network_and_refuses_another_kind() {
+    let env_cfg = EnvConfig::new(TaskKind::Pursuit);
+    let dir = std::env::temp_dir().join(format!("codimad-mappo-shape-{}", std::process::id()));
+    let cfg = |iters: u64, ego_global: bool, gru_hidden: usize| MappoConfig {
+        total_env_steps: 2 * 10 * iters,
+        eval_every: 0,
+        eval_episodes: 2,
+        ego_global,
+        gru_hidden,
+        ..small_cfg()
+    };
+    let run = |c: &MappoConfig, kind: ActorKind, resume: bool| {
+        let views = ObsLayout::new(kind).views();
+        let mut env = local_env(env_cfg.clone(), 2, 0, views).unwrap();
+        let mut eval_env = local_env(env_cfg.clone(), 2, 1, views).unwrap();
+        let spec = mappo::RunSpec {
+            env_cfg: &env_cfg,
+            kind,
+            cfg: c,
+            seed: 3,
+            out_dir: &dir,
+            resume,
+        };
+        mappo::train(&mut env, &mut eval_env, &spec, &mut |_| {})
+    };
+    run(&cfg(1, false, 32), ActorKind::Oracle, false).unwrap();
+    // The command asks for another shape (today's default branch, another
+    // GRU width) and a smaller step: the step applies, the shape does not.
+    let resumed = MappoConfig {
+        actor_lr: 1e-5,
+        ..cfg(2, true, 64)
+    };
+    run(&resumed, ActorKind::Oracle, true).unwrap();
+    let (model, meta) = MappoModel::load(&dir.join("checkpoint")).expect("the checkpoint loads");
+    assert!(!meta.config.ego_global);
+    assert_eq!(meta.config.gru_hidden, 32);
+    assert_eq!(model.actor.hidden(), 32);
+    assert_eq!(meta.config.actor_lr, 1e-5);
+    let err = run(&cfg(3, false, 32), ActorKind::Local, true)
+        .err()
+        .expect("an oracle checkpoint resumed as MAPPO-Local must be refused")
+        .to_string();
+    assert!(err.contains("oracle actor"), "{err}");
+    std::fs::remove_dir_all(&dir).ok();
+}

@@ -148,6 +148,22 @@ fn default_demo_clearance() -> f32 {
 }
 
 impl MappoConfig {
+    /// This config with the network's shape taken from `saved`: the
+    /// encoder, `ego_global`, `state_input`, `gru_hidden` and
+    /// `critic_hidden`, which the weights of a checkpoint fix. A resumed run
+    /// trains with its command's hyperparameters on the checkpoint's network,
+    /// and writes that network's shape into its `model.json`.
+    pub fn with_network_of(&self, saved: &MappoConfig) -> MappoConfig {
+        MappoConfig {
+            encoder: saved.encoder.clone(),
+            ego_global: saved.ego_global,
+            state_input: saved.state_input,
+            gru_hidden: saved.gru_hidden,
+            critic_hidden: saved.critic_hidden,
+            ..self.clone()
+        }
+    }
+
     /// The scripted team of the warm start, when there is one
     /// (`demo_iterations > 0`); refuses a clearance `ScriptedTeam::new`
     /// refuses.

@@ -316,6 +316,40 @@ struct TrainRun<'a> {
     run_start: Instant,
 }
 
+/// The `model.json` a resumed run writes: this run's `meta` with the
+/// network's shape of the checkpoint's (`saved`), whose weights it goes on
+/// training. A checkpoint of another actor kind, team size or state length
+/// cannot go on here and is refused.
+fn resumed_meta(meta: ModelMeta, saved: &ModelMeta, ckpt: &Path) -> PolicyResult<ModelMeta> {
+    let refuse = |what: String| {
+        Err(PolicyError::Config(format!(
+            "--resume: the checkpoint in {} {what}, so this run cannot go on from it",
+            ckpt.display()
+        )))
+    };
+    if saved.kind != meta.kind {
+        let name = |k: ActorKind| match k {
+            ActorKind::Oracle => "oracle",
+            ActorKind::Local => "local",
+        };
+        return refuse(format!(
+            "is a run of the {} actor and this one of the {} actor",
+            name(saved.kind),
+            name(meta.kind)
+        ));
+    }
+    if (saved.n_robots, saved.state_dim) != (meta.n_robots, meta.state_dim) {
+        return refuse(format!(
+            "has {} robots and a state of {} values, this env {} and {}",
+            saved.n_robots, saved.state_dim, meta.n_robots, meta.state_dim
+        ));
+    }
+    Ok(ModelMeta {
+        config: meta.config.with_network_of(&saved.config),
+        ..meta
+    })
+}
+
 impl<'a> TrainRun<'a> {
     /// A new run, or the one checkpointed in `out_dir` when resuming.
     fn open(env: &WorkerEnv<'_>, spec: &RunSpec<'a>) -> PolicyResult<Self> {
@@ -346,11 +380,15 @@ impl<'a> TrainRun<'a> {
             n_robots: n,
             env: spec.env_cfg.clone(),
         };
-        let (mut model, state) = match resumed {
-            Some(state) => (MappoModel::load(&ckpt)?.0, state),
+        let (mut model, state, meta) = match resumed {
+            Some(state) => {
+                let (model, saved) = MappoModel::load(&ckpt)?;
+                let meta = resumed_meta(meta, &saved, &ckpt)?;
+                (model, state, meta)
+            }
             None => {
                 let model = MappoModel::new(spec.kind, cfg, s, n, spec.seed)?;
-                (model, TrainState::new(spec.seed))
+                (model, TrainState::new(spec.seed), meta)
             }
         };
         model.max_speed = spec.env_cfg.common.max_speed;

@@ -374,8 +374,18 @@ impl EnvConfig {
     /// `{"common": {"n_robots": 4}, "task": {"capture_radius": 8}}`.
     /// Unknown keys and wrong types are errors; the result is validated.
     pub fn with_overrides(kind: TaskKind, overrides: &serde_json::Value) -> SimResult<Self> {
-        let mut base = serde_json::to_value(Self::new(kind))
-            .map_err(|e| SimError::ConfigParse(e.to_string()))?;
+        Self::new(kind).merged(overrides)
+    }
+
+    /// This config with a JSON object merged on top (as
+    /// [`EnvConfig::with_overrides`] does on the defaults): a resumed run
+    /// goes on with its checkpoint's config and only what it overrides.
+    /// Unknown keys, wrong types and a changed task kind are errors; the
+    /// result is validated.
+    pub fn merged(&self, overrides: &serde_json::Value) -> SimResult<Self> {
+        let kind = self.kind();
+        let mut base =
+            serde_json::to_value(self).map_err(|e| SimError::ConfigParse(e.to_string()))?;
         if !overrides.is_null() {
             if !overrides.is_object() {
                 return Err(SimError::ConfigParse(

@@ -622,38 +622,24 @@ fn train_mappo_resume_keeps_the_checkpoint_task_config() {
         let meta: serde_json::Value = serde_json::from_str(&text).unwrap();
         meta["env"]["common"].clone()
     };
-    let first = train(
-        "20",
-        Some(r#"{"common": {"collision_penalty": 1.5}}"#),
-        "box",
-        false,
+    let ok = |out: std::process::Output| {
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+    };
+    let (penalty, near) = (
+        r#"{"common": {"collision_penalty": 1.5}}"#,
+        r#"{"common": {"proximity_penalty": 0.5}}"#,
     );
-    assert!(
-        first.status.success(),
-        "{}",
-        String::from_utf8_lossy(&first.stderr)
-    );
+    ok(train("20", Some(penalty), "box", false));
     assert_eq!(env()["collision_penalty"], 1.5);
     // Resumed without --config: the checkpoint's penalty, not the default 3.
-    let again = train("40", None, "box", true);
-    assert!(
-        again.status.success(),
-        "{}",
-        String::from_utf8_lossy(&again.stderr)
-    );
+    ok(train("40", None, "box", true));
     assert_eq!(env()["collision_penalty"], 1.5);
     // With --config: merged on top of the checkpoint's.
-    let more = train(
-        "60",
-        Some(r#"{"common": {"proximity_penalty": 0.5}}"#),
-        "box",
-        true,
-    );
-    assert!(
-        more.status.success(),
-        "{}",
-        String::from_utf8_lossy(&more.stderr)
-    );
+    ok(train("60", Some(near), "box", true));
     assert_eq!(env()["collision_penalty"], 1.5);
     assert_eq!(env()["proximity_penalty"], 0.5);
     let other = train("80", None, "pursuit", true);

@@ -45,6 +45,16 @@ pub fn env_config(
     n_robots: Option<usize>,
     config: Option<&str>,
 ) -> Result<codimad_sim::EnvConfig> {
+    env_config_on(&codimad_sim::EnvConfig::new(task), n_robots, config)
+}
+
+/// [`env_config`] on `base` instead of the task's defaults (a resumed run's
+/// checkpoint config).
+pub fn env_config_on(
+    base: &codimad_sim::EnvConfig,
+    n_robots: Option<usize>,
+    config: Option<&str>,
+) -> Result<codimad_sim::EnvConfig> {
     let mut overrides: serde_json::Value = match config {
         Some(s) => {
             serde_json::from_str(s).map_err(|e| anyhow::anyhow!("--config is not JSON: {e}"))?
@@ -54,7 +64,7 @@ pub fn env_config(
     if let Some(n) = n_robots {
         overrides["common"]["n_robots"] = serde_json::json!(n);
     }
-    Ok(codimad_sim::EnvConfig::with_overrides(task, &overrides)?)
+    Ok(base.merged(&overrides)?)
 }
 
 /// Overrides top-level fields of `cfg` with a JSON object from the flag

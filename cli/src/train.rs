@@ -2,7 +2,7 @@
 
 use std::path::PathBuf;
 
-use anyhow::{Context, Result};
+use anyhow::Result;
 use clap::Args;
 use codimad_policies::mappo::{self, ActorKind, MappoConfig, ObsLayout};
 use codimad_sim::TaskKind;
@@ -112,25 +112,18 @@ pub fn run(a: TrainArgs) -> Result<()> {
 /// (so that a run goes on with the task it was trained on, whatever this
 /// version's defaults are).
 fn run_env_config(a: &TrainArgs) -> Result<codimad_sim::EnvConfig> {
-    let meta_path = a.out.join("checkpoint").join("model.json");
-    if !(a.resume && meta_path.exists()) {
+    let ckpt = a.out.join("checkpoint");
+    if !(a.resume && ckpt.join("model.json").exists()) {
         return crate::env_config(a.task, None, a.config.as_deref());
     }
-    let text = std::fs::read_to_string(&meta_path)
-        .with_context(|| format!("reading {}", meta_path.display()))?;
-    let meta: mappo::model::ModelMeta = serde_json::from_str(&text)
-        .with_context(|| format!("{} is not a MAPPO model.json", meta_path.display()))?;
+    let meta = mappo::model::ModelMeta::read(&ckpt)?;
     if meta.env.kind() != a.task {
         anyhow::bail!(
             "--resume: the checkpoint in {} was trained on {}, not {}",
-            meta_path.display(),
+            ckpt.display(),
             meta.env.kind(),
             a.task
         );
     }
-    let overrides: serde_json::Value = match a.config.as_deref() {
-        Some(s) => serde_json::from_str(s).context("--config is not JSON")?,
-        None => serde_json::json!({}),
-    };
-    Ok(meta.env.merged(&overrides)?)
+    crate::env_config_on(&meta.env, None, a.config.as_deref())
 }

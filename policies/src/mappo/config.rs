@@ -14,6 +14,16 @@ pub enum ActorKind {
     Local,
 }
 
+impl ActorKind {
+    /// The name `FromStr` reads: `oracle` or `local`.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Oracle => "oracle",
+            Self::Local => "local",
+        }
+    }
+}
+
 impl std::str::FromStr for ActorKind {
     type Err = crate::PolicyError;
     fn from_str(s: &str) -> Result<Self, crate::PolicyError> {

@@ -294,6 +294,18 @@ pub struct ModelMeta {
     pub env: codimad_sim::EnvConfig,
 }
 
+impl ModelMeta {
+    /// The `model.json` of the checkpoint folder `dir`.
+    pub fn read(dir: &Path) -> PolicyResult<Self> {
+        let path = dir.join("model.json");
+        let text = std::fs::read_to_string(&path).map_err(io_err(&path))?;
+        serde_json::from_str(&text).map_err(|e| PolicyError::BadFile {
+            path,
+            reason: e.to_string(),
+        })
+    }
+}
+
 impl MappoModel {
     /// A freshly initialised model (weights from `seed`).
     pub fn new(
@@ -346,12 +358,7 @@ impl MappoModel {
 
     /// Loads a model saved by [`MappoModel::save`].
     pub fn load(dir: &Path) -> PolicyResult<(Self, ModelMeta)> {
-        let meta_path = dir.join("model.json");
-        let text = std::fs::read_to_string(&meta_path).map_err(io_err(&meta_path))?;
-        let meta: ModelMeta = serde_json::from_str(&text).map_err(|e| PolicyError::BadFile {
-            path: meta_path.clone(),
-            reason: e.to_string(),
-        })?;
+        let meta = ModelMeta::read(dir)?;
         let mut m = Self::new(meta.kind, &meta.config, meta.state_dim, meta.n_robots, 0)?;
         m.max_speed = meta.env.common.max_speed;
         for (name, vm) in [("actor", &mut m.actor_vars), ("critic", &mut m.critic_vars)] {

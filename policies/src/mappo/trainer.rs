@@ -328,14 +328,10 @@ fn resumed_meta(meta: ModelMeta, saved: &ModelMeta, ckpt: &Path) -> PolicyResult
         )))
     };
     if saved.kind != meta.kind {
-        let name = |k: ActorKind| match k {
-            ActorKind::Oracle => "oracle",
-            ActorKind::Local => "local",
-        };
         return refuse(format!(
             "is a run of the {} actor and this one of the {} actor",
-            name(saved.kind),
-            name(meta.kind)
+            saved.kind.name(),
+            meta.kind.name()
         ));
     }
     if (saved.n_robots, saved.state_dim) != (meta.n_robots, meta.state_dim) {
